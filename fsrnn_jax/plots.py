@@ -1,0 +1,437 @@
+"""Plotting helpers for the paper's figures. Plain arrays in, PNG files out.
+
+Every function takes dicts of ``name -> array`` (numpy or JAX), writes one PNG to ``path``
+(parent folders created) and returns the path. Figures are built on
+``matplotlib.figure.Figure`` with the Agg canvas, so nothing touches pyplot's global state or
+the user's backend, and the helpers are safe in scripts, tests and headless machines.
+
+- ``plot_pca_trajectories``: hidden-state PCA trajectories per door type (Fig. 3).
+- ``plot_lyapunov``: per-time-step (largest) Lyapunov exponent per model, events marked
+  (Fig. 4).
+- ``plot_success_vs_epoch``: success rate over training, mean over seeds with a CI band.
+- ``plot_success_bars``: success per model per door type with CIs.
+- ``contact_sheet``: a grid of frames (camera images, episode snapshots).
+
+Confidence intervals (also exported for tables): ``mean_ci`` is the Student-t interval of a
+mean over seeds; ``wilson_interval`` the Wilson score interval of one binomial proportion
+(successes out of trials), used when only one seed is available.
+"""
+from __future__ import annotations
+
+import math
+import os
+from statistics import NormalDist
+from typing import Mapping, Optional, Sequence, Union
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+__all__ = [
+    "plot_pca_trajectories",
+    "plot_lyapunov",
+    "plot_success_vs_epoch",
+    "plot_success_bars",
+    "contact_sheet",
+    "mean_ci",
+    "wilson_interval",
+    "t_quantile",
+]
+
+ArrayLike = Union[np.ndarray, Sequence]
+PathLike = Union[str, os.PathLike]
+
+
+# ----------------------------------------------------------------------------- statistics
+
+def _t_cdf(x: float, df: float) -> float:
+    """Student-t CDF via the regularised incomplete beta function (continued fraction)."""
+    if x == 0:
+        return 0.5
+    z = df / (df + x * x)
+    ib = _betainc(df / 2.0, 0.5, z)
+    return 1.0 - 0.5 * ib if x > 0 else 0.5 * ib
+
+
+def _betainc(a: float, b: float, x: float) -> float:
+    """Regularised incomplete beta I_x(a, b) (Numerical Recipes' betacf)."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    lbeta = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b)
+    front = math.exp(lbeta + a * math.log(x) + b * math.log(1.0 - x))
+    if x > (a + 1.0) / (a + b + 2.0):
+        return 1.0 - _betainc(b, a, 1.0 - x)
+    tiny = 1e-300
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 300):
+        m2 = 2 * m
+        for num in (m * (b - m) * x / ((a + m2 - 1) * (a + m2)),
+                    -(a + m) * (a + b + m) * x / ((a + m2) * (a + m2 + 1))):
+            d = 1.0 + num * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + num / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < 1e-14:
+            break
+    return front * h / a
+
+
+def t_quantile(p: float, df: float) -> float:
+    """Quantile of Student's t with ``df`` degrees of freedom (bisection on the CDF)."""
+    if not 0.0 < p < 1.0:
+        raise ValueError("p must be in (0, 1)")
+    if p == 0.5:
+        return 0.0
+    lo, hi = -1.0, 1.0
+    while _t_cdf(lo, df) > p:
+        lo *= 2.0
+    while _t_cdf(hi, df) < p:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _t_cdf(mid, df) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-12:
+            break
+    return 0.5 * (lo + hi)
+
+
+def mean_ci(x: ArrayLike, axis: int = 0, level: float = 0.95):
+    """Mean and Student-t confidence interval of the mean along ``axis``.
+
+    Returns ``(mean, lo, hi)``; with a single sample along ``axis`` the interval collapses
+    to the mean. NaNs are ignored (per-column sample counts).
+    """
+    x = np.asarray(x, dtype=float)
+    n = np.sum(~np.isnan(x), axis=axis)
+    mean = np.nanmean(x, axis=axis)
+    sd = np.nanstd(x, axis=axis, ddof=1) if np.max(n) > 1 else np.zeros_like(mean)
+    q = np.vectorize(lambda m: t_quantile(0.5 + level / 2.0, m - 1) if m > 1 else 0.0)(n)
+    half = np.where(n > 1, q * np.nan_to_num(sd) / np.sqrt(np.maximum(n, 1)), 0.0)
+    return mean, mean - half, mean + half
+
+
+def wilson_interval(successes, trials, level: float = 0.95):
+    """Wilson score interval for a binomial proportion. Returns ``(p_hat, lo, hi)``."""
+    k = np.asarray(successes, dtype=float)
+    n = np.asarray(trials, dtype=float)
+    z = NormalDist().inv_cdf(0.5 + level / 2.0)
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return p, np.clip(centre - half, 0, 1), np.clip(centre + half, 0, 1)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+_COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2",
+           "#7f7f7f", "#bcbd22", "#17becf"]
+
+
+def _color_map(names, colors: Optional[Mapping[str, str]] = None):
+    out = {}
+    for i, name in enumerate(names):
+        out[name] = (colors or {}).get(name, _COLORS[i % len(_COLORS)])
+    return out
+
+
+def _new_figure(figsize):
+    fig = Figure(figsize=figsize, dpi=110)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: PathLike) -> str:
+    path = os.fspath(path)
+    parent = os.path.dirname(path)
+    if parent:
+        os.makedirs(parent, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    return path
+
+
+def _as_trajectories(x) -> list:
+    """``[T, k]``, ``[n, T, k]`` or a list of ``[T_i, k]`` -> list of ``[T_i, k]`` arrays."""
+    if isinstance(x, (list, tuple)):
+        return [np.asarray(a, dtype=float) for a in x]
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 2:
+        return [a]
+    if a.ndim == 3:
+        return list(a)
+    raise ValueError(f"expected [T, k] or [n, T, k] trajectories, got shape {a.shape}")
+
+
+# ----------------------------------------------------------------------------- figures
+
+def plot_pca_trajectories(
+    demo_proj: Mapping[str, ArrayLike],
+    online_proj: Optional[Mapping[str, ArrayLike]],
+    path: PathLike,
+    *,
+    components: tuple = (0, 1),
+    explained_variance_ratio: Optional[ArrayLike] = None,
+    title: Optional[str] = None,
+    colors: Optional[Mapping[str, str]] = None,
+) -> str:
+    """Hidden-state trajectories in PCA coordinates, one colour per door type.
+
+    Args:
+      demo_proj: ``type -> [n, T, k]`` (NaN-padded allowed), ``[T, k]`` or a list of
+        ``[T_i, k]``: demonstrations, drawn as thin solid lines.
+      online_proj: same structure for online (closed-loop) trajectories, drawn dashed and
+        thicker; may be ``None``. Types present only here get their own colour.
+      path: output PNG.
+      components: which two PCA axes to draw.
+      explained_variance_ratio: optional ``[k]`` to label the axes with percentages.
+    Starts are marked with a circle, ends with a cross.
+    """
+    online_proj = online_proj or {}
+    names = list(dict.fromkeys(list(demo_proj) + list(online_proj)))
+    cmap = _color_map(names, colors)
+    a, b = components
+    fig = _new_figure((5.5, 5.0))
+    ax = fig.add_subplot(1, 1, 1)
+    for group, style in ((demo_proj, dict(lw=1.0, ls="-", alpha=0.6)),
+                         (online_proj, dict(lw=1.8, ls="--", alpha=0.95))):
+        for name, trajs in group.items():
+            for i, tr in enumerate(_as_trajectories(trajs)):
+                tr = tr[~np.isnan(tr).any(axis=-1)]
+                if len(tr) == 0:
+                    continue
+                label = None
+                if i == 0:
+                    label = f"{name} ({'demo' if group is demo_proj else 'online'})"
+                ax.plot(tr[:, a], tr[:, b], color=cmap[name], label=label, **style)
+                ax.plot(tr[0, a], tr[0, b], "o", color=cmap[name], ms=4)
+                ax.plot(tr[-1, a], tr[-1, b], "x", color=cmap[name], ms=6)
+    evr = None if explained_variance_ratio is None else np.asarray(explained_variance_ratio)
+    ax.set_xlabel(f"PC{a + 1}" + ("" if evr is None else f" ({100 * evr[a]:.1f}%)"))
+    ax.set_ylabel(f"PC{b + 1}" + ("" if evr is None else f" ({100 * evr[b]:.1f}%)"))
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8, loc="best")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_lyapunov(
+    per_step: Mapping[str, ArrayLike],
+    event_times: Optional[Mapping] = None,
+    path: PathLike = "lyapunov.png",
+    *,
+    dt: Optional[float] = None,
+    stacked: bool = True,
+    ylabel: str = "largest Lyapunov exponent",
+    title: Optional[str] = None,
+    colors: Optional[Mapping[str, str]] = None,
+) -> str:
+    """Per-time-step Lyapunov exponents per model, with task events as vertical lines.
+
+    Args:
+      per_step: ``model -> [T]`` (one episode) or ``[n_episodes, T]`` (drawn as the mean
+        with a 95% t-interval band over episodes; NaN padding allowed). Usually the
+        largest exponent, ``LyapunovResult.per_step[:, 0]``.
+      event_times: ``event -> time`` or ``event -> [times]`` (shared by all models), or
+        ``model -> {event -> time(s)}`` (per model); times in steps, or seconds if ``dt``.
+        E.g. ``{"grasp": 42, "door moves": 61}``.
+      path: output PNG.
+      dt: if given, the x axis is time in seconds (``step * dt``), else steps.
+      stacked: one panel per model sharing the x axis (paper style); else overlaid.
+    """
+    names = list(per_step)
+    cmap = _color_map(names, colors)
+    event_times = dict(event_times or {})
+    per_model = bool(event_times) and all(isinstance(v, Mapping) for v in event_times.values())
+    event_names = sorted({e for v in event_times.values() for e in v}) if per_model \
+        else list(event_times)
+    ev_styles = {e: ls for e, ls in zip(event_names, ["--", ":", "-.", (0, (5, 1, 1, 1))] * 4)}
+
+    n_panels = len(names) if stacked else 1
+    fig = _new_figure((7.0, 1.0 + 1.8 * n_panels))
+    axes = [fig.add_subplot(n_panels, 1, i + 1) for i in range(n_panels)]
+    for ax in axes[1:]:
+        ax.sharex(axes[0])
+    for i, name in enumerate(names):
+        ax = axes[i if stacked else 0]
+        y = np.asarray(per_step[name], dtype=float)
+        if y.ndim == 1:
+            y = y[None]
+        t = np.arange(y.shape[1]) * (1.0 if dt is None else dt)
+        if y.shape[0] > 1:
+            m, lo, hi = mean_ci(y, axis=0)
+            ax.fill_between(t, lo, hi, color=cmap[name], alpha=0.25, lw=0)
+        else:
+            m = y[0]
+        ax.plot(t, m, color=cmap[name], lw=1.5, label=name)
+        events = event_times.get(name, {}) if per_model else event_times
+        for e, times in events.items():
+            for j, te in enumerate(np.atleast_1d(np.asarray(times, dtype=float))):
+                ax.axvline(te, color="k", ls=ev_styles[e], lw=1.0, alpha=0.7,
+                           label=e if (j == 0 and (stacked or i == 0)) else None)
+        ax.axhline(0.0, color="0.6", lw=0.6)
+        ax.set_ylabel(ylabel if not stacked else f"{name}\n{ylabel}", fontsize=8)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[-1].set_xlabel("time [s]" if dt is not None else "time step")
+    if title:
+        axes[0].set_title(title)
+    return _save(fig, path)
+
+
+def plot_success_vs_epoch(
+    epochs: ArrayLike,
+    success: Mapping[str, ArrayLike],
+    path: PathLike,
+    *,
+    level: float = 0.95,
+    ylabel: str = "success rate",
+    title: Optional[str] = None,
+    colors: Optional[Mapping[str, str]] = None,
+) -> str:
+    """Success rate over training epochs: mean over seeds with a ``level`` t-interval band.
+
+    Args:
+      epochs: ``[E]`` epoch (checkpoint) numbers.
+      success: ``model -> [n_seeds, E]`` (or ``[E]`` for one seed, no band) rates in [0, 1].
+    """
+    epochs = np.asarray(epochs, dtype=float)
+    cmap = _color_map(list(success), colors)
+    fig = _new_figure((6.0, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    for name, s in success.items():
+        s = np.asarray(s, dtype=float)
+        if s.ndim == 1:
+            s = s[None]
+        if s.shape[1] != epochs.shape[0]:
+            raise ValueError(f"{name}: {s.shape[1]} epochs of success, {len(epochs)} epochs")
+        m, lo, hi = mean_ci(s, axis=0, level=level)
+        ax.plot(epochs, m, color=cmap[name], lw=1.8, marker="o", ms=3,
+                label=f"{name} (n={s.shape[0]})")
+        if s.shape[0] > 1:
+            ax.fill_between(epochs, np.clip(lo, 0, 1), np.clip(hi, 0, 1), color=cmap[name],
+                            alpha=0.2, lw=0)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(title or f"mean over seeds, {int(round(100 * level))}% CI")
+    return _save(fig, path)
+
+
+def plot_success_bars(
+    success: Mapping[str, Mapping[str, ArrayLike]],
+    path: PathLike,
+    *,
+    n_trials: Optional[int] = None,
+    level: float = 0.95,
+    ylabel: str = "success rate",
+    title: Optional[str] = None,
+    colors: Optional[Mapping[str, str]] = None,
+) -> str:
+    """Grouped bars: door types on the x axis, one bar per model, with CIs.
+
+    Args:
+      success: ``model -> {door_type -> rate}``; a rate is either an array of per-seed rates
+        (error bar: ``level`` t-interval over seeds) or a scalar (error bar: Wilson interval
+        if ``n_trials`` is given, none otherwise).
+      n_trials: episodes behind each scalar rate.
+    """
+    models = list(success)
+    doors = list(dict.fromkeys(d for m in models for d in success[m]))
+    cmap = _color_map(models, colors)
+    fig = _new_figure((1.6 + 1.3 * len(doors) * max(1, len(models)) / 2.0, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    width = 0.8 / max(1, len(models))
+    x = np.arange(len(doors))
+    for i, m in enumerate(models):
+        means, lows, highs = [], [], []
+        for d in doors:
+            v = np.asarray(success[m].get(d, np.nan), dtype=float)
+            if v.ndim >= 1 and v.size > 1:
+                mu, lo, hi = mean_ci(v.reshape(-1), axis=0, level=level)
+            elif n_trials is not None and not np.isnan(v):
+                mu, lo, hi = wilson_interval(float(v) * n_trials, n_trials, level)
+            else:
+                mu = lo = hi = float(v.reshape(-1)[0]) if v.size else np.nan
+            means.append(float(mu))
+            lows.append(float(np.clip(lo, 0, 1)))
+            highs.append(float(np.clip(hi, 0, 1)))
+        means = np.asarray(means)
+        yerr = np.stack([means - np.asarray(lows), np.asarray(highs) - means])
+        ax.bar(x + (i - (len(models) - 1) / 2) * width, means, width, color=cmap[m],
+               label=m, yerr=np.nan_to_num(yerr), capsize=3, ecolor="k",
+               error_kw=dict(lw=0.8))
+    ax.set_xticks(x)
+    ax.set_xticklabels(doors)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    if title:
+        ax.set_title(title)
+    return _save(fig, path)
+
+
+def contact_sheet(
+    images: Union[ArrayLike, Mapping[str, ArrayLike]],
+    path: PathLike,
+    *,
+    ncols: int = 8,
+    titles: Optional[Sequence[str]] = None,
+    cell_inches: float = 1.2,
+) -> str:
+    """A grid of images.
+
+    Args:
+      images: ``[N, H, W]`` / ``[N, H, W, C]`` (C in {1, 3, 4}; float in [0, 1] or uint8),
+        or ``row_name -> [N_i, H, W(, C)]`` (one row block per name, titled by the name).
+      ncols: columns of the grid (frames per row).
+      titles: optional per-image titles (array input only).
+    """
+    if isinstance(images, Mapping):
+        rows, labels = [], []
+        for name, imgs in images.items():
+            imgs = np.asarray(imgs)
+            for start in range(0, len(imgs), ncols):
+                rows.append(imgs[start:start + ncols])
+                labels.append(name if start == 0 else "")
+    else:
+        imgs = np.asarray(images)
+        rows = [imgs[s:s + ncols] for s in range(0, len(imgs), ncols)]
+        labels = [""] * len(rows)
+    nrows = len(rows)
+    fig = _new_figure((cell_inches * ncols, cell_inches * nrows + 0.2))
+    k = 0
+    for r, (row, label) in enumerate(zip(rows, labels)):
+        for c in range(ncols):
+            ax = fig.add_subplot(nrows, ncols, r * ncols + c + 1)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            for s in ax.spines.values():
+                s.set_visible(False)
+            if c >= len(row):
+                continue
+            im = np.asarray(row[c])
+            if im.ndim == 3 and im.shape[-1] == 1:
+                im = im[..., 0]
+            if im.dtype != np.uint8:
+                im = np.clip(im.astype(float), 0.0, 1.0)
+            ax.imshow(im, cmap="gray" if im.ndim == 2 else None, vmin=0,
+                      vmax=255 if im.dtype == np.uint8 else 1, interpolation="nearest")
+            if c == 0 and label:
+                ax.set_ylabel(label, fontsize=7)
+            if titles is not None and not isinstance(images, Mapping) and k < len(titles):
+                ax.set_title(titles[k], fontsize=6)
+            k += 1
+    return _save(fig, path)

@@ -1,0 +1,281 @@
+"""Tests for fsrnn_jax.analysis (PCA, Lyapunov exponents) and fsrnn_jax.plots.
+
+References are independent of the code under test: closed-form spectra (linear maps, the
+logistic and Henon maps), numpy's covariance eigendecomposition, a plain-Python QR loop in
+float64, and the analytic Jacobian determinant of a tanh RNN.
+"""
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fsrnn_jax import plots
+from fsrnn_jax.analysis import (
+    PCA,
+    default_frame,
+    fit_pca,
+    inverse_transform,
+    lyapunov_along,
+    lyapunov_spectrum,
+    transform,
+)
+
+
+# ----------------------------------------------------------------------------- PCA
+
+def _random_rotation(rng, d):
+    q, r = np.linalg.qr(rng.standard_normal((d, d)))
+    return q * np.sign(np.diag(r))
+
+
+def test_pca_closed_form_axes():
+    """Data with exactly known principal axes and variances."""
+    rng = np.random.default_rng(0)
+    d, n = 5, 4000
+    rot = _random_rotation(rng, d)
+    stds = np.array([3.0, 2.0, 1.0, 0.5, 0.1])
+    z = rng.standard_normal((n, d))
+    z = (z - z.mean(0)) / z.std(0, ddof=1)  # exactly unit sample variance per coordinate
+    z = np.linalg.qr(z)[0] * np.sqrt(n - 1)  # exactly white (orthogonal columns)
+    mean = np.array([1.0, -2.0, 0.5, 3.0, 0.0])
+    x = mean + (z * stds) @ rot.T  # covariance exactly rot diag(stds^2) rot^T
+    x = x - x.mean(0) + mean
+    pca = fit_pca(jnp.asarray(x), n_components=3)
+    assert isinstance(pca, PCA) and pca.n_components == 3
+    np.testing.assert_allclose(pca.mean, mean, atol=1e-5)
+    np.testing.assert_allclose(pca.explained_variance, stds[:3] ** 2, rtol=1e-4)
+    np.testing.assert_allclose(pca.explained_variance_ratio, stds[:3] ** 2 / np.sum(stds**2),
+                               rtol=1e-4)
+    # Components equal the rotation's columns up to sign; |cosine| = 1.
+    cos = np.abs(np.asarray(pca.components) @ rot[:, :3])
+    np.testing.assert_allclose(np.diag(cos), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(pca.components) @ np.asarray(pca.components).T,
+                               np.eye(3), atol=1e-5)
+
+
+def test_pca_matches_numpy_cov_eig_and_sign_convention():
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((3, 50, 6)) @ rng.standard_normal((6, 6)) + 2.0  # [n, T, D]
+    pca = fit_pca(jnp.asarray(x, jnp.float32), n_components=4)
+    flat = x.reshape(-1, 6)
+    evals, evecs = np.linalg.eigh(np.cov(flat, rowvar=False))
+    order = np.argsort(evals)[::-1][:4]
+    evals, evecs = evals[order], evecs[:, order].T  # [k, D]
+    # numpy reference with the documented sign convention
+    lead = evecs[np.arange(4), np.argmax(np.abs(evecs), axis=1)]
+    evecs = evecs * np.sign(lead)[:, None]
+    np.testing.assert_allclose(pca.explained_variance, evals, rtol=1e-4)
+    np.testing.assert_allclose(pca.components, evecs, atol=1e-4)
+    comps = np.asarray(pca.components)
+    assert np.all(comps[np.arange(4), np.argmax(np.abs(comps), axis=1)] > 0)
+    # transform against the numpy projection; shapes [..., D] -> [..., k]
+    z = transform(pca, jnp.asarray(x, jnp.float32))
+    assert z.shape == (3, 50, 4)
+    np.testing.assert_allclose(z, (x - flat.mean(0)) @ evecs.T, atol=1e-3)
+    # full-rank PCA reconstructs exactly
+    full = fit_pca(jnp.asarray(x, jnp.float32), n_components=6)
+    np.testing.assert_allclose(inverse_transform(full, transform(full, x)), x, atol=1e-4)
+
+
+def test_pca_mask_and_jit():
+    rng = np.random.default_rng(2)
+    x = rng.standard_normal((4, 30, 3)).astype(np.float32)
+    mask = np.ones((4, 30), bool)
+    mask[1, 20:] = False
+    mask[3, 5:] = False
+    padded = np.where(mask[..., None], x, 1e3)  # garbage in padded slots
+    got = jax.jit(functools.partial(fit_pca, n_components=2))(padded, mask=mask)
+    ref = fit_pca(x[mask], n_components=2)
+    np.testing.assert_allclose(got.mean, ref.mean, atol=1e-5)
+    np.testing.assert_allclose(got.components, ref.components, atol=1e-5)
+    np.testing.assert_allclose(got.explained_variance, ref.explained_variance, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- Lyapunov
+
+def _qr_reference(jacobians, q0):
+    """Slow float64 reference: plain Python loop of QR re-orthonormalisation."""
+    q = np.asarray(q0, np.float64)
+    out = []
+    for j in jacobians:
+        q, r = np.linalg.qr(np.asarray(j, np.float64) @ q)
+        out.append(np.log(np.abs(np.diag(r))))
+    return np.asarray(out)
+
+
+def test_linear_map_exponents_are_log_eigenvalues():
+    rng = np.random.default_rng(3)
+    p = rng.standard_normal((3, 3))
+    a = p @ np.diag([2.0, 0.5, 0.9]) @ np.linalg.inv(p)
+    a = jnp.asarray(a, jnp.float32)
+    step = lambda h, u: a @ h
+    res = jax.jit(lambda h0: lyapunov_spectrum(step, h0, None, T=200, burn_in=50))(
+        jnp.zeros(3))
+    expected = np.log([2.0, 0.9, 0.5])
+    assert res.per_step.shape == (200, 3) and res.cumulative.shape == (3,)
+    # per-step values converge to the log-eigenvalues (float32)
+    np.testing.assert_allclose(res.per_step[-50:], np.broadcast_to(expected, (50, 3)),
+                               atol=1e-4)
+    np.testing.assert_allclose(res.cumulative, expected, atol=1e-4)
+    # k < D: leading exponents only; dt scales
+    res2 = lyapunov_spectrum(step, jnp.zeros(3), None, T=200, k=1, dt=0.1, burn_in=50)
+    np.testing.assert_allclose(res2.cumulative, expected[:1] / 0.1, rtol=1e-4)
+
+
+def test_logistic_map_ln2():
+    with jax.enable_x64(True):
+        res = lyapunov_spectrum(lambda x, u: 4.0 * x * (1.0 - x), jnp.asarray(0.3, jnp.float64),
+                                None, T=10_000)
+        assert res.per_step.dtype == jnp.float64 and res.per_step.shape == (10_000, 1)
+        assert abs(float(res.cumulative[0]) - math.log(2.0)) < 0.02
+        # per-step values are exactly log|f'(x_t)| in 1-D
+        xs = [0.3]
+        for _ in range(9):
+            xs.append(4 * xs[-1] * (1 - xs[-1]))
+        np.testing.assert_allclose(res.per_step[:10, 0], np.log(np.abs(4 - 8 * np.array(xs))),
+                                   rtol=1e-10)
+
+
+def test_henon_map():
+    def henon(h, u):
+        x, y = h[0], h[1]
+        return jnp.stack([1.0 - 1.4 * x**2 + y, 0.3 * x])
+
+    with jax.enable_x64(True):
+        res = lyapunov_spectrum(henon, jnp.asarray([0.1, 0.1]), None, T=20_000, burn_in=100)
+        lam = np.asarray(res.cumulative)
+    assert abs(lam[0] - 0.419) < 0.01
+    # |det J| = b exactly, so the exponents sum to ln 0.3
+    assert abs(lam.sum() - math.log(0.3)) < 1e-6
+
+
+def _tanh_rnn(d=6, m=2, seed=4):
+    rng = np.random.default_rng(seed)
+    w = jnp.asarray(1.5 * rng.standard_normal((d, d)) / np.sqrt(d), jnp.float32)
+    u = jnp.asarray(rng.standard_normal((d, m)), jnp.float32)
+    b = jnp.asarray(0.1 * rng.standard_normal(d), jnp.float32)
+    xs = jnp.asarray(np.sin(np.arange(120)[:, None] * np.array([0.1, 0.23])), jnp.float32)
+    step = lambda h, x: jnp.tanh(w @ h + u @ x + b)
+    return step, w, xs
+
+
+def test_tanh_rnn_sum_equals_logdet_and_matches_reference():
+    step, w, xs = _tanh_rnn()
+    d = w.shape[0]
+    h0 = jnp.full((d,), 0.1)
+    res = lyapunov_spectrum(step, h0, xs)
+    # reference trajectory and analytic Jacobians J_t = diag(1 - h_{t+1}^2) W
+    h, hs = np.asarray(h0, np.float64), []
+    wn = np.asarray(w, np.float64)
+    step_jit, jac_fn = jax.jit(step), jax.jit(jax.jacfwd(step))
+    jacs, logdets = [], []
+    for t in range(xs.shape[0]):
+        hn = np.asarray(step_jit(jnp.asarray(h, jnp.float32), xs[t]), np.float64)
+        jac = np.diag(1.0 - hn**2) @ wn
+        if t % 40 == 0:  # the analytic Jacobian is the AD one
+            np.testing.assert_allclose(jac_fn(jnp.asarray(h, jnp.float32), xs[t]), jac,
+                                       atol=1e-5)
+        jacs.append(jac)
+        logdets.append(np.sum(np.log(1.0 - hn**2)) + np.linalg.slogdet(wn)[1])
+        hs.append(h)
+        h = hn
+    # sum of exponents = log|det J| at every step, hence on average
+    np.testing.assert_allclose(res.per_step.sum(1), logdets, atol=2e-4)
+    np.testing.assert_allclose(res.cumulative.sum(), np.mean(logdets), atol=1e-4)
+    # whole per-step spectrum against a float64 plain-loop QR
+    ref = _qr_reference(jacs, default_frame(d, d))
+    np.testing.assert_allclose(res.per_step, ref, atol=2e-3)
+    # lyapunov_along on the recorded states = lyapunov_spectrum on the same orbit
+    states = jnp.asarray(np.stack(hs), jnp.float32)
+    along = jax.jit(lambda s, x: lyapunov_along(step, s, x, k=3))(states, xs)
+    np.testing.assert_allclose(along.per_step, ref[:, :3], atol=2e-3)
+    # vmap over episodes
+    batch = jax.vmap(lambda s, x: lyapunov_along(step, s, x, k=2).per_step)(
+        jnp.stack([states, states]), jnp.stack([xs, xs]))
+    np.testing.assert_allclose(batch[1], ref[:, :2], atol=2e-3)
+
+
+def test_pytree_state_and_closed_loop_along():
+    """A pytree carry (c, h) and an autonomous (inputs=None) map along given states."""
+    step, w, _ = _tanh_rnn(d=4, m=2, seed=5)
+    d = 4
+    v = jnp.asarray(np.random.default_rng(6).standard_normal((2, d)), jnp.float32)
+
+    def closed(carry, _):  # input = model's own prediction from the carry
+        c, h = carry
+        h2 = step(h, v @ h)
+        return (0.5 * c + h2, h2)
+
+    def closed_flat(z, _):
+        c, h = z[:d], z[d:]
+        c2, h2 = closed((c, h), None)
+        return jnp.concatenate([c2, h2])
+
+    c0, h0 = jnp.zeros(d), jnp.full((d,), 0.2)
+    a = lyapunov_spectrum(closed, (c0, h0), None, T=60)
+    b = lyapunov_spectrum(closed_flat, jnp.concatenate([c0, h0]), None, T=60)
+    np.testing.assert_allclose(a.per_step, b.per_step, atol=1e-5)
+    # record the orbit and recompute along it
+    zs, f = [jnp.concatenate([c0, h0])], jax.jit(lambda z: closed_flat(z, None))
+    for _ in range(59):
+        zs.append(f(zs[-1]))
+    zs = jnp.stack(zs)
+    along = lyapunov_along(closed, (zs[:, :d], zs[:, d:]), None)
+    np.testing.assert_allclose(along.per_step, a.per_step, atol=1e-4)
+
+
+def test_argument_errors():
+    with pytest.raises(ValueError):
+        lyapunov_spectrum(lambda h, u: h, jnp.zeros(2), None)  # T missing
+    with pytest.raises(ValueError):
+        lyapunov_spectrum(lambda h, u: h, jnp.zeros(2), None, T=5, k=3)
+    with pytest.raises(ValueError):
+        lyapunov_along(lambda h, u: h, jnp.zeros((5, 2)), jnp.zeros((4, 1)))
+
+
+# ----------------------------------------------------------------------------- plots
+
+def test_confidence_intervals():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    for df in (1, 2, 4, 9, 30):
+        assert abs(plots.t_quantile(0.975, df) - scipy_stats.t.ppf(0.975, df)) < 1e-7
+    x = np.array([[0.2, 0.4], [0.6, 0.4], [0.7, 0.5]])
+    m, lo, hi = plots.mean_ci(x, axis=0)
+    half = scipy_stats.t.ppf(0.975, 2) * x.std(0, ddof=1) / np.sqrt(3)
+    np.testing.assert_allclose(hi - m, half, rtol=1e-7)
+    p, lo, hi = plots.wilson_interval(8, 10)
+    np.testing.assert_allclose([lo, hi], [0.4902, 0.9433], atol=1e-4)  # Wilson 95%, 8/10
+
+
+def test_plots_write_pngs(tmp_path):
+    rng = np.random.default_rng(7)
+    sig = b"\x89PNG"
+
+    def ok(p):
+        with open(p, "rb") as f:
+            head = f.read(4)
+        assert head == sig and (tmp_path / p).stat().st_size > 1000
+
+    types = ["push", "pull", "slide"]
+    demo = {t: np.cumsum(rng.standard_normal((5, 40, 2)), 1) for t in types}
+    online = {t: [np.cumsum(rng.standard_normal((35, 2)), 0)] for t in types}
+    ok(plots.plot_pca_trajectories(demo, online, tmp_path / "pca.png",
+                                   explained_variance_ratio=[0.5, 0.3]))
+    lyap = {"RNN": rng.standard_normal(80), "noise": rng.standard_normal((4, 80)),
+            "foresight": rng.standard_normal((4, 80))}
+    ok(plots.plot_lyapunov(lyap, {"grasp": 30, "door moves": [50, 55]}, tmp_path / "l1.png"))
+    ok(plots.plot_lyapunov(lyap, {m: {"grasp": 30} for m in lyap}, tmp_path / "l2.png",
+                           dt=0.05, stacked=False))
+    epochs = np.arange(0, 1000, 100)
+    succ = {"RNN": rng.uniform(size=(3, 10)), "foresight": rng.uniform(size=(3, 10))}
+    ok(plots.plot_success_vs_epoch(epochs, succ, tmp_path / "sve.png"))
+    bars = {"RNN": {t: rng.uniform(size=3) for t in types},
+            "foresight": {t: 0.8 for t in types}}
+    ok(plots.plot_success_bars(bars, tmp_path / "sub" / "bars.png", n_trials=20))
+    ok(plots.contact_sheet(rng.uniform(size=(10, 16, 16, 3)), tmp_path / "cs.png", ncols=5,
+                           titles=[str(i) for i in range(10)]))
+    ok(plots.contact_sheet({"push": rng.integers(0, 255, (4, 8, 8), dtype=np.uint8)},
+                           tmp_path / "cs2.png", ncols=4))
