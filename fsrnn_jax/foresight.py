@@ -1,0 +1,170 @@
+"""Uncertainty-driven foresight (Hiruma, Ito, Ogata 2024, Sec. II), self-contained.
+
+At step ``t`` the model holds the recurrent state ``H_t`` (the state *before* reading the
+current input ``x_t``) and ``o_t^var``, the variance it predicted for time ``t`` at the
+previous step. ``refine`` returns ``H^_t``:
+
+1. **Noise scale** ``f(o_t^var)``. Statistic ``s`` = mean over output dims of ``o_t^var``
+   (``statistic='max'`` takes the max; ``dims=(a, b)`` restricts to dims ``a:b``, e.g. the
+   joints). Calibration is a *fixed* map, identical in training and evaluation and
+   independent of batch composition: ``u = clip((log s - log var_lo) / (log var_hi -
+   log var_lo), 0, 1)`` and ``f = noise_min + u * (noise_max - noise_min)``, i.e. into
+   ``[0.05, 0.15]``. Log scale because predicted variances span orders of magnitude (floor
+   1e-4 .. ~0.1 in normalised units). Defaults ``var_lo=1e-3``, ``var_hi=0.1`` bracket the
+   variances a trained model produces (std 0.03 .. 0.3 in units where joints span
+   [-0.9, 0.9]). ``f`` is used as the noise **std** (``as_std=True``): the state ``h`` is
+   tanh-bounded, so std 0.05..0.15 is a visible but not destructive push; ``as_std=False``
+   treats it as the variance (std = sqrt f) as in a literal ``N(0, f)``.
+2. **Candidates**: ``n`` noises ``eps_k ~ N(0, f^2 I)`` added to ``H_t``. Which leaves of the
+   state are perturbed is ``parts``: ``'hc'`` (default: ``H_t`` is the whole recurrent
+   state, LSTM output ``h`` and cell ``c``), ``'h'`` or ``'c'``. ``include_unperturbed``
+   makes candidate 0 noise-free (off by default: the paper perturbs all ``n``).
+3. **Foresight**: each candidate reads the real ``x_t`` and then runs ``horizon - 1`` more
+   steps in closed loop (its own predicted mean is the next input), giving
+   ``o_{t+1} .. o_{t+T}`` with ``T = horizon``. ``jax.vmap`` over candidates, ``lax.scan``
+   over ``T``. The rollout sees ``stop_gradient`` params and state: the choice is discrete.
+4. **Selection**: ``k* = argmin_k stat(o_{t+T}^{k,var})`` (same statistic as step 1) and
+   ``H^_t = H_t + eps_{k*}``. ``k*`` is piecewise constant, so the gradient through
+   ``H^_t`` is the gradient through the chosen candidate's state (``H_t`` and a constant
+   noise), which is what training uses.
+
+Shapes: ``state`` is any pytree whose leaves are ``[..., H]``; ``x`` ``[..., D]``;
+``var`` ``[..., D]``; the leading ``...`` (batch) dims are shared and handled by broadcasting.
+The cell is passed in (``cell_fn(params, state, x) -> (state, (mean, var))``), so this file
+does not depend on which RNN is used.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+STATISTICS = ("mean", "max")
+PARTS = ("hc", "h", "c")
+
+
+@dataclass(frozen=True)
+class ForesightConfig:
+    """Foresight search settings; see the module docstring for the exact definitions.
+
+    n=8, horizon=5: 8 candidates span the noise directions enough to find a lower-variance
+    branch at the ambiguous moments while keeping training cost ~n*T = 40 extra cell calls a
+    step (cheap for a 64-unit LSTM); 5 steps (~0.5 s at 10 Hz control) is long enough for a
+    perturbation to show up in the predicted variance and short enough that closed-loop drift
+    does not dominate. The paper gives only the [0.05, 0.15] range.
+    """
+
+    n: int = 8
+    horizon: int = 5
+    noise_min: float = 0.05
+    noise_max: float = 0.15
+    var_lo: float = 1e-3
+    var_hi: float = 1e-1
+    as_std: bool = True
+    statistic: str = "mean"
+    dims: tuple[int, int] | None = None
+    parts: str = "hc"
+    include_unperturbed: bool = False
+
+    def __post_init__(self):
+        if self.n < 1 or self.horizon < 1:
+            raise ValueError(f"foresight needs n >= 1 and horizon >= 1, got {self.n}, "
+                             f"{self.horizon}")
+        if self.statistic not in STATISTICS:
+            raise ValueError(f"unknown foresight statistic {self.statistic!r}; "
+                             f"use one of {STATISTICS}")
+        if self.parts not in PARTS:
+            raise ValueError(f"unknown foresight parts {self.parts!r}; use one of {PARTS}")
+        if not (0 < self.var_lo < self.var_hi):
+            raise ValueError("foresight needs 0 < var_lo < var_hi")
+        if not (0 <= self.noise_min <= self.noise_max):
+            raise ValueError("foresight needs 0 <= noise_min <= noise_max")
+
+
+def variance_statistic(var, cfg: ForesightConfig):
+    """Scalar summary of a variance vector: ``[..., D] -> [...]``."""
+    if cfg.dims is not None:
+        var = var[..., cfg.dims[0]:cfg.dims[1]]
+    return jnp.max(var, axis=-1) if cfg.statistic == "max" else jnp.mean(var, axis=-1)
+
+
+def noise_std(var, cfg: ForesightConfig):
+    """``f(o_t^var)`` as a standard deviation: ``[..., D] -> [...]``, in [noise_min, noise_max]
+    (or its square root when ``as_std=False``)."""
+    s = variance_statistic(var, cfg)
+    u = (jnp.log(s) - jnp.log(cfg.var_lo)) / (jnp.log(cfg.var_hi) - jnp.log(cfg.var_lo))
+    f = cfg.noise_min + jnp.clip(u, 0.0, 1.0) * (cfg.noise_max - cfg.noise_min)
+    return f if cfg.as_std else jnp.sqrt(f)
+
+
+def _leaf_name(path) -> str:
+    last = path[-1]
+    return str(getattr(last, "key", getattr(last, "name", last)))
+
+
+def unit_noise(key, state, n: int, parts: str = "hc"):
+    """Standard-normal noise for ``n`` copies of ``state``: leaves ``[n, ..., H]``.
+
+    Leaves named ``'h'``/``'c'`` not in ``parts`` get zeros. Leaf ``i`` (in pytree flatten
+    order) uses ``jax.random.fold_in(key, i)``, so the draw is reproducible from ``key``.
+    """
+    flat, treedef = jax.tree_util.tree_flatten_with_path(state)
+    leaves = []
+    for i, (path, leaf) in enumerate(flat):
+        z = jax.random.normal(jax.random.fold_in(key, i), (n,) + leaf.shape, leaf.dtype)
+        leaves.append(z if _leaf_name(path) in parts else jnp.zeros_like(z))
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def add_noise(state, noise, std):
+    """``state + std * noise``; ``std`` ``[...]`` broadcasts over each leaf's last dim.
+    ``noise`` leaves may have extra leading dims (candidates)."""
+    return jax.tree_util.tree_map(lambda s, z: s + std[..., None] * z, state, noise)
+
+
+def rollout(cell_fn: Callable, params, state, x, horizon: int):
+    """Closed-loop foresight from one state: read ``x`` then feed back own means.
+
+    Returns the final ``(mean, var)`` of ``o_{t+horizon}``, each ``[..., D]``.
+    """
+    def step(carry, _):
+        s, inp = carry
+        s, (mean, var) = cell_fn(params, s, inp)
+        return (s, mean), var
+
+    (_, last_mean), variances = jax.lax.scan(step, (state, x), None, length=horizon)
+    return last_mean, variances[-1]
+
+
+def refine(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig):
+    """Foresight refinement ``H_t -> H^_t``.
+
+    Args:
+      cell_fn: ``(params, state, x[..., D]) -> (state, (mean[..., D], var[..., D]))``.
+      state: ``H_t``, pytree of ``[..., H]`` leaves.
+      x: current input ``x_t`` ``[..., D]``; var: ``o_t^var`` ``[..., D]``.
+      key: PRNG key; the only source of randomness.
+    Returns:
+      ``(H^_t, aux)``; ``aux`` = ``cand_var [..., n]`` (statistic of each candidate's
+      ``o_{t+T}^var``), ``chosen [...]`` int32, ``noise_std [...]``.
+    """
+    std = jax.lax.stop_gradient(noise_std(var, cfg))
+    z = unit_noise(key, state, cfg.n, cfg.parts)
+    if cfg.include_unperturbed:
+        z = jax.tree_util.tree_map(lambda a: a.at[0].set(0.0), z)
+    cands = add_noise(state, z, std)  # leaves [n, ..., H]
+
+    sg = jax.lax.stop_gradient
+    def final_var_of(c):
+        return rollout(cell_fn, sg(params), c, sg(x), cfg.horizon)[1]
+
+    final_var = jax.vmap(final_var_of)(sg(cands))
+    cand_var = variance_statistic(final_var, cfg)  # [n, ...]
+    chosen = jnp.argmin(cand_var, axis=0).astype(jnp.int32)  # [...]
+    z_star = jax.tree_util.tree_map(
+        lambda a: jnp.take_along_axis(a, chosen[None, ..., None], axis=0)[0], z)
+    refined = add_noise(state, z_star, std)
+    aux = {"cand_var": jnp.moveaxis(cand_var, 0, -1), "chosen": chosen, "noise_std": std}
+    return refined, aux

@@ -1,0 +1,230 @@
+"""RNN models as pure functions: the cell, the four models, and the per-step policy.
+
+Models (``ModelConfig.model``), all sharing one cell and one output structure
+``(mean [..., D], var [..., D])`` for the next normalised sensors ``o_{t+1}`` =
+(joints ``[:J]``, image features ``[J:]``):
+
+- ``rnn``: deterministic, MSE loss. ``var`` is the constant ``const_var`` (1.0): it carries
+  no information; it only keeps the out structure common to all four models.
+- ``noise_rnn``: ``rnn`` + Gaussian noise (std ``hidden_noise_std``) on the recurrent state
+  every step, in training and in evaluation.
+- ``srnn``: stochastic RNN (Murata et al. 2013): predicts mean and variance, trained with the
+  Gaussian NLL; ``var = softplus(.) + var_floor``.
+- ``fsrnn``: ``srnn`` + the foresight refinement (``fsrnn_jax.foresight``) at every step, in
+  training and in evaluation.
+
+Cells (``ModelConfig.cell``):
+
+- ``lstm``: one LSTM over the concatenated input; two linear heads (tanh mean, softplus var).
+- ``hier``: the stochastic hierarchical LSTM of UF-RNN: a joint LSTM reads (joints, union
+  ``h_{t-1}``), an image LSTM reads (features, union ``h_{t-1}``), a union LSTM reads both of
+  their new ``h``; joint outputs come from the joint LSTM, feature outputs from the image LSTM.
+
+Order of one step (``model_step``), with ``H_t`` the state before reading ``x_t``:
+
+    H_t --(noise_rnn: + noise | fsrnn: foresight(H_t, o_t^var, x_t))--> H~_t
+    H~_t, x_t --cell--> H_{t+1}, o_{t+1} = (mean, var)
+
+The carry passed between steps is ``{'rnn': H_t, 'var': o_t^var}``; ``o_t^var`` is what the
+foresight's noise scale needs. Before the first step ``var`` is ``const_var`` (1.0), i.e. the
+first step is treated as maximally uncertain (noise scale ``noise_max``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+
+from fsrnn_jax import foresight as fs
+
+MODELS = ("rnn", "noise_rnn", "srnn", "fsrnn")
+CELLS = ("lstm", "hier")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Model hyper-parameters. Hashable: passed to ``jax.jit`` as a static argument.
+
+    input_dim: D = J + F. joint_dim: J, the first J dims are joints (the 'hier' cell needs
+    0 < J < D). hidden: LSTM size ('lstm'); 'hier' uses ``hier_sizes`` = (joint, image, union).
+    var_floor: added to the softplus variance (1e-4 = std 0.01 in normalised units, well
+    below the demonstrations' spread). hidden_noise_std: ``noise_rnn``'s per-step state noise
+    (0.1, the middle of the foresight's [0.05, 0.15], so the two are comparable). perturb:
+    which state leaves ``noise_rnn`` perturbs (same meaning as ``ForesightConfig.parts``).
+    """
+
+    model: str = "fsrnn"
+    input_dim: int = 20
+    joint_dim: int = 8
+    cell: str = "lstm"
+    hidden: int = 64
+    hier_sizes: tuple[int, int, int] = (32, 32, 32)
+    var_floor: float = 1e-4
+    var_init: float = 0.05
+    const_var: float = 1.0
+    hidden_noise_std: float = 0.1
+    perturb: str = "hc"
+    foresight: fs.ForesightConfig = field(default_factory=fs.ForesightConfig)
+
+    def __post_init__(self):
+        if self.model not in MODELS:
+            raise ValueError(f"unknown model {self.model!r}; use one of {MODELS}")
+        if self.cell not in CELLS:
+            raise ValueError(f"unknown cell {self.cell!r}; use one of {CELLS}")
+        if self.input_dim < 1 or not (0 <= self.joint_dim <= self.input_dim):
+            raise ValueError(f"need 0 <= joint_dim <= input_dim, got {self.joint_dim}, "
+                             f"{self.input_dim}")
+        if self.cell == "hier" and not (0 < self.joint_dim < self.input_dim):
+            raise ValueError("cell='hier' needs joints and features: 0 < joint_dim < input_dim")
+        if self.perturb not in fs.PARTS:
+            raise ValueError(f"unknown perturb {self.perturb!r}; use one of {fs.PARTS}")
+        if self.var_floor <= 0:
+            raise ValueError("var_floor must be > 0")
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether the model predicts a variance (and is trained with the NLL)."""
+        return self.model in ("srnn", "fsrnn")
+
+
+# ----------------------------------------------------------------------------- params
+
+def _uniform(key, shape, scale):
+    return jax.random.uniform(key, shape, jnp.float32, -scale, scale)
+
+
+def _lstm_params(key, d_in: int, h: int):
+    """PyTorch-style init U(-1/sqrt(h), 1/sqrt(h)); forget-gate bias +1 for long memory."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    s = 1.0 / jnp.sqrt(h)
+    b = _uniform(k3, (4 * h,), s).at[h:2 * h].add(1.0)
+    return {"wx": _uniform(k1, (d_in, 4 * h), s), "wh": _uniform(k2, (h, 4 * h), s), "b": b}
+
+
+def _head_params(key, h: int, d_out: int, stochastic: bool, var_init: float):
+    """Mean head (and variance head, whose bias starts at softplus^-1(var_init))."""
+    k1, k2 = jax.random.split(key)
+    s = 1.0 / jnp.sqrt(h)
+    p = {"wm": _uniform(k1, (h, d_out), s), "bm": jnp.zeros((d_out,), jnp.float32)}
+    if stochastic:
+        p["wv"] = _uniform(k2, (h, d_out), 0.1 * s)
+        p["bv"] = jnp.full((d_out,), jnp.log(jnp.expm1(var_init)), jnp.float32)
+    return p
+
+
+def init_params(key, cfg: ModelConfig):
+    """Random parameters (pytree of float32 arrays) for ``cfg``; deterministic given ``key``."""
+    D, J = cfg.input_dim, cfg.joint_dim
+    ks = jax.random.split(key, 5)
+    if cfg.cell == "lstm":
+        return {"lstm": _lstm_params(ks[0], D, cfg.hidden),
+                "head": _head_params(ks[1], cfg.hidden, D, cfg.stochastic, cfg.var_init)}
+    hj, hi, hu = cfg.hier_sizes
+    return {"joint": _lstm_params(ks[0], J + hu, hj),
+            "image": _lstm_params(ks[1], D - J + hu, hi),
+            "union": _lstm_params(ks[2], hj + hi, hu),
+            "joint_head": _head_params(ks[3], hj, J, cfg.stochastic, cfg.var_init),
+            "image_head": _head_params(ks[4], hi, D - J, cfg.stochastic, cfg.var_init)}
+
+
+def init_state(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
+    """Zero recurrent state ``H_0``: ``{'h','c'}`` (lstm) or per-module ``{'h','c'}`` (hier),
+    leaves ``[*batch_shape, H]``."""
+    def z(h):
+        return {"h": jnp.zeros(batch_shape + (h,), jnp.float32),
+                "c": jnp.zeros(batch_shape + (h,), jnp.float32)}
+    if cfg.cell == "lstm":
+        return z(cfg.hidden)
+    hj, hi, hu = cfg.hier_sizes
+    return {"joint": z(hj), "image": z(hi), "union": z(hu)}
+
+
+def init_carry(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
+    """Carry for ``model_step``: ``{'rnn': H_0, 'var': [*batch_shape, D] = const_var}``."""
+    return {"rnn": init_state(cfg, batch_shape),
+            "var": jnp.full(batch_shape + (cfg.input_dim,), cfg.const_var, jnp.float32)}
+
+
+# ----------------------------------------------------------------------------- cells
+
+def lstm(p, state, x):
+    """One LSTM step. ``state`` {'h','c'} ``[..., H]``, ``x`` ``[..., Din]`` -> new state."""
+    z = x @ p["wx"] + state["h"] @ p["wh"] + p["b"]
+    i, f, g, o = jnp.split(z, 4, axis=-1)
+    c = jax.nn.sigmoid(f) * state["c"] + jax.nn.sigmoid(i) * jnp.tanh(g)
+    return {"h": jax.nn.sigmoid(o) * jnp.tanh(c), "c": c}
+
+
+def _head(p, h, cfg: ModelConfig):
+    mean = jnp.tanh(h @ p["wm"] + p["bm"])  # bounded: targets lie in [-1, 1]
+    if cfg.stochastic:
+        var = jax.nn.softplus(h @ p["wv"] + p["bv"]) + cfg.var_floor
+    else:
+        var = jnp.full_like(mean, cfg.const_var)
+    return mean, var
+
+
+def cell(params, cfg: ModelConfig, state, x):
+    """The RNN cell: ``(H_t, x_t [..., D]) -> (H_{t+1}, (mean [..., D], var [..., D]))``."""
+    if cfg.cell == "lstm":
+        s = lstm(params["lstm"], state, x)
+        return s, _head(params["head"], s["h"], cfg)
+    J = cfg.joint_dim
+    hu = state["union"]["h"]
+    sj = lstm(params["joint"], state["joint"], jnp.concatenate([x[..., :J], hu], -1))
+    si = lstm(params["image"], state["image"], jnp.concatenate([x[..., J:], hu], -1))
+    su = lstm(params["union"], state["union"], jnp.concatenate([sj["h"], si["h"]], -1))
+    mj, vj = _head(params["joint_head"], sj["h"], cfg)
+    mi, vi = _head(params["image_head"], si["h"], cfg)
+    new = {"joint": sj, "image": si, "union": su}
+    return new, (jnp.concatenate([mj, mi], -1), jnp.concatenate([vj, vi], -1))
+
+
+def hidden_vector(cfg: ModelConfig, state):
+    """Flat hidden representation for analysis (PCA): concatenated ``h`` leaves ``[..., Hsum]``."""
+    if cfg.cell == "lstm":
+        return state["h"]
+    return jnp.concatenate([state[k]["h"] for k in ("joint", "image", "union")], -1)
+
+
+def state_vector(cfg: ModelConfig, state):
+    """The whole recurrent state flattened, ``h`` and ``c``: ``[..., 2*Hsum]`` (Lyapunov)."""
+    leaves = jax.tree_util.tree_leaves(state)
+    return jnp.concatenate(leaves, -1)
+
+
+# ----------------------------------------------------------------------------- policy
+
+def empty_aux(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
+    """``aux`` of ``model_step`` for every model (zeros where a model has no foresight), so
+    scans over steps have one structure: cand_var [..., n], chosen [...], noise_std [...]."""
+    n = cfg.foresight.n
+    return {"cand_var": jnp.zeros(batch_shape + (n,), jnp.float32),
+            "chosen": jnp.zeros(batch_shape, jnp.int32),
+            "noise_std": jnp.zeros(batch_shape, jnp.float32)}
+
+
+def model_step(params, cfg: ModelConfig, carry, x, key):
+    """One step of any of the four models (see the module docstring for the order).
+
+    Args:
+      carry: ``{'rnn': H_t, 'var': o_t^var [..., D]}`` (from ``init_carry`` or a prior step).
+      x: normalised input ``x_t = (joints_t, features_t)`` ``[..., D]``.
+      key: PRNG key for this step (used by noise_rnn and fsrnn; ignored otherwise).
+    Returns:
+      ``(carry_{t+1}, mean [..., D], var [..., D], aux)``: ``mean``/``var`` predict
+      ``x_{t+1}``; ``mean[..., :J]`` denormalised are the next joint position targets.
+    """
+    state = carry["rnn"]
+    batch_shape = x.shape[:-1]
+    aux = empty_aux(cfg, batch_shape)
+    if cfg.model == "noise_rnn":
+        z = fs.unit_noise(key, state, 1, cfg.perturb)
+        z = jax.tree_util.tree_map(lambda a: a[0], z)
+        state = fs.add_noise(state, z, jnp.full(batch_shape, cfg.hidden_noise_std))
+    elif cfg.model == "fsrnn":
+        cell_fn = lambda p, s, inp: cell(p, cfg, s, inp)  # noqa: E731
+        state, aux = fs.refine(cell_fn, params, state, x, carry["var"], key, cfg.foresight)
+    state, (mean, var) = cell(params, cfg, state, x)
+    return {"rnn": state, "var": var}, mean, var, aux

@@ -1,0 +1,144 @@
+"""Run directories: resume equals an uninterrupted run, NaN stop, bad-config errors, restore."""
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from fsrnn_jax import api
+from fsrnn_jax import cae as C
+from fsrnn_jax import checkpoint as ck
+from fsrnn_jax import foresight as fs
+from fsrnn_jax import models as M
+from fsrnn_jax import train as T
+
+N, TT, H, J = 3, 10, 16, 2
+MODEL = M.ModelConfig(model="fsrnn", hidden=8, foresight=fs.ForesightConfig(n=3, horizon=2))
+CAE = C.CAEConfig(feature_dim=3, channels=(4, 4, 4))
+CAE_T = C.CAETrainConfig(epochs=2, batch_size=10)
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (N, TT, H, H, 3), dtype=np.uint8)
+    t = np.linspace(0, 1, TT)
+    joints = np.stack([np.stack([np.sin(3 * t + i), 2 * t - 1], -1) for i in range(N)])
+    meta = {"joint_low": [-1.5, -1.0], "joint_high": [1.5, 1.0], "door_types": ["a", "b"],
+            "joint_names": ["j0", "j1"], "control_dt": 0.1}
+    return images, joints.astype(np.float32), meta
+
+
+def _run(d, data, epochs, model=MODEL, **kw):
+    images, joints, meta = kw.pop("arrays", data)
+    return api.train_run(str(d), images, joints, meta, model, T.TrainConfig(epochs=epochs),
+                         CAE, CAE_T, ckpt_every=2, progress=False, **kw)
+
+
+def _assert_trees_equal(a, b, atol=1e-6):
+    jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=0, atol=atol), a, b)
+
+
+def test_resume_equals_uninterrupted_run(tmp_path, data):
+    full = _run(tmp_path / "full", data, 5)
+    _run(tmp_path / "cut", data, 3)  # "killed" after epoch 3 ...
+    with open(tmp_path / "cut" / "metrics.jsonl", "a") as f:  # ... mid-way through epoch 4
+        f.write(json.dumps({"epoch": 4, "loss": -1.0}) + "\n")
+    resumed = _run(tmp_path / "cut", data, 5)
+    assert resumed.epoch == full.epoch == 5
+    _assert_trees_equal(full.params, resumed.params)
+    _assert_trees_equal(full.opt_state, resumed.opt_state)
+    assert ck.list_steps(tmp_path / "full") == [0, 2, 4, 5]
+    assert ck.list_steps(tmp_path / "cut") == [0, 2, 3, 4, 5]
+    m_full = ck.read_jsonl(tmp_path / "full" / "metrics.jsonl")
+    m_cut = ck.read_jsonl(tmp_path / "cut" / "metrics.jsonl")
+    assert [r["epoch"] for r in m_cut] == [1, 2, 3, 4, 5]
+    np.testing.assert_allclose([r["loss"] for r in m_cut], [r["loss"] for r in m_full], atol=1e-6)
+
+    # the evaluator restores everything from the run directory alone
+    run = api.load_run(str(tmp_path / "full"))
+    assert run.model_cfg == ck.read_config(str(tmp_path / "cut")).model
+    assert run.model_cfg.input_dim == J + CAE.feature_dim
+    _assert_trees_equal(api.restore(str(tmp_path / "full"), 5), full.params, atol=0)
+    images, joints, _ = data
+    x = api.make_input(run, images[:, 0], joints[:, 0])
+    assert x.shape == (N, J + CAE.feature_dim) and float(abs(x).max()) <= 1.0
+    carry = M.init_carry(run.model_cfg, (N,))
+    carry, mean, var, aux = M.model_step(full.params, run.model_cfg, carry, x,
+                                         jax.random.PRNGKey(0))
+    q = api.joint_targets(run, mean)
+    assert q.shape == (N, J)
+    np.testing.assert_allclose(run.normalizer.normalize(run.normalizer.denormalize(mean[:, :J])),
+                               mean[:, :J], atol=1e-6)
+
+
+def test_nan_stops_with_last_checkpoint_intact(tmp_path, data):
+    images, joints, meta = data
+    _run(tmp_path, data, 2)
+    bad = joints.copy()
+    bad[1, 4, 0] = np.nan
+    with pytest.raises(FloatingPointError, match=r"non-finite .* epoch 3.*step 2"):
+        _run(tmp_path, data, 4, arrays=(images, bad, meta))
+    assert ck.list_steps(tmp_path) == [0, 2]
+    st = ck.restore_state(str(tmp_path))
+    assert st.epoch == 2
+    assert all(np.isfinite(a).all() for a in jax.tree_util.tree_leaves(st.params))
+    assert [r["epoch"] for r in ck.read_jsonl(tmp_path / "metrics.jsonl")] == [1, 2]
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_bad_configs_raise_one_line_errors(tmp_path, data):
+    images, joints, meta = data
+    _run(tmp_path, data, 1)
+    cases = [
+        dict(model=M.ModelConfig(model="fsrnn", hidden=16, foresight=MODEL.foresight)),
+        dict(model=M.ModelConfig(model="srnn", hidden=8)),
+        dict(arrays=(images, joints[..., :1], {**meta, "joint_low": [-1.0],
+                                               "joint_high": [1.0]})),
+        dict(arrays=(np.zeros((N, TT, 8, 8, 3), np.uint8), joints, meta)),
+        dict(arrays=(images, joints, {**meta, "joint_low": [0.0]})),
+    ]
+    for kw in cases:
+        with pytest.raises(ValueError) as e:
+            _run(tmp_path, data, 2, **kw)
+        assert "\n" not in str(e.value), str(e.value)
+    # a checkpoint whose config.json was swapped for another config
+    cfg_path = tmp_path / "config.json"
+    d = json.loads(cfg_path.read_text())
+    d["model"]["hidden"] = 12
+    cfg_path.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="does not match") as e:
+        ck.restore_state(str(tmp_path))
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="not a run directory"):
+        api.load_run(str(tmp_path / "nowhere"))
+    with pytest.raises(ValueError, match="no checkpoint 7"):
+        d["model"]["hidden"] = 8
+        cfg_path.write_text(json.dumps(d))
+        ck.restore_state(str(tmp_path), 7)
+    assert os.path.isdir(tmp_path / "cae")
+
+
+def test_cli_end_to_end(tmp_path, data, capsys):
+    dataset = pytest.importorskip("fsrnn_jax.dataset")
+    from experiments.train import main
+
+    images, joints, meta = data
+    dataset.save_dataset(str(tmp_path / "demos"), images=images, joints=joints, actions=joints,
+                         door_type=np.arange(N) % 2, reset_keys=np.zeros((N, 2), np.uint32),
+                         opening=np.zeros((N, TT), np.float32), door_types=meta["door_types"],
+                         joint_names=meta["joint_names"], joint_low=meta["joint_low"],
+                         joint_high=meta["joint_high"], control_dt=0.1, env_config={})
+    args = ["--data", str(tmp_path / "demos"), "--model", "srnn", "--out", str(tmp_path / "run"),
+            "--feature-dim", "3", "--cae-epochs", "1", "--no-progress"]
+    assert main(args + ["--hidden", "8", "--epochs", "3", "--ckpt-every", "2"]) == 0
+    assert ck.list_steps(tmp_path / "run") == [0, 2, 3]
+    assert len(ck.read_jsonl(tmp_path / "run" / "metrics.jsonl")) == 3
+    assert ck.read_config(str(tmp_path / "run")).data["path"] == str(tmp_path / "demos")
+    # same --out with another model config: refused with a one-line message
+    assert main(args + ["--hidden", "16", "--epochs", "4"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "model.hidden" in err
+    with pytest.raises(SystemExit):
+        main(["--data", "x", "--model", "lstm9", "--out", str(tmp_path / "r2")])
