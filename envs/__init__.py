@@ -1,0 +1,6 @@
+"""The MJX door world: scene, pure reset/step, in-jit camera and scripted expert."""
+from envs.camera import CameraConfig, render
+from envs.door import DOOR_TYPES, DoorConfig, DoorEnv, State, door_type_index, rollout_actions
+
+__all__ = ["CameraConfig", "render", "DOOR_TYPES", "DoorConfig", "DoorEnv", "State",
+           "door_type_index", "rollout_actions"]

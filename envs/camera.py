@@ -1,0 +1,148 @@
+"""A fixed pinhole camera rendered inside jit by ray casting (`mjx.ray`, vmapped over pixels).
+
+The image is a pure function of (model, data): one ray per pixel finds the nearest geom; the
+pixel takes that geom's colour (material rgba if it has a material, else geom rgba), shaded by
+
+* a Lambert term from surface normals estimated by finite differences of the hit points (cheap,
+  needs no per-geom normal code; at silhouettes the one-sided difference with the smaller depth
+  jump is used so edges stay clean),
+* a procedural checkerboard on the floor plane (a depth cue for the arm's height),
+* linear depth fog towards the background colour.
+
+Misses get the background colour. Everything is jnp/np, so it runs under jit and vmap on CPU
+and GPU. Cost is one ray per pixel against every visible geom: keep the scene's geom count small.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole camera and shading parameters (lengths in metres, colours in [0, 1])."""
+
+    height: int = 64
+    width: int = 64
+    # Above, behind and to the hinge side of the robot (the arm is seen in profile), looking at the door: the whole frame is
+    # in view, and swings (x motion of the free edge) and slides (y motion) both move the panel
+    # and handle across the image.
+    pos: tuple[float, float, float] = (-0.45, -0.65, 0.95)
+    lookat: tuple[float, float, float] = (0.42, -0.17, 0.33)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    fovy_deg: float = 50.0
+    background: tuple[float, float, float] = (0.80, 0.86, 0.93)
+    light_dir: tuple[float, float, float] = (-0.4, -0.6, 1.0)  # towards the light
+    ambient: float = 0.35
+    fog_near: float = 1.0
+    fog_far: float = 3.5
+    checker_size: float = 0.1  # floor checker period / 2; 0 disables
+    checker_contrast: float = 0.12
+
+
+def _normalize(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+@functools.lru_cache(maxsize=16)
+def ray_directions(cfg: CameraConfig) -> np.ndarray:
+    """Unit world-frame ray directions, row-major from the top-left pixel. Shape [H, W, 3]."""
+    pos, lookat, up = (np.asarray(x, np.float64) for x in (cfg.pos, cfg.lookat, cfg.up))
+    fwd = _normalize(lookat - pos)
+    right = _normalize(np.cross(fwd, up))
+    true_up = np.cross(right, fwd)
+    half_h = np.tan(np.deg2rad(cfg.fovy_deg) / 2)
+    half_w = half_h * cfg.width / cfg.height
+    # Pixel centres in normalised image coordinates.
+    u = (np.arange(cfg.width) + 0.5) / cfg.width * 2 - 1
+    v = 1 - (np.arange(cfg.height) + 0.5) / cfg.height * 2
+    uu, vv = np.meshgrid(u * half_w, v * half_h)
+    dirs = fwd + uu[..., None] * right + vv[..., None] * true_up
+    return _normalize(dirs).astype(np.float32)
+
+
+def _geom_colors(m: mjx.Model) -> np.ndarray:
+    """Per-geom RGB [ngeom, 3]: material colour when the geom has one, else geom rgba."""
+    matid = np.asarray(m.geom_matid)
+    geom_rgb = np.asarray(m.geom_rgba)[:, :3]
+    mat_rgb = np.asarray(m.mat_rgba)[:, :3] if m.nmat else np.zeros((1, 3))
+    return np.where((matid >= 0)[:, None], mat_rgb[np.maximum(matid, 0)], geom_rgb)
+
+
+def _one_sided_diff(p: jax.Array, depth: jax.Array, axis: int) -> jax.Array:
+    """Finite difference of hit points along an image axis, choosing per pixel the forward or
+    backward difference whose depth jump is smaller (avoids smearing across silhouettes).
+
+    p: [H, W, 3], depth: [H, W]. Returns [H, W, 3].
+    """
+    def shift(x, k):
+        return jnp.roll(x, k, axis=axis)
+
+    fwd_p, bwd_p = shift(p, -1) - p, p - shift(p, 1)
+    fwd_d, bwd_d = jnp.abs(shift(depth, -1) - depth), jnp.abs(depth - shift(depth, 1))
+    n = p.shape[axis]
+    idx = jnp.arange(n)
+    shape = [1, 1]
+    shape[axis] = n
+    idx = idx.reshape(shape)
+    # At the image border only the inward difference exists.
+    use_fwd = ((fwd_d <= bwd_d) | (idx == 0)) & (idx != n - 1)
+    return jnp.where(use_fwd[..., None], fwd_p, bwd_p)
+
+
+def render(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()) -> jax.Array:
+    """Renders the scene from the fixed camera.
+
+    Args:
+      m: MJX model (static geometry and colours).
+      d: MJX data with up-to-date kinematics (geom_xpos / geom_xmat), e.g. after
+        `mjx.kinematics`.
+      cfg: camera configuration (hashable, static).
+
+    Returns:
+      uint8 image [H, W, 3].
+    """
+    dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
+    origin = jnp.asarray(cfg.pos, jnp.float32)
+    flat = dirs.reshape(-1, 3)
+    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v))(flat)
+    dist = dist.reshape(cfg.height, cfg.width)
+    gid = gid.reshape(cfg.height, cfg.width)
+    hit = gid >= 0
+
+    # Misses are placed far away so they never win the one-sided difference test.
+    depth = jnp.where(hit, dist, 1e3)
+    points = origin + dirs * depth[..., None]  # [H, W, 3]
+    du = _one_sided_diff(points, depth, axis=1)
+    dv = _one_sided_diff(points, depth, axis=0)
+    normal = jnp.cross(du, dv)
+    normal = normal / (jnp.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12)
+    # Face the camera (the sign of the cross product depends on the image axes).
+    normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
+
+    light = jnp.asarray(_normalize(np.asarray(cfg.light_dir, np.float64)), jnp.float32)
+    lambert = jnp.clip(jnp.sum(normal * light, -1), 0.0, 1.0)
+    shade = cfg.ambient + (1.0 - cfg.ambient) * lambert  # [H, W]
+
+    colors = jnp.asarray(_geom_colors(m), jnp.float32)
+    rgb = colors[jnp.maximum(gid, 0)] * shade[..., None]  # [H, W, 3]
+
+    if cfg.checker_size > 0:
+        planes = np.nonzero(np.asarray(m.geom_type) == mujoco.mjtGeom.mjGEOM_PLANE)[0]
+        on_plane = jnp.isin(gid, jnp.asarray(planes)) if planes.size else jnp.zeros_like(hit)
+        cell = jnp.floor(points[..., 0] / cfg.checker_size) + jnp.floor(
+            points[..., 1] / cfg.checker_size)
+        sign = jnp.where(jnp.mod(cell, 2) == 0, 1.0, -1.0)
+        rgb = rgb * (1.0 + jnp.where(on_plane, sign * cfg.checker_contrast, 0.0))[..., None]
+
+    background = jnp.asarray(cfg.background, jnp.float32)
+    fog = jnp.clip((depth - cfg.fog_near) / (cfg.fog_far - cfg.fog_near), 0.0, 1.0)
+    rgb = rgb * (1 - fog[..., None]) + background * fog[..., None]
+    rgb = jnp.where(hit[..., None], rgb, background)
+    return jnp.clip(jnp.round(rgb * 255.0), 0, 255).astype(jnp.uint8)

@@ -1,0 +1,186 @@
+"""Demonstration dataset I/O: one `DIR/demos.npz` (+ `DIR/meta.json` for humans).
+
+Alignment: at step t the robot observed `images[t]` and `joints[t]` and then sent
+`actions[t]` (absolute joint targets); `opening[t]` is the door opening observed at step t.
+`reset_keys[n]` is the raw PRNG key data (uint32 [2]) the episode was reset with, so a demo
+replays exactly by `env.reset(reset_keys[n], door_type[n])` and stepping its actions.
+
+This module does not depend on `envs`: metadata (door type names, joint names and bounds,
+control rate, the env config) travels inside the file as a JSON string.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import zipfile
+from typing import Any
+
+import numpy as np
+
+FORMAT_VERSION = 1
+FILENAME = "demos.npz"
+META_FILENAME = "meta.json"
+
+# name -> (dtype, number of dims); N demos, T steps, H x W images, J joints.
+_ARRAYS: dict[str, tuple[type, int]] = {
+    "images": (np.uint8, 5),  # [N, T, H, W, 3]
+    "joints": (np.float32, 3),  # [N, T, J]
+    "actions": (np.float32, 3),  # [N, T, J]
+    "door_type": (np.int32, 1),  # [N]
+    "reset_keys": (np.uint32, 2),  # [N, 2]
+    "opening": (np.float32, 2),  # [N, T]
+}
+_META_KEYS = ("door_types", "joint_names", "joint_low", "joint_high", "control_dt",
+              "image_size", "env_config", "format_version")
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """Demonstrations (arrays as documented in the module docstring) plus metadata."""
+
+    images: np.ndarray  # uint8 [N, T, H, W, 3]
+    joints: np.ndarray  # float32 [N, T, J]
+    actions: np.ndarray  # float32 [N, T, J]
+    door_type: np.ndarray  # int32 [N]
+    reset_keys: np.ndarray  # uint32 [N, 2]
+    opening: np.ndarray  # float32 [N, T]
+    meta: dict[str, Any]
+
+    @property
+    def num_demos(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def num_steps(self) -> int:
+        return self.images.shape[1]
+
+    @property
+    def num_joints(self) -> int:
+        return self.joints.shape[2]
+
+    @property
+    def door_types(self) -> tuple[str, ...]:
+        return tuple(self.meta["door_types"])
+
+    @property
+    def joint_low(self) -> np.ndarray:
+        return np.asarray(self.meta["joint_low"], np.float32)
+
+    @property
+    def joint_high(self) -> np.ndarray:
+        return np.asarray(self.meta["joint_high"], np.float32)
+
+
+def _check(arrays: dict[str, np.ndarray], meta: dict[str, Any], where: str) -> None:
+    """Raises ValueError (one line) unless arrays and metadata are mutually consistent."""
+    def fail(msg):
+        raise ValueError(f"{where}: {msg}")
+
+    for name, (dtype, ndim) in _ARRAYS.items():
+        if name not in arrays:
+            fail(f"missing array {name!r}")
+        a = arrays[name]
+        if a.dtype != dtype or a.ndim != ndim:
+            fail(f"{name} must be {np.dtype(dtype).name} with {ndim} dims, "
+                 f"got {a.dtype} {a.shape}")
+    missing = [k for k in _META_KEYS if k not in meta]
+    if missing:
+        fail(f"metadata lacks {missing}")
+    if meta["format_version"] != FORMAT_VERSION:
+        fail(f"format version {meta['format_version']} != supported {FORMAT_VERSION}")
+    n, t, h, w, c = arrays["images"].shape
+    j = len(meta["joint_names"])
+    expected = {"images": (n, t, meta["image_size"], meta["image_size"], 3),
+                "joints": (n, t, j), "actions": (n, t, j), "door_type": (n,),
+                "reset_keys": (n, 2), "opening": (n, t)}
+    for name, shape in expected.items():
+        if arrays[name].shape != shape:
+            fail(f"{name} has shape {arrays[name].shape}, expected {shape}")
+    if len(meta["joint_low"]) != j or len(meta["joint_high"]) != j:
+        fail(f"joint_low/joint_high must have {j} entries")
+    bad = (arrays["door_type"] < 0) | (arrays["door_type"] >= len(meta["door_types"]))
+    if bad.any():
+        fail(f"door_type outside [0, {len(meta['door_types'])})")
+    for name in ("joints", "actions", "opening"):
+        if not np.isfinite(arrays[name]).all():
+            fail(f"{name} contains non-finite values")
+
+
+def _default_mode() -> int:
+    """Permissions of a plainly created file (mkstemp makes 0600 files)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def save_dataset(directory: str, *, images: np.ndarray, joints: np.ndarray,
+                 actions: np.ndarray, door_type: np.ndarray, reset_keys: np.ndarray,
+                 opening: np.ndarray, door_types: tuple[str, ...], joint_names: tuple[str, ...],
+                 joint_low: np.ndarray, joint_high: np.ndarray, control_dt: float,
+                 env_config: dict[str, Any]) -> str:
+    """Validates and writes DIR/demos.npz atomically (temp file + os.replace) and
+    DIR/meta.json. Returns the npz path. Shapes as in `Dataset`."""
+    arrays = {
+        "images": np.asarray(images, np.uint8), "joints": np.asarray(joints, np.float32),
+        "actions": np.asarray(actions, np.float32),
+        "door_type": np.asarray(door_type, np.int32),
+        "reset_keys": np.asarray(reset_keys, np.uint32),
+        "opening": np.asarray(opening, np.float32),
+    }
+    meta = {
+        "door_types": list(door_types), "joint_names": list(joint_names),
+        "joint_low": [float(x) for x in np.asarray(joint_low)],
+        "joint_high": [float(x) for x in np.asarray(joint_high)],
+        "control_dt": float(control_dt), "image_size": int(arrays["images"].shape[2]),
+        "env_config": env_config, "format_version": FORMAT_VERSION,
+        "num_demos": int(arrays["images"].shape[0]), "num_steps": int(arrays["images"].shape[1]),
+    }
+    _check(arrays, meta, "save_dataset")
+    os.makedirs(directory, exist_ok=True)
+    path = os.path.join(directory, FILENAME)
+    meta_json = json.dumps(meta, sort_keys=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".demos.", suffix=".npz.tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, meta=np.array(meta_json), **arrays)
+        os.chmod(tmp, _default_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".meta.", suffix=".json.tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(meta, f, indent=2, sort_keys=True)
+        f.write("\n")
+    os.chmod(tmp, _default_mode())
+    os.replace(tmp, os.path.join(directory, META_FILENAME))
+    return path
+
+
+def load_dataset(path: str) -> Dataset:
+    """Loads DIR/demos.npz (`path` may be the directory or the file) and validates it.
+
+    Raises FileNotFoundError if it is missing and ValueError (one line) if it is corrupt,
+    truncated or inconsistent.
+    """
+    if os.path.isdir(path):
+        path = os.path.join(path, FILENAME)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no dataset at {path} (run `python -m experiments.make_demos`)")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
+        raise ValueError(f"{path}: corrupt or truncated dataset ({type(e).__name__}: {e})"
+                         .replace("\n", " ")) from None
+    if "meta" not in arrays:
+        raise ValueError(f"{path}: missing metadata")
+    try:
+        meta = json.loads(str(arrays.pop("meta")))
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: metadata is not valid JSON ({e})") from None
+    _check(arrays, meta, path)
+    return Dataset(meta=meta, **{k: arrays[k] for k in _ARRAYS})

@@ -1,0 +1,157 @@
+"""Door world physics and observations: MJX against MuJoCo C, locks, grasp, images, errors."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest_env import c_rollout, cross_replay, expert_demos, small_env
+from envs.door import DOOR_TYPES, DoorConfig, DoorEnv, door_type_index
+
+
+@pytest.fixture(scope="module")
+def env():
+    return small_env()
+
+
+def test_properties(env):
+    assert env.num_joints == env.action_size == 5
+    assert env.joint_names == ("yaw", "shoulder", "elbow", "wrist", "finger")
+    assert env.joint_low.shape == env.joint_high.shape == (5,)
+    assert np.all(env.joint_low < env.joint_high)
+    # Contact-free scene with a material (mjx.ray needs one) and few geoms.
+    m = env.mj_model
+    assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)
+    assert m.nmat >= 1 and m.ngeom <= 20
+
+
+def test_config_roundtrip_through_json():
+    import json
+    cfg = DoorConfig(image_size=24, substeps=5)
+    assert DoorConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_unknown_door_type_raises(env):
+    key = jax.random.PRNGKey(0)
+    for bad in ("revolving", 3, -1, 1.5):
+        with pytest.raises(ValueError, match="push"):
+            jax.eval_shape(lambda k: env.reset(k, bad), key)
+    assert int(door_type_index("slide")) == 2 and int(door_type_index(np.int64(1))) == 1
+
+
+def test_wrong_action_shape_raises_at_trace_time(env):
+    state = jax.eval_shape(lambda k: env.reset(k, "push"), jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=r"\(5,\)"):
+        jax.eval_shape(env.step, state, jnp.zeros(4))
+    with pytest.raises(ValueError, match=r"\(5,\)"):
+        jax.eval_shape(env.step, state, jnp.zeros((2, 5)))
+    ok = jax.eval_shape(env.step, state, jnp.zeros(5))
+    assert ok.obs["image"].shape == (16, 16, 3) and ok.obs["image"].dtype == jnp.uint8
+    assert ok.obs["joints"].shape == (5,) and ok.obs["joints"].dtype == jnp.float32
+
+
+def test_state_has_no_door_type_in_obs(env):
+    state = jax.eval_shape(lambda k: env.reset(k, 0), jax.random.PRNGKey(0))
+    assert set(state.obs) == {"image", "joints"}
+    assert set(state.metrics) == {"opening", "success"}
+    assert {"door_type", "grasped", "step", "key"} <= set(state.info)
+
+
+@pytest.mark.parametrize("demo", [0, 2, 4])  # demo 0 of push, pull, slide
+def test_mjx_matches_mujoco_c_on_demo(env, demo):
+    """Same model and controls, grasp rule re-implemented on MuJoCo C: states agree."""
+    demos, rep = expert_demos(), cross_replay()
+    k = int(demos["door_type"][demo])
+    row = 3 * demo + k
+    state = env.reset(jnp.asarray(demos["reset_keys"][demo]), k)
+    ref = c_rollout(env, demos["reset_keys"][demo], k, demos["actions"][demo],
+                    np.asarray(state.data.mocap_pos), np.asarray(state.data.qpos))
+    np.testing.assert_array_equal(ref["grasped"], rep["grasped"][row])
+    assert ref["grasped"].any()
+    np.testing.assert_allclose(rep["qpos"][row], ref["qpos"], atol=5e-3)
+    # The door really opened in the reference simulation too.
+    assert ref["qpos"][-1, env.door_qadr[k]] > 0.5 * env.door_travel[k]
+
+
+def test_mjx_matches_mujoco_c_on_blocked_door(env):
+    """Push demo replayed on the pull door: MJX and C agree while the arm is blocked."""
+    demos, rep = expert_demos(), cross_replay()
+    demo, k = 0, 1
+    state = env.reset(jnp.asarray(demos["reset_keys"][demo]), k)
+    ref = c_rollout(env, demos["reset_keys"][demo], k, demos["actions"][demo],
+                    np.asarray(state.data.mocap_pos), np.asarray(state.data.qpos))
+    np.testing.assert_allclose(rep["qpos"][3 * demo + k], ref["qpos"], atol=5e-3)
+
+
+def test_each_door_opens_only_under_its_own_demo(env):
+    rep = cross_replay()
+    own = rep["source"] == rep["replay_type"]
+    final_open = rep["opening"][:, -1]
+    assert np.all(final_open[own] > 0.6), final_open[own]
+    assert np.all(rep["success"][own] == 1)
+    assert np.all(rep["opening"][~own].max(axis=1) < 0.05), rep["opening"][~own].max(axis=1)
+    assert np.all(rep["success"][~own] == 0)
+
+
+def test_blocked_door_is_stable_and_stops_the_arm(env):
+    rep = cross_replay()
+    own = rep["source"] == rep["replay_type"]
+    assert np.isfinite(rep["qpos"]).all() and np.isfinite(rep["final_qpos"]).all()
+    door_q = rep["qpos"][:, :, env.door_qadr]  # [B, T, 3]
+    travel = env.door_travel
+    for b in range(len(own)):
+        free = rep["replay_type"][b]
+        locked = [j for j in range(3) if j != free]
+        # Locks and limits hold: small violation even while the arm pushes.
+        assert np.abs(door_q[b][:, locked]).max() < 5e-3
+        assert door_q[b][:, free].min() > -5e-3
+        assert door_q[b][:, free].max() < travel[free] + 5e-3
+    # Tracking error: measured joints after step t against the target sent at step t.
+    err = np.abs(rep["joints"][:, 1:, :4] - rep["actions"][:, :-1, :4]).max(axis=(1, 2))
+    assert np.all(err[own] < 0.05), err[own]  # free motion and own door: close to target
+    assert np.all(err[~own] > 0.1), err[~own]  # blocked: the arm really is stopped
+    assert np.all(rep["grasped"][~own].any(axis=1))  # it was holding the handle
+
+
+def test_replay_is_deterministic(env):
+    """Replaying a demo's actions from its reset key reproduces the recorded joints."""
+    demos, rep = expert_demos(), cross_replay()
+    rows = 3 * np.arange(len(demos["door_type"])) + demos["door_type"]
+    np.testing.assert_allclose(rep["joints"][rows], demos["joints"], atol=1e-5)
+    # Images come from a differently fused XLA program: allow rare off-by-one rounding.
+    diff = np.abs(rep["images"][rows].astype(int) - demos["images"])
+    assert diff.max() <= 1 and (diff > 0).mean() < 1e-3
+
+
+def test_reset_images_identical_across_types_and_differ_once_door_moves(env):
+    demos = expert_demos()
+    per_type = len(demos["door_type"]) // 3
+    for i in range(per_type):
+        push, pull, slide = (demos["images"][k * per_type + i] for k in range(3))
+        np.testing.assert_array_equal(push[0], pull[0])
+        np.testing.assert_array_equal(push[0], slide[0])
+        # Door moved: the three types look different at the end, and differ from the start.
+        final = [x[-1].astype(int) for x in (push, pull, slide)]
+        for a in range(3):
+            assert np.abs(final[a] - push[0]).mean() > 2.0
+            for b in range(a + 1, 3):
+                assert np.abs(final[a] - final[b]).mean() > 2.0
+
+
+def test_different_keys_give_different_worlds(env):
+    demos = expert_demos()
+    assert not np.array_equal(demos["images"][0, 0], demos["images"][1, 0])
+    assert not np.allclose(demos["joints"][0, 0], demos["joints"][1, 0])
+
+
+def test_render_shape_and_content_at_other_size():
+    """A non-square-free sanity check of the camera: the scene is in view at 24x24."""
+    from envs import camera
+    env24 = DoorEnv(DoorConfig(image_size=24))
+    data = jax.jit(env24.initial_data)(jax.random.PRNGKey(1), jnp.int32(0))
+    img = np.asarray(jax.jit(lambda d: camera.render(env24.mjx_model, d,
+                                                     env24.config.camera_config))(data))
+    assert img.shape == (24, 24, 3) and img.dtype == np.uint8
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 20  # shaded, not a flat fill
+    door_blue = (img[..., 2] > img[..., 0] + 40)
+    robot_orange = (img[..., 0] > img[..., 2] + 60)
+    assert door_blue.mean() > 0.05 and robot_orange.mean() > 0.005
