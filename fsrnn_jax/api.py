@@ -109,7 +109,8 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: M.ModelConfig
     model_cfg = dataclasses.replace(model_cfg, input_dim=J + cae_cfg.feature_dim, joint_dim=J)
     info = {"joint_dim": J, "image_size": H, "feature_dim": cae_cfg.feature_dim,
             "n_sequences": int(joints.shape[0]), "seq_len": int(joints.shape[1]),
-            **{k: meta[k] for k in ("door_types", "joint_names", "control_dt") if k in meta},
+            **{k: meta[k] for k in ("door_types", "joint_names", "control_dt", "env_config")
+               if k in meta},
             **(data_info or {})}
     rc = ck.RunConfig(model_cfg, tcfg, cae_cfg, cae_tcfg, norm, info)
     if os.path.exists(os.path.join(run_dir, ck.CONFIG)):
