@@ -25,11 +25,6 @@ from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
 from fsrnn_jax import api, closed_loop
 
 
-def load_policy(run: api.Run) -> closed_loop.PolicySpec:
-    """The static policy spec of a loaded run."""
-    return closed_loop.PolicySpec(run.model_cfg, run.cae_cfg, run.normalizer)
-
-
 def env_for_run(run: api.Run) -> DoorEnv:
     """The door world the run's demonstrations came from (same config, hence same camera)."""
     env_cfg = run.config.data.get("env_config")
@@ -67,7 +62,7 @@ def evaluate_run(run_dir: str, steps: list[int] | None = None, episodes_per_type
     run = api.load_run(run_dir)
     steps = resolve_steps(run_dir, None, True) if steps is None else steps
     env = env_for_run(run)
-    spec = load_policy(run)
+    spec = run.policy_spec
     num_steps = num_steps or env.config.eval_steps
     keys, types = closed_loop.episode_keys(seed, episodes_per_type, len(DOOR_TYPES))
     fn = closed_loop.make_evaluator(env, spec, num_steps)
@@ -106,7 +101,7 @@ def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int
 
     run = api.load_run(run_dir)
     env = env_for_run(run)
-    spec = load_policy(run)
+    spec = run.policy_spec
     num_steps = num_steps or env.config.eval_steps
     keys, types = closed_loop.episode_keys(seed, per_type, len(DOOR_TYPES))
     fn = closed_loop.make_evaluator(env, spec, num_steps, record_frames=True)

@@ -15,61 +15,29 @@ import time
 
 import jax
 import numpy as np
-from PIL import Image, ImageDraw
 from tqdm import tqdm
 
 from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
 from envs import expert as expert_lib
 from fsrnn_jax import dataset as dataset_lib
-
-
-def _panel(frame: np.ndarray, caption: str, scale: int) -> Image.Image:
-    """Upscaled frame [H, W, 3] with a caption strip above it."""
-    img = Image.fromarray(frame).resize((frame.shape[1] * scale, frame.shape[0] * scale),
-                                        Image.NEAREST)
-    out = Image.new("RGB", (img.width, img.height + 14), (255, 255, 255))
-    out.paste(img, (0, 14))
-    ImageDraw.Draw(out).text((2, 1), caption, fill=(0, 0, 0))
-    return out
-
-
-def _row(panels: list[Image.Image]) -> Image.Image:
-    out = Image.new("RGB", (sum(p.width for p in panels), panels[0].height), (255, 255, 255))
-    x = 0
-    for p in panels:
-        out.paste(p, (x, 0))
-        x += p.width
-    return out
+from fsrnn_jax import video
 
 
 def write_gif(path: str, demos: dict[str, np.ndarray], control_dt: float) -> None:
-    """Demo 0 of each door type, side by side, one frame per control step."""
+    """Demo 0 of each door type, side by side, one frame per control step, with the opening
+    bar under each."""
     first = [int(np.nonzero(demos["door_type"] == i)[0][0]) for i in range(len(DOOR_TYPES))]
-    scale = max(1, 192 // demos["images"].shape[3])
-    frames = []
-    for t in range(demos["images"].shape[1]):
-        panels = [_panel(demos["images"][n, t],
-                         f"{DOOR_TYPES[i]} t={t:02d} open={demos['opening'][n, t]:.2f}", scale)
-                  for i, n in enumerate(first)]
-        frames.append(_row(panels))
-    frames[0].save(path, save_all=True, append_images=frames[1:], loop=0,
-                   duration=int(control_dt * 1000))
+    clips = [(f"{DOOR_TYPES[i]} demo", demos["images"][n], demos["opening"][n])
+             for i, n in enumerate(first)]
+    video.write_side_by_side_gif(path, clips, fps=round(1 / control_dt),
+                                 scale=max(1, 192 // demos["images"].shape[3]))
 
 
 def write_contact_sheet(path: str, demos: dict[str, np.ndarray], columns: int = 8) -> None:
     """Rows = door types (demo 0 of each), columns = evenly spaced time steps."""
-    steps = demos["images"].shape[1]
-    times = np.linspace(0, steps - 1, columns).round().astype(int)
-    scale = max(1, 96 // demos["images"].shape[3])
-    rows = []
-    for i, name in enumerate(DOOR_TYPES):
-        n = int(np.nonzero(demos["door_type"] == i)[0][0])
-        rows.append(_row([_panel(demos["images"][n, t], f"{name} t={t}", scale)
-                          for t in times]))
-    sheet = Image.new("RGB", (rows[0].width, sum(r.height for r in rows)), (255, 255, 255))
-    for k, r in enumerate(rows):
-        sheet.paste(r, (0, k * r.height))
-    sheet.save(path)
+    rows = [(name, demos["images"][int(np.nonzero(demos["door_type"] == i)[0][0])])
+            for i, name in enumerate(DOOR_TYPES)]
+    video.contact_sheet(path, rows, columns, scale=max(1, 96 // demos["images"].shape[3]))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,6 +24,7 @@ import numpy as np
 
 from fsrnn_jax import cae as C
 from fsrnn_jax import checkpoint as ck
+from fsrnn_jax import closed_loop
 from fsrnn_jax import models as M
 from fsrnn_jax import train as T
 from fsrnn_jax.checkpoint import list_steps, restore  # noqa: F401  (re-exported)
@@ -48,6 +49,11 @@ class Run:
     def normalizer(self) -> JointNormalizer:
         return self.config.normalizer
 
+    @property
+    def policy_spec(self) -> closed_loop.PolicySpec:
+        """The static half of the policy, for ``closed_loop`` (arrays: cae_params + restore)."""
+        return closed_loop.PolicySpec(self.model_cfg, self.cae_cfg, self.normalizer)
+
 
 def load_run(run_dir: str) -> Run:
     """Configs, joint normaliser and CAE params of a run (RNN params: ``restore``)."""
@@ -63,7 +69,7 @@ def encode_images(run: Run, images):
 def make_input(run: Run, images, joints):
     """Model input ``[..., J + F]`` from uint8 images ``[..., H, W, 3]`` and robot joints
     ``[..., J]``."""
-    return jnp.concatenate([run.normalizer.normalize(joints), encode_images(run, images)], -1)
+    return closed_loop.policy_input(run.policy_spec, run.cae_params, images, joints)
 
 
 def joint_targets(run: Run, mean):
