@@ -11,6 +11,11 @@ pixel takes that geom's colour (material rgba if it has a material, else geom rg
 
 Misses get the background colour. Everything is jnp/np, so it runs under jit and vmap on CPU
 and GPU. Cost is one ray per pixel against every visible geom: keep the scene's geom count small.
+
+The renderer is two halves: `cast` (rays -> per-pixel hit distance and geom id) and `shade`
+(a pure function of those hits -> uint8 image). `cast_mujoco` casts the same rays with MuJoCo
+C's `mj_multiRay`, so a MuJoCo C simulation gets the same image through the same `shade`
+(used by the benchmark's reference loop; equality tested in tests/test_bench.py).
 """
 from __future__ import annotations
 
@@ -96,24 +101,62 @@ def _one_sided_diff(p: jax.Array, depth: jax.Array, axis: int) -> jax.Array:
     return jnp.where(use_fwd[..., None], fwd_p, bwd_p)
 
 
-def render(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()) -> jax.Array:
-    """Renders the scene from the fixed camera.
+def geom_colors(m) -> np.ndarray:
+    """Per-geom RGB [ngeom, 3] (float32) of an mjx.Model or a mujoco.MjModel."""
+    return _geom_colors(m).astype(np.float32)
+
+
+def plane_geoms(m) -> np.ndarray:
+    """Ids of the plane geoms (checkerboarded), int32 [n_planes], of an mjx or C model."""
+    return np.nonzero(np.asarray(m.geom_type) == mujoco.mjtGeom.mjGEOM_PLANE)[0].astype(np.int32)
+
+
+def cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()
+         ) -> tuple[jax.Array, jax.Array]:
+    """The ray-cast half of `render`: one `mjx.ray` per pixel (vmapped).
+
+    Returns (dist float32 [H, W], -1 where nothing is hit; geomid int32 [H, W], -1 on a miss),
+    the same convention as MuJoCo C's `mj_multiRay` (see `cast_mujoco`).
+    """
+    dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
+    origin = jnp.asarray(cfg.pos, jnp.float32)
+    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v))(dirs.reshape(-1, 3))
+    return dist.reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)
+
+
+def cast_mujoco(mj_model: mujoco.MjModel, mj_data: mujoco.MjData,
+                cfg: CameraConfig = CameraConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """`cast` for MuJoCo C: the same rays through `mujoco.mj_multiRay` (float64, host).
+
+    `mj_data` needs current kinematics (e.g. after `mj_forward` / `mj_kinematics`).
+    Returns (dist float64 [H, W], -1 on a miss; geomid int32 [H, W], -1 on a miss).
+    """
+    dirs = ray_directions(cfg).reshape(-1, 3).astype(np.float64)
+    n = dirs.shape[0]
+    geomid = np.empty(n, np.int32)
+    dist = np.empty(n, np.float64)
+    mujoco.mj_multiRay(mj_model, mj_data, np.asarray(cfg.pos, np.float64), dirs.ravel(), None,
+                       1, -1, geomid, dist, None, n, mujoco.mjMAXVAL)
+    return dist.reshape(cfg.height, cfg.width), geomid.reshape(cfg.height, cfg.width)
+
+
+def shade(dist: jax.Array, geomid: jax.Array, colors: jax.Array, planes: np.ndarray,
+          cfg: CameraConfig = CameraConfig()) -> jax.Array:
+    """The shading half of `render`, a pure function of one frame's ray hits.
 
     Args:
-      m: MJX model (static geometry and colours).
-      d: MJX data with up-to-date kinematics (geom_xpos / geom_xmat), e.g. after
-        `mjx.kinematics`.
-      cfg: camera configuration (hashable, static).
-
+      dist: float [H, W] hit distance along each pixel's ray, -1 (or any value) on a miss.
+      geomid: int [H, W] geom hit, -1 on a miss.
+      colors: float [ngeom, 3] per-geom RGB in [0, 1] (`geom_colors`).
+      planes: int [n] ids of plane geoms (`plane_geoms`; static, numpy).
+      cfg: the camera (static).
     Returns:
       uint8 image [H, W, 3].
     """
     dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
     origin = jnp.asarray(cfg.pos, jnp.float32)
-    flat = dirs.reshape(-1, 3)
-    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v))(flat)
-    dist = dist.reshape(cfg.height, cfg.width)
-    gid = gid.reshape(cfg.height, cfg.width)
+    dist = jnp.asarray(dist, jnp.float32)
+    gid = jnp.asarray(geomid, jnp.int32)
     hit = gid >= 0
 
     # Misses are placed far away so they never win the one-sided difference test.
@@ -128,13 +171,13 @@ def render(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()) -> jax
 
     light = jnp.asarray(_normalize(np.asarray(cfg.light_dir, np.float64)), jnp.float32)
     lambert = jnp.clip(jnp.sum(normal * light, -1), 0.0, 1.0)
-    shade = cfg.ambient + (1.0 - cfg.ambient) * lambert  # [H, W]
+    shading = cfg.ambient + (1.0 - cfg.ambient) * lambert  # [H, W]
 
-    colors = jnp.asarray(_geom_colors(m), jnp.float32)
-    rgb = colors[jnp.maximum(gid, 0)] * shade[..., None]  # [H, W, 3]
+    colors = jnp.asarray(colors, jnp.float32)
+    rgb = colors[jnp.maximum(gid, 0)] * shading[..., None]  # [H, W, 3]
 
+    planes = np.asarray(planes)
     if cfg.checker_size > 0:
-        planes = np.nonzero(np.asarray(m.geom_type) == mujoco.mjtGeom.mjGEOM_PLANE)[0]
         on_plane = jnp.isin(gid, jnp.asarray(planes)) if planes.size else jnp.zeros_like(hit)
         cell = jnp.floor(points[..., 0] / cfg.checker_size) + jnp.floor(
             points[..., 1] / cfg.checker_size)
@@ -146,3 +189,19 @@ def render(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()) -> jax
     rgb = rgb * (1 - fog[..., None]) + background * fog[..., None]
     rgb = jnp.where(hit[..., None], rgb, background)
     return jnp.clip(jnp.round(rgb * 255.0), 0, 255).astype(jnp.uint8)
+
+
+def render(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()) -> jax.Array:
+    """Renders the scene from the fixed camera: `shade(*cast(m, d, cfg), ...)`.
+
+    Args:
+      m: MJX model (static geometry and colours).
+      d: MJX data with up-to-date kinematics (geom_xpos / geom_xmat), e.g. after
+        `mjx.kinematics`.
+      cfg: camera configuration (hashable, static).
+
+    Returns:
+      uint8 image [H, W, 3].
+    """
+    dist, gid = cast(m, d, cfg)
+    return shade(dist, gid, geom_colors(m), plane_geoms(m), cfg)

@@ -65,6 +65,15 @@ class DoorConfig:
     finger_closed: float = 0.01  # finger opening below which the gripper counts as closed
     success_opening: float = 0.5  # fraction of the free joint's travel
     render: bool = True  # False skips the camera (obs image is zeros)
+    # Constraint solver budget (mjOption iterations / ls_iterations; MuJoCo's defaults are
+    # 100 / 50). MJX runs the line search as a fixed-length scan of ls_iterations trips (under
+    # vmap every trip executes), so this budget is most of a physics step's GPU time at small
+    # batch. Newton converges here in <= 2 iterations of <= 4 line-search steps: 4 / 6 give
+    # qpos identical to 100 / 50 (and within 3e-4 of MuJoCo C at the defaults) on the demos
+    # and blocked-door replays; 1 iteration is NOT enough (MJX's single-step path diverges on
+    # a blocked door). See BENCHMARKS.md, "Performance notes".
+    solver_iterations: int = 4
+    ls_iterations: int = 6
     camera: camera_lib.CameraConfig = camera_lib.CameraConfig()
 
     @property
@@ -111,9 +120,11 @@ class State:
 
 
 def load_mj_model(config: DoorConfig = DoorConfig()) -> mujoco.MjModel:
-    """The MuJoCo C model with the config's physics timestep."""
+    """The MuJoCo C model with the config's physics timestep and solver budget."""
     model = mujoco.MjModel.from_xml_path(ASSET_PATH)
     model.opt.timestep = config.timestep
+    model.opt.iterations = config.solver_iterations
+    model.opt.ls_iterations = config.ls_iterations
     return model
 
 

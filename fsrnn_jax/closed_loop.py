@@ -33,6 +33,7 @@ import numpy as np
 
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import models
+from fsrnn_jax import sharding as sharding_lib
 from fsrnn_jax.normalize import JointNormalizer
 
 
@@ -59,10 +60,17 @@ def policy_input(spec: PolicySpec, cae_params, image, joints):
     return jnp.concatenate([spec.normalizer.normalize(joints), feats], axis=-1)
 
 
-def policy_step(spec: PolicySpec, params, carry, obs, key):
-    """One decision: observations -> (carry, action [J], record of this step)."""
+def policy_step(spec: PolicySpec, params, carry, obs, key, model_step: Callable | None = None):
+    """One decision: observations -> (carry, action [J], record of this step).
+
+    ``model_step(rnn_params, carry, x, key) -> (carry, mean, var, aux)`` replaces
+    ``models.model_step(rnn_params, spec.model, ...)`` if given (e.g. a ``lax.switch`` over
+    several models of one state structure, so one compiled program evaluates all of them)."""
     x = policy_input(spec, params["cae"], obs["image"], obs["joints"])
-    carry, mean, var, aux = models.model_step(params["rnn"], spec.model, carry, x, key)
+    if model_step is None:
+        carry, mean, var, aux = models.model_step(params["rnn"], spec.model, carry, x, key)
+    else:
+        carry, mean, var, aux = model_step(params["rnn"], carry, x, key)
     action = spec.normalizer.denormalize(mean[..., :spec.normalizer.dim])
     rec = {"x": x, "mean": mean, "var": var,
            "hidden": models.hidden_vector(spec.model, carry["rnn"]),
@@ -71,7 +79,8 @@ def policy_step(spec: PolicySpec, params, carry, obs, key):
 
 
 def run_episode(env, spec: PolicySpec, params, key, door_type, num_steps: int,
-                record_frames: bool = False):
+                record_frames: bool = False, record_state: bool = False,
+                model_step: Callable | None = None):
     """One closed-loop episode (pure; vmap it over episodes).
 
     Args:
@@ -80,8 +89,11 @@ def run_episode(env, spec: PolicySpec, params, key, door_type, num_steps: int,
       dict of per-step arrays ``[num_steps, ...]``: opening, success, grasped, joints
       (observed at step t, before acting), action, x, mean, var (the prediction of ``x_{t+1}``),
       hidden (the model's ``h`` after step t), chosen / noise_std (foresight diagnostics), and
-      ``frames`` uint8 [num_steps + 1, H, W, 3] if ``record_frames``; plus scalars
-      ``door_type`` and ``final_success``.
+      ``frames`` uint8 [num_steps + 1, H, W, 3] if ``record_frames``; if ``record_state``
+      also ``state`` (the whole recurrent state after step t, ``models.state_vector``: h and
+      c, for Lyapunov exponents) and ``qpos`` (physics positions after step t, to re-render
+      frames of chosen episodes later) plus the scalar-per-episode ``mocap_pos`` [nmocap, 3];
+      plus scalars ``door_type`` and ``final_success``.
     """
     k_env, k_model = jax.random.split(key)
     state = env.reset(k_env, door_type)
@@ -90,36 +102,93 @@ def run_episode(env, spec: PolicySpec, params, key, door_type, num_steps: int,
     def body(c, t):
         state, carry = c
         carry, action, rec = policy_step(spec, params, carry, state.obs,
-                                         jax.random.fold_in(k_model, t))
+                                         jax.random.fold_in(k_model, t), model_step)
         nxt = env.step(state, action)
         rec.update(joints=state.obs["joints"], action=action,
                    opening=nxt.metrics["opening"], success=nxt.metrics["success"],
                    grasped=nxt.info["grasped"])
         if record_frames:
             rec["frame"] = nxt.obs["image"]
+        if record_state:
+            rec["state"] = models.state_vector(spec.model, carry["rnn"])
+            rec["qpos"] = nxt.data.qpos
         return (nxt, carry), rec
 
     _, recs = jax.lax.scan(body, (state, carry), jnp.arange(num_steps))
     if record_frames:
         recs["frames"] = jnp.concatenate([state.obs["image"][None], recs.pop("frame")], 0)
+    if record_state:
+        recs["mocap_pos"] = state.data.mocap_pos
     recs["door_type"] = jnp.asarray(door_type, jnp.int32)
     recs["final_success"] = recs["success"][-1]
     return recs
 
 
-def make_evaluator(env, spec: PolicySpec, num_steps: int,
-                   record_frames: bool = False) -> Callable:
+class Evaluator:
+    """The compiled fused program plus its device placement (see ``make_evaluator``).
+
+    Call it as ``fn(params, keys [B, 2] uint32, door_types [B] int32) -> dict`` of ``[B, ...]``
+    arrays. With several devices the episode batch is padded to a multiple of the device
+    count, split over them (``fsrnn_jax.sharding``) and the padding dropped from the result;
+    parameters are replicated. With one device it is exactly the jitted function.
+    """
+
+    def __init__(self, fn: Callable, mesh):
+        self._mesh = mesh
+        if mesh is None:
+            self._jit = jax.jit(fn)
+        else:
+            self._jit = jax.jit(fn, in_shardings=(sharding_lib.replicated(mesh),
+                                                  sharding_lib.batch_sharding(mesh),
+                                                  sharding_lib.batch_sharding(mesh)),
+                                out_shardings=sharding_lib.batch_sharding(mesh))
+
+    @property
+    def num_devices(self) -> int:
+        return sharding_lib.num_shards(self._mesh)
+
+    def _place(self, params, keys, door_types):
+        if self._mesh is None:
+            return (params, keys, door_types), None
+        (padded, n) = sharding_lib.pad_batch((keys, door_types), self.num_devices)
+        keys, door_types = sharding_lib.shard_batch(padded, self._mesh)
+        return (sharding_lib.replicate(params, self._mesh), keys, door_types), \
+            (n if keys.shape[0] != n else None)
+
+    def __call__(self, params, keys, door_types):
+        args, n = self._place(params, keys, door_types)
+        out = self._jit(*args)
+        return out if n is None else sharding_lib.unpad(out, n)
+
+    def lower(self, params, keys, door_types):
+        """``jax.jit(...).lower`` on the placed (padded) arguments (AOT compile, HLO dumps)."""
+        return self._jit.lower(*self._place(params, keys, door_types)[0])
+
+    def _cache_size(self) -> int:
+        return self._jit._cache_size()
+
+
+def make_evaluator(env, spec: PolicySpec, num_steps: int, record_frames: bool = False,
+                   record_state: bool = False, devices=None,
+                   model_step: Callable | None = None) -> Evaluator:
     """The fused batch program: ``fn(params, keys [B, 2] uint32, door_types [B] int32) -> dict``
     of ``[B, ...]`` arrays (see ``run_episode``). Compiled once per batch shape; parameters
-    are traced arguments, so any checkpoint with the same structure reuses the executable."""
+    are traced arguments, so any checkpoint with the same structure reuses the executable.
+
+    model_step: optional replacement of ``models.model_step`` (see ``policy_step``).
+    devices: where the episode batch runs: None (default) = every visible device, an int =
+    the first n, or a list of devices. Episodes are independent, so the result does not
+    depend on the device count (tested in tests/test_sharding.py).
+    """
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
 
     def batch(params, keys, door_types):
-        ep = lambda k, d: run_episode(env, spec, params, k, d, num_steps, record_frames)  # noqa: E731
+        ep = lambda k, d: run_episode(env, spec, params, k, d, num_steps,  # noqa: E731
+                                      record_frames, record_state, model_step)
         return jax.vmap(ep)(keys, door_types)
 
-    return jax.jit(batch)
+    return Evaluator(batch, sharding_lib.batch_mesh(devices))
 
 
 def episode_keys(seed: int, episodes_per_type: int, num_types: int = 3):

@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 
 from fsrnn_jax import losses
 from fsrnn_jax import models as M
+from fsrnn_jax import sharding as sharding_lib
 
 
 @dataclass(frozen=True)
@@ -118,20 +119,36 @@ def unroll(params, cfg: M.ModelConfig, x, key, teacher_forcing: float = 1.0,
     return sw(mean), sw(var), jax.tree_util.tree_map(sw, states), jax.tree_util.tree_map(sw, aux)
 
 
-def sequence_loss(params, cfg: M.ModelConfig, tcfg: TrainConfig, x, key):
-    """Training loss on ``x [B, T, D]`` -> ``(loss, metrics)`` (metrics: dict of scalars)."""
+def _masked_mean(a, weights):
+    """Mean of ``a [B, ...]`` over the sequences with weight 1 (``weights [B]`` 0/1): equals
+    ``jnp.mean`` over the unpadded batch (every sequence has the same element count)."""
+    per_seq = jnp.mean(a.reshape(a.shape[0], -1), axis=1)
+    return jnp.sum(per_seq * weights) / jnp.sum(weights)
+
+
+def sequence_loss(params, cfg: M.ModelConfig, tcfg: TrainConfig, x, key, weights=None):
+    """Training loss on ``x [B, T, D]`` -> ``(loss, metrics)`` (metrics: dict of scalars).
+
+    ``weights [B]`` (0/1, optional) drops padding sequences from every mean (used when the
+    batch is padded to a multiple of the device count, see ``fsrnn_jax.sharding``)."""
     mean, var, _, _ = unroll(params, cfg, x[:, :-1], key, tcfg.teacher_forcing,
                              tcfg.input_noise_std)
     y = x[:, 1:]
     J = cfg.joint_dim
-    m = {"mse": losses.mse(y, mean)}
+    if weights is None:
+        mse, nll, avg = losses.mse, losses.gaussian_nll, jnp.mean
+    else:
+        avg = lambda a: _masked_mean(a, weights)  # noqa: E731
+        mse = lambda y_, m_: avg((y_ - m_) ** 2)  # noqa: E731
+        nll = lambda y_, m_, v_: avg(losses.gaussian_nll_elementwise(y_, m_, v_))  # noqa: E731
+    m = {"mse": mse(y, mean)}
     if 0 < J:
-        m["mse_joints"] = losses.mse(y[..., :J], mean[..., :J])
+        m["mse_joints"] = mse(y[..., :J], mean[..., :J])
     if J < cfg.input_dim:
-        m["mse_features"] = losses.mse(y[..., J:], mean[..., J:])
+        m["mse_features"] = mse(y[..., J:], mean[..., J:])
     if cfg.stochastic:
-        m["nll"] = losses.gaussian_nll(y, mean, var)
-        m["var_mean"] = jnp.mean(var)
+        m["nll"] = nll(y, mean, var)
+        m["var_mean"] = avg(var)
         loss = m["nll"]
     else:
         loss = m["mse"]
@@ -139,21 +156,37 @@ def sequence_loss(params, cfg: M.ModelConfig, tcfg: TrainConfig, x, key):
     return loss, m
 
 
-@partial(jax.jit, static_argnames=("cfg", "tcfg"))
-def train_epoch(params, opt_state, x, key, cfg: M.ModelConfig, tcfg: TrainConfig):
-    """One jitted epoch over ``x [N, T, D]`` -> (params, opt_state, metrics averaged over steps)."""
+@partial(jax.jit, static_argnames=("cfg", "tcfg", "mesh"))
+def train_epoch(params, opt_state, x, key, cfg: M.ModelConfig, tcfg: TrainConfig, mesh=None):
+    """One jitted epoch over ``x [N, T, D]`` -> (params, opt_state, metrics averaged over steps).
+
+    mesh: a ``fsrnn_jax.sharding.batch_mesh`` to split each minibatch's sequences over
+    devices (None: one device, the plain program). The minibatch is padded to a multiple of
+    the device count with weight-0 copies of its first sequence, so the loss and its gradient
+    are those of the unpadded batch. Caveat: fsrnn's foresight draws its candidate noise
+    with shape ``[n, B, H]``, so padding (not sharding itself) changes which noise each real
+    sequence gets; with a batch divisible by the device count the run equals the one-device
+    run (tests/test_sharding.py).
+    """
     N = x.shape[0]
     bs = N if tcfg.batch_size in (0, N) else min(tcfg.batch_size, N)
     nb = N // bs
     k_perm, k_steps = jax.random.split(key)
     idx = jnp.arange(N) if nb == 1 and bs == N else jax.random.permutation(k_perm, N)
     idx = idx[: nb * bs].reshape(nb, bs)
+    pad = sharding_lib.padded_size(bs, sharding_lib.num_shards(mesh)) - bs
+    weights = None
+    if pad:
+        idx = jnp.concatenate([idx, jnp.repeat(idx[:, :1], pad, axis=1)], axis=1)
+        weights = jnp.concatenate([jnp.ones(bs), jnp.zeros(pad)])
     opt = make_optimizer(tcfg)
 
     def body(c, inp):
         p, o = c
         i, k = inp
-        (_, m), g = jax.value_and_grad(sequence_loss, has_aux=True)(p, cfg, tcfg, x[i], k)
+        xb = sharding_lib.constrain_batch(x[i], mesh)
+        (_, m), g = jax.value_and_grad(sequence_loss, has_aux=True)(p, cfg, tcfg, xb, k,
+                                                                    weights)
         m["grad_norm"] = optax.tree.norm(g)
         upd, o = opt.update(g, o, p)
         return (optax.apply_updates(p, upd), o), m
@@ -164,8 +197,12 @@ def train_epoch(params, opt_state, x, key, cfg: M.ModelConfig, tcfg: TrainConfig
 
 
 def train(x, cfg: M.ModelConfig, tcfg: TrainConfig, state: TrainState | None = None,
-          on_epoch: Callable[[TrainState, dict], None] | None = None, progress: bool = True):
+          on_epoch: Callable[[TrainState, dict], None] | None = None, progress: bool = True,
+          devices=None):
     """Train from ``state`` (fresh if None) until ``tcfg.epochs`` epochs are complete.
+
+    devices: where each minibatch runs (``fsrnn_jax.sharding.batch_mesh``): None (default) =
+    every visible device, an int = the first n, or a list; one device = the plain program.
 
     ``on_epoch(state, metrics)`` runs after every finite epoch (checkpointing, logging).
     A non-finite loss raises ``FloatingPointError`` before ``on_epoch``, so nothing from the
@@ -177,13 +214,16 @@ def train(x, cfg: M.ModelConfig, tcfg: TrainConfig, state: TrainState | None = N
     if x.shape[1] < 2:
         raise ValueError("sequences need at least 2 steps")
     state = init_train_state(cfg, tcfg) if state is None else state
+    mesh = sharding_lib.batch_mesh(devices)
+    if mesh is not None:
+        x = sharding_lib.replicate(x, mesh)
     history = []
     bar = tqdm(range(state.epoch, tcfg.epochs), desc=cfg.model, disable=not progress,
                initial=state.epoch, total=tcfg.epochs)
     for e in bar:
         t0 = time.perf_counter()
         params, opt_state, m = train_epoch(state.params, state.opt_state, x,
-                                           epoch_key(tcfg, e), cfg, tcfg)
+                                           epoch_key(tcfg, e), cfg, tcfg, mesh)
         m = {k: float(v) for k, v in m.items()}
         if not all(math.isfinite(v) for v in m.values()):
             raise FloatingPointError(

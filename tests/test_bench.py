@@ -1,0 +1,81 @@
+"""The benchmark's reference camera (MuJoCo C mj_multiRay + shared shading) against the JAX
+camera, and the table plumbing of experiments/bench.py (no timing here)."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from conftest_env import expert_demos, small_env
+from envs import camera as camera_lib
+
+
+def test_mujoco_c_camera_equals_jax_camera():
+    """Same rays cast by MuJoCo C (float64) on C's own state, same `shade`: the image equals
+    the in-jit camera's within a few pixel values (float32 vs float64 ray distances)."""
+    env = small_env()
+    cfg = env.config.camera_config
+    demos = expert_demos()
+    m = env.mj_model
+    render = jax.jit(lambda d: camera_lib.render(env.mjx_model, d, cfg))
+    shade = jax.jit(lambda dist, gid: camera_lib.shade(
+        dist, gid, camera_lib.geom_colors(m), camera_lib.plane_geoms(m), cfg))
+    data0 = jax.jit(env.initial_data)(jnp.asarray(demos["reset_keys"][0]), jnp.int32(0))
+    d = mujoco.MjData(m)
+    d.mocap_pos[:] = np.asarray(data0.mocap_pos)
+    # Poses along a demo: start, arm extended, door grasped and opening.
+    n_checked = 0
+    for t in (0, demos["joints"].shape[1] // 2, -1):
+        qpos = np.asarray(data0.qpos).copy()
+        qpos[env.arm_qadr] = demos["joints"][0, t]
+        qpos[env.door_qadr[0]] = demos["opening"][0, t] * env.door_travel[0]
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        dist, gid = camera_lib.cast_mujoco(m, d, cfg)
+        ref = np.asarray(shade(dist.astype(np.float32), gid)).astype(int)
+        got = np.asarray(render(mjx_kinematics(env, data0, qpos))).astype(int)
+        diff = np.abs(ref - got)
+        assert diff.max() <= 8 and (diff > 2).mean() < 0.01, (t, diff.max(), (diff > 2).mean())
+        jd, jg = jax.jit(lambda dd: camera_lib.cast(env.mjx_model, dd, cfg))(
+            mjx_kinematics(env, data0, qpos))
+        assert (np.asarray(jg) != gid).mean() < 0.01
+        n_checked += 1
+    assert n_checked == 3
+
+
+def mjx_kinematics(env, data0, qpos):
+    from mujoco import mjx
+    d = data0.replace(qpos=jnp.asarray(qpos, jnp.float32))
+    return jax.jit(lambda dd: mjx.kinematics(env.world_model(dd), dd))(d)
+
+
+def test_ratio_and_breakdown_rows_and_markdown(tmp_path):
+    from experiments import bench
+    rows = [
+        dict(section="physics (MJX)", batch=1, rate=1, unit="physics steps/s", extra="",
+             compile_s=0, ms_per_control_step=2.0),
+        dict(section="fused closed loop (fsrnn)", batch=1, rate=1, unit="control steps/s",
+             extra="", compile_s=0, ms_per_control_step=4.0, episodes_per_s=2.0, model="fsrnn"),
+        dict(section="stage: encoder (CAE)", batch=1, rate=0.5, unit="ms/control step",
+             extra="", compile_s=0, ms_per_control_step=0.5),
+        dict(section="reference: MuJoCo C loop + jitted policy (fsrnn)", batch=1, rate=1,
+             unit="control steps/s", extra="", compile_s=0, episodes_per_s=0.01,
+             model="fsrnn"),
+        dict(section="control-step latency (srnn)", batch=1, rate=1.0, unit="ms median",
+             extra="", compile_s=0, model="srnn"),
+        dict(section="control-step latency (fsrnn)", batch=1, rate=1.2, unit="ms median",
+             extra="", compile_s=0, model="fsrnn"),
+    ]
+    ratios = {r["section"]: r["rate"] for r in bench.ratio_rows(rows)}
+    assert abs(ratios["ratio: fused / reference episodes/s (fsrnn)"] - 200) < 1e-9
+    assert abs(ratios["ratio: full loop (fsrnn) / physics-only steps/s"] - 50) < 1e-9
+    assert abs(ratios["ratio: fsrnn / srnn latency (batch 1)"] - 1.2) < 1e-9
+    br = {r["section"]: r for r in bench.breakdown_rows(rows, [1])}
+    assert br["breakdown: encoder (CAE)"]["extra"].startswith("12%")
+    assert br["breakdown: physics only (MJX)"]["extra"].startswith("50%")
+    out = tmp_path / "B.md"
+    meta = {"platform": "cpu", "device": "test", "date": "d", "command": "c", "versions": "v",
+            "notes": []}
+    bench.write_markdown(str(out), rows, meta)
+    bench.write_markdown(str(out), rows, meta)  # replaces, does not append
+    text = out.read_text()
+    assert text.count("<!-- bench:cpu -->") == 2 and "| ratio" not in text
