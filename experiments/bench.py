@@ -523,7 +523,9 @@ def write_markdown(path: str, rows, meta: dict):
         *[f"- {n}" for n in meta["notes"]], "",
         format_table(rows), ""])
     text = open(path).read() if os.path.exists(path) else "# Benchmarks\n"
-    marker = f"<!-- bench:{meta['platform']} -->"
+    # One section per device kind, so tables of different cards live side by side.
+    slug = re.sub(r"[^a-z0-9]+", "-", meta["device"].lower()).strip("-")
+    marker = f"<!-- bench:{meta['platform']}:{slug} -->"
     block = f"{marker}\n{body}{marker}\n"
     pattern = re.compile(re.escape(marker) + ".*?" + re.escape(marker) + "\n", re.S)
     text = pattern.sub(lambda _: block, text) if pattern.search(text) else text + "\n" + block
