@@ -35,6 +35,7 @@ from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import models
 from fsrnn_jax import sharding as sharding_lib
 from fsrnn_jax.normalize import JointNormalizer
+from fsrnn_jax.stats import wilson_interval
 
 
 @dataclass(frozen=True)
@@ -205,17 +206,6 @@ def episode_keys(seed: int, episodes_per_type: int, num_types: int = 3):
     return jnp.stack(keys), jnp.asarray(types)
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% Wilson score interval for a binomial proportion (well-behaved at 0 and n)."""
-    if n <= 0:
-        raise ValueError("n must be positive")
-    p = successes / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 def summarize(result: dict[str, Any], door_types: tuple[str, ...]) -> dict[str, Any]:
     """Success per door type and overall, with Wilson 95% intervals, from an evaluator result."""
     succ = np.asarray(result["final_success"]) > 0.5
@@ -229,7 +219,8 @@ def summarize(result: dict[str, Any], door_types: tuple[str, ...]) -> dict[str, 
             continue
         k = int(succ[mask].sum())
         out["success"][name] = k / n
-        out["ci95"][name] = list(wilson_interval(k, n))
+        _, lo, hi = wilson_interval(k, n)
+        out["ci95"][name] = [float(lo), float(hi)]
         out["episodes"][name] = n
         out["final_opening"][name] = float(opening[mask].mean())
     return out

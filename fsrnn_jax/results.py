@@ -24,7 +24,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from fsrnn_jax.plots import mean_ci
+from fsrnn_jax.stats import mean_ci
 
 HOLDS, PARTLY, NOT, NODATA = "holds", "partly", "does not hold", "no data"
 CONVENTIONAL = ("rnn", "noise_rnn")

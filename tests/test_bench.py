@@ -77,5 +77,7 @@ def test_ratio_and_breakdown_rows_and_markdown(tmp_path):
             "notes": []}
     bench.write_markdown(str(out), rows, meta)
     bench.write_markdown(str(out), rows, meta)  # replaces, does not append
+    bench.write_markdown(str(out), rows, {**meta, "device": "other card"})  # kept side by side
     text = out.read_text()
-    assert text.count("<!-- bench:cpu -->") == 2 and "| ratio" not in text
+    assert text.count("<!-- bench:cpu:test -->") == 2 and "| ratio" not in text
+    assert text.count("<!-- bench:cpu:other-card -->") == 2

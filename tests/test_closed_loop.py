@@ -130,5 +130,7 @@ def test_summary_and_keys():
     lo, hi = s["ci95"]["all"]
     assert lo < 0.5 < hi
     # Wilson interval, reference values for 8/10
-    lo, hi = closed_loop.wilson_interval(8, 10)
+    lo, hi = s["ci95"]["all"]
+    assert (lo, hi) == pytest.approx(closed_loop.wilson_interval(3, 6)[1:])
+    _, lo, hi = closed_loop.wilson_interval(8, 10)
     assert abs(lo - 0.4902) < 1e-3 and abs(hi - 0.9433) < 1e-3
