@@ -124,18 +124,26 @@ def add_noise(state, noise, std):
     return jax.tree_util.tree_map(lambda s, z: s + std[..., None] * z, state, noise)
 
 
-def rollout(cell_fn: Callable, params, state, x, horizon: int):
-    """Closed-loop foresight from one state: read ``x`` then feed back own means.
-
-    Returns the final ``(mean, var)`` of ``o_{t+horizon}``, each ``[..., D]``.
-    """
+def imagine(cell_fn: Callable, params, state, x, horizon: int):
+    """Closed-loop foresight from one state, every step kept: read ``x`` then feed back own
+    means. Returns ``(means, vars)`` ``[horizon, ..., D]`` and the states (leaves
+    ``[horizon, ..., H]``); index ``k`` is ``o_{t+k+1}`` and the state that produced it."""
     def step(carry, _):
         s, inp = carry
         s, (mean, var) = cell_fn(params, s, inp)
-        return (s, mean), var
+        return (s, mean), (mean, var, s)
 
-    (_, last_mean), variances = jax.lax.scan(step, (state, x), None, length=horizon)
-    return last_mean, variances[-1]
+    _, (means, variances, states) = jax.lax.scan(step, (state, x), None, length=horizon)
+    return means, variances, states
+
+
+def rollout(cell_fn: Callable, params, state, x, horizon: int):
+    """Closed-loop foresight from one state (``imagine``'s last step).
+
+    Returns the final ``(mean, var)`` of ``o_{t+horizon}``, each ``[..., D]``.
+    """
+    means, variances, _ = imagine(cell_fn, params, state, x, horizon)
+    return means[-1], variances[-1]
 
 
 def refine(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig):

@@ -188,15 +188,12 @@ def carry_at(params, cfg: M.ModelConfig, x, t: int, key):
 
 
 def imagine(params, cfg: M.ModelConfig, state, x, horizon: int):
-    """``foresight.rollout`` with every step kept: read ``x [..., D]`` from ``state`` (``H``),
+    """``foresight.imagine`` for a model of ``cfg``: read ``x [..., D]`` from ``state`` (``H``),
     then feed back the own mean ``horizon - 1`` times. Returns ``mean, var [..., horizon, D]``
     and ``hidden [..., horizon, Hsum]``; index ``k`` is ``o_{t+k+1}``."""
-    def step(c, _):
-        s, inp = c
-        s, (mean, var) = M.cell(params, cfg, s, inp)
-        return (s, mean), (mean, var, M.hidden_vector(cfg, s))
-
-    _, (mean, var, hidden) = jax.lax.scan(step, (state, x), None, length=horizon)
+    mean, var, states = fs.imagine(lambda p, s, i: M.cell(p, cfg, s, i), params, state, x,
+                                   horizon)
+    hidden = M.hidden_vector(cfg, states)
     return tuple(jnp.moveaxis(a, 0, -2) for a in (mean, var, hidden))
 
 
