@@ -167,14 +167,9 @@ def cell_input_states(cfg: M.ModelConfig, params, post_states, xs, chosen, noise
         state = unravel(h_flat)
         key = jax.random.fold_in(k_model, t)
         if cfg.model == "noise_rnn":
-            z = jax.tree_util.tree_map(lambda a: a[0], fs.unit_noise(key, state, 1, cfg.perturb))
-            state = fs.add_noise(state, z, jnp.asarray(cfg.hidden_noise_std))
+            state = M.noise_rnn_perturb(cfg, state, key)
         elif cfg.model == "fsrnn":
-            fc = cfg.foresight
-            z = fs.unit_noise(key, state, fc.n, fc.parts)
-            if fc.include_unperturbed:
-                z = jax.tree_util.tree_map(lambda a: a.at[0].set(0.0), z)
-            state = fs.add_noise(state, jax.tree_util.tree_map(lambda a: a[c], z), std)
+            state = fs.apply_choice(state, fs.candidate_noise(key, state, cfg.foresight), c, std)
         return state
 
     return jax.vmap(one)(pre, chosen, noise_std, jnp.arange(Tn))

@@ -124,6 +124,23 @@ def add_noise(state, noise, std):
     return jax.tree_util.tree_map(lambda s, z: s + std[..., None] * z, state, noise)
 
 
+def candidate_noise(key, state, cfg: ForesightConfig):
+    """The ``n`` unit noises ``eps_k`` of one search (leaves ``[n, ..., H]``); candidate 0 is
+    zero when ``include_unperturbed``. ``H_t^k = add_noise(H_t, eps, f)``."""
+    z = unit_noise(key, state, cfg.n, cfg.parts)
+    if cfg.include_unperturbed:
+        z = jax.tree_util.tree_map(lambda a: a.at[0].set(0.0), z)
+    return z
+
+
+def apply_choice(state, noise, chosen, std):
+    """``H^_t = H_t + std * eps_chosen``: ``noise`` leaves ``[n, ..., H]``, ``chosen`` int
+    ``[...]``, ``std`` ``[...]``."""
+    z_star = jax.tree_util.tree_map(
+        lambda a: jnp.take_along_axis(a, jnp.asarray(chosen)[None, ..., None], axis=0)[0], noise)
+    return add_noise(state, z_star, std)
+
+
 def imagine(cell_fn: Callable, params, state, x, horizon: int):
     """Closed-loop foresight from one state, every step kept: read ``x`` then feed back own
     means. Returns ``(means, vars)`` ``[horizon, ..., D]`` and the states (leaves
@@ -159,9 +176,7 @@ def refine(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig):
       ``o_{t+T}^var``), ``chosen [...]`` int32, ``noise_std [...]``.
     """
     std = jax.lax.stop_gradient(noise_std(var, cfg))
-    z = unit_noise(key, state, cfg.n, cfg.parts)
-    if cfg.include_unperturbed:
-        z = jax.tree_util.tree_map(lambda a: a.at[0].set(0.0), z)
+    z = candidate_noise(key, state, cfg)
     cands = add_noise(state, z, std)  # leaves [n, ..., H]
 
     sg = jax.lax.stop_gradient
@@ -171,8 +186,6 @@ def refine(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig):
     final_var = jax.vmap(final_var_of)(sg(cands))
     cand_var = variance_statistic(final_var, cfg)  # [n, ...]
     chosen = jnp.argmin(cand_var, axis=0).astype(jnp.int32)  # [...]
-    z_star = jax.tree_util.tree_map(
-        lambda a: jnp.take_along_axis(a, chosen[None, ..., None], axis=0)[0], z)
-    refined = add_noise(state, z_star, std)
+    refined = apply_choice(state, z, chosen, std)
     aux = {"cand_var": jnp.moveaxis(cand_var, 0, -1), "chosen": chosen, "noise_std": std}
     return refined, aux

@@ -205,6 +205,13 @@ def empty_aux(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
             "noise_std": jnp.zeros(batch_shape, jnp.float32)}
 
 
+def noise_rnn_perturb(cfg: ModelConfig, state, key, batch_shape: tuple[int, ...] = ()):
+    """``noise_rnn``'s per-step state noise: ``H_t + hidden_noise_std * eps`` (``perturb``
+    leaves only), ``eps`` drawn from ``key``."""
+    z = jax.tree_util.tree_map(lambda a: a[0], fs.unit_noise(key, state, 1, cfg.perturb))
+    return fs.add_noise(state, z, jnp.full(batch_shape, cfg.hidden_noise_std))
+
+
 def model_step(params, cfg: ModelConfig, carry, x, key):
     """One step of any of the four models (see the module docstring for the order).
 
@@ -220,9 +227,7 @@ def model_step(params, cfg: ModelConfig, carry, x, key):
     batch_shape = x.shape[:-1]
     aux = empty_aux(cfg, batch_shape)
     if cfg.model == "noise_rnn":
-        z = fs.unit_noise(key, state, 1, cfg.perturb)
-        z = jax.tree_util.tree_map(lambda a: a[0], z)
-        state = fs.add_noise(state, z, jnp.full(batch_shape, cfg.hidden_noise_std))
+        state = noise_rnn_perturb(cfg, state, key, batch_shape)
     elif cfg.model == "fsrnn":
         cell_fn = lambda p, s, inp: cell(p, cfg, s, inp)  # noqa: E731
         state, aux = fs.refine(cell_fn, params, state, x, carry["var"], key, cfg.foresight)

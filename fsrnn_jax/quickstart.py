@@ -212,9 +212,7 @@ def foresight_candidates(params, cfg: M.ModelConfig, carry, x, key):
     fcfg = cfg.foresight
     state = carry["rnn"]
     std = fs.noise_std(carry["var"], fcfg)
-    z = fs.unit_noise(key, state, fcfg.n, fcfg.parts)
-    if fcfg.include_unperturbed:
-        z = jax.tree_util.tree_map(lambda a: a.at[0].set(0.0), z)
+    z = fs.candidate_noise(key, state, fcfg)
     cands = fs.add_noise(state, z, std)
     mean, var, hidden = jax.vmap(lambda c: imagine(params, cfg, c, x, fcfg.horizon))(cands)
     stat = fs.variance_statistic(var[:, -1], fcfg)
