@@ -270,6 +270,22 @@ class DoorEnv:
         )
         return mjx.kinematics(self.world_model(data), data)
 
+    def step_mujoco(self, d: mujoco.MjData, action: np.ndarray, grasped: bool) -> bool:
+        """The same control step in MuJoCo C (float64, in place on ``d``): clipped targets,
+        ``substeps`` x ``mj_step``, then the grasp rule on measured state, written out in numpy
+        (an independent reference for ``step``, and the physics of C-side loops). Returns the
+        new grasp flag, already applied to ``d.eq_active``."""
+        cfg = self.config
+        d.ctrl[:] = np.clip(action, self._low, self._high)
+        for _ in range(cfg.substeps):
+            mujoco.mj_step(self.mj_model, d)
+        mujoco.mj_kinematics(self.mj_model, d)
+        closed = d.qpos[self.arm_qadr[-1]] < cfg.finger_closed
+        gap = np.linalg.norm(d.site_xpos[self.grip_site] - d.site_xpos[self.handle_site])
+        grasped = bool(closed and (grasped or gap < cfg.grasp_radius))
+        d.eq_active[self.grasp_id] = grasped
+        return grasped
+
     # ----------------------------------------------------------------------------- API
     def reset(self, key: jax.Array, door_type: Any) -> State:
         """Starts an episode.

@@ -351,14 +351,7 @@ def bench_reference(model_names, steps, image_size):
                 carry, action = policy(params, carry, dist.astype(np.float32), gid,
                                        d.qpos[env.arm_qadr].astype(np.float32),
                                        jax.random.fold_in(key, t))
-                d.ctrl[:] = np.clip(np.asarray(action), env.joint_low, env.joint_high)
-                for _ in range(cfg.substeps):
-                    mujoco.mj_step(m, d)
-                mujoco.mj_kinematics(m, d)
-                closed = d.qpos[env.arm_qadr[-1]] < cfg.finger_closed
-                gap = np.linalg.norm(d.site_xpos[env.grip_site] - d.site_xpos[env.handle_site])
-                grasped = bool(closed and (grasped or gap < cfg.grasp_radius))
-                d.eq_active[env.grasp_id] = grasped
+                grasped = env.step_mujoco(d, np.asarray(action), grasped)
             return carry
 
         t0 = time.perf_counter()

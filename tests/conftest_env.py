@@ -43,8 +43,8 @@ def batched_replay():
 
 def c_rollout(env: DoorEnv, reset_key: np.ndarray, door_type: int, actions: np.ndarray,
               mocap_pos: np.ndarray, qpos0: np.ndarray) -> dict[str, np.ndarray]:
-    """Reference: MuJoCo C (float64 mj_step) with the env's control and grasp logic written
-    out as a plain Python loop. Returns qpos [T, nq] observed before each action, grasped [T]."""
+    """Reference: MuJoCo C (float64 mj_step; DoorEnv.step_mujoco, the grasp rule in numpy)
+    stepped in a plain Python loop. Returns qpos [T, nq] observed before each action, grasped [T]."""
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = qpos0
@@ -54,20 +54,12 @@ def c_rollout(env: DoorEnv, reset_key: np.ndarray, door_type: int, actions: np.n
     for k, lock in enumerate(env.lock_ids):
         d.eq_active[lock] = k != door_type
     mujoco.mj_forward(m, d)
-    low, high = env.joint_low, env.joint_high
     grasped = False
     qpos, flags = [], []
     for a in actions:
         qpos.append(d.qpos.copy())
         flags.append(grasped)
-        d.ctrl[:] = np.clip(a, low, high)
-        for _ in range(env.config.substeps):
-            mujoco.mj_step(m, d)
-        mujoco.mj_kinematics(m, d)
-        closed = d.qpos[env.arm_qadr[-1]] < env.config.finger_closed
-        gap = np.linalg.norm(d.site_xpos[env.grip_site] - d.site_xpos[env.handle_site])
-        grasped = bool(closed and (grasped or gap < env.config.grasp_radius))
-        d.eq_active[env.grasp_id] = grasped
+        grasped = env.step_mujoco(d, a, grasped)
     return {"qpos": np.array(qpos), "grasped": np.array(flags)}
 
 
