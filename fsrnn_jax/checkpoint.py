@@ -117,7 +117,35 @@ def check_compatible(old: RunConfig, new: RunConfig, run_dir: str) -> None:
 def _manager(run_dir: str) -> ocp.CheckpointManager:
     opts = ocp.CheckpointManagerOptions(max_to_keep=None, create=True,
                                         enable_async_checkpointing=False)
-    return ocp.CheckpointManager(os.path.join(_abs(run_dir), "ckpt"), options=opts)
+    return ocp.CheckpointManager(os.path.join(_abs(run_dir), "ckpt"), options=opts,
+                                 item_handlers=ocp.StandardCheckpointHandler())
+
+
+def _shapes_by_name(tree) -> dict:
+    """{orbax param name: (shape, dtype)}; the names orbax stores in its metadata."""
+    names = jax.tree_util.tree_leaves(ocp.tree.get_param_names(tree, include_empty_nodes=False))
+    return {n: (tuple(x.shape), str(x.dtype)) for n, x in zip(names, jax.tree_util.tree_leaves(tree))}
+
+
+def _check_matches(metadata, target, what: str) -> None:
+    """Compare a checkpoint's stored shapes with the template's before reading any array.
+
+    A mismatched orbax restore fails mid-read and leaves its async read coroutines to be
+    garbage-collected later, where they surface as unraisable exceptions in unrelated code;
+    checking the metadata first means a wrong config never starts a read."""
+    metadata = getattr(metadata, "item_metadata", metadata)  # Checkpointer wraps it in StepMetadata
+    stored = {}
+    for leaf in jax.tree_util.tree_leaves(getattr(metadata, "tree", metadata),
+                                          is_leaf=lambda x: hasattr(x, "shape")):
+        stored[leaf.name] = (tuple(leaf.shape), str(leaf.dtype))
+    wanted = _shapes_by_name(target)
+    bad = sorted(set(stored) ^ set(wanted)) or sorted(
+        n for n in wanted if stored[n] != wanted[n])
+    if bad:
+        n = bad[0]
+        raise ValueError(f"{what} does not match its config: {n} is stored as "
+                         f"{stored.get(n, 'absent')} but the config needs "
+                         f"{wanted.get(n, 'absent')} ({len(bad)} arrays differ)")
 
 
 def save_state(run_dir: str, state: T.TrainState) -> None:
@@ -149,11 +177,8 @@ def restore_state(run_dir: str, step: int | None = None) -> T.TrainState:
     target = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct,
                                     {"params": template.params, "opt_state": template.opt_state})
     with _manager(run_dir) as mgr:
-        try:
-            tree = mgr.restore(step, args=ocp.args.StandardRestore(target))
-        except (ValueError, KeyError) as e:
-            raise ValueError(f"checkpoint {step} of {run_dir} does not match its config: "
-                             f"{str(e).splitlines()[0]}") from None
+        _check_matches(mgr.item_metadata(step), target, f"checkpoint {step} of {run_dir}")
+        tree = mgr.restore(step, args=ocp.args.StandardRestore(target))
     return T.TrainState(tree["params"], tree["opt_state"], step)
 
 
@@ -175,6 +200,7 @@ def restore_cae(run_dir: str, cfg: C.CAEConfig):
     target = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct,
                                     C.init_params(jax.random.PRNGKey(0), cfg))
     with ocp.StandardCheckpointer() as ckptr:
+        _check_matches(ckptr.metadata(path), target, f"CAE checkpoint of {run_dir}")
         return ckptr.restore(path, target)
 
 

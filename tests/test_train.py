@@ -1,6 +1,8 @@
 """Run directories: resume equals an uninterrupted run, NaN stop, bad-config errors, restore."""
+import gc
 import json
 import os
+from unittest import mock
 
 import jax
 import numpy as np
@@ -87,7 +89,6 @@ def test_nan_stops_with_last_checkpoint_intact(tmp_path, data):
     assert [r["epoch"] for r in ck.read_jsonl(tmp_path / "metrics.jsonl")] == [1, 2]
 
 
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_bad_configs_raise_one_line_errors(tmp_path, data):
     images, joints, meta = data
     _run(tmp_path, data, 1)
@@ -108,9 +109,14 @@ def test_bad_configs_raise_one_line_errors(tmp_path, data):
     d = json.loads(cfg_path.read_text())
     d["model"]["hidden"] = 12
     cfg_path.write_text(json.dumps(d))
-    with pytest.raises(ValueError, match="does not match") as e:
-        ck.restore_state(str(tmp_path))
+    leaked = []
+    with mock.patch("sys.unraisablehook", leaked.append):
+        with pytest.raises(ValueError, match=r"does not match.*stored as") as e:
+            ck.restore_state(str(tmp_path))
+        gc.collect()
     assert "\n" not in str(e.value)
+    # no half-finished orbax reads left to surface later as unraisable exceptions
+    assert not leaked, [str(u.exc_value)[:200] for u in leaked]
     with pytest.raises(ValueError, match="not a run directory"):
         api.load_run(str(tmp_path / "nowhere"))
     with pytest.raises(ValueError, match="no checkpoint 7"):
