@@ -13,7 +13,10 @@ Misses get the background colour. Everything is jnp/np, so it runs under jit and
 and GPU. Cost is one ray per pixel against every visible geom: keep the scene's geom count small.
 
 The renderer is two halves: `cast` (rays -> per-pixel hit distance and geom id) and `shade`
-(a pure function of those hits -> uint8 image). `cast_mujoco` casts the same rays with MuJoCo
+(a pure function of those hits -> uint8 image). `cast` can test a subset of bodies: geoms that
+cannot move within an episode (welded to the world or to a mocap body, whose placement is set
+at reset; `static_bodies`) are cast once per episode, and each step casts only the moving ones
+and keeps the nearer hit (`merge_hits`); the image is the same as one cast against all geoms. `cast_mujoco` casts the same rays with MuJoCo
 C's `mj_multiRay`, so a MuJoCo C simulation gets the same image through the same `shade`
 (used by the benchmark's reference loop; equality tested in tests/test_bench.py).
 """
@@ -111,17 +114,44 @@ def plane_geoms(m) -> np.ndarray:
     return np.nonzero(np.asarray(m.geom_type) == mujoco.mjtGeom.mjGEOM_PLANE)[0].astype(np.int32)
 
 
-def cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()
-         ) -> tuple[jax.Array, jax.Array]:
+def static_bodies(m) -> np.ndarray:
+    """Ids of the bodies whose geoms do not move within an episode: welded to the world or
+    to a mocap body (placed at reset, then fixed). int32 [n], of an mjx or C model."""
+    weld = np.asarray(m.body_weldid)
+    mocap = np.asarray(m.body_mocapid)
+    return np.nonzero((weld == 0) | (mocap[weld] >= 0))[0].astype(np.int32)
+
+
+def moving_bodies(m) -> np.ndarray:
+    """The complement of `static_bodies`: int32 [n]."""
+    return np.setdiff1d(np.arange(m.nbody), static_bodies(m)).astype(np.int32)
+
+
+def cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig(),
+         bodies: np.ndarray | None = None) -> tuple[jax.Array, jax.Array]:
     """The ray-cast half of `render`: one `mjx.ray` per pixel (vmapped).
 
+    bodies: optional static int array; only geoms of these bodies are tested (the ray cost is
+    per geom tested, so casting the episode-static bodies once per episode saves their share).
     Returns (dist float32 [H, W], -1 where nothing is hit; geomid int32 [H, W], -1 on a miss),
     the same convention as MuJoCo C's `mj_multiRay` (see `cast_mujoco`).
     """
     dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
     origin = jnp.asarray(cfg.pos, jnp.float32)
-    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v))(dirs.reshape(-1, 3))
+    exclude = [-1] if bodies is None else [int(b) for b in np.setdiff1d(
+        np.arange(m.nbody), np.asarray(bodies))]
+    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, bodyexclude=exclude))(
+        dirs.reshape(-1, 3))
     return dist.reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)
+
+
+def merge_hits(a: tuple[jax.Array, jax.Array], b: tuple[jax.Array, jax.Array]
+               ) -> tuple[jax.Array, jax.Array]:
+    """Per pixel the nearer of two casts over disjoint geom sets ((dist, geomid) [H, W] each,
+    -1 on a miss): the cast over their union."""
+    (da, ga), (db, gb) = a, b
+    take_b = (gb >= 0) & ((ga < 0) | (db < da))
+    return jnp.where(take_b, db, da), jnp.where(take_b, gb, ga)
 
 
 def cast_mujoco(mj_model: mujoco.MjModel, mj_data: mujoco.MjData,
@@ -203,5 +233,12 @@ def render(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()) -> jax
     Returns:
       uint8 image [H, W, 3].
     """
-    dist, gid = cast(m, d, cfg)
-    return shade(dist, gid, geom_colors(m), plane_geoms(m), cfg)
+    return shade(*cast(m, d, cfg), geom_colors(m), plane_geoms(m), cfg)
+
+
+def render_split(m: mjx.Model, d: mjx.Data, static_hits: tuple[jax.Array, jax.Array],
+                 cfg: CameraConfig = CameraConfig()) -> jax.Array:
+    """`render` with the episode-static geoms' hits given (``cast(m, d0, cfg,
+    static_bodies(m))`` at reset): casts only the moving bodies. uint8 [H, W, 3]."""
+    hits = merge_hits(static_hits, cast(m, d, cfg, moving_bodies(m)))
+    return shade(*hits, geom_colors(m), plane_geoms(m), cfg)

@@ -108,7 +108,9 @@ class State:
     done:    float32 [], 1 once `step >= eval_steps` (episodes are fixed-horizon).
     metrics: {'opening': float32 [] in [0, 1], 'success': float32 [] latched 0/1}.
     info:    {'door_type': int32 [] (hidden from obs), 'grasped': bool [],
-              'step': int32 [], 'key': the key `reset` was called with}.
+              'step': int32 [], 'key': the key `reset` was called with,
+              'static_hits': the camera's hits on the episode-static geoms (frame, floor),
+              (dist float32 [H, W], geomid int32 [H, W]), cast once at reset}.
     """
 
     data: mjx.Data
@@ -241,13 +243,26 @@ class DoorEnv:
         gap = jnp.linalg.norm(data.site_xpos[self.grip_site] - data.site_xpos[self.handle_site])
         return closed & (grasped | (gap < self.config.grasp_radius))
 
-    def observe(self, data: mjx.Data) -> dict[str, jax.Array]:
-        """Observations from data with current kinematics: image uint8 [H,W,3], joints [J]."""
+    def static_hits(self, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
+        """Camera hits on the geoms that stay put within an episode (world and door frame),
+        for `observe`; (dist [H, W], geomid [H, W]); empty [0, 0] arrays when not rendering."""
+        if not self.config.render:
+            return jnp.zeros((0, 0), jnp.float32), jnp.zeros((0, 0), jnp.int32)
+        return camera_lib.cast(self.mjx_model, data, self.config.camera_config,
+                               camera_lib.static_bodies(self.mjx_model))
+
+    def observe(self, data: mjx.Data, static_hits: tuple | None = None
+                ) -> dict[str, jax.Array]:
+        """Observations from data with current kinematics: image uint8 [H,W,3], joints [J].
+        With this episode's `static_hits` only the moving geoms are ray cast (same image)."""
         size = self.config.image_size
-        if self.config.render:
-            image = camera_lib.render(self.mjx_model, data, self.config.camera_config)
-        else:
+        cam = self.config.camera_config
+        if not self.config.render:
             image = jnp.zeros((size, size, 3), jnp.uint8)
+        elif static_hits is None:
+            image = camera_lib.render(self.mjx_model, data, cam)
+        else:
+            image = camera_lib.render_split(self.mjx_model, data, static_hits, cam)
         return {"image": image, "joints": data.qpos[self.arm_qadr].astype(jnp.float32)}
 
     def initial_data(self, key: jax.Array, door_type: jax.Array) -> mjx.Data:
@@ -298,14 +313,15 @@ class DoorEnv:
         data = self.initial_data(key, idx)
         opening = self.opening(data, idx)
         zero = jnp.float32(0.0)
+        hits = self.static_hits(data)
         return State(
             data=data,
-            obs=self.observe(data),
+            obs=self.observe(data, hits),
             reward=opening,
             done=zero,
             metrics={"opening": opening, "success": zero},
             info={"door_type": idx, "grasped": jnp.bool_(False), "step": jnp.int32(0),
-                  "key": key},
+                  "key": key, "static_hits": hits},
         )
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -335,7 +351,7 @@ class DoorEnv:
         t = state.info["step"] + 1
         return State(
             data=data,
-            obs=self.observe(data),
+            obs=self.observe(data, state.info["static_hits"]),
             reward=opening,
             done=(t >= self.config.eval_steps).astype(jnp.float32),
             metrics={"opening": opening, "success": success},

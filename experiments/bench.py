@@ -24,8 +24,8 @@ Prints one table and writes it (with card, date, versions and the command) into 
 Markdown file under a heading for this device, replacing an earlier table for the same device
 kind, so CPU and GPU tables live side by side. Every figure in one table comes from one run.
 
-Timing: each program is compiled ahead of time (``lower().compile()``; the fused programs of
-all batch sizes are compiled concurrently in threads, XLA releases the GIL), run once, then run
+Timing: each program is compiled ahead of time (``lower().compile()``; one at a time unless
+``--compile-threads N``), run once, then run
 ``reps`` times with ``block_until_ready``; the median wall time is used. Rows are printed (and
 written to --json) as they finish, so a run cut short keeps what it measured.
 """
@@ -73,18 +73,24 @@ def _median_time(fn, reps: int) -> tuple[float, float]:
     return first, statistics.median(times)
 
 
-def _compile_all(jitted_and_args: list, threads: int | None = None) -> list:
-    """AOT-compile several (jitted fn, args) pairs concurrently; returns [(compiled, seconds)].
+COMPILE_THREADS = 1  # --compile-threads
 
-    XLA compiles outside the GIL, so on a many-core host (the GPU machine) the programs of all
-    batch sizes compile in about the time of the slowest one."""
+
+def _compile_all(jitted_and_args: list, threads: int | None = None) -> list:
+    """AOT-compile several (jitted fn, args) pairs; returns [(compiled, seconds)].
+
+    Sequential by default: on the H200 (2026-12-12) compiling in parallel threads made each
+    GPU compile take 90-112 s instead of 14-31 s, and the section overran; ``--compile-threads
+    N`` compiles N at a time (XLA compiles outside the GIL) to compare total wall times."""
     def one(pair):
         fn, args = pair
         t0 = time.perf_counter()
         c = fn.lower(*args).compile()
         return c, time.perf_counter() - t0
 
-    threads = threads or max(1, min(len(jitted_and_args), (os.cpu_count() or 2) // 2))
+    threads = max(1, min(len(jitted_and_args), threads or COMPILE_THREADS))
+    if threads == 1:
+        return [one(pair) for pair in jitted_and_args]
     with concurrent.futures.ThreadPoolExecutor(threads) as ex:
         return list(ex.map(one, jitted_and_args))
 
@@ -138,27 +144,41 @@ def bench_physics(batches, steps, reps, config=DoorConfig(), label="physics (MJX
 
 def bench_camera(batches, reps, image_size, steps=10):
     """Frames/s of the camera alone; ``steps`` frames per call in a scan (the geometry moves
-    a little each frame so nothing is hoisted), amortising dispatch like the fused loop."""
+    a little each frame so nothing is hoisted), amortising dispatch like the fused loop.
+    Two rows per batch: one cast against every geom (``camera.render``), and the env's
+    per-step path (``camera.render_split``: the episode-static geoms' hits come from reset)."""
     env = DoorEnv(DoorConfig(image_size=image_size))
     cam = env.config.camera_config
 
-    @jax.jit
-    def render(data):
-        def body(acc, t):
-            d = data.replace(geom_xpos=data.geom_xpos + 1e-4 * t)
-            img = jax.vmap(lambda dd: camera_lib.render(env.mjx_model, dd, cam))(d)
-            return acc + img[:, 0, 0, 0].astype(jnp.int32), ()
-        return jax.lax.scan(body, jnp.zeros(data.qpos.shape[0], jnp.int32),
-                            jnp.arange(steps, dtype=jnp.float32))[0]
+    def program(split: bool):
+        @jax.jit
+        def render(data, hits):
+            def body(acc, t):
+                d = data.replace(geom_xpos=data.geom_xpos + 1e-4 * t)
+                if split:
+                    img = jax.vmap(lambda dd, h: camera_lib.render_split(
+                        env.mjx_model, dd, h, cam))(d, hits)
+                else:
+                    img = jax.vmap(lambda dd: camera_lib.render(env.mjx_model, dd, cam))(d)
+                return acc + img[:, 0, 0, 0].astype(jnp.int32), ()
+            return jax.lax.scan(body, jnp.zeros(data.qpos.shape[0], jnp.int32),
+                                jnp.arange(steps, dtype=jnp.float32))[0]
+        return render
 
-    datas = [_reset_batch(env, b).data for b in batches]
-    compiled = _compile_all([(render, (d,)) for d in datas])
+    states = [_reset_batch(env, b) for b in batches]
+    variants = [(f"camera {image_size}x{image_size}", program(False)),
+                (f"camera {image_size}x{image_size}, moving geoms (static cast at reset)",
+                 program(True))]
+    jobs = [(fn, (st.data, st.info["static_hits"])) for _, fn in variants for st in states]
+    compiled = iter(_compile_all(jobs))
     rows = []
-    for b, d, (c, tc) in zip(batches, datas, compiled):
-        t = _time_compiled(c, (d,), reps) / steps
-        rows.append(dict(section=f"camera {image_size}x{image_size}", batch=b, compile_s=tc,
-                         rate=b / t, unit="frames/s", extra=f"{t * 1e3:.3f} ms per batch frame",
-                         ms_per_control_step=t * 1e3))
+    for label, _ in variants:
+        for b, st in zip(batches, states):
+            c, tc = next(compiled)
+            t = _time_compiled(c, (st.data, st.info["static_hits"]), reps) / steps
+            rows.append(dict(section=label, batch=b, compile_s=tc, rate=b / t, unit="frames/s",
+                             extra=f"{t * 1e3:.3f} ms per batch frame",
+                             ms_per_control_step=t * 1e3))
     return rows
 
 
@@ -195,7 +215,7 @@ def random_policy(env: DoorEnv, model: str, key=jax.random.PRNGKey(0)):
 
 
 def bench_fused(batches, steps, reps, image_size, model_names, emit, only_largest=()):
-    """All (model, batch) programs are compiled concurrently first, then timed one by one.
+    """All (model, batch) programs are compiled first, then timed one by one.
     Models in ``only_largest`` run at the largest batch only (--quick: fewer compiles)."""
     env = DoorEnv(DoorConfig(image_size=image_size))
     jobs, meta = [], []
@@ -543,7 +563,11 @@ def main(argv=None):
                    "run (e.g. on the GPU machine) into --out, measuring nothing")
     p.add_argument("--json", default=None, help="also write the rows as JSON here (updated "
                    "after every row, so a run cut short keeps what it measured)")
+    p.add_argument("--compile-threads", type=int, default=1, help="programs compiled at a "
+                   "time (default 1: sequential)")
     args = p.parse_args(argv)
+    global COMPILE_THREADS
+    COMPILE_THREADS = args.compile_threads
     if args.from_json:
         with open(args.from_json) as f:
             saved = json.load(f)

@@ -20,6 +20,9 @@ def test_mujoco_c_camera_equals_jax_camera():
     shade = jax.jit(lambda dist, gid: camera_lib.shade(
         dist, gid, camera_lib.geom_colors(m), camera_lib.plane_geoms(m), cfg))
     data0 = jax.jit(env.initial_data)(jnp.asarray(demos["reset_keys"][0]), jnp.int32(0))
+    static_hits = jax.jit(env.static_hits)(data0)
+    render_split = jax.jit(lambda d, h: camera_lib.render_split(env.mjx_model, d, h, cfg))
+    assert set(camera_lib.static_bodies(m)) == {0, env.frame_body}   # world, door frame
     d = mujoco.MjData(m)
     d.mocap_pos[:] = np.asarray(data0.mocap_pos)
     # Poses along a demo: start, arm extended, door grasped and opening.
@@ -38,6 +41,10 @@ def test_mujoco_c_camera_equals_jax_camera():
         jd, jg = jax.jit(lambda dd: camera_lib.cast(env.mjx_model, dd, cfg))(
             mjx_kinematics(env, data0, qpos))
         assert (np.asarray(jg) != gid).mean() < 0.01
+        # the env's split camera (episode-static geoms cast at reset, moving ones per step)
+        # gives exactly the one-pass image
+        split = np.asarray(render_split(mjx_kinematics(env, data0, qpos), static_hits))
+        np.testing.assert_array_equal(split, np.asarray(render(mjx_kinematics(env, data0, qpos))))
         n_checked += 1
     assert n_checked == 3
 
