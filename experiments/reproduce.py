@@ -18,7 +18,9 @@ Pipeline (each phase timed; one tqdm bar over the phases):
               trajectories projected), per-step Lyapunov exponents of the driven map on the
               online trajectories, recovery GIFs
 6. diagnostics the measurements that explain the outcome (demo branch point, retry time,
-              predicted variances at the branch, foresight candidate spread, eval-time sweep)
+              predicted variances at the branch, foresight candidate spread, eval-time sweep,
+              training-time sweep: fsrnn retrained per foresight variant, final epoch only;
+              WORK/ckpt/fsrnn_train_sweep<i>.npz)
 7. write      results/results.json, results.csv, figures/, RESULTS.md (generated)
 
 Modes: ``--quick`` (2-core CPU: 32 px images, CAE 20 epochs, 240 epochs, checkpoints every 60,
@@ -75,7 +77,10 @@ CLAIMS = {
 @dataclass(frozen=True)
 class ReproConfig:
     """Everything that defines a reproduction run. ``sweep``: eval-time foresight variants
-    (label, ForesightConfig overrides) applied to fsrnn's final params (no retraining)."""
+    (label, ForesightConfig overrides) applied to fsrnn's final params (no retraining).
+    ``train_sweep``: training-time variants: fsrnn retrained with the overrides (same seeds,
+    epochs and data) and evaluated with them at the final epoch on the same episodes; they
+    tell whether fsrnn's gain over srnn comes from the selection or from the noise alone."""
 
     mode: str = "full"
     image_size: int = 64
@@ -96,6 +101,7 @@ class ReproConfig:
     pca_online_per_type: int = 2
     gif_scale: int = 3
     sweep: tuple = ()
+    train_sweep: tuple = ()
     data_seed: int = 0
     eval_seed: int = 1000
 
@@ -107,17 +113,21 @@ class ReproConfig:
         return DoorConfig(**kw)
 
 
+TRAIN_SWEEP = (("n=1 (noise, no selection)", {"n": 1}), ("T=1", {"horizon": 1}),
+               ("noise [0.15, 0.45]", {"noise_min": 0.15, "noise_max": 0.45}))
 FULL = ReproConfig(sweep=(("n=1 (no selection)", {"n": 1}), ("n=32", {"n": 32}),
                           ("T=15", {"horizon": 15}), ("T=1", {"horizon": 1}),
-                          ("noise [0.15, 0.45]", {"noise_min": 0.15, "noise_max": 0.45})))
+                          ("noise [0.15, 0.45]", {"noise_min": 0.15, "noise_max": 0.45})),
+                   train_sweep=TRAIN_SWEEP)
 QUICK = ReproConfig(mode="quick", image_size=32, cae_epochs=20, epochs=240, ckpt_every=60,
                     episodes_per_type=6, analysis_episodes_per_type=3,
-                    sweep=(("n=1 (no selection)", {"n": 1}),))
+                    sweep=(("n=1 (no selection)", {"n": 1}),), train_sweep=TRAIN_SWEEP)
 TINY = ReproConfig(mode="tiny", image_size=16, per_type=2, eval_steps=40,
                    feature_dim=4, cae_channels=(8, 8), cae_epochs=2, hidden=16,
                    foresight=fs.ForesightConfig(n=2, horizon=2), epochs=4, ckpt_every=2,
                    seeds=(0, 1), episodes_per_type=1, analysis_episodes_per_type=1,
-                   pca_online_per_type=1, gif_scale=2, sweep=(("n=1", {"n": 1}),))
+                   pca_online_per_type=1, gif_scale=2, sweep=(("n=1", {"n": 1}),),
+                   train_sweep=(("n=1", {"n": 1}),))
 
 
 def _log(msg: str, path: str | None):
@@ -251,9 +261,11 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     figdir = os.path.join(out, "figures")
     os.makedirs(figdir, exist_ok=True)
     wall: dict[str, float] = {}
-    phases = ["demos", "cae"] + [f"train:{m}" for m in rc.models] + ["eval:compile"] + \
-        [f"eval:{m}" for m in rc.models] + (["eval:sweep"] if rc.sweep else []) + \
-        ["analysis", "diagnostics", "write"]
+    train_sweep = rc.train_sweep if "fsrnn" in rc.models else ()
+    phases = ["demos", "cae"] + [f"train:{m}" for m in rc.models] + \
+        [f"train:fsrnn {label}" for label, _ in train_sweep] + ["eval:compile"] + \
+        [f"eval:{m}" for m in rc.models] + \
+        (["eval:sweep"] if rc.sweep or train_sweep else []) + ["analysis", "diagnostics", "write"]
     bar = tqdm(total=len(phases), desc="reproduce", unit="phase", disable=not progress)
 
     def phase(name):
@@ -302,6 +314,16 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
         histories[m] = hist
         save_checkpoints(os.path.join(work, "ckpt", f"{m}.npz"), ckpts[m])
         done(f"train:{m}", t0)
+    variant = lambda over: dataclasses.replace(  # noqa: E731
+        cfgs["fsrnn"], foresight=dataclasses.replace(rc.foresight, **over))
+    trained_variants = {}  # label -> (cfg, final params [S, ...])
+    for label, over in train_sweep:
+        t0 = phase(f"train:fsrnn {label}")
+        params, _ = MS.train_seeds(x, variant(over), tcfg, rc.seeds, rc.ckpt_every)
+        trained_variants[label] = (variant(over), _stack_np(params))
+        save_checkpoints(os.path.join(work, "ckpt", f"fsrnn_train_sweep{len(trained_variants)}"
+                                                    ".npz"), {rc.epochs: trained_variants[label][1]})
+        done(f"train:fsrnn {label}", t0)
 
     # 4. evaluation --------------------------------------------------------------------
     keys, types = CL.episode_keys(rc.eval_seed, rc.episodes_per_type, len(DOOR_TYPES))
@@ -310,9 +332,9 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     t0 = phase("eval:compile")
     branches = [(m, cfgs[m]) for m in rc.models]
     if "fsrnn" in rc.models:
-        branches += [(f"fsrnn {label}", dataclasses.replace(
-            cfgs["fsrnn"], foresight=dataclasses.replace(rc.foresight, **over)))
-            for label, over in rc.sweep]
+        branches += [(f"fsrnn {label}", variant(over)) for label, over in rc.sweep]
+    n_eval_sweep = len(branches)
+    branches += [(f"fsrnn trained {label}", c) for label, (c, _) in trained_variants.items()]
     spec = CL.PolicySpec(cfgs[rc.models[-1]], ccfg, norm)
     ev = make_multi_evaluator(env, spec, [c for _, c in branches], n_steps)
     template = _stack_np(MS.init_states(cfgs[rc.models[-1]], tcfg, rc.seeds)[0])
@@ -320,7 +342,7 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     ev = ev.lower(jnp.int32(0), union(ckpts[rc.models[0]][max(ckpts[rc.models[0]])]),
                   cae_params, keys, types).compile()
     done("eval:compile", t0)
-    rows, final_out, eval_wall, sweep_out = [], {}, {}, {}
+    rows, final_out, eval_wall, sweep_out, train_sweep_out = [], {}, {}, {}, {}
     for bi, (m, _) in enumerate(branches[:len(rc.models)]):
         t0 = phase(f"eval:{m}")
         epochs = sorted(e for e in ckpts[m] if e > 0)
@@ -351,9 +373,16 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
         t0 = phase("eval:sweep")
         fe = max(ckpts["fsrnn"])
         for bi in range(len(rc.models), len(branches)):
-            r = jax.device_get(ev(jnp.int32(bi), union(ckpts["fsrnn"][fe]), cae_params, keys,
+            label = branches[bi][0]
+            trained = bi >= n_eval_sweep
+            p = trained_variants[label[len("fsrnn trained "):]][1] if trained else \
+                ckpts["fsrnn"][fe]
+            r = jax.device_get(ev(jnp.int32(bi), union(p), cae_params, keys,
                                   types)["final_success"])
-            sweep_out[branches[bi][0]] = np.asarray(r) > 0.5
+            if trained:
+                train_sweep_out[label[len("fsrnn trained "):]] = np.asarray(r) > 0.5
+            else:
+                sweep_out[label] = np.asarray(r) > 0.5
         done("eval:sweep", t0)
 
     # 5. analysis ----------------------------------------------------------------------
@@ -502,7 +531,8 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     # 6. diagnostics -------------------------------------------------------------------
     t0 = phase("diagnostics")
     diags = diagnostics(rc, env, demos, x, cfgs, ckpts, final_epoch, events, final_out,
-                        types_np, sweep_out, histories, lyap, cae_hist, attractor)
+                        types_np, sweep_out, histories, lyap, cae_hist, attractor,
+                        train_sweep_out)
     done("diagnostics", t0)
 
     # 7. verdicts + files --------------------------------------------------------------
@@ -596,7 +626,8 @@ def rewrite(out: str) -> dict:
 # ----------------------------------------------------------------------------- diagnostics
 
 def diagnostics(rc, env, demos, x, cfgs, ckpts, final_epoch, events, final_out, types_np,
-                sweep_out, histories, lyap, cae_hist, attractor) -> list[dict]:
+                sweep_out, histories, lyap, cae_hist, attractor,
+                train_sweep_out=None) -> list[dict]:
     """Measurements explaining the outcome; each {'name', 'text', 'data'}."""
     out = []
     J = env.num_joints
@@ -727,6 +758,8 @@ def diagnostics(rc, env, demos, x, cfgs, ckpts, final_epoch, events, final_out, 
                             f"{t} {x:.0%}" for t, x in v['per_type'].items()) + ")"
                             for k, v in sw.items())
                                 + ". n=1 keeps the noise but removes the selection."})
+        if train_sweep_out:
+            out.append(train_sweep_diagnostic(rc, final_out, types_np, train_sweep_out))
     out.append({"name": "attractor visits (claim 3 inputs)", "data": attractor,
                 "text": "; ".join(
                     f"{m}: {v['multi'] if v['multi'] is not None else float('nan'):.0%} of "
@@ -747,6 +780,36 @@ def diagnostics(rc, env, demos, x, cfgs, ckpts, final_epoch, events, final_out, 
     return out
 
 
+def train_sweep_diagnostic(rc, final_out, types_np, train_sweep_out) -> dict:
+    """Retrained fsrnn variants vs the default fsrnn and srnn: success, and the per-seed
+    paired difference to the default with its 95% t-interval (same seeds, same episodes)."""
+    S = len(rc.seeds)
+    f = rc.foresight
+    base = np.asarray(final_out["fsrnn"]["final_success"]).reshape(S, -1) > 0.5
+    table = {f"default (n={f.n}, T={f.horizon}, noise [{f.noise_min}, {f.noise_max}])": base}
+    if "srnn" in final_out:
+        table["srnn (no foresight)"] = np.asarray(
+            final_out["srnn"]["final_success"]).reshape(S, -1) > 0.5
+    table.update(train_sweep_out)
+    data = {}
+    for k, v in table.items():
+        d = R.ci((v.mean(1) - base.mean(1)).tolist())
+        data[k] = {"success": float(v.mean()), "per_seed": v.mean(1).tolist(),
+                   "per_type": {DOOR_TYPES[t]: float(v[:, types_np == t].mean())
+                                for t in range(3)},
+                   "diff_vs_default": None if v is base else d}
+    text = "; ".join(
+        f"{k}: {v['success']:.0%} (" + ", ".join(f"{t} {x:.0%}" for t, x in v["per_type"].items())
+        + ")" + ("" if v["diff_vs_default"] is None else
+                 f", minus default {v['diff_vs_default']['mean']:+.2f} "
+                 f"[{v['diff_vs_default']['lo']:+.2f}, {v['diff_vs_default']['hi']:+.2f}]")
+        for k, v in data.items())
+    return {"name": f"training-time foresight sweep (fsrnn retrained per variant, {rc.epochs} "
+                    f"epochs, final epoch, {S} seeds, same episodes)", "data": data,
+            "text": text + ". Differences are per-seed paired, 95% t-intervals over seeds; "
+                           "n=1 trains with the variance-scaled noise but no selection."}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--quick", action="store_true", help="reduced CPU-scale config (< 20 min)")
@@ -754,6 +817,7 @@ def main(argv=None) -> int:
     p.add_argument("--work", default=None, help="checkpoints (default runs/reproduce[_quick])")
     p.add_argument("--epochs", type=int, default=None, help="override the mode's epochs")
     p.add_argument("--episodes-per-type", type=int, default=None)
+    p.add_argument("--seeds", default=None, help="comma-separated training seeds (default 0,1,2)")
     p.add_argument("--cache", default=".jax_cache", help="persistent compilation cache dir "
                    "('' disables)")
     p.add_argument("--log", default=None, help="append phase timings to this file")
@@ -766,14 +830,25 @@ def main(argv=None) -> int:
         for k, v in res["verdicts"].items():
             print(f"{CLAIMS[k]}: {v['verdict']}")
         return 0
-    if a.cache:
-        jax.config.update("jax_compilation_cache_dir", a.cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     rc = QUICK if a.quick else FULL
     if a.epochs is not None:
         rc = dataclasses.replace(rc, epochs=a.epochs)
     if a.episodes_per_type is not None:
         rc = dataclasses.replace(rc, episodes_per_type=a.episodes_per_type)
+    if a.seeds is not None:
+        try:
+            seeds = tuple(int(x) for x in a.seeds.split(","))
+        except ValueError:
+            p.error(f"--seeds must be comma-separated integers, got {a.seeds!r}")
+        if len(set(seeds)) != len(seeds) or len(seeds) < 2:
+            p.error(f"--seeds needs at least 2 distinct seeds (confidence intervals), got {a.seeds!r}")
+        rc = dataclasses.replace(rc, seeds=seeds)
+    if rc.epochs < 1 or rc.episodes_per_type < 1:
+        p.error(f"--epochs and --episodes-per-type must be >= 1, got {rc.epochs}, "
+                f"{rc.episodes_per_type}")
+    if a.cache:
+        jax.config.update("jax_compilation_cache_dir", a.cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     work = a.work or os.path.join("runs", "reproduce" + ("_quick" if a.quick else ""))
     cmd = "python -m experiments.reproduce " + " ".join(argv if argv is not None else sys.argv[1:])
     res = run(rc, a.out, work, command=cmd.strip(), progress=not a.no_progress, log_path=a.log)

@@ -137,6 +137,45 @@ def test_tiny_pipeline_outputs(tiny):
         assert os.path.exists(os.path.join(out, "figures", name))
     for m in rc.models:
         assert os.path.exists(os.path.join(work, "ckpt", f"{m}.npz"))
+    # the training-time sweep retrained fsrnn (its params differ from the default's)
+    sweep = [d for d in js["diagnostics"] if d["name"].startswith("training-time")]
+    assert len(sweep) == 1 and set(sweep[0]["data"]) >= {label for label, _ in rc.train_sweep}
+    a = np.load(os.path.join(work, "ckpt", "fsrnn_train_sweep1.npz"))
+    b = np.load(os.path.join(work, "ckpt", "fsrnn.npz"))
+    k = sorted(a.files)[0]
+    assert a[k].shape == b[k].shape and not np.allclose(a[k], b[k])
+
+
+def test_cli_rejects_bad_seeds(capsys):
+    from experiments import reproduce as RP
+    for bad in ("1", "0,0", "a,b"):
+        with pytest.raises(SystemExit):
+            RP.main(["--quick", "--seeds", bad, "--cache", ""])
+        assert "--seeds" in capsys.readouterr().err
+    for flag in ("--epochs", "--episodes-per-type"):
+        with pytest.raises(SystemExit):
+            RP.main(["--quick", flag, "0", "--cache", ""])
+        assert ">= 1" in capsys.readouterr().err
+
+
+def test_train_sweep_diagnostic_pairs_by_seed():
+    from experiments import reproduce as RP
+    rc = dataclasses.replace(RP.TINY, seeds=(0, 1, 2))
+    types = np.array([0, 1, 2, 0, 1, 2])
+    base = np.array([[1, 1, 0, 0, 0, 0], [1, 1, 1, 0, 0, 0], [1, 0, 0, 0, 0, 0]], float)
+    srnn = np.zeros_like(base)
+    var = np.array([[1, 1, 1, 1, 0, 0], [1, 1, 1, 1, 1, 0], [1, 1, 1, 0, 0, 0]], bool)
+    d = RP.train_sweep_diagnostic(rc, {"fsrnn": {"final_success": base},
+                                       "srnn": {"final_success": srnn}}, types, {"v": var})
+    data = d["data"]
+    default = [k for k in data if k.startswith("default")][0]
+    assert data[default]["diff_vs_default"] is None
+    assert data["v"]["per_seed"] == pytest.approx([4 / 6, 5 / 6, 3 / 6])
+    diffs = np.array([2, 2, 2]) / 6     # per seed: variant - default
+    assert data["v"]["diff_vs_default"]["mean"] == pytest.approx(diffs.mean())
+    assert data["v"]["diff_vs_default"]["lo"] == pytest.approx(diffs.mean())  # zero spread
+    assert data["srnn (no foresight)"]["diff_vs_default"]["mean"] == pytest.approx(-2 / 6)
+    assert data["v"]["per_type"] == pytest.approx({"push": 5 / 6, "pull": 4 / 6, "slide": 3 / 6})
 
 
 def test_tiny_lyapunov_states_reconstructed(tiny):
