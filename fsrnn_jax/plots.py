@@ -10,7 +10,8 @@ the user's backend, and the helpers are safe in scripts, tests and headless mach
   (Fig. 4).
 - ``plot_success_vs_epoch``: success rate over training, mean over seeds with a CI band.
 - ``plot_success_bars``: success per model per door type with CIs.
-- ``contact_sheet``: a grid of frames (camera images, episode snapshots).
+
+Grids of frames (camera images, episodes) are ``fsrnn_jax.video.contact_sheet``.
 
 Confidence intervals (also exported for tables): ``mean_ci`` is the Student-t interval of a
 mean over seeds; ``wilson_interval`` the Wilson score interval of one binomial proportion
@@ -19,6 +20,7 @@ mean over seeds; ``wilson_interval`` the Wilson score interval of one binomial p
 from __future__ import annotations
 
 import os
+import textwrap
 from typing import Mapping, Optional, Sequence, Union
 
 import numpy as np
@@ -32,7 +34,6 @@ __all__ = [
     "plot_lyapunov",
     "plot_success_vs_epoch",
     "plot_success_bars",
-    "contact_sheet",
     "mean_ci",
     "wilson_interval",
     "t_quantile",
@@ -59,6 +60,14 @@ def _new_figure(figsize):
     fig = Figure(figsize=figsize, dpi=110)
     FigureCanvasAgg(fig)
     return fig
+
+
+def _set_title(ax, text: str, fontsize: float = 10.0) -> None:
+    """Title wrapped to the axes' width: long generated titles otherwise run off the figure."""
+    fig = ax.get_figure()
+    width_in = ax.get_position().width * fig.get_figwidth()
+    chars = max(20, int(width_in * 72 / (0.55 * fontsize)))
+    ax.set_title(textwrap.fill(text, chars), fontsize=fontsize)
 
 
 def _save(fig: Figure, path: PathLike) -> str:
@@ -130,7 +139,7 @@ def plot_pca_trajectories(
     ax.set_xlabel(f"PC{a + 1}" + ("" if evr is None else f" ({100 * evr[a]:.1f}%)"))
     ax.set_ylabel(f"PC{b + 1}" + ("" if evr is None else f" ({100 * evr[b]:.1f}%)"))
     if title:
-        ax.set_title(title)
+        _set_title(ax, title)
     ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)
     return _save(fig, path)
@@ -196,7 +205,7 @@ def plot_lyapunov(
         ax.legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("time [s]" if dt is not None else "time step")
     if title:
-        axes[0].set_title(title)
+        _set_title(axes[0], title)
     return _save(fig, path)
 
 
@@ -237,7 +246,7 @@ def plot_success_vs_epoch(
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    ax.set_title(title or f"mean over seeds, {int(round(100 * level))}% CI")
+    _set_title(ax, title or f"mean over seeds, {int(round(100 * level))}% CI")
     return _save(fig, path)
 
 
@@ -291,59 +300,5 @@ def plot_success_bars(
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     if title:
-        ax.set_title(title)
-    return _save(fig, path)
-
-
-def contact_sheet(
-    images: Union[ArrayLike, Mapping[str, ArrayLike]],
-    path: PathLike,
-    *,
-    ncols: int = 8,
-    titles: Optional[Sequence[str]] = None,
-    cell_inches: float = 1.2,
-) -> str:
-    """A grid of images.
-
-    Args:
-      images: ``[N, H, W]`` / ``[N, H, W, C]`` (C in {1, 3, 4}; float in [0, 1] or uint8),
-        or ``row_name -> [N_i, H, W(, C)]`` (one row block per name, titled by the name).
-      ncols: columns of the grid (frames per row).
-      titles: optional per-image titles (array input only).
-    """
-    if isinstance(images, Mapping):
-        rows, labels = [], []
-        for name, imgs in images.items():
-            imgs = np.asarray(imgs)
-            for start in range(0, len(imgs), ncols):
-                rows.append(imgs[start:start + ncols])
-                labels.append(name if start == 0 else "")
-    else:
-        imgs = np.asarray(images)
-        rows = [imgs[s:s + ncols] for s in range(0, len(imgs), ncols)]
-        labels = [""] * len(rows)
-    nrows = len(rows)
-    fig = _new_figure((cell_inches * ncols, cell_inches * nrows + 0.2))
-    k = 0
-    for r, (row, label) in enumerate(zip(rows, labels)):
-        for c in range(ncols):
-            ax = fig.add_subplot(nrows, ncols, r * ncols + c + 1)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            for s in ax.spines.values():
-                s.set_visible(False)
-            if c >= len(row):
-                continue
-            im = np.asarray(row[c])
-            if im.ndim == 3 and im.shape[-1] == 1:
-                im = im[..., 0]
-            if im.dtype != np.uint8:
-                im = np.clip(im.astype(float), 0.0, 1.0)
-            ax.imshow(im, cmap="gray" if im.ndim == 2 else None, vmin=0,
-                      vmax=255 if im.dtype == np.uint8 else 1, interpolation="nearest")
-            if c == 0 and label:
-                ax.set_ylabel(label, fontsize=7)
-            if titles is not None and not isinstance(images, Mapping) and k < len(titles):
-                ax.set_title(titles[k], fontsize=6)
-            k += 1
+        _set_title(ax, title)
     return _save(fig, path)

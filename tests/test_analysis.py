@@ -275,7 +275,12 @@ def test_plots_write_pngs(tmp_path):
     bars = {"RNN": {t: rng.uniform(size=3) for t in types},
             "foresight": {t: 0.8 for t in types}}
     ok(plots.plot_success_bars(bars, tmp_path / "sub" / "bars.png", n_trials=20))
-    ok(plots.contact_sheet(rng.uniform(size=(10, 16, 16, 3)), tmp_path / "cs.png", ncols=5,
-                           titles=[str(i) for i in range(10)]))
-    ok(plots.contact_sheet({"push": rng.integers(0, 255, (4, 8, 8), dtype=np.uint8)},
-                           tmp_path / "cs2.png", ncols=4))
+    # a title longer than the axes is wrapped onto several lines, not cut at the edge
+    long = "largest per-step Lyapunov exponent, driven map, online episodes (final epoch, all seeds)"
+    fig = plots._new_figure((4, 3))
+    ax = fig.add_subplot(1, 1, 1)
+    plots._set_title(ax, long)
+    assert ax.get_title().count("\n") >= 1 and ax.get_title().replace("\n", " ") == long
+    fig.canvas.draw()
+    box = ax.title.get_window_extent(fig.canvas.get_renderer())
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width
