@@ -16,9 +16,10 @@ The renderer is two halves: `cast` (rays -> per-pixel hit distance and geom id) 
 (a pure function of those hits -> uint8 image). `cast` can test a subset of bodies: geoms that
 cannot move within an episode (welded to the world or to a mocap body, whose placement is set
 at reset; `static_bodies`) are cast once per episode, and each step casts only the moving ones
-and keeps the nearer hit (`merge_hits`); the image is the same as one cast against all geoms. `cast_mujoco` casts the same rays with MuJoCo
-C's `mj_multiRay`, so a MuJoCo C simulation gets the same image through the same `shade`
-(used by the benchmark's reference loop; equality tested in tests/test_bench.py).
+and keeps the nearer hit (`merge_hits`); the image is the same as one cast against all geoms.
+`cast_mujoco` casts the same rays with MuJoCo C's `mj_multiRay`, so a MuJoCo C simulation gets
+the same image through the same `shade` (used by the benchmark's reference loop; equality
+tested in tests/test_bench.py).
 """
 from __future__ import annotations
 

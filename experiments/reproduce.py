@@ -321,8 +321,8 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
         t0 = phase(f"train:fsrnn {label}")
         params, _ = MS.train_seeds(x, variant(over), tcfg, rc.seeds, rc.ckpt_every)
         trained_variants[label] = (variant(over), _stack_np(params))
-        save_checkpoints(os.path.join(work, "ckpt", f"fsrnn_train_sweep{len(trained_variants)}"
-                                                    ".npz"), {rc.epochs: trained_variants[label][1]})
+        path = os.path.join(work, "ckpt", f"fsrnn_train_sweep{len(trained_variants)}.npz")
+        save_checkpoints(path, {rc.epochs: trained_variants[label][1]})
         done(f"train:fsrnn {label}", t0)
 
     # 4. evaluation --------------------------------------------------------------------
@@ -395,7 +395,6 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
                                   final_out[m]["final_success"][si, i])
                    for i in range(len(types_np))] for si in range(len(rc.seeds))]
               for m in rc.models}
-    demo_grasp = demos["grasped"].argmax(1)
     demo_onset = (demos["opening"] > ONSET).argmax(1)
     # analysis subset of episodes: the first analysis_episodes_per_type of each type
     sub = np.concatenate([np.flatnonzero(types_np == d)[:rc.analysis_episodes_per_type]
@@ -499,7 +498,7 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     bars = {m: {d: np.array(list(R.per_seed(rows, m, final_epoch[m], d).values()))
                 for d in door_names + ["all"]} for m in rc.models}
     f = plots.plot_success_bars(bars, os.path.join(figdir, "success_bars.png"),
-                                title=f"final epoch success per door type (95% CI over seeds)")
+                                title="final epoch success per door type (95% CI over seeds)")
     figures["Final success per door type"] = os.path.relpath(f, out)
     # recovery GIFs
     render = None
@@ -841,7 +840,8 @@ def main(argv=None) -> int:
         except ValueError:
             p.error(f"--seeds must be comma-separated integers, got {a.seeds!r}")
         if len(set(seeds)) != len(seeds) or len(seeds) < 2:
-            p.error(f"--seeds needs at least 2 distinct seeds (confidence intervals), got {a.seeds!r}")
+            p.error(f"--seeds needs at least 2 distinct seeds (confidence intervals), "
+                    f"got {a.seeds!r}")
         rc = dataclasses.replace(rc, seeds=seeds)
     if rc.epochs < 1 or rc.episodes_per_type < 1:
         p.error(f"--epochs and --episodes-per-type must be >= 1, got {rc.epochs}, "

@@ -124,7 +124,8 @@ def _manager(run_dir: str) -> ocp.CheckpointManager:
 def _shapes_by_name(tree) -> dict:
     """{orbax param name: (shape, dtype)}; the names orbax stores in its metadata."""
     names = jax.tree_util.tree_leaves(ocp.tree.get_param_names(tree, include_empty_nodes=False))
-    return {n: (tuple(x.shape), str(x.dtype)) for n, x in zip(names, jax.tree_util.tree_leaves(tree))}
+    leaves = jax.tree_util.tree_leaves(tree)
+    return {n: (tuple(x.shape), str(x.dtype)) for n, x in zip(names, leaves)}
 
 
 def _check_matches(metadata, target, what: str) -> None:

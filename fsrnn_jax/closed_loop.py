@@ -23,7 +23,6 @@ This module is duck-typed on the environment: anything with ``reset(key, door_ty
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, Callable
 

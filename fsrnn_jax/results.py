@@ -329,7 +329,7 @@ def write_results_md(path: str, res: Mapping) -> str:
           "Mean over seeds of the per-seed success rate, 95% t-interval over seeds in "
           f"brackets; {res['episodes_per_type']} episodes per door type per seed and "
           f"checkpoint, {res['eval_steps']}-step episodes.", "",
-          f"### Final epoch", "",
+          "### Final epoch", "",
           table_md(res["tables"]["final"], door_types, res["tables"]["final_epoch"]), "",
           f"### Early epoch (first checkpoint >= {EARLY_FRACTION:.0%} of training)", "",
           table_md(res["tables"]["early"], door_types, res["tables"]["early_epoch"]), "",

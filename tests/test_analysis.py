@@ -276,7 +276,8 @@ def test_plots_write_pngs(tmp_path):
             "foresight": {t: 0.8 for t in types}}
     ok(plots.plot_success_bars(bars, tmp_path / "sub" / "bars.png", n_trials=20))
     # a title longer than the axes is wrapped onto several lines, not cut at the edge
-    long = "largest per-step Lyapunov exponent, driven map, online episodes (final epoch, all seeds)"
+    long = ("largest per-step Lyapunov exponent, driven map, online episodes "
+            "(final epoch, all seeds)")
     fig = plots._new_figure((4, 3))
     ax = fig.add_subplot(1, 1, 1)
     plots._set_title(ax, long)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from conftest_env import c_rollout, cross_replay, expert_demos, small_env
-from envs.door import DOOR_TYPES, DoorConfig, DoorEnv, door_type_index
+from envs.door import DoorConfig, DoorEnv, door_type_index
 
 
 @pytest.fixture(scope="module")
