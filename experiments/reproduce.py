@@ -46,7 +46,7 @@ from jax.flatten_util import ravel_pytree
 from tqdm.auto import tqdm
 
 from envs import expert as expert_lib
-from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
+from envs.door import ARM_JOINTS, DOOR_TYPES, DoorConfig, DoorEnv
 from fsrnn_jax import api
 from fsrnn_jax import cae as C
 from fsrnn_jax import closed_loop as CL
@@ -114,7 +114,9 @@ class ReproConfig:
 
 
 TRAIN_SWEEP = (("n=1 (noise, no selection)", {"n": 1}), ("T=1", {"horizon": 1}),
-               ("noise [0.15, 0.45]", {"noise_min": 0.15, "noise_max": 0.45}))
+               ("noise [0.15, 0.45]", {"noise_min": 0.15, "noise_max": 0.45}),
+               # the statistic (noise scale and selection) over the joints' variances only
+               ("joints-only variance", {"dims": (0, len(ARM_JOINTS))}))
 FULL = ReproConfig(sweep=(("n=1 (no selection)", {"n": 1}), ("n=32", {"n": 32}),
                           ("T=15", {"horizon": 15}), ("T=1", {"horizon": 1}),
                           ("noise [0.15, 0.45]", {"noise_min": 0.15, "noise_max": 0.45})),
