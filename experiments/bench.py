@@ -76,7 +76,7 @@ def _median_time(fn, reps: int) -> tuple[float, float]:
 COMPILE_THREADS = 1  # --compile-threads
 
 
-def _compile_all(jitted_and_args: list, threads: int | None = None) -> list:
+def _compile_all(jitted_and_args: list) -> list:
     """AOT-compile several (jitted fn, args) pairs; returns [(compiled, seconds)].
 
     Sequential by default: on the H200 (2026-12-12) compiling in parallel threads made each
@@ -88,7 +88,7 @@ def _compile_all(jitted_and_args: list, threads: int | None = None) -> list:
         c = fn.lower(*args).compile()
         return c, time.perf_counter() - t0
 
-    threads = max(1, min(len(jitted_and_args), threads or COMPILE_THREADS))
+    threads = max(1, min(len(jitted_and_args), COMPILE_THREADS))
     if threads == 1:
         return [one(pair) for pair in jitted_and_args]
     with concurrent.futures.ThreadPoolExecutor(threads) as ex:
@@ -97,13 +97,7 @@ def _compile_all(jitted_and_args: list, threads: int | None = None) -> list:
 
 def _time_compiled(compiled, args, reps: int) -> float:
     """Median seconds of ``reps`` runs of an AOT-compiled program (after one warm-up run)."""
-    jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return _median_time(lambda: compiled(*args), reps)[1]
 
 
 def _hold_actions(env: DoorEnv, steps: int) -> jnp.ndarray:
@@ -206,7 +200,7 @@ def bench_mjc(steps):
 def random_policy(env: DoorEnv, model: str, key=jax.random.PRNGKey(0)):
     """A randomly initialised policy of the default sizes: costs the same as a trained one."""
     cae_cfg = cae_lib.CAEConfig(image_size=env.config.image_size)
-    norm = JointNormalizer(tuple(map(float, env.joint_low)), tuple(map(float, env.joint_high)))
+    norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
     mcfg = models.ModelConfig(model=model, input_dim=norm.dim + cae_cfg.feature_dim,
                               joint_dim=norm.dim)
     k1, k2 = jax.random.split(key)
@@ -618,33 +612,30 @@ def main(argv=None):
             with open(args.json, "w") as f:
                 json.dump({"meta": meta, "rows": rows}, f, indent=1)
 
-    def add(new_rows):  # rows of sections that emit nothing themselves
-        emit(new_rows)
-
     print(format_table([]), flush=True)
     if "physics" in sections:
-        add(bench_physics(batches, steps, reps))
+        emit(bench_physics(batches, steps, reps))
         if "breakdown" in sections:  # the pre-change solver budget, for the notes
-            add(bench_physics(batches[:1] + batches[-1:], steps, reps,
+            emit(bench_physics(batches[:1] + batches[-1:], steps, reps,
                               dataclasses.replace(cfg, solver_iterations=100, ls_iterations=50),
                               label="physics (MJX, MuJoCo default solver 100/50)"))
     if "camera" in sections:
-        add(bench_camera(batches, reps, args.image_size))
+        emit(bench_camera(batches, reps, args.image_size))
     if "mjc" in sections:
-        add(bench_mjc(steps))
+        emit(bench_mjc(steps))
     if "fused" in sections:
         bench_fused(batches, eval_steps, reps, args.image_size, ("rnn", "srnn", "fsrnn"), emit,
                     only_largest=("rnn", "srnn") if args.quick else ())
     if "latency" in sections:
-        add(bench_latency(30 if args.quick else 100, args.image_size, ("srnn", "fsrnn")))
+        emit(bench_latency(30 if args.quick else 100, args.image_size, ("srnn", "fsrnn")))
     if "ref" in sections:
-        add(bench_reference(("srnn", "fsrnn"), eval_steps, args.image_size))
+        emit(bench_reference(("srnn", "fsrnn"), eval_steps, args.image_size))
     if "breakdown" in sections:
-        add(bench_stages(sorted({min(batches), max(batches)}), reps, args.image_size))
-        add(breakdown_rows(rows, batches))
+        emit(bench_stages(sorted({min(batches), max(batches)}), reps, args.image_size))
+        emit(breakdown_rows(rows, batches))
     if "train" in sections:
         bench_train(args.image_size, args.data, 1 if args.quick else 2, emit)
-    add(ratio_rows(rows))
+    emit(ratio_rows(rows))
     meta["wall_s"] = round(time.perf_counter() - t_start, 1)
     meta["notes"].append(f"whole run: {meta['wall_s']:.0f} s")
     print(format_table(rows))

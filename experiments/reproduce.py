@@ -288,7 +288,7 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
                                   steps=dcfg.demo_steps)
     n_demo, demo_T = demos["joints"].shape[:2]
     J = env.num_joints
-    norm = JointNormalizer(tuple(map(float, env.joint_low)), tuple(map(float, env.joint_high)))
+    norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
     done("demos", t0)
 
     # 2. CAE ---------------------------------------------------------------------------
@@ -333,10 +333,16 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     n_steps = rc.eval_steps or dcfg.eval_steps
     t0 = phase("eval:compile")
     branches = [(m, cfgs[m]) for m in rc.models]
+    rows, final_out, eval_wall, sweep_out, train_sweep_out = [], {}, {}, {}, {}
+    # (branch index, params or None = fsrnn's final, where the success goes, its label)
+    sweep_jobs = []
     if "fsrnn" in rc.models:
-        branches += [(f"fsrnn {label}", variant(over)) for label, over in rc.sweep]
-    n_eval_sweep = len(branches)
-    branches += [(f"fsrnn trained {label}", c) for label, (c, _) in trained_variants.items()]
+        for label, over in rc.sweep:
+            sweep_jobs.append((len(branches), None, sweep_out, label))
+            branches.append((f"fsrnn {label}", variant(over)))
+    for label, (c, p) in trained_variants.items():
+        sweep_jobs.append((len(branches), p, train_sweep_out, label))
+        branches.append((f"fsrnn trained {label}", c))
     spec = CL.PolicySpec(cfgs[rc.models[-1]], ccfg, norm)
     ev = make_multi_evaluator(env, spec, [c for _, c in branches], n_steps)
     template = _stack_np(MS.init_states(cfgs[rc.models[-1]], tcfg, rc.seeds)[0])
@@ -344,7 +350,6 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     ev = ev.lower(jnp.int32(0), union(ckpts[rc.models[0]][max(ckpts[rc.models[0]])]),
                   cae_params, keys, types).compile()
     done("eval:compile", t0)
-    rows, final_out, eval_wall, sweep_out, train_sweep_out = [], {}, {}, {}, {}
     for bi, (m, _) in enumerate(branches[:len(rc.models)]):
         t0 = phase(f"eval:{m}")
         epochs = sorted(e for e in ckpts[m] if e > 0)
@@ -371,20 +376,13 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
                         "control_steps_per_s": float(len(rc.seeds) * len(types_np) * n_steps
                                                      / np.mean(per_call))}
         done(f"eval:{m}", t0)
-    if len(branches) > len(rc.models):
+    if sweep_jobs:
         t0 = phase("eval:sweep")
-        fe = max(ckpts["fsrnn"])
-        for bi in range(len(rc.models), len(branches)):
-            label = branches[bi][0]
-            trained = bi >= n_eval_sweep
-            p = trained_variants[label[len("fsrnn trained "):]][1] if trained else \
-                ckpts["fsrnn"][fe]
+        for bi, p, dest, label in sweep_jobs:
+            p = ckpts["fsrnn"][max(ckpts["fsrnn"])] if p is None else p
             r = jax.device_get(ev(jnp.int32(bi), union(p), cae_params, keys,
                                   types)["final_success"])
-            if trained:
-                train_sweep_out[label[len("fsrnn trained "):]] = np.asarray(r) > 0.5
-            else:
-                sweep_out[label] = np.asarray(r) > 0.5
+            dest[label] = np.asarray(r) > 0.5
         done("eval:sweep", t0)
 
     # 5. analysis ----------------------------------------------------------------------
@@ -538,7 +536,6 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
 
     # 7. verdicts + files --------------------------------------------------------------
     t0 = phase("write")
-    wall["total"] = time.perf_counter() - t_total
     dev = jax.devices()[0]
     setup = (f"{rc.per_type} demos per door type ({demo_T} steps, {rc.image_size}x"
              f"{rc.image_size} px), CAE ({rc.feature_dim} features, {rc.cae_epochs} epochs) "
@@ -567,7 +564,6 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     res = finalize(R._jsonable(res))
     R.write_csv(os.path.join(out, "results.csv"), rows)
     wall["write"] = time.perf_counter() - t0
-    wall.pop("total", None)
     wall["total"] = time.perf_counter() - t_total
     res["wall_s"] = dict(wall)
     write_outputs(out, res)
@@ -748,16 +744,11 @@ def diagnostics(rc, env, demos, x, cfgs, ckpts, final_epoch, events, final_out, 
         # eval-time sweep of the foresight on fsrnn's final params (no retraining)
         if sweep_out:
             base = np.asarray(final_out["fsrnn"]["final_success"]).reshape(len(rc.seeds), -1)
-            sw = {f"default (n={cfg.foresight.n}, T={cfg.foresight.horizon})": base > 0.5,
-                  **{k[len("fsrnn "):]: v for k, v in sweep_out.items()}}
-            sw = {k: {"success": float(v.mean()), "per_seed": v.mean(1).tolist(),
-                      "per_type": {DOOR_TYPES[t]: float(v[:, types_np == t].mean())
-                                   for t in range(3)}} for k, v in sw.items()}
+            sw = variant_table({f"default (n={cfg.foresight.n}, T={cfg.foresight.horizon})":
+                                base > 0.5, **sweep_out}, types_np)
             out.append({"name": "eval-time foresight sweep (fsrnn final params, all seeds, "
                                 "same episodes)", "data": sw,
-                        "text": "; ".join(f"{k}: {v['success']:.0%} (" + ", ".join(
-                            f"{t} {x:.0%}" for t, x in v['per_type'].items()) + ")"
-                            for k, v in sw.items())
+                        "text": "; ".join(f"{k}: {_success_text(v)}" for k, v in sw.items())
                                 + ". n=1 keeps the noise but removes the selection."})
         if train_sweep_out:
             out.append(train_sweep_diagnostic(rc, final_out, types_np, train_sweep_out))
@@ -781,6 +772,18 @@ def diagnostics(rc, env, demos, x, cfgs, ckpts, final_epoch, events, final_out, 
     return out
 
 
+def variant_table(success: dict, types_np) -> dict:
+    """{label: bool [S, B] successes} -> {label: {success, per_seed, per_type}}."""
+    return {k: {"success": float(v.mean()), "per_seed": v.mean(1).tolist(),
+                "per_type": {name: float(v[:, types_np == t].mean())
+                             for t, name in enumerate(DOOR_TYPES)}} for k, v in success.items()}
+
+
+def _success_text(v: dict) -> str:
+    return f"{v['success']:.0%} (" + ", ".join(
+        f"{t} {x:.0%}" for t, x in v["per_type"].items()) + ")"
+
+
 def train_sweep_diagnostic(rc, final_out, types_np, train_sweep_out) -> dict:
     """Retrained fsrnn variants vs the default fsrnn and srnn: success, and the per-seed
     paired difference to the default with its 95% t-interval (same seeds, same episodes)."""
@@ -792,16 +795,12 @@ def train_sweep_diagnostic(rc, final_out, types_np, train_sweep_out) -> dict:
         table["srnn (no foresight)"] = np.asarray(
             final_out["srnn"]["final_success"]).reshape(S, -1) > 0.5
     table.update(train_sweep_out)
-    data = {}
+    data = variant_table(table, types_np)
     for k, v in table.items():
-        d = R.ci((v.mean(1) - base.mean(1)).tolist())
-        data[k] = {"success": float(v.mean()), "per_seed": v.mean(1).tolist(),
-                   "per_type": {DOOR_TYPES[t]: float(v[:, types_np == t].mean())
-                                for t in range(3)},
-                   "diff_vs_default": None if v is base else d}
+        data[k]["diff_vs_default"] = None if v is base else R.ci(
+            (v.mean(1) - base.mean(1)).tolist())
     text = "; ".join(
-        f"{k}: {v['success']:.0%} (" + ", ".join(f"{t} {x:.0%}" for t, x in v["per_type"].items())
-        + ")" + ("" if v["diff_vs_default"] is None else
+        f"{k}: {_success_text(v)}" + ("" if v["diff_vs_default"] is None else
                  f", minus default {v['diff_vs_default']['mean']:+.2f} "
                  f"[{v['diff_vs_default']['lo']:+.2f}, {v['diff_vs_default']['hi']:+.2f}]")
         for k, v in data.items())

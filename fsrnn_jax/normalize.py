@@ -33,9 +33,13 @@ class JointNormalizer:
         return len(self.low)
 
     @classmethod
+    def from_bounds(cls, low, high) -> "JointNormalizer":
+        """From per-joint bounds (arrays or sequences), e.g. ``env.joint_low, env.joint_high``."""
+        return cls(tuple(float(v) for v in low), tuple(float(v) for v in high))
+
+    @classmethod
     def from_meta(cls, meta: dict) -> "JointNormalizer":
-        return cls(tuple(float(v) for v in meta["joint_low"]),
-                   tuple(float(v) for v in meta["joint_high"]))
+        return cls.from_bounds(meta["joint_low"], meta["joint_high"])
 
     def normalize(self, q):
         """Robot joints ``[..., J]`` -> model units ``[..., J]``."""

@@ -121,7 +121,7 @@ def fit_features(env: DoorEnv, demos: dict, cfg: QuickConfig, progress: bool = F
                                       seed=cfg.seed)
     params, hist = cae_lib.train_cae(images.reshape((-1,) + images.shape[2:]), cae_cfg,
                                      cae_tcfg, progress=progress)
-    norm = JointNormalizer(tuple(map(float, env.joint_low)), tuple(map(float, env.joint_high)))
+    norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
     x = api.sequences_to_inputs(params, cae_cfg, norm, images, demos["joints"])
     return Features(np.asarray(x), np.asarray(demos["door_type"]), cae_cfg, params, norm, hist)
 

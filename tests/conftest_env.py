@@ -28,10 +28,7 @@ def small_env() -> DoorEnv:
 @functools.cache
 def expert_demos() -> dict[str, np.ndarray]:
     """PER_TYPE expert demos per door type (same call as `make_demos --per-type 2`)."""
-    env = small_env()
-    keys, types = expert_lib.demo_inputs(jax.random.PRNGKey(SEED), PER_TYPE)
-    run = jax.jit(expert_lib.batched_rollout(env)).lower(keys, types).compile()
-    return expert_lib.to_numpy(run(keys, types), types)
+    return expert_lib.make_demos(small_env(), jax.random.PRNGKey(SEED), PER_TYPE)
 
 
 @functools.cache

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import mjx
 
 from conftest_env import expert_demos, small_env
 from envs import camera as camera_lib
@@ -22,6 +23,8 @@ def test_mujoco_c_camera_equals_jax_camera():
     data0 = jax.jit(env.initial_data)(jnp.asarray(demos["reset_keys"][0]), jnp.int32(0))
     static_hits = jax.jit(env.static_hits)(data0)
     render_split = jax.jit(lambda d, h: camera_lib.render_split(env.mjx_model, d, h, cfg))
+    cast = jax.jit(lambda dd: camera_lib.cast(env.mjx_model, dd, cfg))
+    kinematics = jax.jit(lambda dd: mjx.kinematics(env.world_model(dd), dd))
     assert set(camera_lib.static_bodies(m)) == {0, env.frame_body}   # world, door frame
     d = mujoco.MjData(m)
     d.mocap_pos[:] = np.asarray(data0.mocap_pos)
@@ -35,24 +38,17 @@ def test_mujoco_c_camera_equals_jax_camera():
         mujoco.mj_kinematics(m, d)
         dist, gid = camera_lib.cast_mujoco(m, d, cfg)
         ref = np.asarray(shade(dist.astype(np.float32), gid)).astype(int)
-        got = np.asarray(render(mjx_kinematics(env, data0, qpos))).astype(int)
-        diff = np.abs(ref - got)
+        dk = kinematics(data0.replace(qpos=jnp.asarray(qpos, jnp.float32)))
+        got = np.asarray(render(dk))
+        diff = np.abs(ref - got.astype(int))
         assert diff.max() <= 8 and (diff > 2).mean() < 0.01, (t, diff.max(), (diff > 2).mean())
-        jd, jg = jax.jit(lambda dd: camera_lib.cast(env.mjx_model, dd, cfg))(
-            mjx_kinematics(env, data0, qpos))
+        _, jg = cast(dk)
         assert (np.asarray(jg) != gid).mean() < 0.01
         # the env's split camera (episode-static geoms cast at reset, moving ones per step)
         # gives exactly the one-pass image
-        split = np.asarray(render_split(mjx_kinematics(env, data0, qpos), static_hits))
-        np.testing.assert_array_equal(split, np.asarray(render(mjx_kinematics(env, data0, qpos))))
+        np.testing.assert_array_equal(np.asarray(render_split(dk, static_hits)), got)
         n_checked += 1
     assert n_checked == 3
-
-
-def mjx_kinematics(env, data0, qpos):
-    from mujoco import mjx
-    d = data0.replace(qpos=jnp.asarray(qpos, jnp.float32))
-    return jax.jit(lambda dd: mjx.kinematics(env.world_model(dd), dd))(d)
 
 
 def test_ratio_and_breakdown_rows_and_markdown(tmp_path):

@@ -19,7 +19,7 @@ def env():
 
 def _policy(env, model, seed):
     cae_cfg = cae_lib.CAEConfig(image_size=16, feature_dim=4, channels=(8, 8))
-    norm = JointNormalizer(tuple(map(float, env.joint_low)), tuple(map(float, env.joint_high)))
+    norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
     cfg = models.ModelConfig(model=model, input_dim=norm.dim + 4, joint_dim=norm.dim, hidden=16)
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     spec = closed_loop.PolicySpec(cfg, cae_cfg, norm)
