@@ -74,6 +74,10 @@ class DoorConfig:
     # a blocked door). See BENCHMARKS.md, "Performance notes".
     solver_iterations: int = 4
     ls_iterations: int = 6
+    # Unroll factor of the substep loop: the same arithmetic with fewer loop trips (each trip
+    # is a device loop iteration, which costs launch latency at GPU batch 1), for a longer
+    # compile. 1 = a rolled loop.
+    substep_unroll: int = 1
     camera: camera_lib.CameraConfig = camera_lib.CameraConfig()
 
     @property
@@ -338,7 +342,8 @@ class DoorEnv:
         m = self.world_model(state.data)
         ctrl = jnp.clip(action.astype(jnp.float32), self._low, self._high)
         data = state.data.replace(ctrl=ctrl)
-        data = jax.lax.fori_loop(0, self.config.substeps, lambda _, d: mjx.step(m, d), data)
+        data = jax.lax.fori_loop(0, self.config.substeps, lambda _, d: mjx.step(m, d), data,
+                                 unroll=self.config.substep_unroll)
         # mjx.step leaves kinematics at the pre-integration state; refresh for obs and grasp.
         data = mjx.kinematics(m, data)
         grasped = self.grasp_rule(data, state.info["grasped"])

@@ -74,6 +74,11 @@ def _median_time(fn, reps: int) -> tuple[float, float]:
 
 
 COMPILE_THREADS = 1  # --compile-threads
+BASE_CONFIG = DoorConfig()  # --substep-unroll
+
+
+def _config(**changes) -> DoorConfig:
+    return dataclasses.replace(BASE_CONFIG, **changes)
 
 
 def _compile_all(jitted_and_args: list) -> list:
@@ -114,8 +119,8 @@ def _reset_batch(env: DoorEnv, batch: int):
     return jax.jit(jax.vmap(env.reset))(keys, types)
 
 
-def bench_physics(batches, steps, reps, config=DoorConfig(), label="physics (MJX)"):
-    env = DoorEnv(dataclasses.replace(config, render=False))
+def bench_physics(batches, steps, reps, config=None, label="physics (MJX)"):
+    env = DoorEnv(dataclasses.replace(config or _config(), render=False))
     acts = _hold_actions(env, steps)
 
     @jax.jit
@@ -141,7 +146,7 @@ def bench_camera(batches, reps, image_size, steps=10):
     a little each frame so nothing is hoisted), amortising dispatch like the fused loop.
     Two rows per batch: one cast against every geom (``camera.render``), and the env's
     per-step path (``camera.render_split``: the episode-static geoms' hits come from reset)."""
-    env = DoorEnv(DoorConfig(image_size=image_size))
+    env = DoorEnv(_config(image_size=image_size))
     cam = env.config.camera_config
 
     def program(split: bool):
@@ -178,7 +183,7 @@ def bench_camera(batches, reps, image_size, steps=10):
 
 def bench_mjc(steps):
     """MuJoCo C, single thread, the same scene and controls (serial: batch B costs B times)."""
-    env = DoorEnv(DoorConfig(render=False))
+    env = DoorEnv(_config(render=False))
     m = env.mj_model
     d = mujoco.MjData(m)
     state = jax.tree_util.tree_map(lambda x: x[0], _reset_batch(env, 1))
@@ -211,7 +216,7 @@ def random_policy(env: DoorEnv, model: str, key=jax.random.PRNGKey(0)):
 def bench_fused(batches, steps, reps, image_size, model_names, emit, only_largest=()):
     """All (model, batch) programs are compiled first, then timed one by one.
     Models in ``only_largest`` run at the largest batch only (--quick: fewer compiles)."""
-    env = DoorEnv(DoorConfig(image_size=image_size))
+    env = DoorEnv(_config(image_size=image_size))
     jobs, meta = [], []
     for name in model_names:
         spec, params = random_policy(env, name)
@@ -234,35 +239,59 @@ def bench_fused(batches, steps, reps, image_size, model_names, emit, only_larges
     return rows
 
 
+def _latency_ms(fn, args_at, n_steps):
+    """Per-call wall times (ms) of ``fn(*args_at(i))`` after 3 warm-up calls (the first
+    compiles); ``fn`` returns its next inputs' state, which ``args_at`` may use."""
+    t0 = time.perf_counter()
+    for i in range(3):
+        jax.block_until_ready(fn(*args_at(n_steps + i)))
+    tc = time.perf_counter() - t0
+    times = []
+    for i in range(n_steps):
+        args = args_at(i)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return np.asarray(times) * 1e3, tc
+
+
 def bench_latency(n_steps, image_size, model_names):
-    env = DoorEnv(DoorConfig(image_size=image_size))
+    """Batch-1 wall time of one control step called from Python (dispatch + device sync
+    included), two ways: the simulated step (policy + camera + physics, as in the fused loop)
+    and the policy alone (observation -> action: what a real robot's control loop pays)."""
+    env = DoorEnv(_config(image_size=image_size))
     rows = []
     for name in model_names:
         spec, params = random_policy(env, name)
 
         @jax.jit
-        def one(params, state, carry, key):
+        def sim_step(params, state, carry, key):
             carry, action, _ = closed_loop.policy_step(spec, params, carry, state.obs, key)
             return env.step(state, action), carry
 
-        state = env.reset(jax.random.PRNGKey(0), 0)
-        carry = models.init_carry(spec.model)
+        @jax.jit
+        def policy_only(params, obs, carry, key):
+            return closed_loop.policy_step(spec, params, carry, obs, key)[:2]
+
         key = jax.random.PRNGKey(2)
-        t0 = time.perf_counter()
-        for _ in range(3):  # warm-up (compile)
-            state, carry = jax.block_until_ready(one(params, state, carry, key))
-        tc = time.perf_counter() - t0
-        times = []
-        for i in range(n_steps):
-            t0 = time.perf_counter()
-            state, carry = jax.block_until_ready(one(params, state, carry,
-                                                     jax.random.fold_in(key, i)))
-            times.append(time.perf_counter() - t0)
-        ms = np.asarray(times) * 1e3
-        rows.append(dict(section=f"control-step latency ({name})", batch=1, compile_s=tc,
-                         rate=float(np.median(ms)), unit="ms median",
-                         extra=f"p95 {np.percentile(ms, 95):.3f} ms over {n_steps} steps",
-                         model=name))
+        loop = {"state": env.reset(jax.random.PRNGKey(0), 0),
+                "carry": models.init_carry(spec.model)}
+        obs0 = loop["state"].obs
+
+        def sim(params, state, carry, k):
+            loop["state"], loop["carry"] = sim_step(params, state, carry, k)
+            return loop["state"], loop["carry"]
+
+        for label, fn, args_at in (
+                ("control-step latency", sim,
+                 lambda i: (params, loop["state"], loop["carry"], jax.random.fold_in(key, i))),
+                ("policy-only latency", policy_only,
+                 lambda i: (params, obs0, loop["carry"], jax.random.fold_in(key, i)))):
+            ms, tc = _latency_ms(fn, args_at, n_steps)
+            rows.append(dict(section=f"{label} ({name})", batch=1, compile_s=tc,
+                             rate=float(np.median(ms)), unit="ms median",
+                             extra=f"p95 {np.percentile(ms, 95):.3f} ms over {n_steps} steps",
+                             model=name))
     return rows
 
 
@@ -275,7 +304,7 @@ def default_dataset(image_size: int, data_dir: str | None):
         from fsrnn_jax.dataset import load_dataset
         ds = load_dataset(data_dir)
         return ds.images, ds.joints, ds.meta, f"--data {data_dir}"
-    env = DoorEnv(DoorConfig(image_size=image_size))
+    env = DoorEnv(_config(image_size=image_size))
     t0 = time.perf_counter()
     demos = expert_lib.make_demos(env, jax.random.PRNGKey(0), 5)
     meta = {"joint_low": env.joint_low.tolist(), "joint_high": env.joint_high.tolist()}
@@ -332,7 +361,7 @@ def bench_reference(model_names, steps, image_size):
     Per control step: `mj_multiRay` over the camera's rays on C's state, then one jitted call
     (shading + CAE + cell [+ foresight]) for the action, then `substeps` x `mj_step` and the
     grasp rule. One episode; episodes/s = 1 / its wall time (episodes are serial here)."""
-    env = DoorEnv(DoorConfig(image_size=image_size))
+    env = DoorEnv(_config(image_size=image_size))
     cfg = env.config
     cam = cfg.camera_config
     m = env.mj_model
@@ -387,7 +416,7 @@ def bench_stages(batches, reps, image_size, steps=10):
     """Per-control-step time of the policy's stages alone (encoder, cell, foresight), each as a
     scan of ``steps`` dependent iterations at batch b; physics, camera and full step come from
     the physics, camera and fused sections."""
-    env = DoorEnv(DoorConfig(image_size=image_size))
+    env = DoorEnv(_config(image_size=image_size))
     spec, params = random_policy(env, "fsrnn")
     mcfg = spec.model
     cell_fn = lambda p, s, inp: models.cell(p, mcfg, s, inp)  # noqa: E731
@@ -479,11 +508,27 @@ def ratio_rows(rows):
             out.append(dict(section=f"ratio: full loop ({model}) / physics-only steps/s",
                             batch=b, compile_s=0.0, rate=100 * phys[b] / full[b], unit="%",
                             extra="target >= 25% at batch 1024 (GPU)"))
-    lat = {r["model"]: r["rate"] for r in rows if r["section"].startswith("control-step latency")}
-    if "fsrnn" in lat and "srnn" in lat:
-        out.append(dict(section="ratio: fsrnn / srnn latency (batch 1)", batch=1, compile_s=0.0,
-                        rate=lat["fsrnn"] / lat["srnn"], unit="x",
-                        extra=f"target <= 1.5x and fsrnn <= 2 ms (GPU); fsrnn {lat['fsrnn']:.3f} ms"))
+    for kind in ("control-step", "policy-only"):
+        lat = {r["model"]: r["rate"] for r in rows
+               if r["section"].startswith(f"{kind} latency")}
+        if "fsrnn" in lat and "srnn" in lat:
+            out.append(dict(section=f"ratio: fsrnn / srnn {kind} latency (batch 1)", batch=1,
+                            compile_s=0.0, rate=lat["fsrnn"] / lat["srnn"], unit="x",
+                            extra=f"target <= 1.5x and fsrnn <= 2 ms (GPU); fsrnn "
+                                  f"{lat['fsrnn']:.3f} ms"))
+    return out
+
+
+def with_derived_rows(rows):
+    """``rows`` plus the breakdown and ratio rows a run cut short did not reach (they only
+    combine measured rows)."""
+    have = {r["section"].split(":")[0] for r in rows}
+    batches = sorted({r["batch"] for r in rows if r["section"].startswith("fused closed loop")})
+    out = list(rows)
+    if "breakdown" not in have and batches:
+        out += breakdown_rows(out, batches)
+    if "ratio" not in have:
+        out += ratio_rows(out)
     return out
 
 
@@ -559,14 +604,24 @@ def main(argv=None):
                    "after every row, so a run cut short keeps what it measured)")
     p.add_argument("--compile-threads", type=int, default=1, help="programs compiled at a "
                    "time (default 1: sequential)")
+    p.add_argument("--substep-unroll", type=int, default=1, help="DoorConfig.substep_unroll "
+                   "for every section (same physics, fewer loop trips)")
     args = p.parse_args(argv)
-    global COMPILE_THREADS
+    if args.substep_unroll < 1:
+        p.error("--substep-unroll must be >= 1")
+    global COMPILE_THREADS, BASE_CONFIG
     COMPILE_THREADS = args.compile_threads
+    BASE_CONFIG = DoorConfig(substep_unroll=args.substep_unroll)
     if args.from_json:
         with open(args.from_json) as f:
             saved = json.load(f)
-        write_markdown(args.out, saved["rows"], saved["meta"])
-        print(format_table(saved["rows"]))
+        rows, meta = saved["rows"], saved["meta"]
+        derived = with_derived_rows(rows)
+        if len(derived) > len(rows):
+            meta["notes"].append("breakdown and ratio rows derived (--from-json) from the rows "
+                                 "this run measured before it was cut short")
+        write_markdown(args.out, derived, meta)
+        print(format_table(derived))
         return
     if args.cache:
         jax.config.update("jax_compilation_cache_dir", os.path.abspath(args.cache))
@@ -584,13 +639,14 @@ def main(argv=None):
         batches = [1, 64, 1024, 4096] if gpu else [1, 64, 1024]
     steps = 20 if args.quick else 100
     reps = 2 if args.quick else 3
-    eval_steps = 20 if args.quick else DoorConfig().eval_steps
-    cfg = DoorConfig()
+    cfg = BASE_CONFIG
+    eval_steps = 20 if args.quick else cfg.eval_steps
     rows = []
     t_start = time.perf_counter()
     command = "python -m experiments.bench " + " ".join(argv if argv is not None else sys.argv[1:])
     notes = [f"physics rollouts: {steps} control steps x {cfg.substeps} substeps (solver "
-             f"iterations {cfg.solver_iterations}, ls_iterations {cfg.ls_iterations}); median "
+             f"iterations {cfg.solver_iterations}, ls_iterations {cfg.ls_iterations}, substep "
+             f"unroll {cfg.substep_unroll}); median "
              f"of {reps} runs after an AOT compile and a warm-up run",
              f"fused closed loop: randomly initialised default-size policies (cost does not "
              f"depend on the weights), {eval_steps}-step episodes",

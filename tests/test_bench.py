@@ -71,7 +71,10 @@ def test_ratio_and_breakdown_rows_and_markdown(tmp_path):
     ratios = {r["section"]: r["rate"] for r in bench.ratio_rows(rows)}
     assert abs(ratios["ratio: fused / reference episodes/s (fsrnn)"] - 200) < 1e-9
     assert abs(ratios["ratio: full loop (fsrnn) / physics-only steps/s"] - 50) < 1e-9
-    assert abs(ratios["ratio: fsrnn / srnn latency (batch 1)"] - 1.2) < 1e-9
+    assert abs(ratios["ratio: fsrnn / srnn control-step latency (batch 1)"] - 1.2) < 1e-9
+    derived = bench.with_derived_rows(rows)  # a run cut short: derive, once
+    assert len(bench.with_derived_rows(derived)) == len(derived) > len(rows)
+    assert {r["section"] for r in derived} >= set(ratios) | {"breakdown: encoder (CAE)"}
     br = {r["section"]: r for r in bench.breakdown_rows(rows, [1])}
     assert br["breakdown: encoder (CAE)"]["extra"].startswith("12%")
     assert br["breakdown: physics only (MJX)"]["extra"].startswith("50%")

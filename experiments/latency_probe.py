@@ -1,0 +1,91 @@
+"""Batch-1 latency under build variants: which lever moves a control step's wall time.
+
+At batch 1 a GPU control step is bound by kernel launches and device-loop trips, not FLOPs, so
+the levers are how XLA runs loops (CUDA-graph command buffers, incl. conditional nodes for
+while loops) and how many loop trips the program has (unrolling the physics substeps). XLA reads
+its flags once per process, so each variant runs `experiments.bench --sections physics,latency
+--batches 1` in its own subprocess (no persistent cache: a cached executable could come from
+another variant's flags) and the rows are collected into one table.
+
+    python -m experiments.latency_probe [--variants default,unroll10,...] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+_CMDBUF_LOOPS = ("--xla_gpu_enable_command_buffer="
+                 "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL")
+VARIANTS = {  # name -> (extra XLA_FLAGS, --substep-unroll)
+    "default": ("", 1),
+    "no_command_buffers": ("--xla_gpu_enable_command_buffer=", 1),
+    "command_buffer_loops": (_CMDBUF_LOOPS, 1),
+    "unroll10": ("", 10),
+    "command_buffer_loops+unroll10": (_CMDBUF_LOOPS, 10),
+}
+
+
+def run_variant(name: str, steps: int, timeout: float) -> dict:
+    flags, unroll = VARIANTS[name]
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = " ".join(f for f in (env.get("XLA_FLAGS", ""), flags) if f)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "b.json")
+        cmd = [sys.executable, "-m", "experiments.bench", "--sections", "physics,latency",
+               "--batches", "1", "--cache", "", "--substep-unroll", str(unroll),
+               "--out", os.path.join(tmp, "b.md"), "--json", out]
+        t0 = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+            rc, err = proc.returncode, proc.stderr
+        except subprocess.TimeoutExpired:
+            rc, err = "timeout", ""
+        wall = time.perf_counter() - t0
+        rows = json.load(open(out))["rows"] if os.path.exists(out) else []
+    tail = "" if rc == 0 else err.strip().splitlines()[-1:] or [""]
+    return dict(variant=name, xla_flags=flags, substep_unroll=unroll, rc=rc, wall_s=round(wall, 1),
+                rows=rows, error=tail[0] if tail else "")
+
+
+def summary_line(res: dict) -> str:
+    by = {r["section"]: r for r in res["rows"]}
+    phys = by.get("physics (MJX)")
+    cells = [f"{res['variant']:<30}", f"rc={res['rc']}", f"{res['wall_s']:>6.1f} s"]
+    if phys:
+        cells.append(f"physics {phys['ms_per_control_step']:.2f} ms/ctrl (c {phys['compile_s']:.0f} s)")
+    for kind in ("control-step", "policy-only"):
+        for m in ("srnn", "fsrnn"):
+            r = by.get(f"{kind} latency ({m})")
+            if r:
+                cells.append(f"{kind} {m} {r['rate']:.2f} ms ({r['extra'].split(' over')[0]})")
+    if res["error"]:
+        cells.append("error: " + res["error"][:120])
+    return " | ".join(cells)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--json", default=None)
+    p.add_argument("--timeout", type=float, default=150.0, help="seconds per variant")
+    args = p.parse_args(argv)
+    names = args.variants.split(",")
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        p.error(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
+    results = []
+    for name in names:
+        results.append(run_variant(name, 100, args.timeout))
+        print(summary_line(results[-1]), flush=True)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(results, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
