@@ -8,6 +8,9 @@ its flags once per process, so each variant runs `experiments.bench --sections p
 another variant's flags) and the rows are collected into one table.
 
     python -m experiments.latency_probe [--variants default,unroll10,...] [--json FILE]
+
+The default variants (the same-machine A/B that BENCHMARKS.md still lacks) take ~10 min on a GPU,
+mostly compiles; run them as one device call: `timeout 590 python -m experiments.latency_probe`.
 """
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ VARIANTS = {  # name -> (extra XLA_FLAGS, --substep-unroll)
 }
 
 
-def run_variant(name: str, steps: int, timeout: float) -> dict:
+def run_variant(name: str, timeout: float) -> dict:
     flags, unroll = VARIANTS[name]
     env = dict(os.environ)
     env["XLA_FLAGS"] = " ".join(f for f in (env.get("XLA_FLAGS", ""), flags) if f)
@@ -70,9 +73,9 @@ def summary_line(res: dict) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--variants", default="default,command_buffer_loops,unroll10")
     p.add_argument("--json", default=None)
-    p.add_argument("--timeout", type=float, default=150.0, help="seconds per variant")
+    p.add_argument("--timeout", type=float, default=190.0, help="seconds per variant")
     args = p.parse_args(argv)
     names = args.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]
@@ -80,7 +83,7 @@ def main(argv=None):
         p.error(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
     results = []
     for name in names:
-        results.append(run_variant(name, 100, args.timeout))
+        results.append(run_variant(name, args.timeout))
         print(summary_line(results[-1]), flush=True)
         if args.json:
             with open(args.json, "w") as f:

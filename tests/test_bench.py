@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 from mujoco import mjx
 
 from conftest_env import expert_demos, small_env
@@ -87,3 +88,15 @@ def test_ratio_and_breakdown_rows_and_markdown(tmp_path):
     text = out.read_text()
     assert text.count("<!-- bench:cpu:test -->") == 2 and "| ratio" not in text
     assert text.count("<!-- bench:cpu:other-card -->") == 2
+
+
+def test_latency_probe_rejects_unknown_variants_and_summarises_rows(capsys):
+    from experiments import latency_probe as lp
+    with pytest.raises(SystemExit):
+        lp.main(["--variants", "default,nope"])
+    assert "unknown variants ['nope']" in capsys.readouterr().err
+    res = dict(variant="unroll10", rc=0, wall_s=12.0, error="", rows=[
+        dict(section="physics (MJX)", ms_per_control_step=2.5, compile_s=13.0),
+        dict(section="policy-only latency (fsrnn)", rate=0.35, extra="p95 0.370 ms over 100 steps")])
+    line = lp.summary_line(res)
+    assert "physics 2.50 ms/ctrl" in line and "policy-only fsrnn 0.35 ms (p95 0.370 ms)" in line

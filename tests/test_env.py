@@ -1,4 +1,5 @@
 """Door world physics and observations: MJX against MuJoCo C, locks, grasp, images, errors."""
+import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -155,3 +156,16 @@ def test_render_shape_and_content_at_other_size():
     door_blue = (img[..., 2] > img[..., 0] + 40)
     robot_orange = (img[..., 0] > img[..., 2] + 60)
     assert door_blue.mean() > 0.05 and robot_orange.mean() > 0.005
+
+
+def test_unrolled_substeps_give_the_same_physics():
+    """substep_unroll only changes the loop's shape: the state after a step is the same."""
+    cfg = DoorConfig(render=False, substeps=4)
+    action = jnp.asarray([0.1, 0.7, -1.7, 0.9, 0.01])
+    out = []
+    for unroll in (1, 4):
+        env = DoorEnv(dataclasses.replace(cfg, substep_unroll=unroll))
+        state = env.step(env.reset(jax.random.PRNGKey(0), 1), action)
+        out.append(np.asarray(state.data.qpos))
+    np.testing.assert_allclose(out[0], out[1], atol=1e-6)
+    assert np.abs(out[0] - np.asarray(DoorEnv(cfg).reset(jax.random.PRNGKey(0), 1).data.qpos)).max() > 1e-3
