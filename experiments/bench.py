@@ -9,7 +9,8 @@ Sections:
   camera     the ray-cast camera alone
   mjc        MuJoCo C mj_step, one thread, the same scene and controls
   fused      the fused closed loop (experiments/evaluate.py's program) for rnn, srnn, fsrnn
-  latency    one control step at batch 1 (policy + physics + camera), median and p95
+  latency    one control step at batch 1, median and p95: the simulated step (policy + camera +
+             physics) and the policy alone (observation -> action)
   train      seconds per epoch: CAE pre-training and each of the 4 RNNs on the default
              dataset (15 demos generated in-process, or --data DIR)
   ref        the reference a lab would write instead: MuJoCo C stepping the scene in a Python
