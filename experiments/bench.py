@@ -240,18 +240,18 @@ def bench_fused(batches, steps, reps, image_size, model_names, emit, only_larges
     return rows
 
 
-def _latency_ms(fn, args_at, n_steps):
-    """Per-call wall times (ms) of ``fn(*args_at(i))`` after 3 warm-up calls (the first
-    compiles); ``fn`` returns its next inputs' state, which ``args_at`` may use."""
+def _latency_ms(step, x, key, n_steps):
+    """Per-call wall times (ms) of ``x = step(x, key_i)``, the output fed back as the next
+    input, after 3 warm-up calls (the first compiles). Returns (ms [n_steps], warm-up s)."""
     t0 = time.perf_counter()
     for i in range(3):
-        jax.block_until_ready(fn(*args_at(n_steps + i)))
+        x = jax.block_until_ready(step(x, jax.random.fold_in(key, n_steps + i)))
     tc = time.perf_counter() - t0
     times = []
     for i in range(n_steps):
-        args = args_at(i)
+        k = jax.random.fold_in(key, i)
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
+        x = jax.block_until_ready(step(x, k))
         times.append(time.perf_counter() - t0)
     return np.asarray(times) * 1e3, tc
 
@@ -274,21 +274,14 @@ def bench_latency(n_steps, image_size, model_names):
         def policy_only(params, obs, carry, key):
             return closed_loop.policy_step(spec, params, carry, obs, key)[:2]
 
-        key = jax.random.PRNGKey(2)
-        loop = {"state": env.reset(jax.random.PRNGKey(0), 0),
-                "carry": models.init_carry(spec.model)}
-        obs0 = loop["state"].obs
-
-        def sim(params, state, carry, k):
-            loop["state"], loop["carry"] = sim_step(params, state, carry, k)
-            return loop["state"], loop["carry"]
-
-        for label, fn, args_at in (
-                ("control-step latency", sim,
-                 lambda i: (params, loop["state"], loop["carry"], jax.random.fold_in(key, i))),
-                ("policy-only latency", policy_only,
-                 lambda i: (params, obs0, loop["carry"], jax.random.fold_in(key, i)))):
-            ms, tc = _latency_ms(fn, args_at, n_steps)
+        state = env.reset(jax.random.PRNGKey(0), 0)
+        carry = models.init_carry(spec.model)
+        action = jnp.zeros(env.action_size)
+        for label, step, x in (
+                ("control-step latency", lambda x, k: sim_step(params, *x, k), (state, carry)),
+                ("policy-only latency", lambda x, k: policy_only(params, state.obs, x[0], k),
+                 (carry, action))):
+            ms, tc = _latency_ms(step, x, jax.random.PRNGKey(2), n_steps)
             rows.append(dict(section=f"{label} ({name})", batch=1, compile_s=tc,
                              rate=float(np.median(ms)), unit="ms median",
                              extra=f"p95 {np.percentile(ms, 95):.3f} ms over {n_steps} steps",
