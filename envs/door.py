@@ -289,6 +289,18 @@ class DoorEnv:
         )
         return mjx.kinematics(self.world_model(data), data)
 
+    def mujoco_data(self, data: mjx.Data) -> mujoco.MjData:
+        """A MuJoCo C copy of one episode's ``data`` (unbatched): joints, controls, door-frame
+        placement and active constraints (locks, grasp), kinematics computed; for
+        ``step_mujoco``."""
+        d = mujoco.MjData(self.mj_model)
+        d.qpos[:] = np.asarray(data.qpos)
+        d.ctrl[:] = np.asarray(data.ctrl)
+        d.mocap_pos[:] = np.asarray(data.mocap_pos)
+        d.eq_active[:] = np.asarray(data.eq_active)
+        mujoco.mj_forward(self.mj_model, d)
+        return d
+
     def step_mujoco(self, d: mujoco.MjData, action: np.ndarray, grasped: bool) -> bool:
         """The same control step in MuJoCo C (float64, in place on ``d``): clipped targets,
         ``substeps`` x ``mj_step``, then the grasp rule on measured state, written out in numpy

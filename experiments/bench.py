@@ -186,11 +186,7 @@ def bench_mjc(steps):
     """MuJoCo C, single thread, the same scene and controls (serial: batch B costs B times)."""
     env = DoorEnv(_config(render=False))
     m = env.mj_model
-    d = mujoco.MjData(m)
-    state = jax.tree_util.tree_map(lambda x: x[0], _reset_batch(env, 1))
-    d.qpos[:] = np.asarray(state.data.qpos)
-    d.mocap_pos[:] = np.asarray(state.data.mocap_pos)
-    d.eq_active[:] = np.asarray(state.data.eq_active)
+    d = env.mujoco_data(jax.tree_util.tree_map(lambda x: x[0], _reset_batch(env, 1)).data)
     acts = np.asarray(_hold_actions(env, steps))
     t0 = time.perf_counter()
     for a in acts:
@@ -371,13 +367,7 @@ def bench_reference(model_names, steps, image_size):
                                                        {"image": image, "joints": joints}, key)
             return carry, action
 
-        state = env.reset(jax.random.PRNGKey(0), 0)
-        d = mujoco.MjData(m)
-        d.qpos[:] = np.asarray(state.data.qpos)
-        d.ctrl[:] = np.asarray(state.data.ctrl)
-        d.mocap_pos[:] = np.asarray(state.data.mocap_pos)
-        d.eq_active[:] = np.asarray(state.data.eq_active)
-        mujoco.mj_forward(m, d)
+        d = env.mujoco_data(env.reset(jax.random.PRNGKey(0), 0).data)
         carry = models.init_carry(spec.model)
         key = jax.random.PRNGKey(3)
 

@@ -81,6 +81,12 @@ def test_mjx_matches_mujoco_c_on_blocked_door(env):
     ref = c_rollout(env, demos["reset_keys"][demo], k, demos["actions"][demo],
                     np.asarray(state.data.mocap_pos), np.asarray(state.data.qpos))
     np.testing.assert_allclose(rep["qpos"][3 * demo + k], ref["qpos"], atol=5e-3)
+    # the C copy of the reset state (used by the benchmark's C loops): same locks and pose
+    d = env.mujoco_data(state.data)
+    assert [bool(d.eq_active[lock]) for lock in env.lock_ids] == [j != k for j in range(3)]
+    assert not d.eq_active[env.grasp_id]
+    np.testing.assert_array_equal(d.qpos, np.asarray(state.data.qpos))
+    np.testing.assert_allclose(d.xpos, np.asarray(state.data.xpos), atol=1e-5)
 
 
 def test_each_door_opens_only_under_its_own_demo(env):
