@@ -321,8 +321,9 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     trained_variants = {}  # label -> (cfg, final params [S, ...])
     for label, over in train_sweep:
         t0 = phase(f"train:fsrnn {label}")
-        params, _ = MS.train_seeds(x, variant(over), tcfg, rc.seeds, rc.ckpt_every)
-        trained_variants[label] = (variant(over), _stack_np(params))
+        vcfg = variant(over)
+        params, _ = MS.train_seeds(x, vcfg, tcfg, rc.seeds, rc.ckpt_every)
+        trained_variants[label] = (vcfg, _stack_np(params))
         path = os.path.join(work, "ckpt", f"fsrnn_train_sweep{len(trained_variants)}.npz")
         save_checkpoints(path, {rc.epochs: trained_variants[label][1]})
         done(f"train:fsrnn {label}", t0)
