@@ -49,10 +49,13 @@ def run_variant(name: str, timeout: float) -> dict:
         except subprocess.TimeoutExpired:
             rc, err = "timeout", ""
         wall = time.perf_counter() - t0
-        rows = json.load(open(out))["rows"] if os.path.exists(out) else []
-    tail = "" if rc == 0 else err.strip().splitlines()[-1:] or [""]
+        rows = []
+        if os.path.exists(out):  # bench writes it after every row: kept if cut short
+            with open(out) as f:
+                rows = json.load(f)["rows"]
+    error = "" if rc == 0 else (err.strip().splitlines() or [""])[-1]
     return dict(variant=name, xla_flags=flags, substep_unroll=unroll, rc=rc, wall_s=round(wall, 1),
-                rows=rows, error=tail[0] if tail else "")
+                rows=rows, error=error)
 
 
 def summary_line(res: dict) -> str:
