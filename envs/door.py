@@ -38,6 +38,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs import camera as camera_lib
+from envs.fixed_loops import fixed_trip_loops
 
 DOOR_TYPES: tuple[str, ...] = ("push", "pull", "slide")
 ASSET_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "door.xml")
@@ -47,6 +48,7 @@ ARM_JOINTS: tuple[str, ...] = ("yaw", "shoulder", "elbow", "wrist", "finger")
 DOOR_JOINTS: tuple[str, ...] = ("door_push", "door_pull", "door_slide")
 LOCKS: tuple[str, ...] = ("lock_push", "lock_pull", "lock_slide")
 GRASP_EQ = "grasp"
+SOLVER_LOOPS: tuple[str, ...] = ("while", "fixed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +80,11 @@ class DoorConfig:
     # is a device loop iteration, which costs launch latency at GPU batch 1), for a longer
     # compile. 1 = a rolled loop.
     substep_unroll: int = 1
+    # How the solver's convergence loop runs: "while" (MJX's lax.while_loop, which stops at
+    # convergence but, on a GPU, waits on the host for its predicate every trip) or "fixed"
+    # (exactly solver_iterations guarded trips, no host round trip, same results; see
+    # envs/fixed_loops.py).
+    solver_loop: str = "while"
     camera: camera_lib.CameraConfig = camera_lib.CameraConfig()
 
     @property
@@ -176,7 +183,15 @@ class DoorEnv:
     """
 
     def __init__(self, config: DoorConfig = DoorConfig()):
+        if config.solver_loop not in SOLVER_LOOPS:
+            raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got "
+                             f"{config.solver_loop!r}")
+        if not isinstance(config.substep_unroll, int) or config.substep_unroll < 1:
+            raise ValueError(
+                f"substep_unroll must be an int >= 1, got {config.substep_unroll!r}")
         self.config = config
+        self._substep = (mjx.step if config.solver_loop == "while"
+                         else fixed_trip_loops(mjx.step, config.solver_iterations))
         self.mj_model = load_mj_model(config)
         self.mjx_model = mjx.put_model(self.mj_model)
         m = self.mj_model
@@ -354,7 +369,7 @@ class DoorEnv:
         m = self.world_model(state.data)
         ctrl = jnp.clip(action.astype(jnp.float32), self._low, self._high)
         data = state.data.replace(ctrl=ctrl)
-        data = jax.lax.fori_loop(0, self.config.substeps, lambda _, d: mjx.step(m, d), data,
+        data = jax.lax.fori_loop(0, self.config.substeps, lambda _, d: self._substep(m, d), data,
                                  unroll=self.config.substep_unroll)
         # mjx.step leaves kinematics at the pre-integration state; refresh for obs and grasp.
         data = mjx.kinematics(m, data)

@@ -51,7 +51,7 @@ import numpy as np
 
 from envs import camera as camera_lib
 from envs import expert as expert_lib
-from envs.door import DoorConfig, DoorEnv
+from envs.door import SOLVER_LOOPS, DoorConfig, DoorEnv
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import api, closed_loop, models
 from fsrnn_jax import foresight as fs
@@ -75,7 +75,7 @@ def _median_time(fn, reps: int) -> tuple[float, float]:
 
 
 COMPILE_THREADS = 1  # --compile-threads
-BASE_CONFIG = DoorConfig()  # --substep-unroll
+BASE_CONFIG = DoorConfig()  # --substep-unroll, --solver-loop
 
 
 def _config(**changes) -> DoorConfig:
@@ -590,12 +590,15 @@ def main(argv=None):
                    "time (default 1: sequential)")
     p.add_argument("--substep-unroll", type=int, default=1, help="DoorConfig.substep_unroll "
                    "for every section (same physics, fewer loop trips)")
+    p.add_argument("--solver-loop", default="while", choices=SOLVER_LOOPS,
+                   help="DoorConfig.solver_loop for every section ('fixed': the solver's "
+                   "convergence loop as a fixed-trip loop, same results)")
     args = p.parse_args(argv)
     if args.substep_unroll < 1:
         p.error("--substep-unroll must be >= 1")
     global COMPILE_THREADS, BASE_CONFIG
     COMPILE_THREADS = args.compile_threads
-    BASE_CONFIG = DoorConfig(substep_unroll=args.substep_unroll)
+    BASE_CONFIG = DoorConfig(substep_unroll=args.substep_unroll, solver_loop=args.solver_loop)
     if args.from_json:
         with open(args.from_json) as f:
             saved = json.load(f)
@@ -630,7 +633,7 @@ def main(argv=None):
     command = "python -m experiments.bench " + " ".join(argv if argv is not None else sys.argv[1:])
     notes = [f"physics rollouts: {steps} control steps x {cfg.substeps} substeps (solver "
              f"iterations {cfg.solver_iterations}, ls_iterations {cfg.ls_iterations}, substep "
-             f"unroll {cfg.substep_unroll}); median "
+             f"unroll {cfg.substep_unroll}, solver loop {cfg.solver_loop}); median "
              f"of {reps} runs after an AOT compile and a warm-up run",
              f"fused closed loop: randomly initialised default-size policies (cost does not "
              f"depend on the weights), {eval_steps}-step episodes",

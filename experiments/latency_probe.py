@@ -2,15 +2,17 @@
 
 At batch 1 a GPU control step is bound by kernel launches and device-loop trips, not FLOPs, so
 the levers are how XLA runs loops (CUDA-graph command buffers, incl. conditional nodes for
-while loops) and how many loop trips the program has (unrolling the physics substeps). XLA reads
-its flags once per process, so each variant runs `experiments.bench --sections physics,latency
---batches 1` in its own subprocess (no persistent cache: a cached executable could come from
-another variant's flags) and the rows are collected into one table.
+while loops), how many loop trips the program has (unrolling the physics substeps) and whether
+a loop waits on the host for its predicate (the solver's convergence loop, `--solver-loop
+fixed`). XLA reads its flags once per process, so each variant runs `experiments.bench
+--sections physics,latency --batches 1` in its own subprocess (no persistent cache: a cached
+executable could come from another variant's flags) and the rows are collected into one table.
 
-    python -m experiments.latency_probe [--variants default,unroll10,...] [--json FILE]
+    python -m experiments.latency_probe [--variants default,unroll10,...] [--sections physics]
+        [--json FILE]
 
-The default variants (the same-machine A/B that BENCHMARKS.md still lacks) take ~10 min on a GPU,
-mostly compiles; run them as one device call: `timeout 590 python -m experiments.latency_probe`.
+Physics and latency for three variants take ~10 min on a GPU, mostly compiles; physics alone
+is a fraction of that.
 """
 from __future__ import annotations
 
@@ -24,23 +26,27 @@ import time
 
 _CMDBUF_LOOPS = ("--xla_gpu_enable_command_buffer="
                  "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL")
-VARIANTS = {  # name -> (extra XLA_FLAGS, --substep-unroll)
-    "default": ("", 1),
-    "no_command_buffers": ("--xla_gpu_enable_command_buffer=", 1),
-    "command_buffer_loops": (_CMDBUF_LOOPS, 1),
-    "unroll10": ("", 10),
-    "command_buffer_loops+unroll10": (_CMDBUF_LOOPS, 10),
+VARIANTS = {  # name -> (extra XLA_FLAGS, --substep-unroll, --solver-loop)
+    "default": ("", 1, "while"),
+    "no_command_buffers": ("--xla_gpu_enable_command_buffer=", 1, "while"),
+    "command_buffer_loops": (_CMDBUF_LOOPS, 1, "while"),
+    "unroll10": ("", 10, "while"),
+    "command_buffer_loops+unroll10": (_CMDBUF_LOOPS, 10, "while"),
+    "fixed_solver": ("", 1, "fixed"),
+    "fixed_solver+command_buffer_loops": (_CMDBUF_LOOPS, 1, "fixed"),
+    "fixed_solver+command_buffer_loops+unroll10": (_CMDBUF_LOOPS, 10, "fixed"),
 }
 
 
-def run_variant(name: str, timeout: float) -> dict:
-    flags, unroll = VARIANTS[name]
+def run_variant(name: str, timeout: float, sections: str = "physics,latency") -> dict:
+    flags, unroll, solver_loop = VARIANTS[name]
     env = dict(os.environ)
     env["XLA_FLAGS"] = " ".join(f for f in (env.get("XLA_FLAGS", ""), flags) if f)
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "b.json")
-        cmd = [sys.executable, "-m", "experiments.bench", "--sections", "physics,latency",
+        cmd = [sys.executable, "-m", "experiments.bench", "--sections", sections,
                "--batches", "1", "--cache", "", "--substep-unroll", str(unroll),
+               "--solver-loop", solver_loop,
                "--out", os.path.join(tmp, "b.md"), "--json", out]
         t0 = time.perf_counter()
         try:
@@ -54,8 +60,8 @@ def run_variant(name: str, timeout: float) -> dict:
             with open(out) as f:
                 rows = json.load(f)["rows"]
     error = "" if rc == 0 else (err.strip().splitlines() or [""])[-1]
-    return dict(variant=name, xla_flags=flags, substep_unroll=unroll, rc=rc, wall_s=round(wall, 1),
-                rows=rows, error=error)
+    return dict(variant=name, xla_flags=flags, substep_unroll=unroll, solver_loop=solver_loop,
+                rc=rc, wall_s=round(wall, 1), rows=rows, error=error)
 
 
 def summary_line(res: dict) -> str:
@@ -79,6 +85,9 @@ def main(argv=None):
     p.add_argument("--variants", default="default,command_buffer_loops,unroll10")
     p.add_argument("--json", default=None)
     p.add_argument("--timeout", type=float, default=190.0, help="seconds per variant")
+    p.add_argument("--sections", default="physics,latency",
+                   help="bench sections per variant (physics alone compiles in a fraction of "
+                   "the time)")
     args = p.parse_args(argv)
     names = args.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]
@@ -86,7 +95,7 @@ def main(argv=None):
         p.error(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
     results = []
     for name in names:
-        results.append(run_variant(name, args.timeout))
+        results.append(run_variant(name, args.timeout, args.sections))
         print(summary_line(results[-1]), flush=True)
         if args.json:
             with open(args.json, "w") as f:

@@ -1,0 +1,156 @@
+"""Where a physics control step's wall time goes on the device: kernels, host round trips, gaps.
+
+Runs bench's physics rollout (`steps` control steps of the door scene in one jitted scan,
+camera off) under the JAX profiler and reads the trace back with `jax.profiler.ProfileData`.
+Per control step it reports the wall time, the number of device kernels and of device-to-host
+copies (each data-dependent while-loop trip copies its predicate to the host), the time the
+device was busy (union of kernel intervals) and so the time it sat idle between launches. On a
+launch-bound step, busy << wall and the levers are fewer launches (CUDA graphs, fusion, fewer
+loop trips), not fewer FLOPs.
+
+    python -m experiments.profile_step [--batch 1] [--steps 20] [--solver-loop fixed]
+        [--substep-unroll N] [--jsonl FILE] [--trace-dir DIR]
+
+XLA_FLAGS from the environment apply, so the same command A/Bs command-buffer flags. On a CPU
+there is no device plane in the trace; the script says so and reports the wall time only.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import json
+import os
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+from envs.door import SOLVER_LOOPS, DoorConfig, DoorEnv
+from experiments import bench
+
+
+def physics_rollout(config: DoorConfig, batch: int, steps: int):
+    """(jitted rollout, its argument): `steps` control steps of `batch` worlds, camera off."""
+    env = DoorEnv(config)
+    acts = bench._hold_actions(env, steps)
+
+    @jax.jit
+    def rollout(states):
+        def body(s, a):
+            return jax.vmap(env.step, in_axes=(0, None))(s, a), ()
+        return jax.lax.scan(body, states, acts)[0].data.qpos
+
+    return rollout, bench._reset_batch(env, batch)
+
+
+def _union_ns(intervals: list[tuple[float, float]]) -> float:
+    """Total length of the union of [start, end) intervals."""
+    total, end = 0.0, -np.inf
+    for s, e in sorted(intervals):
+        if e <= end:
+            continue
+        total += e - max(s, end)
+        end = e
+    return total
+
+
+def device_events(xplane_path: str) -> list[tuple[str, float, float]]:
+    """(name, start_ns, duration_ns) of every event on the GPU planes' stream lines."""
+    from jax.profiler import ProfileData
+    out = []
+    for plane in ProfileData.from_file(xplane_path).planes:
+        if not plane.name.startswith("/device:GPU"):
+            continue
+        for line in plane.lines:
+            if not line.name.startswith("Stream"):
+                continue
+            out.extend((e.name, e.start_ns, e.duration_ns) for e in line.events)
+    return out
+
+
+def _is_d2h(name: str) -> bool:
+    low = name.lower()  # CUPTI spells it "MemcpyDtoH", "Memcpy D2H" or "Device -> Pinned"
+    return "dtoh" in low or "d2h" in low or "device -> p" in low
+
+
+def summarize(events: list[tuple[str, float, float]], calls: int, steps: int,
+              top: int = 8) -> dict:
+    """Per-control-step counts and times from `calls` profiled rollouts of `steps` steps."""
+    n = calls * steps
+    copies = [e for e in events if "memcpy" in e[0].lower() or "memset" in e[0].lower()]
+    kernels = [e for e in events if e not in copies]
+    d2h = [e for e in copies if _is_d2h(e[0])]
+    by_name = collections.Counter()
+    count = collections.Counter()
+    for name, _, dur in kernels:
+        by_name[name] += dur
+        count[name] += 1
+    busy = _union_ns([(s, s + d) for _, s, d in events])
+    return dict(
+        kernels_per_step=len(kernels) / n, d2h_copies_per_step=len(d2h) / n,
+        copies_per_step=len(copies) / n, busy_ms_per_step=busy / n / 1e6,
+        top_kernels=[dict(name=k[:80], ms_per_step=v / n / 1e6, per_step=count[k] / n)
+                     for k, v in by_name.most_common(top)])
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--steps", type=int, default=20, help="control steps per rollout")
+    p.add_argument("--calls", type=int, default=3, help="profiled rollouts")
+    p.add_argument("--solver-loop", default="while", choices=SOLVER_LOOPS)
+    p.add_argument("--substep-unroll", type=int, default=1)
+    p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
+    p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
+    args = p.parse_args(argv)
+    if args.batch < 1 or args.steps < 1 or args.calls < 1 or args.substep_unroll < 1:
+        p.error("--batch, --steps, --calls and --substep-unroll must be >= 1")
+    cfg = DoorConfig(render=False, solver_loop=args.solver_loop,
+                     substep_unroll=args.substep_unroll)
+    rollout, states = physics_rollout(cfg, args.batch, args.steps)
+    t0 = time.perf_counter()
+    compiled = rollout.lower(states).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(states))
+    walls = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(states))
+        walls.append(time.perf_counter() - t0)
+    wall_ms = float(np.median(walls)) / args.steps * 1e3
+
+    trace_dir = args.trace_dir or tempfile.mkdtemp(prefix="profile_step_")
+    with jax.profiler.trace(trace_dir):
+        for _ in range(args.calls):
+            jax.block_until_ready(compiled(states))
+    paths = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
+    events = device_events(sorted(paths)[-1]) if paths else []
+    res = dict(device=str(jax.devices()[0].device_kind), batch=args.batch, steps=args.steps,
+               solver_loop=args.solver_loop, substep_unroll=args.substep_unroll,
+               xla_flags=os.environ.get("XLA_FLAGS", ""),
+               compile_s=round(compile_s, 1), wall_ms_per_step=wall_ms,
+               substeps=cfg.substeps)
+    if events:
+        res.update(summarize(events, args.calls, args.steps))
+        res["idle_ms_per_step"] = wall_ms - res["busy_ms_per_step"]
+    else:
+        res["note"] = "no device stream events in the trace (CPU backend, or no CUPTI)"
+    print(f"{res['device']} batch {args.batch}, solver loop {args.solver_loop}, unroll "
+          f"{args.substep_unroll}: {wall_ms:.3f} ms/control step wall (compile {compile_s:.0f} s)")
+    if events:
+        print(f"  per control step: {res['kernels_per_step']:.0f} kernels, "
+              f"{res['d2h_copies_per_step']:.1f} device-to-host copies, device busy "
+              f"{res['busy_ms_per_step']:.3f} ms, idle {res['idle_ms_per_step']:.3f} ms")
+        for k in res["top_kernels"]:
+            print(f"    {k['ms_per_step']:.4f} ms  x{k['per_step']:.0f}  {k['name']}")
+    else:
+        print("  " + res["note"])
+    if args.jsonl:
+        with open(args.jsonl, "a") as f:
+            f.write(json.dumps(res) + "\n")
+
+
+if __name__ == "__main__":
+    main()
