@@ -38,7 +38,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs import camera as camera_lib
-from envs.fixed_loops import fixed_trip_loops
+from envs import step_rewrites
 
 DOOR_TYPES: tuple[str, ...] = ("push", "pull", "slide")
 ASSET_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "door.xml")
@@ -49,6 +49,7 @@ DOOR_JOINTS: tuple[str, ...] = ("door_push", "door_pull", "door_slide")
 LOCKS: tuple[str, ...] = ("lock_push", "lock_pull", "lock_slide")
 GRASP_EQ = "grasp"
 SOLVER_LOOPS: tuple[str, ...] = ("while", "fixed")
+LINALG: tuple[str, ...] = ("library", "unrolled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,11 +81,14 @@ class DoorConfig:
     # is a device loop iteration, which costs launch latency at GPU batch 1), for a longer
     # compile. 1 = a rolled loop.
     substep_unroll: int = 1
-    # How the solver's convergence loop runs: "while" (MJX's lax.while_loop, which stops at
-    # convergence but, on a GPU, waits on the host for its predicate every trip) or "fixed"
-    # (exactly solver_iterations guarded trips, no host round trip, same results; see
-    # envs/fixed_loops.py).
+    # Trace-time rewrites of mjx.step for launch-bound GPU batches (envs/step_rewrites.py).
+    # solver_loop: "while" (MJX's lax.while_loop: stops at convergence but, on a GPU, waits on
+    # the host for its predicate every trip) or "fixed" (exactly solver_iterations guarded
+    # trips; same results). linalg: "library" (cuSOLVER/LAPACK Cholesky and triangular solves)
+    # or "unrolled" (the nv x nv factorisations written out so XLA fuses them; same maths,
+    # float32 rounding differences).
     solver_loop: str = "while"
+    linalg: str = "library"
     camera: camera_lib.CameraConfig = camera_lib.CameraConfig()
 
     @property
@@ -186,14 +190,20 @@ class DoorEnv:
         if config.solver_loop not in SOLVER_LOOPS:
             raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got "
                              f"{config.solver_loop!r}")
+        if config.linalg not in LINALG:
+            raise ValueError(f"linalg must be one of {LINALG}, got {config.linalg!r}")
         if not isinstance(config.substep_unroll, int) or config.substep_unroll < 1:
             raise ValueError(
                 f"substep_unroll must be an int >= 1, got {config.substep_unroll!r}")
         self.config = config
-        self._substep = (mjx.step if config.solver_loop == "while"
-                         else fixed_trip_loops(mjx.step, config.solver_iterations))
         self.mj_model = load_mj_model(config)
         self.mjx_model = mjx.put_model(self.mj_model)
+        self._substep = mjx.step
+        if config.solver_loop != "while" or config.linalg != "library":
+            self._substep = step_rewrites.rewrite(
+                mjx.step,
+                while_trips=config.solver_iterations if config.solver_loop == "fixed" else None,
+                unroll_linalg=self.mj_model.nv if config.linalg == "unrolled" else 0)
         m = self.mj_model
         J = mujoco.mjtObj
         self.arm_joint_ids = np.array([_id(m, J.mjOBJ_JOINT, n) for n in ARM_JOINTS])

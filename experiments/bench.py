@@ -51,7 +51,7 @@ import numpy as np
 
 from envs import camera as camera_lib
 from envs import expert as expert_lib
-from envs.door import SOLVER_LOOPS, DoorConfig, DoorEnv
+from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import api, closed_loop, models
 from fsrnn_jax import foresight as fs
@@ -75,7 +75,7 @@ def _median_time(fn, reps: int) -> tuple[float, float]:
 
 
 COMPILE_THREADS = 1  # --compile-threads
-BASE_CONFIG = DoorConfig()  # --substep-unroll, --solver-loop
+BASE_CONFIG = DoorConfig()  # --substep-unroll, --solver-loop, --linalg
 
 
 def _config(**changes) -> DoorConfig:
@@ -593,12 +593,16 @@ def main(argv=None):
     p.add_argument("--solver-loop", default="while", choices=SOLVER_LOOPS,
                    help="DoorConfig.solver_loop for every section ('fixed': the solver's "
                    "convergence loop as a fixed-trip loop, same results)")
+    p.add_argument("--linalg", default="library", choices=LINALG,
+                   help="DoorConfig.linalg for every section ('unrolled': the physics' small "
+                   "factorisations written out for XLA to fuse)")
     args = p.parse_args(argv)
     if args.substep_unroll < 1:
         p.error("--substep-unroll must be >= 1")
     global COMPILE_THREADS, BASE_CONFIG
     COMPILE_THREADS = args.compile_threads
-    BASE_CONFIG = DoorConfig(substep_unroll=args.substep_unroll, solver_loop=args.solver_loop)
+    BASE_CONFIG = DoorConfig(substep_unroll=args.substep_unroll, solver_loop=args.solver_loop,
+                             linalg=args.linalg)
     if args.from_json:
         with open(args.from_json) as f:
             saved = json.load(f)
@@ -633,7 +637,8 @@ def main(argv=None):
     command = "python -m experiments.bench " + " ".join(argv if argv is not None else sys.argv[1:])
     notes = [f"physics rollouts: {steps} control steps x {cfg.substeps} substeps (solver "
              f"iterations {cfg.solver_iterations}, ls_iterations {cfg.ls_iterations}, substep "
-             f"unroll {cfg.substep_unroll}, solver loop {cfg.solver_loop}); median "
+             f"unroll {cfg.substep_unroll}, solver loop {cfg.solver_loop}, linalg {cfg.linalg}); "
+             f"median "
              f"of {reps} runs after an AOT compile and a warm-up run",
              f"fused closed loop: randomly initialised default-size policies (cost does not "
              f"depend on the weights), {eval_steps}-step episodes",

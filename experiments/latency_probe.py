@@ -26,27 +26,27 @@ import time
 
 _CMDBUF_LOOPS = ("--xla_gpu_enable_command_buffer="
                  "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL")
-VARIANTS = {  # name -> (extra XLA_FLAGS, --substep-unroll, --solver-loop)
-    "default": ("", 1, "while"),
-    "no_command_buffers": ("--xla_gpu_enable_command_buffer=", 1, "while"),
-    "command_buffer_loops": (_CMDBUF_LOOPS, 1, "while"),
-    "unroll10": ("", 10, "while"),
-    "command_buffer_loops+unroll10": (_CMDBUF_LOOPS, 10, "while"),
-    "fixed_solver": ("", 1, "fixed"),
-    "fixed_solver+command_buffer_loops": (_CMDBUF_LOOPS, 1, "fixed"),
-    "fixed_solver+command_buffer_loops+unroll10": (_CMDBUF_LOOPS, 10, "fixed"),
+VARIANTS = {  # name -> (extra XLA_FLAGS, --substep-unroll, --solver-loop, --linalg)
+    "default": ("", 1, "while", "library"),
+    "no_command_buffers": ("--xla_gpu_enable_command_buffer=", 1, "while", "library"),
+    "command_buffer_loops": (_CMDBUF_LOOPS, 1, "while", "library"),
+    "unroll10": ("", 10, "while", "library"),
+    "command_buffer_loops+unroll10": (_CMDBUF_LOOPS, 10, "while", "library"),
+    "fixed_solver": ("", 1, "fixed", "library"),
+    "unrolled_linalg": ("", 1, "while", "unrolled"),
+    "fixed_solver+unrolled_linalg": ("", 1, "fixed", "unrolled"),
 }
 
 
 def run_variant(name: str, timeout: float, sections: str = "physics,latency") -> dict:
-    flags, unroll, solver_loop = VARIANTS[name]
+    flags, unroll, solver_loop, linalg = VARIANTS[name]
     env = dict(os.environ)
     env["XLA_FLAGS"] = " ".join(f for f in (env.get("XLA_FLAGS", ""), flags) if f)
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "b.json")
         cmd = [sys.executable, "-m", "experiments.bench", "--sections", sections,
                "--batches", "1", "--cache", "", "--substep-unroll", str(unroll),
-               "--solver-loop", solver_loop,
+               "--solver-loop", solver_loop, "--linalg", linalg,
                "--out", os.path.join(tmp, "b.md"), "--json", out]
         t0 = time.perf_counter()
         try:
@@ -61,7 +61,7 @@ def run_variant(name: str, timeout: float, sections: str = "physics,latency") ->
                 rows = json.load(f)["rows"]
     error = "" if rc == 0 else (err.strip().splitlines() or [""])[-1]
     return dict(variant=name, xla_flags=flags, substep_unroll=unroll, solver_loop=solver_loop,
-                rc=rc, wall_s=round(wall, 1), rows=rows, error=error)
+                linalg=linalg, rc=rc, wall_s=round(wall, 1), rows=rows, error=error)
 
 
 def summary_line(res: dict) -> str:

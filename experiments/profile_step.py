@@ -8,7 +8,7 @@ device was busy (union of kernel intervals) and so the time it sat idle between 
 launch-bound step, busy << wall and the levers are fewer launches (CUDA graphs, fusion, fewer
 loop trips), not fewer FLOPs.
 
-    python -m experiments.profile_step [--batch 1] [--steps 20] [--solver-loop fixed]
+    python -m experiments.profile_step [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled]
         [--substep-unroll N] [--jsonl FILE] [--trace-dir DIR]
 
 XLA_FLAGS from the environment apply, so the same command A/Bs command-buffer flags. On a CPU
@@ -27,7 +27,7 @@ import time
 import jax
 import numpy as np
 
-from envs.door import SOLVER_LOOPS, DoorConfig, DoorEnv
+from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv
 from experiments import bench
 
 
@@ -101,13 +101,14 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=20, help="control steps per rollout")
     p.add_argument("--calls", type=int, default=3, help="profiled rollouts")
     p.add_argument("--solver-loop", default="while", choices=SOLVER_LOOPS)
+    p.add_argument("--linalg", default="library", choices=LINALG)
     p.add_argument("--substep-unroll", type=int, default=1)
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
     p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
     args = p.parse_args(argv)
     if args.batch < 1 or args.steps < 1 or args.calls < 1 or args.substep_unroll < 1:
         p.error("--batch, --steps, --calls and --substep-unroll must be >= 1")
-    cfg = DoorConfig(render=False, solver_loop=args.solver_loop,
+    cfg = DoorConfig(render=False, solver_loop=args.solver_loop, linalg=args.linalg,
                      substep_unroll=args.substep_unroll)
     rollout, states = physics_rollout(cfg, args.batch, args.steps)
     t0 = time.perf_counter()
@@ -128,7 +129,8 @@ def main(argv=None):
     paths = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
     events = device_events(sorted(paths)[-1]) if paths else []
     res = dict(device=str(jax.devices()[0].device_kind), batch=args.batch, steps=args.steps,
-               solver_loop=args.solver_loop, substep_unroll=args.substep_unroll,
+               solver_loop=args.solver_loop, linalg=args.linalg,
+               substep_unroll=args.substep_unroll,
                xla_flags=os.environ.get("XLA_FLAGS", ""),
                compile_s=round(compile_s, 1), wall_ms_per_step=wall_ms,
                substeps=cfg.substeps)
@@ -137,8 +139,9 @@ def main(argv=None):
         res["idle_ms_per_step"] = wall_ms - res["busy_ms_per_step"]
     else:
         res["note"] = "no device stream events in the trace (CPU backend, or no CUPTI)"
-    print(f"{res['device']} batch {args.batch}, solver loop {args.solver_loop}, unroll "
-          f"{args.substep_unroll}: {wall_ms:.3f} ms/control step wall (compile {compile_s:.0f} s)")
+    print(f"{res['device']} batch {args.batch}, solver loop {args.solver_loop}, linalg "
+          f"{args.linalg}, unroll {args.substep_unroll}: {wall_ms:.3f} ms/control step wall "
+          f"(compile {compile_s:.0f} s)")
     if events:
         print(f"  per control step: {res['kernels_per_step']:.0f} kernels, "
               f"{res['d2h_copies_per_step']:.1f} device-to-host copies, device busy "

@@ -8,7 +8,7 @@ import pytest
 
 from conftest_env import expert_demos
 from envs.door import DoorConfig, DoorEnv, rollout_actions
-from envs.fixed_loops import count_while_loops, fixed_trip_loops
+from envs.step_rewrites import count_while_loops, fixed_trip_loops
 
 TOL = 1e-6
 
