@@ -11,14 +11,17 @@ prof() {  # prof SECONDS XLA_FLAGS profile_step-args...  (a hang prints its Pyth
   XLA_FLAGS="$flags" timeout -s ABRT "$secs" python3 -X faulthandler -m experiments.profile_step \
     --jsonl "$OUT/profile.jsonl" "$@" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE|warp"
 }
+# XLA GPU fully unrolls small known-trip-count loops; nested ones multiply the program size
+NO_UNROLL="--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_NO_UNROLL"
 case "${1:-profile}" in
   profile)
-    prof 120 "" --solver-loop while
-    prof 120 "" --linalg unrolled
-    prof 150 "" --batch 4096 --steps 10 --calls 2
-    prof 150 "" --batch 4096 --steps 10 --calls 2 --linalg unrolled
-    prof 150 "" --substep-unroll 10 --linalg unrolled
-    prof 200 "" --solver-loop fixed --linalg unrolled
+    prof 100 "" --solver-loop while
+    prof 100 "" --linalg unrolled
+    prof 120 "" --batch 4096 --steps 10 --calls 2
+    prof 120 "" --batch 4096 --steps 10 --calls 2 --linalg unrolled
+    prof 90 "$NO_UNROLL" --solver-loop fixed --linalg unrolled
+    prof 90 "" --solver-loop fixed --linalg unrolled
+    prof 120 "" --substep-unroll 10 --linalg unrolled
     ;;
   latency)
     timeout 580 python3 -m experiments.latency_probe --variants "${2:-default,fixed_solver}" \

@@ -1,4 +1,4 @@
-"""fixed_trip_loops against plain Python loops, and the door physics with the solver's loop fixed."""
+"""step_rewrites against plain Python loops and numpy, and the door physics rewritten."""
 import dataclasses
 
 import jax
@@ -8,7 +8,7 @@ import pytest
 
 from conftest_env import expert_demos
 from envs.door import DoorConfig, DoorEnv, rollout_actions
-from envs.step_rewrites import count_while_loops, fixed_trip_loops
+from envs.step_rewrites import count_primitives, count_while_loops, fixed_trip_loops, rewrite
 
 TOL = 1e-6
 
@@ -64,16 +64,54 @@ def test_the_rewritten_function_has_no_while_loop_and_keeps_pytrees():
 
 
 def test_bad_trips_and_hidden_loops_raise():
-    with pytest.raises(ValueError, match="trips must be an int >= 1"):
+    with pytest.raises(ValueError, match="while_trips must be None or an int >= 1"):
         fixed_trip_loops(newton_sqrt, 0)
-    with pytest.raises(ValueError, match="trips must be an int >= 1"):
+    with pytest.raises(ValueError, match="while_trips must be None or an int >= 1"):
         fixed_trip_loops(newton_sqrt, 2.0)
+    with pytest.raises(ValueError, match="unroll_linalg must be an int >= 0"):
+        rewrite(newton_sqrt, unroll_linalg=-1)
 
     def loop_in_cond(a):
         return jax.lax.cond(a > 0, lambda v: newton_sqrt(v)[0], lambda v: v, a)
 
     with pytest.raises(NotImplementedError, match="inside a 'cond'"):
         fixed_trip_loops(loop_in_cond, 5)(jnp.float32(2.0))
+
+
+def test_unrolled_cholesky_and_triangular_solves_match_numpy_under_vmap():
+    """cho_factor / cho_solve / solve_triangular (all four triangle x transpose cases) written out
+    agree with float64 numpy on random SPD matrices; larger matrices keep the library call."""
+    rng = np.random.default_rng(0)
+    g = rng.normal(size=(5, 8, 8))
+    spd = (g @ np.swapaxes(g, -1, -2) + 8 * np.eye(8)).astype(np.float32)
+    rhs = rng.normal(size=(5, 8, 3)).astype(np.float32)
+
+    def fn(a, b):
+        c = jax.scipy.linalg.cho_factor(a)
+        tri = jnp.tril(a)
+        outs = [jax.scipy.linalg.cho_solve(c, b)]
+        for lower in (True, False):
+            for trans in (0, 1):
+                m = tri if lower else tri.T
+                outs.append(jax.scipy.linalg.solve_triangular(m, b, lower=lower, trans=trans))
+        return jnp.linalg.cholesky(a), outs
+
+    fused = rewrite(fn, unroll_linalg=8)
+    assert count_primitives(fn, spd[0], rhs[0])["cholesky"] == 2
+    assert count_primitives(fused, spd[0], rhs[0]) == {"while": 0, "cholesky": 0,
+                                                       "triangular_solve": 0}
+    assert count_primitives(rewrite(fn, unroll_linalg=7), spd[0], rhs[0])["cholesky"] == 2
+    chol, outs = jax.jit(jax.vmap(fused))(spd, rhs)
+    a64, b64 = spd.astype(np.float64), rhs.astype(np.float64)
+    np.testing.assert_allclose(chol, np.linalg.cholesky(a64), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(outs[0], np.linalg.solve(a64, b64), rtol=1e-4, atol=1e-5)
+    k = 1
+    for lower in (True, False):
+        for trans in (0, 1):
+            m = np.tril(a64) if lower else np.swapaxes(np.tril(a64), -1, -2)
+            m = np.swapaxes(m, -1, -2) if trans else m
+            np.testing.assert_allclose(outs[k], np.linalg.solve(m, b64), rtol=1e-4, atol=1e-5)
+            k += 1
 
 
 def test_door_physics_with_the_fixed_solver_loop_matches_the_while_loop():
@@ -84,15 +122,23 @@ def test_door_physics_with_the_fixed_solver_loop_matches_the_while_loop():
     types = jnp.asarray([0, 1], jnp.int32)
     actions = jnp.asarray(demos["actions"][[0, 0]])
     out = {}
-    for loop in ("while", "fixed"):
-        env = DoorEnv(DoorConfig(image_size=16, render=False, solver_loop=loop))
-        n_while = count_while_loops(env.step, env.reset(jax.random.PRNGKey(0), 0),
-                                    jnp.zeros(env.action_size))
-        assert n_while == (1 if loop == "while" else 0)
+    for loop, linalg in (("while", "library"), ("fixed", "library"), ("fixed", "unrolled")):
+        env = DoorEnv(DoorConfig(image_size=16, render=False, solver_loop=loop, linalg=linalg))
+        counts = count_primitives(env.step, env.reset(jax.random.PRNGKey(0), 0),
+                                  jnp.zeros(env.action_size))
+        assert counts["while"] == (loop == "while")
+        assert (counts["cholesky"] > 0) == (linalg == "library")
         replay = jax.jit(jax.vmap(lambda k, d, a: rollout_actions(env, k, d, a)))
-        out[loop] = jax.device_get(replay(keys, types, actions))
-    np.testing.assert_allclose(out["fixed"]["qpos"], out["while"]["qpos"], atol=1e-6)
-    np.testing.assert_array_equal(out["fixed"]["grasped"], out["while"]["grasped"])
-    assert out["while"]["success"].tolist() == [1.0, 0.0]  # it opened one door, not the other
+        out[loop, linalg] = jax.device_get(replay(keys, types, actions))
+    base = out["while", "library"]
+    assert base["success"].tolist() == [1.0, 0.0]  # it opened one door, not the other
+    np.testing.assert_allclose(out["fixed", "library"]["qpos"], base["qpos"], atol=1e-6)
+    np.testing.assert_array_equal(out["fixed", "library"]["grasped"], base["grasped"])
+    # written-out factorisations round differently; contacts amplify it over 64 steps (the
+    # same size as between two XLA fusions of the library version, cf. render on/off)
+    np.testing.assert_allclose(out["fixed", "unrolled"]["qpos"], base["qpos"], atol=5e-4)
+    np.testing.assert_array_equal(out["fixed", "unrolled"]["grasped"], base["grasped"])
     with pytest.raises(ValueError, match="solver_loop must be one of"):
         DoorEnv(dataclasses.replace(env.config, solver_loop="scan"))
+    with pytest.raises(ValueError, match="linalg must be one of"):
+        DoorEnv(dataclasses.replace(env.config, linalg="cusolver"))
