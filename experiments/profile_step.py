@@ -95,6 +95,22 @@ def summarize(events: list[tuple[str, float, float]], calls: int, steps: int,
                      for k, v in by_name.most_common(top)])
 
 
+def markdown_table(results: list[dict]) -> str:
+    """One row per profiled variant (as written by --jsonl), for BENCHMARKS.md."""
+    head = ("| device | batch | solver loop | linalg | substep unroll | XLA_FLAGS | compile s | "
+            "wall ms/ctrl step | kernels/step | D2H copies/step | busy ms | idle ms |")
+    lines = [head, "| " + " | ".join(["---"] * (head.count("|") - 1)) + " |"]
+    for r in results:
+        num = lambda k, f: f.format(r[k]) if k in r else "n/a"
+        lines.append(
+            f"| {r['device']} | {r['batch']} | {r['solver_loop']} | {r.get('linalg', 'library')} "
+            f"| {r['substep_unroll']} | {r['xla_flags'].replace('--xla_gpu_', '') or '-'} "
+            f"| {r['compile_s']:.0f} | {r['wall_ms_per_step']:.3f} "
+            f"| {num('kernels_per_step', '{:.0f}')} | {num('d2h_copies_per_step', '{:.1f}')} "
+            f"| {num('busy_ms_per_step', '{:.3f}')} | {num('idle_ms_per_step', '{:.3f}')} |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--batch", type=int, default=1)
@@ -105,7 +121,13 @@ def main(argv=None):
     p.add_argument("--substep-unroll", type=int, default=1)
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
     p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
+    p.add_argument("--table", default=None, metavar="JSONL", help="only print a markdown table "
+                   "of the results in this file (written by --jsonl), measuring nothing")
     args = p.parse_args(argv)
+    if args.table:
+        with open(args.table) as f:
+            print(markdown_table([json.loads(line) for line in f if line.strip()]))
+        return
     if args.batch < 1 or args.steps < 1 or args.calls < 1 or args.substep_unroll < 1:
         p.error("--batch, --steps, --calls and --substep-unroll must be >= 1")
     cfg = DoorConfig(render=False, solver_loop=args.solver_loop, linalg=args.linalg,

@@ -1,5 +1,6 @@
 """The benchmark's reference camera (MuJoCo C mj_multiRay + shared shading) against the JAX
 camera, and the table plumbing of experiments/bench.py (no timing here)."""
+import json
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -100,3 +101,23 @@ def test_latency_probe_rejects_unknown_variants_and_summarises_rows(capsys):
         dict(section="policy-only latency (fsrnn)", rate=0.35, extra="p95 0.370 ms over 100 steps")])
     line = lp.summary_line(res)
     assert "physics 2.50 ms/ctrl" in line and "policy-only fsrnn 0.35 ms (p95 0.370 ms)" in line
+
+
+def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys):
+    """Counts and busy time from a synthetic device trace: 2 calls x 2 steps; overlapping kernels
+    count once in the busy time; D2H copies are told apart from other copies."""
+    from experiments import profile_step as ps
+    events = [("fusion_1", 0, 10), ("fusion_2", 5, 10), ("MemcpyDtoH", 20, 5),
+              ("Memcpy HtoD", 30, 5), ("fusion_1", 100, 10), ("MemcpyD2H", 120, 2)]
+    res = ps.summarize(events, calls=2, steps=2)
+    assert res["kernels_per_step"] == 3 / 4 and res["d2h_copies_per_step"] == 2 / 4
+    assert res["copies_per_step"] == 3 / 4
+    assert res["busy_ms_per_step"] == (15 + 5 + 5 + 10 + 2) / 4 / 1e6
+    assert res["top_kernels"][0]["name"] == "fusion_1" and res["top_kernels"][0]["per_step"] == 0.5
+    row = dict(device="gpu", batch=1, steps=2, solver_loop="fixed", linalg="unrolled",
+               substep_unroll=1, xla_flags="", compile_s=3.0, wall_ms_per_step=1.0, **res)
+    f = tmp_path / "p.jsonl"
+    f.write_text(json.dumps(row) + "\n" + json.dumps({**row, "batch": 64}) + "\n")
+    ps.main(["--table", str(f)])
+    table = capsys.readouterr().out.strip().splitlines()
+    assert len(table) == 4 and "| gpu | 64 | fixed | unrolled |" in table[3]
