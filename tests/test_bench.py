@@ -1,6 +1,7 @@
 """The benchmark's reference camera (MuJoCo C mj_multiRay + shared shading) against the JAX
 camera, and the table plumbing of experiments/bench.py (no timing here)."""
 import json
+
 import jax
 import jax.numpy as jnp
 import mujoco
