@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One device-tool call (carry .whl) for the batch-1 physics levers, a same-machine A/B:
 #   bash experiments/gpu_probe.sh profile   # profile_step per variant, batch 1 and 4096 (<10 min)
+#   bash experiments/gpu_probe.sh short     # the baseline and linalg A/B only (~4 min)
 #   bash experiments/gpu_probe.sh latency V1,V2,...   # latency_probe's physics+latency rows
 # Results land in $OUT (profile.jsonl / probe.json and the logs).
 set -uo pipefail
@@ -23,9 +24,15 @@ case "${1:-profile}" in
     prof 90 "" --solver-loop fixed --linalg unrolled
     prof 120 "" --substep-unroll 10 --linalg unrolled
     ;;
+  short)  # the linalg A/B alone (~4 min)
+    prof 80 "" --solver-loop while
+    prof 80 "" --linalg unrolled
+    prof 100 "" --batch 4096 --steps 10 --calls 2
+    prof 100 "" --batch 4096 --steps 10 --calls 2 --linalg unrolled
+    ;;
   latency)
     timeout 580 python3 -m experiments.latency_probe --variants "${2:-default,fixed_solver}" \
       --json "$OUT/probe.json" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE" | tee "$OUT/probe.log"
     ;;
-  *) echo "usage: $0 profile | latency VARIANTS" >&2; exit 2 ;;
+  *) echo "usage: $0 profile | short | latency VARIANTS" >&2; exit 2 ;;
 esac
