@@ -86,7 +86,8 @@ class DoorConfig:
     # the host for its predicate every trip) or "fixed" (exactly solver_iterations guarded
     # trips; same results). linalg: "library" (cuSOLVER/LAPACK Cholesky and triangular solves)
     # or "unrolled" (the nv x nv factorisations written out so XLA fuses them; same maths,
-    # float32 rounding differences).
+    # float32 rounding differences). Defaults keep MJX as it is: the GPU outcome of both is in
+    # BENCHMARKS.md (change 5); on the CPU neither is faster.
     solver_loop: str = "while"
     linalg: str = "library"
     camera: camera_lib.CameraConfig = camera_lib.CameraConfig()

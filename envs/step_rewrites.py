@@ -33,9 +33,10 @@ import jax
 import jax.numpy as jnp
 from jax.extend import core as jex_core
 
-_P = jex_core.primitives
-_WHILE, _CHOLESKY, _TRSM = _P.while_p, _P.cholesky_p, _P.triangular_solve_p
-_CALLS = {_P.jit_p}  # call primitives whose body is inlined
+# Primitives are matched by name, which has been stable across JAX versions (the *_p objects
+# have moved between modules).
+_WHILE, _CHOLESKY, _TRSM = "while", "cholesky", "triangular_solve"
+_CALLS = ("jit", "pjit", "closed_call")  # call primitives whose body is inlined
 
 
 def rewrite(fn: Callable, *, while_trips: int | None = None, unroll_linalg: int = 0
@@ -126,15 +127,16 @@ class _Rewriter:
 
     def eqn(self, eqn, invals: list) -> list:
         prim = eqn.primitive
-        if prim is _WHILE:
+        if prim.name == _WHILE:
             return self.while_loop(eqn.params, invals)
-        if prim in _CALLS:
+        if prim.name in _CALLS and isinstance(eqn.params.get("jaxpr"), jex_core.ClosedJaxpr):
             inner = eqn.params["jaxpr"]
             return self.eval(inner.jaxpr, inner.consts, invals)
         n = self.unroll_linalg
-        if prim is _CHOLESKY and 0 < invals[0].shape[-1] <= n:
+        if prim.name == _CHOLESKY and 0 < invals[0].shape[-1] <= n:
             return [_cholesky_lower(invals[0])]
-        if prim is _TRSM and 0 < invals[0].shape[-1] <= n and _trsm_supported(eqn.params, invals):
+        if (prim.name == _TRSM and 0 < invals[0].shape[-1] <= n
+                and _trsm_supported(eqn.params, invals)):
             return [_triangular_solve_left(*invals, **eqn.params)]
         if self.while_trips is not None and any(_count_whiles(s) for s in _subjaxprs(eqn)):
             raise NotImplementedError(
