@@ -1,10 +1,11 @@
 """Batch-1 latency under build variants: which lever moves a control step's wall time.
 
-At batch 1 a GPU control step is bound by kernel launches and device-loop trips, not FLOPs, so
-the levers are how XLA runs loops (CUDA-graph command buffers, incl. conditional nodes for
-while loops), how many loop trips the program has (unrolling the physics substeps) and whether
-a loop waits on the host for its predicate (the solver's convergence loop, `--solver-loop
-fixed`). XLA reads its flags once per process, so each variant runs `experiments.bench
+At batch 1 a GPU control step is bound by the number of tiny kernels and host round trips, not
+FLOPs (experiments/profile_step.py shows which), so the levers are how XLA runs loops (CUDA-graph
+command buffers, incl. conditional nodes for while loops), how many loop trips the program has
+(unrolling the physics substeps), whether a loop waits on the host for its predicate (the
+solver's convergence loop, `--solver-loop fixed`) and whether the physics' 8x8 factorisations are
+library calls or fused code (`--linalg unrolled`). XLA reads its flags once per process, so each variant runs `experiments.bench
 --sections physics,latency --batches 1` in its own subprocess (no persistent cache: a cached
 executable could come from another variant's flags) and the rows are collected into one table.
 
@@ -82,7 +83,7 @@ def summary_line(res: dict) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--variants", default="default,command_buffer_loops,unroll10")
+    p.add_argument("--variants", default="default,unrolled_linalg,fixed_solver+unrolled_linalg")
     p.add_argument("--json", default=None)
     p.add_argument("--timeout", type=float, default=190.0, help="seconds per variant")
     p.add_argument("--sections", default="physics,latency",
