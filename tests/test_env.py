@@ -166,12 +166,12 @@ def test_render_shape_and_content_at_other_size():
 
 def test_unrolled_substeps_give_the_same_physics():
     """substep_unroll only changes the loop's shape: the state after a step is the same."""
-    cfg = DoorConfig(render=False, substeps=4)
+    cfg = DoorConfig(render=False, substeps=2)  # unroll 2 compiles two substep bodies, not 4
     action = jnp.asarray([0.1, 0.7, -1.7, 0.9, 0.01])
     out = []
-    for unroll in (1, 4):
+    for unroll in (1, 2):
         env = DoorEnv(dataclasses.replace(cfg, substep_unroll=unroll))
-        state = env.step(env.reset(jax.random.PRNGKey(0), 1), action)
+        state = jax.jit(lambda k: env.step(env.reset(k, 1), action))(jax.random.PRNGKey(0))
         out.append(np.asarray(state.data.qpos))
     np.testing.assert_allclose(out[0], out[1], atol=1e-6)
     assert np.abs(out[0] - np.asarray(DoorEnv(cfg).reset(jax.random.PRNGKey(0), 1).data.qpos)).max() > 1e-3

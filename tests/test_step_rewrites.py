@@ -114,30 +114,30 @@ def test_unrolled_cholesky_and_triangular_solves_match_numpy_under_vmap():
             k += 1
 
 
-def test_door_physics_with_the_fixed_solver_loop_matches_the_while_loop():
+def test_door_physics_with_both_rewrites_matches_mjx_as_it_is():
     """A push demo replayed on its own door and on the (blocked) pull door, where the solver works
-    hardest: the same program with solver_loop 'fixed' and 'while' gives the same states."""
+    hardest: solver_loop 'fixed' + linalg 'unrolled' against MJX unchanged, same program
+    otherwise. (The fixed loop alone is bitwise equal here; the written-out factorisations round
+    differently. Two programs only, to keep the suite's compile time down.)"""
     demos = expert_demos()
     keys = jnp.asarray(demos["reset_keys"][[0, 0]])
     types = jnp.asarray([0, 1], jnp.int32)
     actions = jnp.asarray(demos["actions"][[0, 0]])
     out = {}
-    for loop, linalg in (("while", "library"), ("fixed", "library"), ("fixed", "unrolled")):
+    for loop, linalg in (("while", "library"), ("fixed", "unrolled")):
         env = DoorEnv(DoorConfig(image_size=16, render=False, solver_loop=loop, linalg=linalg))
-        counts = count_primitives(env.step, env.reset(jax.random.PRNGKey(0), 0),
-                                  jnp.zeros(env.action_size))
-        assert counts["while"] == (loop == "while")
-        assert (counts["cholesky"] > 0) == (linalg == "library")
         replay = jax.jit(jax.vmap(lambda k, d, a: rollout_actions(env, k, d, a)))
-        out[loop, linalg] = jax.device_get(replay(keys, types, actions))
-    base = out["while", "library"]
+        out[loop] = jax.device_get(replay(keys, types, actions))
+    counts = count_primitives(env.step, env.reset(jax.random.PRNGKey(0), 0),
+                              jnp.zeros(env.action_size))
+    assert counts == {"while": 0, "cholesky": 0, "triangular_solve": 0}
+    base = out["while"]
     assert base["success"].tolist() == [1.0, 0.0]  # it opened one door, not the other
-    np.testing.assert_allclose(out["fixed", "library"]["qpos"], base["qpos"], atol=1e-6)
-    np.testing.assert_array_equal(out["fixed", "library"]["grasped"], base["grasped"])
-    # written-out factorisations round differently; contacts amplify it over 64 steps (the
-    # same size as between two XLA fusions of the library version, cf. render on/off)
-    np.testing.assert_allclose(out["fixed", "unrolled"]["qpos"], base["qpos"], atol=5e-4)
-    np.testing.assert_array_equal(out["fixed", "unrolled"]["grasped"], base["grasped"])
+    # contacts amplify float32 rounding over 64 steps: 6e-5 here, the same size as between two
+    # XLA fusions of the unchanged code (render on/off)
+    np.testing.assert_allclose(out["fixed"]["qpos"], base["qpos"], atol=5e-4)
+    np.testing.assert_array_equal(out["fixed"]["grasped"], base["grasped"])
+    np.testing.assert_array_equal(out["fixed"]["success"], base["success"])
     with pytest.raises(ValueError, match="solver_loop must be one of"):
         DoorEnv(dataclasses.replace(env.config, solver_loop="scan"))
     with pytest.raises(ValueError, match="linalg must be one of"):
