@@ -4,12 +4,13 @@ Runs bench's physics rollout (`steps` control steps of the door scene in one jit
 camera off) under the JAX profiler and reads the trace back with `jax.profiler.ProfileData`.
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
-device was busy (union of kernel intervals) and so the time it sat idle between launches. On a
-launch-bound step, busy << wall and the levers are fewer launches (CUDA graphs, fusion, fewer
-loop trips), not fewer FLOPs.
+device was busy (union of kernel intervals) and so the time it sat idle between launches. When
+busy << wall the step waits on the host (launch gaps, loop predicates) and the levers are CUDA
+graphs and loops without host round trips; when busy ~ wall (the door scene at batch 1 on an
+H100, BENCHMARKS.md) only fewer or cheaper kernels help.
 
-    python -m experiments.profile_step [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled]
-        [--substep-unroll N] [--jsonl FILE] [--trace-dir DIR]
+    python -m experiments.profile_step [--batch 1] [--steps 20] [--solver-loop fixed]
+        [--linalg unrolled] [--substep-unroll N] [--jsonl FILE] [--trace-dir DIR] [--table FILE]
 
 XLA_FLAGS from the environment apply, so the same command A/Bs command-buffer flags. On a CPU
 there is no device plane in the trace; the script says so and reports the wall time only.
