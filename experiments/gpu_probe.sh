@@ -12,7 +12,8 @@ prof() {  # prof SECONDS XLA_FLAGS profile_step-args...  (a hang prints its Pyth
   XLA_FLAGS="$flags" timeout -s ABRT "$secs" python3 -X faulthandler -m experiments.profile_step \
     --jsonl "$OUT/profile.jsonl" "$@" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE|warp"
 }
-# XLA GPU fully unrolls small known-trip-count loops; nested ones multiply the program size
+# Hypothesis for the fixed-loop variants' silent 150 s timeouts on an H100 (2026-12-13): XLA GPU
+# fully unrolls small known-trip-count loops, and here they nest 10 x 4 x 6; this flag tests it.
 NO_UNROLL="--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_NO_UNROLL"
 case "${1:-profile}" in
   profile)
@@ -31,7 +32,7 @@ case "${1:-profile}" in
     prof 100 "" --batch 4096 --steps 10 --calls 2 --linalg unrolled
     ;;
   latency)
-    timeout 580 python3 -m experiments.latency_probe --variants "${2:-default,fixed_solver}" \
+    timeout 580 python3 -m experiments.latency_probe --variants "${2:-default,unrolled_linalg}" \
       --json "$OUT/probe.json" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE" | tee "$OUT/probe.log"
     ;;
   *) echo "usage: $0 profile | short | latency VARIANTS" >&2; exit 2 ;;
