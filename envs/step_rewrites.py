@@ -176,13 +176,13 @@ def _cholesky_lower(a: jax.Array) -> jax.Array:
     """Lower Cholesky factor of a [..., n, n] (lax.linalg.cholesky without symmetrising),
     column by column; NaN where a is not positive definite, as the library call gives."""
     n = a.shape[-1]
+    rows = jnp.arange(n)
     cols = []  # cols[k]: column k of L, [..., n], zero above the diagonal
     for j in range(n):
         s = a[..., :, j]
         for k in range(j):
             s = s - cols[k] * cols[k][..., j:j + 1]
         d = jnp.sqrt(s[..., j:j + 1])
-        rows = jnp.arange(n)
         cols.append(jnp.where(rows > j, s / d, jnp.where(rows == j, d, 0.0)))
     return jnp.stack(cols, axis=-1).astype(a.dtype)
 

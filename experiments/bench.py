@@ -120,8 +120,10 @@ def _reset_batch(env: DoorEnv, batch: int):
     return jax.jit(jax.vmap(env.reset))(keys, types)
 
 
-def bench_physics(batches, steps, reps, config=None, label="physics (MJX)"):
-    env = DoorEnv(dataclasses.replace(config or _config(), render=False))
+def physics_rollout(env: DoorEnv, steps: int):
+    """jitted ``rollout(states) -> qpos [B, nq]``: ``steps`` control steps of a batch of worlds
+    under the ``_hold_actions`` sweep, in one scan (the physics rows' program; also profiled by
+    experiments/profile_step.py)."""
     acts = _hold_actions(env, steps)
 
     @jax.jit
@@ -130,6 +132,12 @@ def bench_physics(batches, steps, reps, config=None, label="physics (MJX)"):
             return jax.vmap(env.step, in_axes=(0, None))(s, a), ()
         return jax.lax.scan(body, states, acts)[0].data.qpos
 
+    return rollout
+
+
+def bench_physics(batches, steps, reps, config=None, label="physics (MJX)"):
+    env = DoorEnv(dataclasses.replace(config or _config(), render=False))
+    rollout = physics_rollout(env, steps)
     states = [_reset_batch(env, b) for b in batches]
     compiled = _compile_all([(rollout, (st,)) for st in states])
     rows = []
@@ -638,8 +646,7 @@ def main(argv=None):
     notes = [f"physics rollouts: {steps} control steps x {cfg.substeps} substeps (solver "
              f"iterations {cfg.solver_iterations}, ls_iterations {cfg.ls_iterations}, substep "
              f"unroll {cfg.substep_unroll}, solver loop {cfg.solver_loop}, linalg {cfg.linalg}); "
-             f"median "
-             f"of {reps} runs after an AOT compile and a warm-up run",
+             f"median of {reps} runs after an AOT compile and a warm-up run",
              f"fused closed loop: randomly initialised default-size policies (cost does not "
              f"depend on the weights), {eval_steps}-step episodes",
              "ms/control step rows are per batch step (the whole batch advances one control "

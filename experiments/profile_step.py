@@ -32,20 +32,6 @@ from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv
 from experiments import bench
 
 
-def physics_rollout(config: DoorConfig, batch: int, steps: int):
-    """(jitted rollout, its argument): `steps` control steps of `batch` worlds, camera off."""
-    env = DoorEnv(config)
-    acts = bench._hold_actions(env, steps)
-
-    @jax.jit
-    def rollout(states):
-        def body(s, a):
-            return jax.vmap(env.step, in_axes=(0, None))(s, a), ()
-        return jax.lax.scan(body, states, acts)[0].data.qpos
-
-    return rollout, bench._reset_batch(env, batch)
-
-
 def _union_ns(intervals: list[tuple[float, float]]) -> float:
     """Total length of the union of [start, end) intervals."""
     total, end = 0.0, -np.inf
@@ -133,7 +119,9 @@ def main(argv=None):
         p.error("--batch, --steps, --calls and --substep-unroll must be >= 1")
     cfg = DoorConfig(render=False, solver_loop=args.solver_loop, linalg=args.linalg,
                      substep_unroll=args.substep_unroll)
-    rollout, states = physics_rollout(cfg, args.batch, args.steps)
+    env = DoorEnv(cfg)
+    rollout = bench.physics_rollout(env, args.steps)
+    states = bench._reset_batch(env, args.batch)
     t0 = time.perf_counter()
     compiled = rollout.lower(states).compile()
     compile_s = time.perf_counter() - t0
