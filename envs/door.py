@@ -49,7 +49,7 @@ DOOR_JOINTS: tuple[str, ...] = ("door_push", "door_pull", "door_slide")
 LOCKS: tuple[str, ...] = ("lock_push", "lock_pull", "lock_slide")
 GRASP_EQ = "grasp"
 SOLVER_LOOPS: tuple[str, ...] = ("while", "fixed")
-LINALG: tuple[str, ...] = ("library", "unrolled")
+LINALG: tuple[str, ...] = ("auto", "library", "unrolled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,12 +84,13 @@ class DoorConfig:
     # Trace-time rewrites of mjx.step for launch-bound GPU batches (envs/step_rewrites.py).
     # solver_loop: "while" (MJX's lax.while_loop: stops at convergence but, on a GPU, waits on
     # the host for its predicate every trip) or "fixed" (exactly solver_iterations guarded
-    # trips; same results). linalg: "library" (cuSOLVER/LAPACK Cholesky and triangular solves)
-    # or "unrolled" (the nv x nv factorisations written out so XLA fuses them; same maths,
-    # float32 rounding differences). Defaults keep MJX as it is: the GPU outcome of both is in
-    # BENCHMARKS.md (change 5); on the CPU neither is faster.
+    # trips; same results). linalg: "library" (cuSOLVER/LAPACK Cholesky and triangular solves),
+    # "unrolled" (the nv x nv factorisations written out so XLA fuses them; same maths, float32
+    # rounding differences) or "auto": "unrolled" on a GPU, where it is 29% faster at batch 1
+    # and 25% at 4096 (H100), "library" on the CPU, where LAPACK wins at batch 1
+    # (BENCHMARKS.md, change 5a).
     solver_loop: str = "while"
-    linalg: str = "library"
+    linalg: str = "auto"
     camera: camera_lib.CameraConfig = camera_lib.CameraConfig()
 
     @property
@@ -171,6 +172,15 @@ def door_type_index(door_type: Any) -> jax.Array:
     return arr.astype(jnp.int32)
 
 
+def resolve_linalg(linalg: str, backend: str | None = None) -> str:
+    """DoorConfig.linalg with "auto" resolved for `backend` (default: JAX's default backend)."""
+    if linalg not in LINALG:
+        raise ValueError(f"linalg must be one of {LINALG}, got {linalg!r}")
+    if linalg != "auto":
+        return linalg
+    return "library" if (backend or jax.default_backend()) == "cpu" else "unrolled"
+
+
 def _id(model: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> int:
     i = mujoco.mj_name2id(model, obj, name)
     if i < 0:
@@ -185,26 +195,27 @@ class DoorEnv:
       config: DoorConfig.
       mj_model: mujoco.MjModel (C), for reference simulation and viewers.
       mjx_model: mjx.Model, the same model on the JAX side.
+      linalg: config.linalg with "auto" resolved ("library" or "unrolled").
     """
 
     def __init__(self, config: DoorConfig = DoorConfig()):
         if config.solver_loop not in SOLVER_LOOPS:
             raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got "
                              f"{config.solver_loop!r}")
-        if config.linalg not in LINALG:
-            raise ValueError(f"linalg must be one of {LINALG}, got {config.linalg!r}")
+        linalg = resolve_linalg(config.linalg)
         if not isinstance(config.substep_unroll, int) or config.substep_unroll < 1:
             raise ValueError(
                 f"substep_unroll must be an int >= 1, got {config.substep_unroll!r}")
         self.config = config
         self.mj_model = load_mj_model(config)
         self.mjx_model = mjx.put_model(self.mj_model)
+        self.linalg = linalg
         self._substep = mjx.step
-        if config.solver_loop != "while" or config.linalg != "library":
+        if config.solver_loop != "while" or self.linalg != "library":
             self._substep = step_rewrites.rewrite(
                 mjx.step,
                 while_trips=config.solver_iterations if config.solver_loop == "fixed" else None,
-                unroll_linalg=self.mj_model.nv if config.linalg == "unrolled" else 0)
+                unroll_linalg=self.mj_model.nv if self.linalg == "unrolled" else 0)
         m = self.mj_model
         J = mujoco.mjtObj
         self.arm_joint_ids = np.array([_id(m, J.mjOBJ_JOINT, n) for n in ARM_JOINTS])

@@ -51,7 +51,7 @@ import numpy as np
 
 from envs import camera as camera_lib
 from envs import expert as expert_lib
-from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv
+from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv, resolve_linalg
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import api, closed_loop, models
 from fsrnn_jax import foresight as fs
@@ -601,7 +601,7 @@ def main(argv=None):
     p.add_argument("--solver-loop", default="while", choices=SOLVER_LOOPS,
                    help="DoorConfig.solver_loop for every section ('fixed': the solver's "
                    "convergence loop as a fixed-trip loop, same results)")
-    p.add_argument("--linalg", default="library", choices=LINALG,
+    p.add_argument("--linalg", default="auto", choices=LINALG,
                    help="DoorConfig.linalg for every section ('unrolled': the physics' small "
                    "factorisations written out for XLA to fuse)")
     args = p.parse_args(argv)
@@ -645,7 +645,8 @@ def main(argv=None):
     command = "python -m experiments.bench " + " ".join(argv if argv is not None else sys.argv[1:])
     notes = [f"physics rollouts: {steps} control steps x {cfg.substeps} substeps (solver "
              f"iterations {cfg.solver_iterations}, ls_iterations {cfg.ls_iterations}, substep "
-             f"unroll {cfg.substep_unroll}, solver loop {cfg.solver_loop}, linalg {cfg.linalg}); "
+             f"unroll {cfg.substep_unroll}, solver loop {cfg.solver_loop}, linalg "
+             f"{resolve_linalg(cfg.linalg)}); "
              f"median of {reps} runs after an AOT compile and a warm-up run",
              f"fused closed loop: randomly initialised default-size policies (cost does not "
              f"depend on the weights), {eval_steps}-step episodes",

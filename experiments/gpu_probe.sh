@@ -17,18 +17,18 @@ prof() {  # prof SECONDS XLA_FLAGS profile_step-args...  (a hang prints its Pyth
 NO_UNROLL="--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_NO_UNROLL"
 case "${1:-profile}" in
   profile)
-    prof 100 "" --solver-loop while
+    prof 100 "" --linalg library
     prof 100 "" --linalg unrolled
-    prof 120 "" --batch 4096 --steps 10 --calls 2
+    prof 120 "" --batch 4096 --steps 10 --calls 2 --linalg library
     prof 120 "" --batch 4096 --steps 10 --calls 2 --linalg unrolled
     prof 90 "$NO_UNROLL" --solver-loop fixed --linalg unrolled
     prof 90 "" --solver-loop fixed --linalg unrolled
     prof 120 "" --substep-unroll 10 --linalg unrolled
     ;;
   short)  # the linalg A/B alone (~4 min)
-    prof 80 "" --solver-loop while
+    prof 80 "" --linalg library
     prof 80 "" --linalg unrolled
-    prof 100 "" --batch 4096 --steps 10 --calls 2
+    prof 100 "" --batch 4096 --steps 10 --calls 2 --linalg library
     prof 100 "" --batch 4096 --steps 10 --calls 2 --linalg unrolled
     ;;
   latency)

@@ -27,6 +27,8 @@ import time
 
 _CMDBUF_LOOPS = ("--xla_gpu_enable_command_buffer="
                  "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL")
+# "default" is MJX as it is (library linalg: DoorConfig's default before change 5a; names kept
+# so that earlier probe JSONs read the same).
 VARIANTS = {  # name -> (extra XLA_FLAGS, --substep-unroll, --solver-loop, --linalg)
     "default": ("", 1, "while", "library"),
     "no_command_buffers": ("--xla_gpu_enable_command_buffer=", 1, "while", "library"),

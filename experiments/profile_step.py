@@ -66,8 +66,10 @@ def summarize(events: list[tuple[str, float, float]], calls: int, steps: int,
               top: int = 8) -> dict:
     """Per-control-step counts and times from `calls` profiled rollouts of `steps` steps."""
     n = calls * steps
-    copies = [e for e in events if "memcpy" in e[0].lower() or "memset" in e[0].lower()]
-    kernels = [e for e in events if e not in copies]
+    copies, kernels = [], []
+    for e in events:
+        low = e[0].lower()
+        (copies if "memcpy" in low or "memset" in low else kernels).append(e)
     d2h = [e for e in copies if _is_d2h(e[0])]
     by_name = collections.Counter()
     count = collections.Counter()
@@ -104,7 +106,7 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=20, help="control steps per rollout")
     p.add_argument("--calls", type=int, default=3, help="profiled rollouts")
     p.add_argument("--solver-loop", default="while", choices=SOLVER_LOOPS)
-    p.add_argument("--linalg", default="library", choices=LINALG)
+    p.add_argument("--linalg", default="auto", choices=LINALG)
     p.add_argument("--substep-unroll", type=int, default=1)
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
     p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
@@ -140,7 +142,7 @@ def main(argv=None):
     paths = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
     events = device_events(sorted(paths)[-1]) if paths else []
     res = dict(device=str(jax.devices()[0].device_kind), batch=args.batch, steps=args.steps,
-               solver_loop=args.solver_loop, linalg=args.linalg,
+               solver_loop=args.solver_loop, linalg=env.linalg,
                substep_unroll=args.substep_unroll,
                xla_flags=os.environ.get("XLA_FLAGS", ""),
                compile_s=round(compile_s, 1), wall_ms_per_step=wall_ms,
@@ -151,7 +153,7 @@ def main(argv=None):
     else:
         res["note"] = "no device stream events in the trace (CPU backend, or no CUPTI)"
     print(f"{res['device']} batch {args.batch}, solver loop {args.solver_loop}, linalg "
-          f"{args.linalg}, unroll {args.substep_unroll}: {wall_ms:.3f} ms/control step wall "
+          f"{env.linalg}, unroll {args.substep_unroll}: {wall_ms:.3f} ms/control step wall "
           f"(compile {compile_s:.0f} s)")
     if events:
         print(f"  per control step: {res['kernels_per_step']:.0f} kernels, "

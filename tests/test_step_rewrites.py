@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest_env import expert_demos
-from envs.door import DoorConfig, DoorEnv, rollout_actions
+from envs.door import DoorConfig, DoorEnv, resolve_linalg, rollout_actions
 from envs.step_rewrites import count_primitives, count_while_loops, fixed_trip_loops, rewrite
 
 TOL = 1e-6
@@ -142,3 +142,14 @@ def test_door_physics_with_both_rewrites_matches_mjx_as_it_is():
         DoorEnv(dataclasses.replace(env.config, solver_loop="scan"))
     with pytest.raises(ValueError, match="linalg must be one of"):
         DoorEnv(dataclasses.replace(env.config, linalg="cusolver"))
+
+
+def test_auto_linalg_is_the_library_on_the_cpu_and_unrolled_elsewhere():
+    assert resolve_linalg("auto", "cpu") == "library"
+    assert resolve_linalg("auto", "gpu") == "unrolled"
+    assert resolve_linalg("library", "gpu") == "library"
+    assert resolve_linalg("unrolled", "cpu") == "unrolled"
+    assert DoorConfig().linalg == "auto"
+    assert resolve_linalg("auto") == ("library" if jax.default_backend() == "cpu" else "unrolled")
+    with pytest.raises(ValueError, match="linalg must be one of"):
+        resolve_linalg("fused", "cpu")
