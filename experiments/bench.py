@@ -10,7 +10,8 @@ Sections:
   mjc        MuJoCo C mj_step, one thread, the same scene and controls
   fused      the fused closed loop (experiments/evaluate.py's program) for rnn, srnn, fsrnn
   latency    one control step at batch 1, median and p95: the simulated step (policy + camera +
-             physics) and the policy alone (observation -> action)
+             physics; as it is, and with the state packed into one buffer per dtype at the jit
+             boundary) and the policy alone (observation -> action)
   train      seconds per epoch: CAE pre-training and each of the 4 RNNs on the default
              dataset (15 demos generated in-process, or --data DIR)
   ref        the reference a lab would write instead: MuJoCo C stepping the scene in a Python
@@ -53,7 +54,7 @@ from envs import camera as camera_lib
 from envs import expert as expert_lib
 from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv, resolve_linalg
 from fsrnn_jax import cae as cae_lib
-from fsrnn_jax import api, closed_loop, models
+from fsrnn_jax import api, closed_loop, models, packing
 from fsrnn_jax import foresight as fs
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.normalize import JointNormalizer
@@ -269,8 +270,7 @@ def bench_latency(n_steps, image_size, model_names):
     for name in model_names:
         spec, params = random_policy(env, name)
 
-        @jax.jit
-        def sim_step(params, state, carry, key):
+        def sim_body(params, state, carry, key):
             carry, action, _ = closed_loop.policy_step(spec, params, carry, state.obs, key)
             return env.step(state, action), carry
 
@@ -281,8 +281,14 @@ def bench_latency(n_steps, image_size, model_names):
         state = env.reset(jax.random.PRNGKey(0), 0)
         carry = models.init_carry(spec.model)
         action = jnp.zeros(env.action_size)
+        layout = packing.pack_spec((state, carry))  # 96 + carry leaves -> one buffer per dtype
+        sim_step = jax.jit(sim_body)
+        sim_packed = jax.jit(lambda params, bufs, key: packing.pack(
+            sim_body(params, *packing.unpack(bufs, layout), key), layout))
         for label, step, x in (
                 ("control-step latency", lambda x, k: sim_step(params, *x, k), (state, carry)),
+                ("control-step latency, packed state", lambda x, k: sim_packed(params, x, k),
+                 packing.pack((state, carry), layout)),
                 ("policy-only latency", lambda x, k: policy_only(params, state.obs, x[0], k),
                  (carry, action))):
             ms, tc = _latency_ms(step, x, jax.random.PRNGKey(2), n_steps)
@@ -500,11 +506,12 @@ def ratio_rows(rows):
             out.append(dict(section=f"ratio: full loop ({model}) / physics-only steps/s",
                             batch=b, compile_s=0.0, rate=100 * phys[b] / full[b], unit="%",
                             extra="target >= 25% at batch 1024 (GPU)"))
-    for kind in ("control-step", "policy-only"):
+    for kind in ("control-step latency", "control-step latency, packed state",
+                 "policy-only latency"):
         lat = {r["model"]: r["rate"] for r in rows
-               if r["section"].startswith(f"{kind} latency")}
+               if "model" in r and r["section"] == f"{kind} ({r['model']})"}
         if "fsrnn" in lat and "srnn" in lat:
-            out.append(dict(section=f"ratio: fsrnn / srnn {kind} latency (batch 1)", batch=1,
+            out.append(dict(section=f"ratio: fsrnn / srnn {kind} (batch 1)", batch=1,
                             compile_s=0.0, rate=lat["fsrnn"] / lat["srnn"], unit="x",
                             extra=f"target <= 1.5x and fsrnn <= 2 ms (GPU); fsrnn "
                                   f"{lat['fsrnn']:.3f} ms"))

@@ -70,11 +70,17 @@ def test_ratio_and_breakdown_rows_and_markdown(tmp_path):
              extra="", compile_s=0, model="srnn"),
         dict(section="control-step latency (fsrnn)", batch=1, rate=1.2, unit="ms median",
              extra="", compile_s=0, model="fsrnn"),
+        dict(section="control-step latency, packed state (srnn)", batch=1, rate=0.5,
+             unit="ms median", extra="", compile_s=0, model="srnn"),
+        dict(section="control-step latency, packed state (fsrnn)", batch=1, rate=0.7,
+             unit="ms median", extra="", compile_s=0, model="fsrnn"),
     ]
     ratios = {r["section"]: r["rate"] for r in bench.ratio_rows(rows)}
     assert abs(ratios["ratio: fused / reference episodes/s (fsrnn)"] - 200) < 1e-9
     assert abs(ratios["ratio: full loop (fsrnn) / physics-only steps/s"] - 50) < 1e-9
     assert abs(ratios["ratio: fsrnn / srnn control-step latency (batch 1)"] - 1.2) < 1e-9
+    assert abs(ratios["ratio: fsrnn / srnn control-step latency, packed state (batch 1)"]
+               - 1.4) < 1e-9  # each kind matched exactly, not by prefix
     derived = bench.with_derived_rows(rows)  # a run cut short: derive, once
     assert len(bench.with_derived_rows(derived)) == len(derived) > len(rows)
     assert {r["section"] for r in derived} >= set(ratios) | {"breakdown: encoder (CAE)"}
