@@ -531,6 +531,33 @@ def with_derived_rows(rows):
     return out
 
 
+def merge_runs(saved: list[dict]) -> tuple[list[dict], dict]:
+    """One table from several runs' JSONs ({"meta", "rows"}, oldest first): a later run's row
+    replaces an earlier one of the same (section, batch); breakdown and ratio rows are derived
+    again from the merged rows; the notes say which run gave which sections."""
+    merged: dict[tuple[str, int], dict] = {}
+    notes = []
+    for i, run in enumerate(saved, 1):
+        measured = [r for r in run["rows"]
+                    if not r["section"].startswith(("breakdown:", "ratio:"))]
+        for r in measured:
+            merged[(r["section"], r["batch"])] = dict(r, run=i)
+        m = run["meta"]
+        notes.append(f"run {i}: {m['device']}, {m['date']}, `{m['command']}` ({m['versions']})")
+        notes += [f"(run {i}) {n}" for n in m["notes"]]
+    for i in range(1, len(saved) + 1):
+        secs = sorted({re.sub(r" \(.*", "", r["section"]) for r in merged.values()
+                       if r["run"] == i})
+        notes.append(f"rows of run {i}: {', '.join(secs) if secs else 'none (all replaced)'}")
+    rows = [{k: v for k, v in r.items() if k != "run"} for r in merged.values()]
+    meta = dict(saved[-1]["meta"])
+    meta["command"] = " + ".join(f"run {i}" for i in range(1, len(saved) + 1))
+    meta["notes"] = [f"merged from {len(saved)} runs (`--from-json`, later rows replace "
+                     "earlier ones of the same section and batch; breakdown and ratio rows "
+                     "derived from the merged rows, so they may combine runs)"] + notes
+    return with_derived_rows(rows), meta
+
+
 def device_description() -> str:
     dev = jax.devices()[0]
     kind = getattr(dev, "device_kind", dev.platform)
@@ -597,8 +624,9 @@ def main(argv=None):
     p.add_argument("--cache", default=".jax_cache", help="persistent compilation cache dir "
                    "('' disables); reruns on the same machine skip most compiles")
     p.add_argument("--note", action="append", default=[], help="extra line for the table's notes")
-    p.add_argument("--from-json", default=None, help="only render a JSON written by an earlier "
-                   "run (e.g. on the GPU machine) into --out, measuring nothing")
+    p.add_argument("--from-json", action="append", default=[], help="only render a JSON written "
+                   "by an earlier run (e.g. on the GPU machine) into --out, measuring nothing; "
+                   "repeat to merge runs (later rows replace earlier ones)")
     p.add_argument("--json", default=None, help="also write the rows as JSON here (updated "
                    "after every row, so a run cut short keeps what it measured)")
     p.add_argument("--compile-threads", type=int, default=1, help="programs compiled at a "
@@ -619,13 +647,18 @@ def main(argv=None):
     BASE_CONFIG = DoorConfig(substep_unroll=args.substep_unroll, solver_loop=args.solver_loop,
                              linalg=args.linalg)
     if args.from_json:
-        with open(args.from_json) as f:
-            saved = json.load(f)
-        rows, meta = saved["rows"], saved["meta"]
-        derived = with_derived_rows(rows)
-        if len(derived) > len(rows):
-            meta["notes"].append("breakdown and ratio rows derived (--from-json) from the rows "
-                                 "this run measured before it was cut short")
+        saved = []
+        for path in args.from_json:
+            with open(path) as f:
+                saved.append(json.load(f))
+        if len(saved) > 1:
+            derived, meta = merge_runs(saved)
+        else:
+            rows, meta = saved[0]["rows"], saved[0]["meta"]
+            derived = with_derived_rows(rows)
+            if len(derived) > len(rows):
+                meta["notes"].append("breakdown and ratio rows derived (--from-json) from the "
+                                     "rows this run measured before it was cut short")
         write_markdown(args.out, derived, meta)
         print(format_table(derived))
         return

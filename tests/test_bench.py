@@ -82,6 +82,13 @@ def test_ratio_and_breakdown_rows_and_markdown(tmp_path):
     assert abs(ratios["ratio: fsrnn / srnn control-step latency, packed state (batch 1)"]
                - 1.4) < 1e-9  # each kind matched exactly, not by prefix
     derived = bench.with_derived_rows(rows)  # a run cut short: derive, once
+    meta = dict(device="gpu", date="d", command="c", versions="v", notes=["n"])
+    newer = [dict(rows[0], ms_per_control_step=1.0)]  # a later run re-measured physics only
+    merged, mmeta = bench.merge_runs([dict(meta=meta, rows=derived),
+                                      dict(meta=meta, rows=newer)])
+    mr = {r["section"]: r["rate"] for r in merged}
+    assert abs(mr["ratio: full loop (fsrnn) / physics-only steps/s"] - 25) < 1e-9  # re-derived
+    assert len(merged) == len(derived) and "(run 1) n" in mmeta["notes"]
     assert len(bench.with_derived_rows(derived)) == len(derived) > len(rows)
     assert {r["section"] for r in derived} >= set(ratios) | {"breakdown: encoder (CAE)"}
     br = {r["section"]: r for r in bench.breakdown_rows(rows, [1])}
