@@ -631,6 +631,8 @@ def main(argv=None):
                    "after every row, so a run cut short keeps what it measured)")
     p.add_argument("--compile-threads", type=int, default=1, help="programs compiled at a "
                    "time (default 1: sequential)")
+    p.add_argument("--substeps", type=int, default=DoorConfig.substeps, help="DoorConfig."
+                   "substeps for every section (fewer: a coarser timestep, other dynamics)")
     p.add_argument("--substep-unroll", type=int, default=1, help="DoorConfig.substep_unroll "
                    "for every section (same physics, fewer loop trips)")
     p.add_argument("--solver-loop", default="while", choices=SOLVER_LOOPS,
@@ -640,11 +642,11 @@ def main(argv=None):
                    help="DoorConfig.linalg for every section ('unrolled': the physics' small "
                    "factorisations written out for XLA to fuse)")
     args = p.parse_args(argv)
-    if args.substep_unroll < 1:
-        p.error("--substep-unroll must be >= 1")
+    if args.substep_unroll < 1 or args.substeps < 1:
+        p.error("--substeps and --substep-unroll must be >= 1")
     global COMPILE_THREADS, BASE_CONFIG
     COMPILE_THREADS = args.compile_threads
-    BASE_CONFIG = DoorConfig(substep_unroll=args.substep_unroll, solver_loop=args.solver_loop,
+    BASE_CONFIG = DoorConfig(substeps=args.substeps, substep_unroll=args.substep_unroll, solver_loop=args.solver_loop,
                              linalg=args.linalg)
     if args.from_json:
         saved = []
