@@ -3,6 +3,8 @@
 #   bash experiments/gpu_probe.sh profile   # profile_step per variant, batch 1 and 4096 (<10 min)
 #   bash experiments/gpu_probe.sh short     # the baseline and linalg A/B only (~4 min)
 #   bash experiments/gpu_probe.sh latency V1,V2,...   # latency_probe's physics+latency rows
+#   bash experiments/gpu_probe.sh rebench  # bench rows that change 5a and the packed state move
+#                                          # (a.json, b.json; c.json: the same at 5 substeps)
 # Results land in $OUT (profile.jsonl / probe.json and the logs).
 set -uo pipefail
 source "$(dirname "$0")/gpu_env.sh"
@@ -35,5 +37,14 @@ case "${1:-profile}" in
     timeout 580 python3 -m experiments.latency_probe --variants "${2:-default,unrolled_linalg}" \
       --json "$OUT/probe.json" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE" | tee "$OUT/probe.log"
     ;;
-  *) echo "usage: $0 profile | short | latency VARIANTS" >&2; exit 2 ;;
+  rebench)  # ~8 min; merge locally: bench --from-json <old run JSONs> --from-json a.json ...
+    b() { local secs="$1" json="$2"; shift 2
+      echo "== bench $*"
+      timeout "$secs" python3 -m experiments.bench --out "$OUT/${json%.json}.md" \
+        --json "$OUT/$json" "$@" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE|warp"; }
+    b 190 a.json --sections physics,latency
+    b 150 b.json --sections fused --batches 1024,4096
+    b 140 c.json --sections physics,latency --batches 1 --substeps 5
+    ;;
+  *) echo "usage: $0 profile | short | latency VARIANTS | rebench" >&2; exit 2 ;;
 esac
