@@ -535,6 +535,10 @@ def merge_runs(saved: list[dict]) -> tuple[list[dict], dict]:
     """One table from several runs' JSONs ({"meta", "rows"}, oldest first): a later run's row
     replaces an earlier one of the same (section, batch); breakdown and ratio rows are derived
     again from the merged rows; the notes say which run gave which sections."""
+    devices = {run["meta"]["device"] for run in saved}
+    if len(devices) > 1:  # absolute times are only comparable on one kind of card
+        raise ValueError(f"merge_runs: runs from different devices {sorted(devices)}; render "
+                         "them one by one (each device kind has its own table)")
     merged: dict[tuple[str, int], dict] = {}
     notes = []
     for i, run in enumerate(saved, 1):
@@ -646,8 +650,8 @@ def main(argv=None):
         p.error("--substeps and --substep-unroll must be >= 1")
     global COMPILE_THREADS, BASE_CONFIG
     COMPILE_THREADS = args.compile_threads
-    BASE_CONFIG = DoorConfig(substeps=args.substeps, substep_unroll=args.substep_unroll, solver_loop=args.solver_loop,
-                             linalg=args.linalg)
+    BASE_CONFIG = DoorConfig(substeps=args.substeps, substep_unroll=args.substep_unroll,
+                             solver_loop=args.solver_loop, linalg=args.linalg)
     if args.from_json:
         saved = []
         for path in args.from_json:

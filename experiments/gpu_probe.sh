@@ -42,9 +42,9 @@ case "${1:-profile}" in
       echo "== bench $*"
       timeout "$secs" python3 -m experiments.bench --out "$OUT/${json%.json}.md" \
         --json "$OUT/$json" "$@" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE|warp"; }
-    b 190 a.json --sections physics,latency
+    b 220 a.json --sections physics,latency
     b 150 b.json --sections fused --batches 1024,4096
-    b 140 c.json --sections physics,latency --batches 1 --substeps 5
+    b 150 c.json --sections physics,latency --batches 1 --substeps 5
     ;;
   *) echo "usage: $0 profile | short | latency VARIANTS | rebench" >&2; exit 2 ;;
 esac

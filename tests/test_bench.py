@@ -89,6 +89,9 @@ def test_ratio_and_breakdown_rows_and_markdown(tmp_path):
     mr = {r["section"]: r["rate"] for r in merged}
     assert abs(mr["ratio: full loop (fsrnn) / physics-only steps/s"] - 25) < 1e-9  # re-derived
     assert len(merged) == len(derived) and "(run 1) n" in mmeta["notes"]
+    with pytest.raises(ValueError, match="different devices"):
+        bench.merge_runs([dict(meta=meta, rows=rows), dict(meta=dict(meta, device="cpu"),
+                                                           rows=rows)])
     assert len(bench.with_derived_rows(derived)) == len(derived) > len(rows)
     assert {r["section"] for r in derived} >= set(ratios) | {"breakdown: encoder (CAE)"}
     br = {r["section"]: r for r in bench.breakdown_rows(rows, [1])}
