@@ -75,6 +75,9 @@ def _median_time(fn, reps: int) -> tuple[float, float]:
     return first, statistics.median(times)
 
 
+# Row kinds of the latency section; each row is "<kind> (<model>)".
+LATENCY_KINDS = ("control-step latency", "control-step latency, packed state",
+                 "policy-only latency")
 COMPILE_THREADS = 1  # --compile-threads
 BASE_CONFIG = DoorConfig()  # --substep-unroll, --solver-loop, --linalg
 
@@ -506,8 +509,7 @@ def ratio_rows(rows):
             out.append(dict(section=f"ratio: full loop ({model}) / physics-only steps/s",
                             batch=b, compile_s=0.0, rate=100 * phys[b] / full[b], unit="%",
                             extra="target >= 25% at batch 1024 (GPU)"))
-    for kind in ("control-step latency", "control-step latency, packed state",
-                 "policy-only latency"):
+    for kind in LATENCY_KINDS:
         lat = {r["model"]: r["rate"] for r in rows
                if "model" in r and r["section"] == f"{kind} ({r['model']})"}
         if "fsrnn" in lat and "srnn" in lat:

@@ -5,9 +5,10 @@ FLOPs (experiments/profile_step.py shows which), so the levers are how XLA runs 
 command buffers, incl. conditional nodes for while loops), how many loop trips the program has
 (unrolling the physics substeps), whether a loop waits on the host for its predicate (the
 solver's convergence loop, `--solver-loop fixed`) and whether the physics' 8x8 factorisations are
-library calls or fused code (`--linalg unrolled`). XLA reads its flags once per process, so each variant runs `experiments.bench
---sections physics,latency --batches 1` in its own subprocess (no persistent cache: a cached
-executable could come from another variant's flags) and the rows are collected into one table.
+library calls or fused code (`--linalg unrolled`). XLA reads its flags once per process, so each
+variant runs `experiments.bench --sections physics,latency --batches 1` in its own subprocess
+(no persistent cache: a cached executable could come from another variant's flags) and the rows
+are collected into one table.
 
     python -m experiments.latency_probe [--variants default,unroll10,...] [--sections physics]
         [--json FILE]
@@ -24,6 +25,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+from experiments.bench import LATENCY_KINDS  # the row names summary_line reads
 
 _CMDBUF_LOOPS = ("--xla_gpu_enable_command_buffer="
                  "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL")
@@ -72,12 +75,14 @@ def summary_line(res: dict) -> str:
     phys = by.get("physics (MJX)")
     cells = [f"{res['variant']:<30}", f"rc={res['rc']}", f"{res['wall_s']:>6.1f} s"]
     if phys:
-        cells.append(f"physics {phys['ms_per_control_step']:.2f} ms/ctrl (c {phys['compile_s']:.0f} s)")
-    for kind in ("control-step", "policy-only"):
+        cells.append(f"physics {phys['ms_per_control_step']:.2f} ms/ctrl "
+                     f"(c {phys['compile_s']:.0f} s)")
+    for kind in LATENCY_KINDS:
         for m in ("srnn", "fsrnn"):
-            r = by.get(f"{kind} latency ({m})")
+            r = by.get(f"{kind} ({m})")
             if r:
-                cells.append(f"{kind} {m} {r['rate']:.2f} ms ({r['extra'].split(' over')[0]})")
+                label = kind.replace(" latency", "")
+                cells.append(f"{label} {m} {r['rate']:.2f} ms ({r['extra'].split(' over')[0]})")
     if res["error"]:
         cells.append("error: " + res["error"][:120])
     return " | ".join(cells)

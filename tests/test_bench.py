@@ -115,7 +115,8 @@ def test_latency_probe_rejects_unknown_variants_and_summarises_rows(capsys):
     assert "unknown variants ['nope']" in capsys.readouterr().err
     res = dict(variant="unroll10", rc=0, wall_s=12.0, error="", rows=[
         dict(section="physics (MJX)", ms_per_control_step=2.5, compile_s=13.0),
-        dict(section="policy-only latency (fsrnn)", rate=0.35, extra="p95 0.370 ms over 100 steps")])
+        dict(section="policy-only latency (fsrnn)", rate=0.35,
+             extra="p95 0.370 ms over 100 steps")])
     line = lp.summary_line(res)
     assert "physics 2.50 ms/ctrl" in line and "policy-only fsrnn 0.35 ms (p95 0.370 ms)" in line
 
