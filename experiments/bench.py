@@ -54,7 +54,7 @@ from envs import camera as camera_lib
 from envs import expert as expert_lib
 from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv, resolve_linalg
 from fsrnn_jax import cae as cae_lib
-from fsrnn_jax import api, closed_loop, models, packing
+from fsrnn_jax import api, closed_loop, models
 from fsrnn_jax import foresight as fs
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.normalize import JointNormalizer
@@ -284,14 +284,14 @@ def bench_latency(n_steps, image_size, model_names):
         state = env.reset(jax.random.PRNGKey(0), 0)
         carry = models.init_carry(spec.model)
         action = jnp.zeros(env.action_size)
-        layout = packing.pack_spec((state, carry))  # 96 + carry leaves -> one buffer per dtype
         sim_step = jax.jit(sim_body)
-        sim_packed = jax.jit(lambda params, bufs, key: packing.pack(
-            sim_body(params, *packing.unpack(bufs, layout), key), layout))
+        # The same step through the public Stepper: the episode (State, carry, model key, t;
+        # ~100 leaves) packed into one buffer per dtype; its model keys are fold_in(key, t).
+        stepper = closed_loop.make_stepper(env, spec)
         for label, step, x in (
                 ("control-step latency", lambda x, k: sim_step(params, *x, k), (state, carry)),
-                ("control-step latency, packed state", lambda x, k: sim_packed(params, x, k),
-                 packing.pack((state, carry), layout)),
+                ("control-step latency, packed state", lambda x, _: stepper.step_state(params, x),
+                 stepper.reset(jax.random.PRNGKey(0), 0)),
                 ("policy-only latency", lambda x, k: policy_only(params, state.obs, x[0], k),
                  (carry, action))):
             ms, tc = _latency_ms(step, x, jax.random.PRNGKey(2), n_steps)

@@ -32,6 +32,7 @@ import numpy as np
 
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import models
+from fsrnn_jax import packing
 from fsrnn_jax import sharding as sharding_lib
 from fsrnn_jax.normalize import JointNormalizer
 from fsrnn_jax.stats import wilson_interval
@@ -78,6 +79,18 @@ def policy_step(spec: PolicySpec, params, carry, obs, key, model_step: Callable 
     return carry, action, rec
 
 
+def control_step(env, spec: PolicySpec, params, state, carry, key,
+                 model_step: Callable | None = None):
+    """One closed-loop step: decide on ``state.obs``, act, simulate.
+    Returns (next env state, carry, record of the step: ``policy_step``'s plus joints
+    (observed before acting), action, and opening / success / grasped after it)."""
+    carry, action, rec = policy_step(spec, params, carry, state.obs, key, model_step)
+    nxt = env.step(state, action)
+    rec.update(joints=state.obs["joints"], action=action, opening=nxt.metrics["opening"],
+               success=nxt.metrics["success"], grasped=nxt.info["grasped"])
+    return nxt, carry, rec
+
+
 def run_episode(env, spec: PolicySpec, params, key, door_type, num_steps: int,
                 record_frames: bool = False, record_state: bool = False,
                 model_step: Callable | None = None):
@@ -101,12 +114,8 @@ def run_episode(env, spec: PolicySpec, params, key, door_type, num_steps: int,
 
     def body(c, t):
         state, carry = c
-        carry, action, rec = policy_step(spec, params, carry, state.obs,
-                                         jax.random.fold_in(k_model, t), model_step)
-        nxt = env.step(state, action)
-        rec.update(joints=state.obs["joints"], action=action,
-                   opening=nxt.metrics["opening"], success=nxt.metrics["success"],
-                   grasped=nxt.info["grasped"])
+        nxt, carry, rec = control_step(env, spec, params, state, carry,
+                                       jax.random.fold_in(k_model, t), model_step)
         if record_frames:
             rec["frame"] = nxt.obs["image"]
         if record_state:
@@ -189,6 +198,81 @@ def make_evaluator(env, spec: PolicySpec, num_steps: int, record_frames: bool = 
         return jax.vmap(ep)(keys, door_types)
 
     return Evaluator(batch, sharding_lib.batch_mesh(devices))
+
+
+class Stepper:
+    """Closed-loop control one step per call from Python, for loops that inspect, plot or stop
+    between steps (notebooks, a robot-style control loop over the simulator)::
+
+        stepper = make_stepper(env, spec)
+        x = stepper.reset(key, door_type)      # the packed episode: a tuple of 1-D buffers
+        for _ in range(T):
+            x, rec = stepper.step(params, x)   # rec: run_episode's record of this step
+        state, carry = stepper.unpack(x)       # env State and model carry after the last step
+
+    Step t decides with ``fold_in(model_key, t)`` after the same key split as ``run_episode``,
+    so a key, door type and parameters give the episode the fused program gives (tested).
+    The episode state (env State, model carry, model key, step count; ~100 arrays) travels
+    packed, one buffer per dtype (``fsrnn_jax.packing``): a jitted call pays per argument
+    and per output leaf, and packing cut the batch-1 step called from Python by about 30% on
+    the CPU (BENCHMARKS.md, "control-step latency, packed state").
+    ``step_state`` is the same step without the record (fewest outputs: the latency path).
+    """
+
+    def __init__(self, env, spec: PolicySpec, model_step: Callable | None = None):
+        self.env, self.spec = env, spec
+
+        def init(key, door_type):
+            k_env, k_model = jax.random.split(key)
+            return (env.reset(k_env, door_type), models.init_carry(spec.model), k_model,
+                    jnp.zeros((), jnp.int32))
+
+        def advance(params, x):
+            state, carry, k_model, t = x
+            nxt, carry, rec = control_step(env, spec, params, state, carry,
+                                           jax.random.fold_in(k_model, t), model_step)
+            return (nxt, carry, k_model, t + 1), rec
+
+        self.layout = packing.pack_spec(jax.eval_shape(
+            init, jax.ShapeDtypeStruct((2,), jnp.uint32), jax.ShapeDtypeStruct((), jnp.int32)))
+        lay = self.layout
+        self._reset = jax.jit(lambda key, d: packing.pack(init(key, d), lay))
+
+        def step(params, bufs):
+            x, rec = advance(params, packing.unpack(bufs, lay))
+            return packing.pack(x, lay), rec
+
+        self._step = jax.jit(step)
+        self._step_state = jax.jit(lambda params, bufs: step(params, bufs)[0])  # rec: dead code
+
+    def reset(self, key, door_type) -> tuple[jax.Array, ...]:
+        """A new episode: ``key`` uint32 [2] (as ``episode_keys`` gives), door_type int []."""
+        key = jnp.asarray(key)
+        if key.shape != (2,) or key.dtype != jnp.uint32:
+            raise ValueError(f"reset: key must be a uint32 [2] PRNGKey, got {key.dtype} "
+                             f"{key.shape}")
+        return self._reset(key, jnp.asarray(door_type, jnp.int32))
+
+    def step(self, params, x) -> tuple[tuple[jax.Array, ...], dict[str, jax.Array]]:
+        """One control step: (packed episode, record of the step as in ``run_episode``)."""
+        return self._step(params, x)
+
+    def step_state(self, params, x) -> tuple[jax.Array, ...]:
+        """One control step, the packed episode only."""
+        return self._step_state(params, x)
+
+    def unpack(self, x):
+        """(env State, model carry) of a packed episode."""
+        state, carry, _, _ = packing.unpack(x, self.layout)
+        return state, carry
+
+    def steps_taken(self, x) -> int:
+        return int(packing.unpack(x, self.layout)[3])
+
+
+def make_stepper(env, spec: PolicySpec, model_step: Callable | None = None) -> Stepper:
+    """A ``Stepper``: ``run_episode``'s control step, one jitted call per step."""
+    return Stepper(env, spec, model_step)
 
 
 def episode_keys(seed: int, episodes_per_type: int, num_types: int = 3):

@@ -82,6 +82,33 @@ def test_fused_matches_python_loop(env, fsrnn, episodes, batch_out):
         np.testing.assert_allclose(out["opening"][b], [r["opening"] for r in ref], atol=1e-4)
 
 
+def test_stepper_matches_fused_episode(env, fsrnn, episodes, batch_out):
+    """One packed jitted call per step gives the fused program's episode (same key split and
+    per-step keys), its state unpacks to a real door State, and a bad key is refused."""
+    spec, params, _ = fsrnn
+    keys, types = episodes
+    idx, out = batch_out
+    b = 1  # a pull episode
+    stepper = closed_loop.make_stepper(env, spec)
+    x = stepper.reset(keys[idx[b]], types[idx[b]])
+    assert len(x) < 8  # a handful of buffers, not the ~100 leaves of (State, carry)
+    recs = []
+    for _ in range(STEPS - 1):
+        x, rec = stepper.step(params, x)
+        recs.append(jax.device_get(rec))
+    x = stepper.step_state(params, x)  # the last step without its record
+    state, carry = stepper.unpack(x)
+    assert stepper.steps_taken(x) == STEPS
+    for k in ("mean", "var", "chosen", "action", "opening", "joints"):
+        np.testing.assert_allclose(np.stack([r[k] for r in recs]), out[k][b][:-1], rtol=1e-4,
+                                   atol=2e-5, err_msg=k)
+    np.testing.assert_allclose(state.metrics["opening"], out["opening"][b][-1], atol=2e-5)
+    np.testing.assert_allclose(models.hidden_vector(spec.model, carry["rnn"]),
+                               out["hidden"][b][-1], rtol=1e-4, atol=2e-5)
+    with pytest.raises(ValueError, match="uint32"):
+        stepper.reset(jnp.zeros(2, jnp.int32), 0)
+
+
 def test_episode_independent_of_batch(fsrnn, episodes, batch_out):
     spec, params, fn = fsrnn
     keys, types = episodes
