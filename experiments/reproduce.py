@@ -87,6 +87,7 @@ class ReproConfig:
     per_type: int = 5
     demo_steps: int | None = None   # None: DoorConfig.demo_steps (64)
     eval_steps: int | None = None   # None: DoorConfig.eval_steps (160)
+    substeps: int | None = None     # None: DoorConfig.substeps (10 physics steps per control)
     feature_dim: int = 12
     cae_channels: tuple[int, ...] = (16, 32, 64)
     cae_epochs: int = 100
@@ -110,6 +111,8 @@ class ReproConfig:
         kw = {"image_size": self.image_size}
         if self.demo_steps is not None:
             kw["demo_steps"] = self.demo_steps
+        if self.substeps is not None:
+            kw["substeps"] = self.substeps
         return DoorConfig(**kw)
 
 
@@ -539,7 +542,8 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     t0 = phase("write")
     dev = jax.devices()[0]
     setup = (f"{rc.per_type} demos per door type ({demo_T} steps, {rc.image_size}x"
-             f"{rc.image_size} px), CAE ({rc.feature_dim} features, {rc.cae_epochs} epochs) "
+             f"{rc.image_size} px, {dcfg.substeps} physics steps of {dcfg.timestep * 1e3:g} ms "
+             f"per control step), CAE ({rc.feature_dim} features, {rc.cae_epochs} epochs) "
              f"pre-trained once and shared; LSTM {rc.hidden} units; foresight n={rc.foresight.n},"
              f" T={rc.foresight.horizon}, noise [{rc.foresight.noise_min}, "
              f"{rc.foresight.noise_max}]; {rc.epochs} epochs (checkpoints every "
@@ -819,6 +823,8 @@ def main(argv=None) -> int:
     p.add_argument("--epochs", type=int, default=None, help="override the mode's epochs")
     p.add_argument("--episodes-per-type", type=int, default=None)
     p.add_argument("--seeds", default=None, help="comma-separated training seeds (default 0,1,2)")
+    p.add_argument("--substeps", type=int, default=None, help="physics steps per control step "
+                   "(default DoorConfig's 10); new demos and training follow the changed dynamics")
     p.add_argument("--cache", default=".jax_cache", help="persistent compilation cache dir "
                    "('' disables)")
     p.add_argument("--log", default=None, help="append phase timings to this file")
@@ -845,6 +851,10 @@ def main(argv=None) -> int:
             p.error(f"--seeds needs at least 2 distinct seeds (confidence intervals), "
                     f"got {a.seeds!r}")
         rc = dataclasses.replace(rc, seeds=seeds)
+    if a.substeps is not None:
+        if a.substeps < 1:
+            p.error(f"--substeps must be >= 1, got {a.substeps}")
+        rc = dataclasses.replace(rc, substeps=a.substeps)
     if rc.epochs < 1 or rc.episodes_per_type < 1:
         p.error(f"--epochs and --episodes-per-type must be >= 1, got {rc.epochs}, "
                 f"{rc.episodes_per_type}")

@@ -152,10 +152,17 @@ def test_cli_rejects_bad_seeds(capsys):
         with pytest.raises(SystemExit):
             RP.main(["--quick", "--seeds", bad, "--cache", ""])
         assert "--seeds" in capsys.readouterr().err
-    for flag in ("--epochs", "--episodes-per-type"):
+    for flag in ("--epochs", "--episodes-per-type", "--substeps"):
         with pytest.raises(SystemExit):
             RP.main(["--quick", flag, "0", "--cache", ""])
         assert ">= 1" in capsys.readouterr().err
+
+
+def test_substeps_reach_the_door_world():
+    from experiments import reproduce as RP
+    assert RP.QUICK.door_config().substeps == RP.DoorConfig().substeps
+    dcfg = dataclasses.replace(RP.QUICK, substeps=5).door_config()
+    assert dcfg.substeps == 5 and dcfg.timestep == pytest.approx(2 * RP.DoorConfig().timestep)
 
 
 def test_train_sweep_diagnostic_pairs_by_seed():
