@@ -267,6 +267,7 @@ class Stepper:
         return state, carry
 
     def steps_taken(self, x) -> int:
+        """Control steps since ``reset`` (the t of the next step's ``fold_in``)."""
         return int(packing.unpack(x, self.layout)[3])
 
 
