@@ -4,7 +4,10 @@
 #   bash experiments/gpu_probe.sh short     # the baseline and linalg A/B only (~4 min)
 #   bash experiments/gpu_probe.sh latency V1,V2,...   # latency_probe's physics+latency rows
 #   bash experiments/gpu_probe.sh rebench  # bench rows that change 5a and the packed state move
-#                                          # (a.json, b.json; c.json: the same at 5 substeps)
+#                                          # (a.json, c.json: physics+latency at 5 substeps,
+#                                          # b.json: fused; most wanted first)
+#   bash experiments/gpu_probe.sh substeps5  # the full reproduction at 5 substeps (~5 min):
+#                                            # $OUT/substeps5 -> results/substeps5
 # Results land in $OUT (profile.jsonl / probe.json and the logs).
 set -uo pipefail
 source "$(dirname "$0")/gpu_env.sh"
@@ -43,8 +46,13 @@ case "${1:-profile}" in
       timeout "$secs" python3 -m experiments.bench --out "$OUT/${json%.json}.md" \
         --json "$OUT/$json" "$@" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE|warp"; }
     b 220 a.json --sections physics,latency
-    b 150 b.json --sections fused --batches 1024,4096
     b 150 c.json --sections physics,latency --batches 1 --substeps 5
+    b 150 b.json --sections fused --batches 1024,4096
     ;;
-  *) echo "usage: $0 profile | short | latency VARIANTS | rebench" >&2; exit 2 ;;
+  substeps5)  # new demos, CAE and the 4 models x 3 seeds at 5 substeps, in one call
+    timeout 580 python3 -m experiments.reproduce --substeps 5 --out "$OUT/substeps5" \
+      --work /tmp/rs5 --no-progress --log "$OUT/substeps5.log" 2>&1 \
+      | grep --line-buffered -v -E "$XLA_NOISE|warp" | tail -20
+    ;;
+  *) echo "usage: $0 profile | short | latency VARIANTS | rebench | substeps5" >&2; exit 2 ;;
 esac
