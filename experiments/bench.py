@@ -118,7 +118,9 @@ def _hold_actions(env: DoorEnv, steps: int) -> jnp.ndarray:
     return jnp.asarray(base + amp * np.sin(2 * np.pi * 0.5 * t))
 
 
-def _reset_batch(env: DoorEnv, batch: int):
+def reset_batch(env: DoorEnv, batch: int):
+    """``batch`` reset worlds (door types cycling push, pull, slide; fixed keys): the bench's
+    and profile_step's starting states."""
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     types = jnp.arange(batch, dtype=jnp.int32) % 3
     return jax.jit(jax.vmap(env.reset))(keys, types)
@@ -142,7 +144,7 @@ def physics_rollout(env: DoorEnv, steps: int):
 def bench_physics(batches, steps, reps, config=None, label="physics (MJX)"):
     env = DoorEnv(dataclasses.replace(config or _config(), render=False))
     rollout = physics_rollout(env, steps)
-    states = [_reset_batch(env, b) for b in batches]
+    states = [reset_batch(env, b) for b in batches]
     compiled = _compile_all([(rollout, (st,)) for st in states])
     rows = []
     for b, st, (c, tc) in zip(batches, states, compiled):
@@ -177,7 +179,7 @@ def bench_camera(batches, reps, image_size, steps=10):
                                 jnp.arange(steps, dtype=jnp.float32))[0]
         return render
 
-    states = [_reset_batch(env, b) for b in batches]
+    states = [reset_batch(env, b) for b in batches]
     variants = [(f"camera {image_size}x{image_size}", program(False)),
                 (f"camera {image_size}x{image_size}, moving geoms (static cast at reset)",
                  program(True))]
@@ -198,7 +200,7 @@ def bench_mjc(steps):
     """MuJoCo C, single thread, the same scene and controls (serial: batch B costs B times)."""
     env = DoorEnv(_config(render=False))
     m = env.mj_model
-    d = env.mujoco_data(jax.tree_util.tree_map(lambda x: x[0], _reset_batch(env, 1)).data)
+    d = env.mujoco_data(jax.tree_util.tree_map(lambda x: x[0], reset_batch(env, 1)).data)
     acts = np.asarray(_hold_actions(env, steps))
     t0 = time.perf_counter()
     for a in acts:
@@ -445,7 +447,7 @@ def bench_stages(batches, reps, image_size, steps=10):
               f"foresight (n={mcfg.foresight.n}, T={mcfg.foresight.horizon})": stage_foresight}
     jobs, meta = [], []
     for b in batches:
-        state = _reset_batch(env, b)
+        state = reset_batch(env, b)
         image = state.obs["image"]
         x = jnp.zeros((b, mcfg.input_dim))
         carry = models.init_carry(mcfg, (b,))
