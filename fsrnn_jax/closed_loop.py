@@ -79,6 +79,13 @@ def policy_step(spec: PolicySpec, params, carry, obs, key, model_step: Callable 
     return carry, action, rec
 
 
+def episode_start(env, spec: PolicySpec, key, door_type):
+    """(reset env State, initial model carry, model key): the episode key split into the env's
+    key (door placement, start pose) and the model's, whose fold_in(., t) drives step t."""
+    k_env, k_model = jax.random.split(key)
+    return env.reset(k_env, door_type), models.init_carry(spec.model), k_model
+
+
 def control_step(env, spec: PolicySpec, params, state, carry, key,
                  model_step: Callable | None = None):
     """One closed-loop step: decide on ``state.obs``, act, simulate.
@@ -108,9 +115,7 @@ def run_episode(env, spec: PolicySpec, params, key, door_type, num_steps: int,
       frames of chosen episodes later) plus the scalar-per-episode ``mocap_pos`` [nmocap, 3];
       plus scalars ``door_type`` and ``final_success``.
     """
-    k_env, k_model = jax.random.split(key)
-    state = env.reset(k_env, door_type)
-    carry = models.init_carry(spec.model)
+    state, carry, k_model = episode_start(env, spec, key, door_type)
 
     def body(c, t):
         state, carry = c
@@ -210,8 +215,9 @@ class Stepper:
             x, rec = stepper.step(params, x)   # rec: run_episode's record of this step
         state, carry = stepper.unpack(x)       # env State and model carry after the last step
 
-    Step t decides with ``fold_in(model_key, t)`` after the same key split as ``run_episode``,
-    so a key, door type and parameters give the episode the fused program gives (tested).
+    It starts from ``episode_start`` as ``run_episode`` does, and step t decides with
+    ``fold_in(model_key, t)``, so a key, door type and parameters give the episode the fused
+    program gives (tested).
     The episode state (env State, model carry, model key, step count; ~100 arrays) travels
     packed, one buffer per dtype (``fsrnn_jax.packing``): a jitted call pays per argument
     and per output leaf, and packing cut the batch-1 step called from Python by about 30% on
@@ -223,9 +229,7 @@ class Stepper:
         self.env, self.spec = env, spec
 
         def init(key, door_type):
-            k_env, k_model = jax.random.split(key)
-            return (env.reset(k_env, door_type), models.init_carry(spec.model), k_model,
-                    jnp.zeros((), jnp.int32))
+            return (*episode_start(env, spec, key, door_type), jnp.zeros((), jnp.int32))
 
         def advance(params, x):
             state, carry, k_model, t = x
