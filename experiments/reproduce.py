@@ -393,7 +393,7 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     t0 = phase("analysis")
     figures, missing = {}, []
     final_epoch = {m: max(ckpts[m]) for m in rc.models}
-    k_models = jax.vmap(lambda k: jax.random.split(k)[1])(keys)  # per-episode model keys
+    k_models = jax.vmap(lambda k: CL.split_episode_key(k)[1])(keys)  # per-episode model keys
     # events of every final-checkpoint episode
     events = {m: [[episode_events(final_out[m]["grasped"][si, i], final_out[m]["opening"][si, i],
                                   final_out[m]["final_success"][si, i])

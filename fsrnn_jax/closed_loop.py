@@ -79,10 +79,16 @@ def policy_step(spec: PolicySpec, params, carry, obs, key, model_step: Callable 
     return carry, action, rec
 
 
-def episode_start(env, spec: PolicySpec, key, door_type):
-    """(reset env State, initial model carry, model key): the episode key split into the env's
-    key (door placement, start pose) and the model's, whose fold_in(., t) drives step t."""
+def split_episode_key(key):
+    """(env key, model key) of an episode key: the env's draws the door placement and start
+    pose, the model's drives step t through ``fold_in(., t)``."""
     k_env, k_model = jax.random.split(key)
+    return k_env, k_model
+
+
+def episode_start(env, spec: PolicySpec, key, door_type):
+    """(reset env State, initial model carry, model key) of an episode key."""
+    k_env, k_model = split_episode_key(key)
     return env.reset(k_env, door_type), models.init_carry(spec.model), k_model
 
 
