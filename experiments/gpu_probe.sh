@@ -6,6 +6,8 @@
 #   bash experiments/gpu_probe.sh rebench  # bench rows that change 5a and the packed state move
 #                                          # (a.json, c.json: physics+latency at 5 substeps,
 #                                          # b.json: fused; most wanted first)
+#   bash experiments/gpu_probe.sh batch1   # rebench's batch-1 rows only (a.json, c.json; ~5 min),
+#                                          # for a session short of device time
 #   bash experiments/gpu_probe.sh substeps5  # the full reproduction at 5 substeps (~5 min):
 #                                            # $OUT/substeps5 -> results/substeps5
 # Results land in $OUT (profile.jsonl / probe.json and the logs).
@@ -19,6 +21,12 @@ prof() {  # prof SECONDS XLA_FLAGS profile_step-args...  (a hang prints its Pyth
 }
 # Hypothesis for the fixed-loop variants' silent 150 s timeouts on an H100 (2026-12-13): XLA GPU
 # fully unrolls small known-trip-count loops, and here they nest 10 x 4 x 6; this flag tests it.
+b() {  # b SECONDS JSON bench-args...: one bench run into $OUT/JSON (rows kept if cut short)
+  local secs="$1" json="$2"; shift 2
+  echo "== bench $*"
+  timeout "$secs" python3 -m experiments.bench --out "$OUT/${json%.json}.md" \
+    --json "$OUT/$json" "$@" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE|warp"
+}
 NO_UNROLL="--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_NO_UNROLL"
 case "${1:-profile}" in
   profile)
@@ -41,18 +49,18 @@ case "${1:-profile}" in
       --json "$OUT/probe.json" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE" | tee "$OUT/probe.log"
     ;;
   rebench)  # ~8 min; merge locally: bench --from-json <old run JSONs> --from-json a.json ...
-    b() { local secs="$1" json="$2"; shift 2
-      echo "== bench $*"
-      timeout "$secs" python3 -m experiments.bench --out "$OUT/${json%.json}.md" \
-        --json "$OUT/$json" "$@" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE|warp"; }
     b 220 a.json --sections physics,latency
     b 150 c.json --sections physics,latency --batches 1 --substeps 5
     b 150 b.json --sections fused --batches 1024,4096
+    ;;
+  batch1)  # the batch-1 rows of rebench, 10 then 5 substeps on one machine
+    b 180 a.json --sections physics,latency --batches 1
+    b 150 c.json --sections physics,latency --batches 1 --substeps 5
     ;;
   substeps5)  # new demos, CAE and the 4 models x 3 seeds at 5 substeps, in one call
     timeout 580 python3 -m experiments.reproduce --substeps 5 --out "$OUT/substeps5" \
       --work /tmp/rs5 --no-progress --log "$OUT/substeps5.log" 2>&1 \
       | grep --line-buffered -v -E "$XLA_NOISE|warp" | tail -20
     ;;
-  *) echo "usage: $0 profile | short | latency VARIANTS | rebench | substeps5" >&2; exit 2 ;;
+  *) echo "usage: $0 profile | short | latency VARIANTS | rebench | batch1 | substeps5" >&2; exit 2 ;;
 esac
