@@ -55,6 +55,7 @@ from fsrnn_jax import models as M
 from fsrnn_jax import multiseed as MS
 from fsrnn_jax import plots
 from fsrnn_jax import results as R
+from fsrnn_jax import sharding as sharding_lib
 from fsrnn_jax import train as T
 from fsrnn_jax import video
 from fsrnn_jax.analysis import lyapunov as LY
@@ -214,16 +215,19 @@ def union_params(p: dict, template: dict) -> dict:
     return out
 
 
-def make_multi_evaluator(env: DoorEnv, spec: CL.PolicySpec, cfgs: list, num_steps: int):
+def make_multi_evaluator(env: DoorEnv, spec: CL.PolicySpec, cfgs: list, num_steps: int,
+                         devices=None) -> CL.Evaluator:
     """ONE fused program for several models of one state structure (the four models, and
-    eval-time foresight variants): ``fn(which int32 [], rnn_params [S, ...] (union
-    structure), cae_params, keys [B, 2], door_types [B]) -> dict of [S, B, ...]``.
+    eval-time foresight variants): ``fn({"which": int32 [], "p": rnn_params [S, ...] (union
+    structure), "cae": cae_params}, keys [B, 2], door_types [B]) -> dict of [S, B, ...]``.
 
     ``closed_loop.run_episode`` (camera, CAE, model, physics in one scan) with its model step
     replaced by ``lax.switch(which, [models.model_step(., cfg_i, .) ...])``; ``which`` is not
     batched, so only the selected model runs. Vmapped over seeds (params' leading axis) and
     episodes. Why one program: on the 2-core CPU each fused evaluator took 55-155 s to compile
-    (physics dominates); one switch program compiles the physics once for all models."""
+    (physics dominates); one switch program compiles the physics once for all models.
+    devices: as ``closed_loop.make_evaluator``'s (default every visible device): the episode
+    axis is split over them, so the result does not depend on the device count."""
     def step(rp, carry, x, key):
         def branch(cfg):
             def f(p, c, xx, k):
@@ -234,12 +238,21 @@ def make_multi_evaluator(env: DoorEnv, spec: CL.PolicySpec, cfgs: list, num_step
             return f
         return jax.lax.switch(rp["which"], [branch(c) for c in cfgs], rp["p"], carry, x, key)
 
-    def batch(which, p, cae, keys, types):
+    def one_seed(which, p, cae, keys, types):
         params = {"rnn": {"which": which, "p": p}, "cae": cae}
         return jax.vmap(lambda k, d: CL.run_episode(env, spec, params, k, d, num_steps,
                                                     False, True, step))(keys, types)
 
-    return jax.jit(jax.vmap(batch, in_axes=(None, 0, None, None, None)))
+    def batch(params, keys, types):
+        return jax.vmap(one_seed, in_axes=(None, 0, None, None, None))(
+            params["which"], params["p"], params["cae"], keys, types)
+
+    return CL.Evaluator(batch, sharding_lib.batch_mesh(devices), out_axis=1)
+
+
+def multi_params(which: int, rnn_params, cae_params) -> dict:
+    """The ``params`` argument of ``make_multi_evaluator``'s program."""
+    return {"which": jnp.int32(which), "p": rnn_params, "cae": cae_params}
 
 
 def _stack_np(tree):
@@ -351,8 +364,8 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
     ev = make_multi_evaluator(env, spec, [c for _, c in branches], n_steps)
     template = _stack_np(MS.init_states(cfgs[rc.models[-1]], tcfg, rc.seeds)[0])
     union = lambda p: union_params(p, template)  # noqa: E731
-    ev = ev.lower(jnp.int32(0), union(ckpts[rc.models[0]][max(ckpts[rc.models[0]])]),
-                  cae_params, keys, types).compile()
+    ev = ev.compile(multi_params(0, union(ckpts[rc.models[0]][max(ckpts[rc.models[0]])]),
+                                 cae_params), keys, types)
     done("eval:compile", t0)
     for bi, (m, _) in enumerate(branches[:len(rc.models)]):
         t0 = phase(f"eval:{m}")
@@ -360,7 +373,7 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
         per_call = []
         for e in epochs:
             tc = time.perf_counter()
-            res = ev(jnp.int32(bi), union(ckpts[m][e]), cae_params, keys, types)
+            res = ev(multi_params(bi, union(ckpts[m][e]), cae_params), keys, types)
             want = None if e == epochs[-1] else ("final_success", "opening")
             res = jax.device_get(res if want is None else {k: res[k] for k in want})
             per_call.append(time.perf_counter() - tc)
@@ -384,7 +397,7 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
         t0 = phase("eval:sweep")
         for bi, p, dest, label in sweep_jobs:
             p = ckpts["fsrnn"][max(ckpts["fsrnn"])] if p is None else p
-            r = jax.device_get(ev(jnp.int32(bi), union(p), cae_params, keys,
+            r = jax.device_get(ev(multi_params(bi, union(p), cae_params), keys,
                                   types)["final_success"])
             dest[label] = np.asarray(r) > 0.5
         done("eval:sweep", t0)
@@ -551,8 +564,10 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
              f"{rc.episodes_per_type} episodes per door type per seed and checkpoint, "
              f"{n_steps} steps, same episodes for every model/seed/checkpoint.")
     res = {"command": command or "experiments.reproduce.run", "mode": rc.mode,
-           "device": f"{dev.platform} {getattr(dev, 'device_kind', '')} "
-                     f"({os.cpu_count()} CPU cores visible); jax {jax.__version__}, python "
+           "device": f"{dev.platform} {getattr(dev, 'device_kind', '')}"
+                     + (f" x{jax.device_count()} (evaluation split over them)"
+                        if jax.device_count() > 1 else "")
+                     + f" ({os.cpu_count()} CPU cores visible); jax {jax.__version__}, python "
                      f"{platform.python_version()}",
            "date": f"{datetime.datetime.now():%Y-%m-%d %H:%M}",
            "config": dataclasses.asdict(rc), "setup_text": setup,

@@ -148,20 +148,24 @@ class Evaluator:
     """The compiled fused program plus its device placement (see ``make_evaluator``).
 
     Call it as ``fn(params, keys [B, 2] uint32, door_types [B] int32) -> dict`` of ``[B, ...]``
-    arrays. With several devices the episode batch is padded to a multiple of the device
-    count, split over them (``fsrnn_jax.sharding``) and the padding dropped from the result;
-    parameters are replicated. With one device it is exactly the jitted function.
+    arrays (``out_axis``: where the episode axis sits in the outputs, e.g. 1 for a program
+    vmapped over seeds outside the episodes). With several devices the episode batch is padded
+    to a multiple of the device count, split over them (``fsrnn_jax.sharding``) and the padding
+    dropped from the result; parameters are replicated. With one device it is exactly the
+    jitted function.
     """
 
-    def __init__(self, fn: Callable, mesh):
-        self._mesh = mesh
+    def __init__(self, fn: Callable, mesh, out_axis: int = 0):
+        self._mesh, self._out_axis = mesh, out_axis
         if mesh is None:
             self._jit = jax.jit(fn)
         else:
+            out = jax.sharding.NamedSharding(
+                mesh, jax.sharding.PartitionSpec(*(None,) * out_axis, sharding_lib.AXIS))
             self._jit = jax.jit(fn, in_shardings=(sharding_lib.replicated(mesh),
                                                   sharding_lib.batch_sharding(mesh),
                                                   sharding_lib.batch_sharding(mesh)),
-                                out_shardings=sharding_lib.batch_sharding(mesh))
+                                out_shardings=out)
 
     @property
     def num_devices(self) -> int:
@@ -178,11 +182,17 @@ class Evaluator:
     def __call__(self, params, keys, door_types):
         args, n = self._place(params, keys, door_types)
         out = self._jit(*args)
-        return out if n is None else sharding_lib.unpad(out, n)
+        return out if n is None else sharding_lib.unpad(out, n, self._out_axis)
 
     def lower(self, params, keys, door_types):
         """``jax.jit(...).lower`` on the placed (padded) arguments (AOT compile, HLO dumps)."""
         return self._jit.lower(*self._place(params, keys, door_types)[0])
+
+    def compile(self, params, keys, door_types) -> "Evaluator":
+        """Compile ahead of time for these argument shapes; later calls with the same shapes
+        run that executable (other shapes are then refused, as by any ``Compiled``)."""
+        self._jit = self.lower(params, keys, door_types).compile()
+        return self
 
     def _cache_size(self) -> int:
         return self._jit._cache_size()

@@ -82,9 +82,9 @@ def pad_batch(tree: Any, shards: int) -> tuple[Any, int]:
     return jax.tree_util.tree_map(f, tree), n
 
 
-def unpad(tree: Any, n: int) -> Any:
-    """Drop padding rows: every leaf ``[:n]``."""
-    return jax.tree_util.tree_map(lambda x: x[:n], tree)
+def unpad(tree: Any, n: int, axis: int = 0) -> Any:
+    """Drop padding rows: every leaf's first ``n`` entries along ``axis``."""
+    return jax.tree_util.tree_map(lambda x: jax.lax.slice_in_dim(x, 0, n, axis=axis), tree)
 
 
 def shard_batch(tree: Any, mesh: Mesh | None) -> Any:

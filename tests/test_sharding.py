@@ -31,11 +31,20 @@ SCRIPT = textwrap.dedent(r'''
     assert jax.device_count() == 4, jax.devices()
 
     @struct.dataclass
+    class D:  # the mjx.Data fields run_episode's record_state reads
+        qpos: jax.Array
+        mocap_pos: jax.Array
+
+    @struct.dataclass
     class S:
         q: jax.Array
         obs: dict
         metrics: dict
         info: dict
+
+        @property
+        def data(self):
+            return D(self.q, jnp.zeros((1, 3)))
 
     class ToyEnv:
         J = 5
@@ -84,6 +93,26 @@ SCRIPT = textwrap.dedent(r'''
                           "params": [np.asarray(a).ravel().tolist()
                                      for a in jax.tree_util.tree_leaves(st.params)]}
             out[f"train_{model}_{N}"] = res
+    # reproduce's multi-model evaluator: [seed, episode] outputs, episodes split over devices
+    from experiments import reproduce as RP
+    cfgs = [models.ModelConfig(model=m, input_dim=9, joint_dim=5, hidden=8)
+            for m in ("fsrnn", "srnn")]
+    spec = closed_loop.PolicySpec(cfgs[0], cae_cfg, norm)
+    rnn = jax.vmap(lambda k: models.init_params(k, cfgs[0]))(jax.random.split(
+        jax.random.PRNGKey(3), 2))
+    cae = cae_lib.init_params(jax.random.PRNGKey(4), cae_cfg)
+    keys, types = closed_loop.episode_keys(1, 2)
+    res = {}
+    for n in (1, 4):
+        ev = RP.make_multi_evaluator(env, spec, cfgs, 4, devices=n)
+        assert ev.num_devices == n
+        ev = ev.compile(RP.multi_params(0, rnn, cae), keys, types)
+        for which in (0, 1):
+            r = jax.device_get(ev(RP.multi_params(which, rnn, cae), keys, types))
+            assert np.asarray(r["mean"]).shape[:2] == (2, 6), np.asarray(r["mean"]).shape
+            res[f"{n}_{which}"] = {k: np.asarray(r[k]).tolist() for k in ("mean", "opening")}
+    out["multi"] = res
+    sys.stdout.write("\n")  # MJX's import prints warnings to stdout; the JSON is the last line
     json.dump(out, sys.stdout)
 ''')
 
@@ -104,11 +133,18 @@ def test_four_devices_equal_one():
     proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
                           env=env, cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout)
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
     one, four = out["eval_fsrnn"]["1"], out["eval_fsrnn"]["4"]
     assert one["chosen"] == four["chosen"]
     for k in ("mean", "var", "opening"):
         np.testing.assert_allclose(four[k], one[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    multi = out["multi"]
+    for which in (0, 1):
+        for k in ("mean", "opening"):
+            np.testing.assert_allclose(multi[f"4_{which}"][k], multi[f"1_{which}"][k],
+                                       rtol=1e-5, atol=1e-6, err_msg=f"multi {which} {k}")
+    # the switch really selects: fsrnn and srnn differ on the same parameters
+    assert not np.allclose(multi["1_0"]["mean"], multi["1_1"]["mean"])
     for name in ("train_srnn_6", "train_fsrnn_8"):
         one, four = out[name]["1"], out[name]["4"]
         np.testing.assert_allclose(four["loss"], one["loss"], rtol=1e-5, err_msg=name)
