@@ -19,14 +19,14 @@ prof() {  # prof SECONDS XLA_FLAGS profile_step-args...  (a hang prints its Pyth
   XLA_FLAGS="$flags" timeout -s ABRT "$secs" python3 -X faulthandler -m experiments.profile_step \
     --jsonl "$OUT/profile.jsonl" "$@" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE|warp"
 }
-# Hypothesis for the fixed-loop variants' silent 150 s timeouts on an H100 (2026-12-13): XLA GPU
-# fully unrolls small known-trip-count loops, and here they nest 10 x 4 x 6; this flag tests it.
 b() {  # b SECONDS JSON bench-args...: one bench run into $OUT/JSON (rows kept if cut short)
   local secs="$1" json="$2"; shift 2
   echo "== bench $*"
   timeout "$secs" python3 -m experiments.bench --out "$OUT/${json%.json}.md" \
     --json "$OUT/$json" "$@" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE|warp"
 }
+# Hypothesis for the fixed-loop variants' silent 150 s timeouts on an H100 (2026-12-13): XLA GPU
+# fully unrolls small known-trip-count loops, and here they nest 10 x 4 x 6; this flag tests it.
 NO_UNROLL="--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_NO_UNROLL"
 case "${1:-profile}" in
   profile)
