@@ -160,12 +160,10 @@ class Evaluator:
         if mesh is None:
             self._jit = jax.jit(fn)
         else:
-            out = jax.sharding.NamedSharding(
-                mesh, jax.sharding.PartitionSpec(*(None,) * out_axis, sharding_lib.AXIS))
             self._jit = jax.jit(fn, in_shardings=(sharding_lib.replicated(mesh),
                                                   sharding_lib.batch_sharding(mesh),
                                                   sharding_lib.batch_sharding(mesh)),
-                                out_shardings=out)
+                                out_shardings=sharding_lib.batch_sharding(mesh, out_axis))
 
     @property
     def num_devices(self) -> int:

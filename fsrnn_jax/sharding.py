@@ -50,9 +50,9 @@ def num_shards(mesh: Mesh | None) -> int:
     return 1 if mesh is None else int(mesh.devices.size)
 
 
-def batch_sharding(mesh: Mesh) -> NamedSharding:
-    """Leading axis split over the mesh."""
-    return NamedSharding(mesh, P(AXIS))
+def batch_sharding(mesh: Mesh, axis: int = 0) -> NamedSharding:
+    """Axis ``axis`` (default the leading one) split over the mesh."""
+    return NamedSharding(mesh, P(*(None,) * axis, AXIS))
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
