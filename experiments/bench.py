@@ -631,7 +631,8 @@ def main(argv=None):
     p.add_argument("--out", default="BENCHMARKS.md")
     p.add_argument("--cache", default=".jax_cache", help="persistent compilation cache dir "
                    "('' disables); reruns on the same machine skip most compiles")
-    p.add_argument("--note", action="append", default=[], help="extra line for the table's notes")
+    p.add_argument("--note", action="append", default=[], help="extra line for the table's notes "
+                   "(also with --from-json: what the saved runs' own notes cannot say)")
     p.add_argument("--from-json", action="append", default=[], help="only render a JSON written "
                    "by an earlier run (e.g. on the GPU machine) into --out, measuring nothing; "
                    "repeat to merge runs (later rows replace earlier ones)")
@@ -669,6 +670,7 @@ def main(argv=None):
             if len(derived) > len(rows):
                 meta["notes"].append("breakdown and ratio rows derived (--from-json) from the "
                                      "rows this run measured before it was cut short")
+        meta["notes"] += args.note
         write_markdown(args.out, derived, meta)
         print(format_table(derived))
         return

@@ -139,3 +139,22 @@ def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys
     ps.main(["--table", str(f)])
     table = capsys.readouterr().out.strip().splitlines()
     assert len(table) == 4 and "| gpu | 64 | fixed | unrolled |" in table[3]
+
+
+def test_from_json_renders_merged_runs_with_notes(tmp_path):
+    """`bench --from-json A --from-json B --note ...` measures nothing: it writes the merged
+    table of the saved runs, with the extra note, into --out."""
+    from experiments import bench
+    meta = dict(device="card", platform="gpu", date="d", command="c", versions="v", notes=[])
+    row = dict(section="physics (MJX)", batch=1, rate=10.0, unit="physics steps/s", extra="",
+               compile_s=0.0, ms_per_control_step=2.0)
+    paths = []
+    for i, rate in enumerate((10.0, 20.0)):
+        paths += ["--from-json", str(tmp_path / f"{i}.json")]
+        saved = dict(meta=meta, rows=[dict(row, rate=rate)])
+        (tmp_path / f"{i}.json").write_text(json.dumps(saved))
+    out = tmp_path / "B.md"
+    bench.main(paths + ["--out", str(out), "--note", "run 1 was cut short"])
+    text = out.read_text()
+    assert "- run 1 was cut short" in text and "| physics (MJX) | 1 | 20 |" in text
+    assert "| physics (MJX) | 1 | 10 |" not in text  # the later run's row replaced it
