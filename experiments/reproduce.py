@@ -503,20 +503,8 @@ def run(rc: ReproConfig, out: str, work: str, command: str = "", progress: bool 
                             title="largest per-step Lyapunov exponent, driven map, online "
                                   "episodes (final epoch, all seeds)")
     figures["Per-step Lyapunov exponents"] = os.path.relpath(f, out)
-    # success figures
     door_names = list(DOOR_TYPES)
-    common_epochs = sorted(set.intersection(*[set(R.epochs_of(rows, m)) for m in rc.models]))
-    succ_curves = {m: np.array([[R.per_seed(rows, m, e, "all")[s] for e in common_epochs]
-                                for s in rc.seeds]) for m in rc.models}
-    f = plots.plot_success_vs_epoch(common_epochs, succ_curves,
-                                    os.path.join(figdir, "success_vs_epoch.png"),
-                                    title="success (all door types), mean over seeds, 95% CI")
-    figures["Success vs epoch"] = os.path.relpath(f, out)
-    bars = {m: {d: np.array(list(R.per_seed(rows, m, final_epoch[m], d).values()))
-                for d in door_names + ["all"]} for m in rc.models}
-    f = plots.plot_success_bars(bars, os.path.join(figdir, "success_bars.png"),
-                                title="final epoch success per door type (95% CI over seeds)")
-    figures["Final success per door type"] = os.path.relpath(f, out)
+    figures.update(success_figures(rows, rc.models, rc.seeds, out))
     # recovery GIFs
     render = None
     for m in rc.models:
@@ -632,10 +620,39 @@ def write_outputs(out: str, res: dict):
     R.write_results_md(os.path.join(out, "RESULTS.md"), res)
 
 
+def success_figures(rows: list[dict], models, seeds, out: str) -> dict[str, str]:
+    """Success vs epoch and final success per door type, drawn from the result rows alone
+    (so `rewrite` can redraw them); {title: path relative to ``out``}."""
+    figdir = os.path.join(out, "figures")
+    os.makedirs(figdir, exist_ok=True)
+    common_epochs = sorted(set.intersection(*[set(R.epochs_of(rows, m)) for m in models]))
+    curves = {m: np.array([[R.per_seed(rows, m, e, "all")[s] for e in common_epochs]
+                           for s in seeds]) for m in models}
+    f1 = plots.plot_success_vs_epoch(common_epochs, curves,
+                                     os.path.join(figdir, "success_vs_epoch.png"),
+                                     title="success (all door types), mean over seeds, 95% CI")
+    bars = {m: {d: np.array(list(R.per_seed(rows, m, max(R.epochs_of(rows, m)), d).values()))
+                for d in list(DOOR_TYPES) + ["all"]} for m in models}
+    f2 = plots.plot_success_bars(bars, os.path.join(figdir, "success_bars.png"),
+                                 title="final epoch success per door type (95% CI over seeds)")
+    return {"Success vs epoch": os.path.relpath(f1, out),
+            "Final success per door type": os.path.relpath(f2, out)}
+
+
 def rewrite(out: str) -> dict:
-    """Recompute tables/verdicts from ``out``/results.json and regenerate RESULTS.md."""
+    """Recompute tables/verdicts from ``out``/results.json and regenerate RESULTS.md and the
+    success figures. Figures the run made from its models (PCA, Lyapunov, GIFs) cannot be
+    redrawn from results.json: those whose files are gone (e.g. not copied back from the
+    machine that ran it) move to the 'Not produced' line instead of leaving broken links."""
     with open(os.path.join(out, "results.json")) as f:
         res = finalize(json.load(f))
+    cfg = res["config"]
+    res["figures"].update(success_figures(res["rows"], cfg["models"], cfg["seeds"], out))
+    for title, rel in list(res["figures"].items()):
+        if not os.path.exists(os.path.join(out, rel)):
+            del res["figures"][title]
+            res.setdefault("missing_figures", []).append(
+                f"{title} ({rel}: file absent when RESULTS.md was rewritten)")
     write_outputs(out, res)
     return res
 

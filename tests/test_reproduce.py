@@ -4,6 +4,7 @@ import csv
 import dataclasses
 import json
 import os
+import shutil
 
 import jax
 import numpy as np
@@ -144,6 +145,27 @@ def test_tiny_pipeline_outputs(tiny):
     b = np.load(os.path.join(work, "ckpt", "fsrnn.npz"))
     k = sorted(a.files)[0]
     assert a[k].shape == b[k].shape and not np.allclose(a[k], b[k])
+
+
+def test_rewrite_redraws_success_figures_and_drops_absent_ones(tiny, tmp_path):
+    """`--rewrite` on a copy of a run whose figures only partly came back: the success
+    figures are redrawn from results.json, an absent PCA figure is listed as not produced
+    (no broken link), and the tables and verdicts are the run's own."""
+    from experiments import reproduce as RP
+    _, out, _, res = tiny
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    for name in ("success_vs_epoch.png", "success_bars.png", "pca_srnn.png"):
+        os.remove(copy / "figures" / name)
+    assert RP.main(["--rewrite", "--out", str(copy)]) == 0
+    js = json.loads((copy / "results.json").read_text())
+    md = (copy / "RESULTS.md").read_text()
+    for name in ("success_vs_epoch.png", "success_bars.png"):
+        assert (copy / "figures" / name).exists() and f"figures/{name}" in md
+    assert "figures/pca_srnn.png)" not in md and "PCA of hidden states: srnn" not in js["figures"]
+    assert any(m.startswith("PCA of hidden states: srnn") for m in js["missing_figures"])
+    assert js["verdicts"] == res["verdicts"] and js["tables"] == json.loads(
+        open(os.path.join(out, "results.json")).read())["tables"]
 
 
 def test_cli_rejects_bad_seeds(capsys):
