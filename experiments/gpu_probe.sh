@@ -4,12 +4,14 @@
 #   bash experiments/gpu_probe.sh short     # the baseline and linalg A/B only (~4 min)
 #   bash experiments/gpu_probe.sh latency V1,V2,...   # latency_probe's physics+latency rows
 #   bash experiments/gpu_probe.sh rebench  # bench rows that change 5a and the packed state move
-#                                          # (a.json, c.json: physics+latency at 5 substeps,
-#                                          # b.json: fused; most wanted first)
-#   bash experiments/gpu_probe.sh batch1   # rebench's batch-1 rows only (a.json, c.json; ~5 min),
-#                                          # for a session short of device time
+#                                          # (a.json: physics+latency, b.json: fused)
+#   bash experiments/gpu_probe.sh batch1   # the batch-1 rows at 10 and 5 substeps (a.json,
+#                                          # c.json; ~6 min)
+#   bash experiments/gpu_probe.sh stepper  # profile_step at batch 1: physics, fused loop and the
+#                                          # per-call packed step (fsrnn, srnn); ~6 min
 #   bash experiments/gpu_probe.sh substeps5  # the full reproduction at 5 substeps (~5 min):
-#                                            # $OUT/substeps5 -> results/substeps5
+#                                            # $OUT/substeps5 -> results/substeps5, then
+#                                            # tar -xzf substeps5_figures.tar.gz there
 # Results land in $OUT (profile.jsonl / probe.json and the logs).
 set -uo pipefail
 source "$(dirname "$0")/gpu_env.sh"
@@ -48,19 +50,30 @@ case "${1:-profile}" in
     timeout 580 python3 -m experiments.latency_probe --variants "${2:-default,unrolled_linalg}" \
       --json "$OUT/probe.json" 2>&1 | grep --line-buffered -v -E "$XLA_NOISE" | tee "$OUT/probe.log"
     ;;
-  rebench)  # ~8 min; merge locally: bench --from-json <old run JSONs> --from-json a.json ...
-    b 220 a.json --sections physics,latency
-    b 150 c.json --sections physics,latency --batches 1 --substeps 5
-    b 150 b.json --sections fused --batches 1024,4096
+  # Caps from the H200 walls of 2026-12-13 (physics 92 s, latency 160 s, fused 1024+4096 153 s,
+  # 5-substep batch-1 physics+latency 124 s); the old 220/150 s caps cut latency and fused.
+  rebench)  # ~9 min; merge locally: bench --from-json <old run JSONs> --from-json a.json ...
+    b 300 a.json --sections physics,latency
+    b 210 b.json --sections fused --batches 1024,4096
     ;;
-  batch1)  # the batch-1 rows of rebench, 10 then 5 substeps on one machine
-    b 180 a.json --sections physics,latency --batches 1
-    b 150 c.json --sections physics,latency --batches 1 --substeps 5
+  batch1)  # the batch-1 rows, 10 then 5 substeps on one machine (~6 min)
+    b 230 a.json --sections physics,latency --batches 1
+    b 170 c.json --sections physics,latency --batches 1 --substeps 5
+    ;;
+  stepper)  # where the per-call step's time goes that neither physics nor the policy explains
+    prof 100 "" --target physics
+    prof 120 "" --target fused --model fsrnn
+    prof 120 "" --target stepper --model fsrnn
+    prof 100 "" --target stepper --model srnn
     ;;
   substeps5)  # new demos, CAE and the 4 models x 3 seeds at 5 substeps, in one call
     timeout 580 python3 -m experiments.reproduce --substeps 5 --out "$OUT/substeps5" \
       --work /tmp/rs5 --no-progress --log "$OUT/substeps5.log" 2>&1 \
       | grep --line-buffered -v -E "$XLA_NOISE|warp" | tail -20
+    # the device tool returns at most 8 files: the 11 figures travel as one archive
+    tar -C "$OUT/substeps5" -czf "$OUT/substeps5_figures.tar.gz" figures \
+      && rm -r "$OUT/substeps5/figures"
     ;;
-  *) echo "usage: $0 profile | short | latency VARIANTS | rebench | batch1 | substeps5" >&2; exit 2 ;;
+  *) echo "usage: $0 profile | short | latency VARIANTS | rebench | batch1 | stepper | substeps5" >&2
+     exit 2 ;;
 esac

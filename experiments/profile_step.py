@@ -1,7 +1,15 @@
-"""Where a physics control step's wall time goes on the device: kernels, host round trips, gaps.
+"""Where a control step's wall time goes on the device: kernels, host round trips, gaps.
 
-Runs bench's physics rollout (`steps` control steps of the door scene in one jitted scan,
-camera off) under the JAX profiler and reads the trace back with `jax.profiler.ProfileData`.
+Runs one of three programs under the JAX profiler and reads the trace back with
+`jax.profiler.ProfileData`:
+- `--target physics` (default): bench's physics rollout, `steps` control steps of the door scene
+  in one jitted scan, camera off;
+- `--target fused`: the fused closed loop (camera + encoder + cell + foresight + physics) of a
+  randomly initialised `--model`, `steps` control steps in one scan;
+- `--target stepper`: the same control step called `steps` times from Python through
+  `closed_loop.make_stepper` (packed state), each call synchronised: the bench's
+  "control-step latency, packed state" row. Against `fused` at batch 1 it says whether the
+  per-call step's extra time is kernels or host gaps.
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
 device was busy (union of kernel intervals) and so the time it sat idle between launches. When
@@ -9,8 +17,9 @@ busy << wall the step waits on the host (launch gaps, loop predicates) and the l
 graphs and loops without host round trips; when busy ~ wall (the door scene at batch 1 on an
 H100, BENCHMARKS.md) only fewer or cheaper kernels help.
 
-    python -m experiments.profile_step [--batch 1] [--steps 20] [--solver-loop fixed]
-        [--linalg unrolled] [--substep-unroll N] [--jsonl FILE] [--trace-dir DIR] [--table FILE]
+    python -m experiments.profile_step [--target physics|fused|stepper] [--model fsrnn]
+        [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled] [--substep-unroll N]
+        [--substeps N] [--jsonl FILE] [--trace-dir DIR] [--table FILE]
 
 XLA_FLAGS from the environment apply, so the same command A/Bs command-buffer flags. On a CPU
 there is no device plane in the trace; the script says so and reports the wall time only.
@@ -30,6 +39,9 @@ import numpy as np
 
 from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv
 from experiments import bench
+from fsrnn_jax import closed_loop
+
+TARGETS = ("physics", "fused", "stepper")
 
 
 def _union_ns(intervals: list[tuple[float, float]]) -> float:
@@ -84,16 +96,48 @@ def summarize(events: list[tuple[str, float, float]], calls: int, steps: int,
                      for k, v in by_name.most_common(top)])
 
 
+def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
+    """(run, compile_s): ``run()`` executes ``steps`` control steps of ``target`` (module
+    docstring) and blocks until the device is done; compile_s is the AOT compile (physics,
+    fused) or the first call (stepper)."""
+    t0 = time.perf_counter()
+    if target == "physics":
+        states = bench.reset_batch(env, batch)
+        compiled = bench.physics_rollout(env, steps).lower(states).compile()
+        return (lambda: jax.block_until_ready(compiled(states))), time.perf_counter() - t0
+    spec, params = bench.random_policy(env, model)
+    if target == "fused":
+        fn = closed_loop.make_evaluator(env, spec, steps, devices=1)
+        keys = jax.random.split(jax.random.PRNGKey(1), batch)
+        types = jax.numpy.arange(batch, dtype=jax.numpy.int32) % 3
+        compiled = fn.lower(params, keys, types).compile()
+        args = fn._place(params, keys, types)[0]
+        return (lambda: jax.block_until_ready(compiled(*args))), time.perf_counter() - t0
+    if batch != 1:
+        raise ValueError(f"--target stepper runs one episode: --batch must be 1, got {batch}")
+    stepper = closed_loop.make_stepper(env, spec)
+    x = [jax.block_until_ready(stepper.step_state(params, stepper.reset(
+        jax.random.PRNGKey(0), 0)))]
+
+    def run():  # the latency row's loop: one synchronised call per control step
+        for _ in range(steps):
+            x[0] = jax.block_until_ready(stepper.step_state(params, x[0]))
+    return run, time.perf_counter() - t0
+
+
 def markdown_table(results: list[dict]) -> str:
     """One row per profiled variant (as written by --jsonl), for BENCHMARKS.md."""
-    head = ("| device | batch | solver loop | linalg | substep unroll | XLA_FLAGS | compile s | "
-            "wall ms/ctrl step | kernels/step | D2H copies/step | busy ms | idle ms |")
+    head = ("| device | target | batch | substeps | solver loop | linalg | substep unroll | "
+            "XLA_FLAGS | compile s | wall ms/ctrl step | kernels/step | D2H copies/step | "
+            "busy ms | idle ms |")
     lines = [head, "| " + " | ".join(["---"] * (head.count("|") - 1)) + " |"]
     for r in results:
         num = lambda k, f: f.format(r[k]) if k in r else "n/a"
+        target = " ".join(filter(None, (r.get("target", "physics"), r.get("model"))))
         lines.append(
-            f"| {r['device']} | {r['batch']} | {r['solver_loop']} | {r.get('linalg', 'library')} "
-            f"| {r['substep_unroll']} | {r['xla_flags'].replace('--xla_gpu_', '') or '-'} "
+            f"| {r['device']} | {target} | {r['batch']} | {r.get('substeps', 10)} "
+            f"| {r['solver_loop']} | {r.get('linalg', 'library')} | {r['substep_unroll']} "
+            f"| {r['xla_flags'].replace('--xla_gpu_', '') or '-'} "
             f"| {r['compile_s']:.0f} | {r['wall_ms_per_step']:.3f} "
             f"| {num('kernels_per_step', '{:.0f}')} | {num('d2h_copies_per_step', '{:.1f}')} "
             f"| {num('busy_ms_per_step', '{:.3f}')} | {num('idle_ms_per_step', '{:.3f}')} |")
@@ -102,12 +146,16 @@ def markdown_table(results: list[dict]) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--target", default="physics", choices=TARGETS)
+    p.add_argument("--model", default="fsrnn", choices=("rnn", "noise_rnn", "srnn", "fsrnn"),
+                   help="policy of the fused and stepper targets (random weights)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--steps", type=int, default=20, help="control steps per rollout")
     p.add_argument("--calls", type=int, default=3, help="profiled rollouts")
     p.add_argument("--solver-loop", default="while", choices=SOLVER_LOOPS)
     p.add_argument("--linalg", default="auto", choices=LINALG)
     p.add_argument("--substep-unroll", type=int, default=1)
+    p.add_argument("--substeps", type=int, default=DoorConfig.substeps)
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
     p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
     p.add_argument("--table", default=None, metavar="JSONL", help="only print a markdown table "
@@ -117,31 +165,33 @@ def main(argv=None):
         with open(args.table) as f:
             print(markdown_table([json.loads(line) for line in f if line.strip()]))
         return
-    if args.batch < 1 or args.steps < 1 or args.calls < 1 or args.substep_unroll < 1:
-        p.error("--batch, --steps, --calls and --substep-unroll must be >= 1")
-    cfg = DoorConfig(render=False, solver_loop=args.solver_loop, linalg=args.linalg,
-                     substep_unroll=args.substep_unroll)
+    if min(args.batch, args.steps, args.calls, args.substep_unroll, args.substeps) < 1:
+        p.error("--batch, --steps, --calls, --substeps and --substep-unroll must be >= 1")
+    cfg = DoorConfig(render=args.target != "physics", solver_loop=args.solver_loop,
+                     linalg=args.linalg, substep_unroll=args.substep_unroll,
+                     substeps=args.substeps)
     env = DoorEnv(cfg)
-    rollout = bench.physics_rollout(env, args.steps)
-    states = bench.reset_batch(env, args.batch)
-    t0 = time.perf_counter()
-    compiled = rollout.lower(states).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(states))
+    try:
+        run, compile_s = program(args.target, env, args.batch, args.steps, args.model)
+    except ValueError as e:
+        p.error(str(e))
+    run()
     walls = []
     for _ in range(5):
         t0 = time.perf_counter()
-        jax.block_until_ready(compiled(states))
+        run()
         walls.append(time.perf_counter() - t0)
     wall_ms = float(np.median(walls)) / args.steps * 1e3
 
     trace_dir = args.trace_dir or tempfile.mkdtemp(prefix="profile_step_")
     with jax.profiler.trace(trace_dir):
         for _ in range(args.calls):
-            jax.block_until_ready(compiled(states))
+            run()
     paths = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
     events = device_events(sorted(paths)[-1]) if paths else []
-    res = dict(device=str(jax.devices()[0].device_kind), batch=args.batch, steps=args.steps,
+    res = dict(device=str(jax.devices()[0].device_kind), target=args.target,
+               model=args.model if args.target != "physics" else None,
+               batch=args.batch, steps=args.steps,
                solver_loop=args.solver_loop, linalg=env.linalg,
                substep_unroll=args.substep_unroll,
                xla_flags=os.environ.get("XLA_FLAGS", ""),
@@ -152,8 +202,8 @@ def main(argv=None):
         res["idle_ms_per_step"] = wall_ms - res["busy_ms_per_step"]
     else:
         res["note"] = "no device stream events in the trace (CPU backend, or no CUPTI)"
-    print(f"{res['device']} batch {args.batch}, solver loop {args.solver_loop}, linalg "
-          f"{env.linalg}, unroll {args.substep_unroll}: {wall_ms:.3f} ms/control step wall "
+    print(f"{res['device']} {args.target} batch {args.batch}, solver loop {args.solver_loop}, "
+          f"linalg {env.linalg}, unroll {args.substep_unroll}: {wall_ms:.3f} ms/control step wall "
           f"(compile {compile_s:.0f} s)")
     if events:
         print(f"  per control step: {res['kernels_per_step']:.0f} kernels, "

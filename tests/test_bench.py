@@ -138,7 +138,14 @@ def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys
     f.write_text(json.dumps(row) + "\n" + json.dumps({**row, "batch": 64}) + "\n")
     ps.main(["--table", str(f)])
     table = capsys.readouterr().out.strip().splitlines()
-    assert len(table) == 4 and "| gpu | 64 | fixed | unrolled |" in table[3]
+    assert len(table) == 4 and "| gpu | physics | 64 | 10 | fixed | unrolled |" in table[3]
+
+
+def test_profile_step_stepper_target_is_one_episode():
+    """The stepper target replays the latency row's per-call loop, which has no batch axis."""
+    from experiments import profile_step as ps
+    with pytest.raises(ValueError, match="--batch must be 1"):
+        ps.program("stepper", small_env(), 2, 3, "srnn")
 
 
 def test_from_json_renders_merged_runs_with_notes(tmp_path):
