@@ -106,22 +106,23 @@ def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
         compiled = bench.physics_rollout(env, steps).lower(states).compile()
         return (lambda: jax.block_until_ready(compiled(states))), time.perf_counter() - t0
     spec, params = bench.random_policy(env, model)
+    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+    types = jax.numpy.arange(batch, dtype=jax.numpy.int32) % 3
     if target == "fused":
         fn = closed_loop.make_evaluator(env, spec, steps, devices=1)
-        keys = jax.random.split(jax.random.PRNGKey(1), batch)
-        types = jax.numpy.arange(batch, dtype=jax.numpy.int32) % 3
         compiled = fn.lower(params, keys, types).compile()
         args = fn._place(params, keys, types)[0]
         return (lambda: jax.block_until_ready(compiled(*args))), time.perf_counter() - t0
     if batch != 1:
         raise ValueError(f"--target stepper runs one episode: --batch must be 1, got {batch}")
     stepper = closed_loop.make_stepper(env, spec)
-    x = [jax.block_until_ready(stepper.step_state(params, stepper.reset(
-        jax.random.PRNGKey(0), 0)))]
+    x0 = stepper.reset(keys[0], types[0])  # the fused target's first episode
+    jax.block_until_ready(stepper.step_state(params, x0))
 
-    def run():  # the latency row's loop: one synchronised call per control step
-        for _ in range(steps):
-            x[0] = jax.block_until_ready(stepper.step_state(params, x[0]))
+    def run():  # the latency row's loop, one synchronised call per control step; every run
+        x = x0  # replays the same first `steps` steps, as the fused target does (the physics
+        for _ in range(steps):  # cost changes along an episode: grasp, door motion)
+            x = jax.block_until_ready(stepper.step_state(params, x))
     return run, time.perf_counter() - t0
 
 
