@@ -7,8 +7,9 @@
 #                                          # (a.json: physics+latency, b.json: fused)
 #   bash experiments/gpu_probe.sh batch1   # the batch-1 rows at 10 and 5 substeps (a.json,
 #                                          # c.json; ~6 min)
-#   bash experiments/gpu_probe.sh stepper  # profile_step at batch 1: physics, fused loop and the
-#                                          # per-call packed step (fsrnn, srnn); ~6 min
+#   bash experiments/gpu_probe.sh stepper  # profile_step at batch 1: physics (sweep, and the
+#                                          # policy's actions), fused loop, per-call packed step
+#                                          # (fsrnn, srnn); ~8 min
 #   bash experiments/gpu_probe.sh substeps5  # the full reproduction at 5 substeps (~5 min):
 #                                            # $OUT/substeps5 -> results/substeps5, then
 #                                            # tar -xzf substeps5_figures.tar.gz there
@@ -62,6 +63,7 @@ case "${1:-profile}" in
     ;;
   stepper)  # where the per-call step's time goes that neither physics nor the policy explains
     prof 100 "" --target physics
+    prof 120 "" --target replay --model fsrnn
     prof 120 "" --target fused --model fsrnn
     prof 120 "" --target stepper --model fsrnn
     prof 100 "" --target stepper --model srnn

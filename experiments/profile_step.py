@@ -9,7 +9,11 @@ Runs one of three programs under the JAX profiler and reads the trace back with
 - `--target stepper`: the same control step called `steps` times from Python through
   `closed_loop.make_stepper` (packed state), each call synchronised: the bench's
   "control-step latency, packed state" row. Against `fused` at batch 1 it says whether the
-  per-call step's extra time is kernels or host gaps.
+  per-call step's extra time is kernels or host gaps;
+- `--target replay`: physics alone (camera off) stepping the actions `--model` takes in the
+  fused target's episodes, from the same start states: the physics share of those steps
+  (bench's physics rows step a fixed sweep instead, and the solver's work depends on the
+  motion).
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
 device was busy (union of kernel intervals) and so the time it sat idle between launches. When
@@ -17,7 +21,7 @@ busy << wall the step waits on the host (launch gaps, loop predicates) and the l
 graphs and loops without host round trips; when busy ~ wall (the door scene at batch 1 on an
 H100, BENCHMARKS.md) only fewer or cheaper kernels help.
 
-    python -m experiments.profile_step [--target physics|fused|stepper] [--model fsrnn]
+    python -m experiments.profile_step [--target physics|fused|stepper|replay] [--model fsrnn]
         [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled] [--substep-unroll N]
         [--substeps N] [--jsonl FILE] [--trace-dir DIR] [--table FILE]
 
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import glob
 import json
 import os
@@ -41,7 +46,7 @@ from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv
 from experiments import bench
 from fsrnn_jax import closed_loop
 
-TARGETS = ("physics", "fused", "stepper")
+TARGETS = ("physics", "fused", "stepper", "replay")
 
 
 def _union_ns(intervals: list[tuple[float, float]]) -> float:
@@ -96,10 +101,32 @@ def summarize(events: list[tuple[str, float, float]], calls: int, steps: int,
                      for k, v in by_name.most_common(top)])
 
 
+def policy_actions(env: DoorEnv, spec, params, keys, types, steps: int) -> jax.Array:
+    """The actions [B, steps, J] of the fused closed loop's episodes (``keys`` [B, 2],
+    ``types`` [B]) on a rendering copy of ``env``: what ``--target replay`` steps."""
+    seeing = DoorEnv(dataclasses.replace(env.config, render=True))
+    return closed_loop.make_evaluator(seeing, spec, steps, devices=1)(params, keys,
+                                                                       types)["action"]
+
+
+def replay_rollout(env: DoorEnv):
+    """jitted ``rollout(keys [B, 2], types [B], actions [B, T, J]) -> qpos [B, nq]``: each
+    episode's start state (``episode_start``'s env half) stepped through its actions."""
+    @jax.jit
+    def rollout(keys, types, actions):
+        k_env = jax.vmap(lambda k: closed_loop.split_episode_key(k)[0])(keys)
+        states = jax.vmap(env.reset)(k_env, types)
+        step = jax.vmap(env.step)
+        return jax.lax.scan(lambda s, a: (step(s, a), ()), states,
+                            jax.numpy.swapaxes(actions, 0, 1))[0].data.qpos
+    return rollout
+
+
 def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
     """(run, compile_s): ``run()`` executes ``steps`` control steps of ``target`` (module
     docstring) and blocks until the device is done; compile_s is the AOT compile (physics,
-    fused) or the first call (stepper)."""
+    fused, replay: the latter after running the fused loop once for its actions) or the first
+    call (stepper)."""
     t0 = time.perf_counter()
     if target == "physics":
         states = bench.reset_batch(env, batch)
@@ -108,6 +135,11 @@ def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
     spec, params = bench.random_policy(env, model)
     keys = jax.random.split(jax.random.PRNGKey(1), batch)
     types = jax.numpy.arange(batch, dtype=jax.numpy.int32) % 3
+    if target == "replay":
+        args = (keys, types, policy_actions(env, spec, params, keys, types, steps))
+        t0 = time.perf_counter()
+        compiled = replay_rollout(env).lower(*args).compile()
+        return (lambda: jax.block_until_ready(compiled(*args))), time.perf_counter() - t0
     if target == "fused":
         fn = closed_loop.make_evaluator(env, spec, steps, devices=1)
         compiled = fn.lower(params, keys, types).compile()
@@ -149,7 +181,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--target", default="physics", choices=TARGETS)
     p.add_argument("--model", default="fsrnn", choices=("rnn", "noise_rnn", "srnn", "fsrnn"),
-                   help="policy of the fused and stepper targets (random weights)")
+                   help="policy of the fused, stepper and replay targets (random weights)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--steps", type=int, default=20, help="control steps per rollout")
     p.add_argument("--calls", type=int, default=3, help="profiled rollouts")
@@ -168,7 +200,7 @@ def main(argv=None):
         return
     if min(args.batch, args.steps, args.calls, args.substep_unroll, args.substeps) < 1:
         p.error("--batch, --steps, --calls, --substeps and --substep-unroll must be >= 1")
-    cfg = DoorConfig(render=args.target != "physics", solver_loop=args.solver_loop,
+    cfg = DoorConfig(render=args.target in ("fused", "stepper"), solver_loop=args.solver_loop,
                      linalg=args.linalg, substep_unroll=args.substep_unroll,
                      substeps=args.substeps)
     env = DoorEnv(cfg)

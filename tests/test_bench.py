@@ -165,3 +165,25 @@ def test_from_json_renders_merged_runs_with_notes(tmp_path):
     text = out.read_text()
     assert "- run 1 was cut short" in text and "| physics (MJX) | 1 | 20 |" in text
     assert "| physics (MJX) | 1 | 10 |" not in text  # the later run's row replaced it
+
+
+def test_profile_step_replay_steps_the_policys_own_episode():
+    """`--target replay` times physics alone on the fused loop's actions: stepping them from
+    the episodes' start states with the camera off gives the fused episodes' qpos."""
+    import dataclasses
+
+    from envs.door import DoorEnv
+    from experiments import bench
+    from experiments import profile_step as ps
+    from fsrnn_jax import closed_loop
+    env = small_env()
+    spec, params = bench.random_policy(env, "srnn")
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    types = jnp.arange(2, dtype=jnp.int32)
+    steps = 3
+    fused = closed_loop.make_evaluator(env, spec, steps, record_state=True, devices=1)(
+        params, keys, types)
+    blind = DoorEnv(dataclasses.replace(env.config, render=False))
+    qpos = ps.replay_rollout(blind)(keys, types, fused["action"])
+    np.testing.assert_allclose(np.asarray(qpos), np.asarray(fused["qpos"][:, -1]), atol=1e-5)
+    assert np.abs(np.asarray(fused["qpos"][:, -1] - fused["qpos"][:, 0])).max() > 1e-4  # moved
