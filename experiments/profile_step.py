@@ -1,19 +1,19 @@
 """Where a control step's wall time goes on the device: kernels, host round trips, gaps.
 
-Runs one of three programs under the JAX profiler and reads the trace back with
+Runs one of four programs under the JAX profiler and reads the trace back with
 `jax.profiler.ProfileData`:
 - `--target physics` (default): bench's physics rollout, `steps` control steps of the door scene
   in one jitted scan, camera off;
+- `--target replay`: physics alone (camera off) stepping the actions `--model` takes in the
+  fused target's episodes, from the same start states: the physics share of those steps
+  (bench's physics rows step a fixed sweep instead, and the solver's work depends on the
+  motion);
 - `--target fused`: the fused closed loop (camera + encoder + cell + foresight + physics) of a
   randomly initialised `--model`, `steps` control steps in one scan;
 - `--target stepper`: the same control step called `steps` times from Python through
   `closed_loop.make_stepper` (packed state), each call synchronised: the bench's
   "control-step latency, packed state" row. Against `fused` at batch 1 it says whether the
-  per-call step's extra time is kernels or host gaps;
-- `--target replay`: physics alone (camera off) stepping the actions `--model` takes in the
-  fused target's episodes, from the same start states: the physics share of those steps
-  (bench's physics rows step a fixed sweep instead, and the solver's work depends on the
-  motion).
+  per-call step's extra time is kernels or host gaps.
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
 device was busy (union of kernel intervals) and so the time it sat idle between launches. When
@@ -21,7 +21,7 @@ busy << wall the step waits on the host (launch gaps, loop predicates) and the l
 graphs and loops without host round trips; when busy ~ wall (the door scene at batch 1 on an
 H100, BENCHMARKS.md) only fewer or cheaper kernels help.
 
-    python -m experiments.profile_step [--target physics|fused|stepper|replay] [--model fsrnn]
+    python -m experiments.profile_step [--target physics|replay|fused|stepper] [--model fsrnn]
         [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled] [--substep-unroll N]
         [--substeps N] [--jsonl FILE] [--trace-dir DIR] [--table FILE]
 
@@ -46,7 +46,7 @@ from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv
 from experiments import bench
 from fsrnn_jax import closed_loop
 
-TARGETS = ("physics", "fused", "stepper", "replay")
+TARGETS = ("physics", "replay", "fused", "stepper")
 
 
 def _union_ns(intervals: list[tuple[float, float]]) -> float:
@@ -152,8 +152,8 @@ def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
     jax.block_until_ready(stepper.step_state(params, x0))
 
     def run():  # the latency row's loop, one synchronised call per control step; every run
-        x = x0  # replays the same first `steps` steps, as the fused target does (the physics
-        for _ in range(steps):  # cost changes along an episode: grasp, door motion)
+        x = x0  # replays the same first `steps` steps, as the fused target does (the cost of
+        for _ in range(steps):  # a step changes along an episode)
             x = jax.block_until_ready(stepper.step_state(params, x))
     return run, time.perf_counter() - t0
 
