@@ -42,7 +42,7 @@ import time
 import jax
 import numpy as np
 
-from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv
+from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv, rollout_actions
 from experiments import bench
 from fsrnn_jax import closed_loop
 
@@ -111,15 +111,10 @@ def policy_actions(env: DoorEnv, spec, params, keys, types, steps: int) -> jax.A
 
 def replay_rollout(env: DoorEnv):
     """jitted ``rollout(keys [B, 2], types [B], actions [B, T, J]) -> qpos [B, nq]``: each
-    episode's start state (``episode_start``'s env half) stepped through its actions."""
-    @jax.jit
-    def rollout(keys, types, actions):
-        k_env = jax.vmap(lambda k: closed_loop.split_episode_key(k)[0])(keys)
-        states = jax.vmap(env.reset)(k_env, types)
-        step = jax.vmap(env.step)
-        return jax.lax.scan(lambda s, a: (step(s, a), ()), states,
-                            jax.numpy.swapaxes(actions, 0, 1))[0].data.qpos
-    return rollout
+    episode's start state (``episode_start``'s env half) stepped through its actions by
+    ``rollout_actions`` (its unused per-step records are dead code under jit)."""
+    return jax.jit(jax.vmap(lambda k, d, a: rollout_actions(
+        env, closed_loop.split_episode_key(k)[0], d, a)["final_qpos"]))
 
 
 def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
