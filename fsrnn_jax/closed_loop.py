@@ -17,14 +17,15 @@ key; the model's key for step ``t`` is ``fold_in(model_key, t)``. Results of one
 therefore depend only on its own key, door type and the parameters, never on the batch it
 shares (tested).
 
-This module is duck-typed on the environment: anything with ``reset(key, door_type)`` and
+The environment is anything that satisfies ``Env`` (below): pure ``reset(key, door_type)`` and
 ``step(state, action)`` returning states with ``obs['image']``, ``obs['joints']``,
-``metrics['opening']``, ``metrics['success']`` and ``info['grasped']`` works.
+``metrics['opening']``, ``metrics['success']`` and ``info['grasped']``. This module never
+imports a concrete environment.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +37,22 @@ from fsrnn_jax import packing
 from fsrnn_jax import sharding as sharding_lib
 from fsrnn_jax.normalize import JointNormalizer
 from fsrnn_jax.stats import wilson_interval
+
+
+class Env(Protocol):
+    """The contract the closed loop relies on (``envs.door.DoorEnv`` satisfies it).
+
+    ``reset(key [2] uint32, door_type int32 []) -> State`` and ``step(State, action [J]) ->
+    State`` are pure and jit/vmap-able; a State is a pytree with ``obs['image']`` uint8
+    ``[H, W, 3]``, ``obs['joints']`` float32 ``[J]`` (robot units), ``metrics['opening']`` and
+    ``metrics['success']`` float32 ``[]`` (success latched 0/1), ``info['grasped']`` bool ``[]``
+    and ``data`` with ``qpos`` and ``mocap_pos`` (recorded when ``record_state``). The door type
+    is an argument of ``reset`` only: nothing in ``obs`` may reveal it.
+    """
+
+    def reset(self, key, door_type): ...
+
+    def step(self, state, action): ...
 
 
 @dataclass(frozen=True)
@@ -75,13 +92,22 @@ def policy_step(spec: PolicySpec, params, carry, obs, key, model_step: Callable 
     action = spec.normalizer.denormalize(mean[..., :spec.normalizer.dim])
     rec = {"x": x, "mean": mean, "var": var,
            "hidden": models.hidden_vector(spec.model, carry["rnn"]),
-           "chosen": aux["chosen"], "noise_std": aux["noise_std"]}
+           "chosen": aux["chosen"], "noise_std": aux["noise_std"],
+           # H~_t, the state the cell read (after noise_rnn's noise or the foresight's
+           # choice): the input states of the driven map for Lyapunov exponents
+           "cell_state": models.state_vector(spec.model, aux["cell_state"])}
     return carry, action, rec
 
 
 def split_episode_key(key):
     """(env key, model key) of an episode key: the env's draws the door placement and start
-    pose, the model's drives step t through ``fold_in(., t)``."""
+    pose, the model's drives step t through ``fold_in(., t)``.
+
+    ``key`` is either an episode key ``[2]`` (split here) or an already split pair ``[2, 2]``
+    = (env key, model key), so that an episode can start from a given reset key (e.g. a
+    demonstration's, to evaluate from the demos' own placements and start poses)."""
+    if key.shape == (2, 2):
+        return key[0], key[1]
     k_env, k_model = jax.random.split(key)
     return k_env, k_model
 
@@ -117,7 +143,8 @@ def run_episode(env, spec: PolicySpec, params, key, door_type, num_steps: int,
       hidden (the model's ``h`` after step t), chosen / noise_std (foresight diagnostics), and
       ``frames`` uint8 [num_steps + 1, H, W, 3] if ``record_frames``; if ``record_state``
       also ``state`` (the whole recurrent state after step t, ``models.state_vector``: h and
-      c, for Lyapunov exponents) and ``qpos`` (physics positions after step t, to re-render
+      c), ``cell_state`` (the state the cell read at step t, H~_t: the driven map's input
+      for Lyapunov exponents) and ``qpos`` (physics positions after step t, to re-render
       frames of chosen episodes later) plus the scalar-per-episode ``mocap_pos`` [nmocap, 3];
       plus scalars ``door_type`` and ``final_success``.
     """
@@ -132,6 +159,8 @@ def run_episode(env, spec: PolicySpec, params, key, door_type, num_steps: int,
         if record_state:
             rec["state"] = models.state_vector(spec.model, carry["rnn"])
             rec["qpos"] = nxt.data.qpos
+        else:
+            del rec["cell_state"]
         return (nxt, carry), rec
 
     _, recs = jax.lax.scan(body, (state, carry), jnp.arange(num_steps))

@@ -1,14 +1,18 @@
-"""Several seeds of one model trained as ONE vmapped program.
+"""Several training runs of one model (members) trained as ONE vmapped program.
 
-Training ``S`` seeds one after the other costs ``S`` times the Python/dispatch overhead and
+Training ``S`` runs one after the other costs ``S`` times the Python/dispatch overhead and
 leaves the batch dimension of the hardware idle (15 demonstrations are a tiny batch). Here the
-seeds are a leading axis of the parameters, optimiser states and keys, and
+members are a leading axis of the parameters, optimiser states and keys, and
 ``fsrnn_jax.train.train_epoch`` (the very same loss, optimiser and minibatching as the
-single-seed trainer, not a copy) is ``jax.vmap``-ed over that axis and ``lax.scan``-ned over a
+single-run trainer, not a copy) is ``jax.vmap``-ed over that axis and ``lax.scan``-ned over a
 chunk of epochs, all inside one ``jax.jit``::
 
     params [S, ...], opt_state [S, ...]  --scan over K epochs( vmap over S( train_epoch ) )-->
     params [S, ...], opt_state [S, ...], metrics {name: [K, S]}
+
+A member is a (data, seed) pair: the data are either shared (``x [N, T, D]``) or one array per
+member (``x [S, N, T, D]``, e.g. one demonstration set each), and seeds may repeat across
+members with different data.
 
 Randomness is exactly the single-seed trainer's: seed ``s`` initialises with
 ``split(PRNGKey(s))[0]`` and epoch ``e`` uses ``fold_in(split(PRNGKey(s))[1], e)``
@@ -48,8 +52,8 @@ def init_states(cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int]):
 
 
 def train_keys(seeds: Sequence[int]):
-    """Per-seed base training keys ``[S, 2]`` (``train._keys(seed)[1]``)."""
-    return jnp.stack([T._keys(int(s))[1] for s in seeds])
+    """Per-seed base training keys ``[S, 2]`` (``train.epoch_key(., e) = fold_in(k, e)``)."""
+    return jnp.stack([T.train_key(int(s)) for s in seeds])
 
 
 @partial(jax.jit, static_argnames=("cfg", "tcfg", "num_epochs"))
@@ -59,18 +63,20 @@ def train_chunk(params, opt_state, x, base_keys, first_epoch, cfg: M.ModelConfig
 
     Args:
       params, opt_state: stacked over seeds (leading ``[S]``).
-      x: normalised sequences ``[N, T, D]``, shared by all seeds.
+      x: normalised sequences ``[N, T, D]`` shared by all members, or ``[S, N, T, D]``.
       base_keys: ``[S, 2]`` from ``train_keys``.
       first_epoch: int32 [] (traced: one compile serves every chunk of the same length).
     Returns:
       ``(params, opt_state, metrics)`` with metrics ``{name: [num_epochs, S]}``.
     """
-    def one_seed(p, o, k, e):
-        return T.train_epoch(p, o, x, jax.random.fold_in(k, e), cfg, tcfg)
+    def one_seed(p, o, xx, k, e):
+        return T.train_epoch(p, o, xx, jax.random.fold_in(k, e), cfg, tcfg)
+
+    x_axis = 0 if x.ndim == 4 else None
 
     def body(c, e):
         p, o = c
-        p, o, m = jax.vmap(one_seed, in_axes=(0, 0, 0, None))(p, o, base_keys, e)
+        p, o, m = jax.vmap(one_seed, in_axes=(0, 0, x_axis, 0, None))(p, o, x, base_keys, e)
         return (p, o), m
 
     epochs = first_epoch + jnp.arange(num_epochs)
@@ -79,23 +85,28 @@ def train_chunk(params, opt_state, x, base_keys, first_epoch, cfg: M.ModelConfig
 
 
 def train_seeds(x, cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int],
-                ckpt_every: int, on_checkpoint: Callable[[int, dict], None] | None = None,
+                ckpt_every: int,
+                on_checkpoint: Callable[[int, dict, tuple], None] | None = None,
                 progress: Callable[[int], None] | None = None):
-    """Train ``seeds`` of one model for ``tcfg.epochs`` epochs as one vmapped program.
+    """Train members (``seeds[i]`` on ``x`` or ``x[i]``) for ``tcfg.epochs`` epochs, vmapped.
 
-    ``on_checkpoint(epoch, params)`` is called with the stacked params at epoch 0 and after
-    every ``ckpt_every`` epochs and the last epoch. ``progress(n_epochs_done)`` after each
-    chunk. A non-finite metric raises ``FloatingPointError`` naming the seed and epoch.
-    Returns ``(params, history)``; history: list of ``{'epoch', name: [S] floats, 'time'}``
-    per epoch (time: the chunk's wall time divided evenly over its epochs).
+    ``on_checkpoint(epoch, params, opt_state)`` is called with the stacked state at epoch 0
+    and after every ``ckpt_every`` epochs and the last epoch. ``progress(n_epochs_done)``
+    after each chunk. A non-finite metric raises ``FloatingPointError`` naming the member and
+    epoch. Returns ``(params, opt_state, history)``; history: list of ``{'epoch', name: [S]
+    floats, 'time'}`` per epoch (time: the chunk's wall time divided evenly over its epochs).
     """
     x = jnp.asarray(x, jnp.float32)
     if ckpt_every < 1:
         raise ValueError("ckpt_every must be >= 1")
+    if x.ndim == 4 and x.shape[0] != len(seeds):
+        raise ValueError(f"x has data for {x.shape[0]} members but {len(seeds)} seeds were given")
+    if x.ndim not in (3, 4):
+        raise ValueError(f"x must be [N, T, D] or [S, N, T, D], got {tuple(x.shape)}")
     params, opt_state = init_states(cfg, tcfg, seeds)
     keys = train_keys(seeds)
     if on_checkpoint is not None:
-        on_checkpoint(0, params)
+        on_checkpoint(0, params, opt_state)
     history, done = [], 0
     while done < tcfg.epochs:
         k = min(ckpt_every - done % ckpt_every, tcfg.epochs - done)
@@ -110,12 +121,12 @@ def train_seeds(x, cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int]
                    if not math.isfinite(v)]
             if bad:
                 raise FloatingPointError(
-                    f"{cfg.model}: non-finite {bad[0][0]} for seed {seeds[bad[0][1]]} at epoch "
-                    f"{done + i + 1}")
+                    f"{cfg.model}: non-finite {bad[0][0]} for member {bad[0][1]} (seed "
+                    f"{seeds[bad[0][1]]}) at epoch {done + i + 1}")
             history.append({"epoch": done + i + 1, **rec, "time": dt})
         done += k
         if progress is not None:
             progress(done)
         if on_checkpoint is not None and (done % ckpt_every == 0 or done == tcfg.epochs):
-            on_checkpoint(done, params)
-    return params, history
+            on_checkpoint(done, params, opt_state)
+    return params, opt_state, history

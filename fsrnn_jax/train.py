@@ -87,8 +87,13 @@ def init_train_state(cfg: M.ModelConfig, tcfg: TrainConfig) -> TrainState:
     return TrainState(params, make_optimizer(tcfg).init(params), 0)
 
 
+def train_key(seed: int):
+    """The base training key of ``seed``; epoch ``e`` uses ``fold_in(train_key(seed), e)``."""
+    return _keys(seed)[1]
+
+
 def epoch_key(tcfg: TrainConfig, epoch: int):
-    return jax.random.fold_in(_keys(tcfg.seed)[1], epoch)
+    return jax.random.fold_in(train_key(tcfg.seed), epoch)
 
 
 # ----------------------------------------------------------------------------- loss
