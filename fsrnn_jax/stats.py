@@ -3,16 +3,37 @@
 ``mean_ci``: Student-t interval of a mean (e.g. over seeds); ``wilson_interval``: Wilson score
 interval of one binomial proportion (successes out of episodes), well-behaved at 0 and n;
 ``t_quantile``: Student-t quantiles without scipy (not a declared dependency).
+
+Two-level (hierarchical) bootstrap for a grand mean over ``values [D, S, ...]``: D independent
+demonstration sets, S training seeds within each set (trailing dims, e.g. epochs, share the
+resampling). One bootstrap replicate draws D sets uniformly with replacement, then for each
+drawn set S of its seeds uniformly with replacement, and takes the mean of the D * S drawn
+values. The interval is the percentile interval of the replicates at ``(1 -+ level) / 2``,
+with the inverse-CDF quantile (the smallest replicate value whose cumulative probability
+reaches the level; numpy's ``method="inverted_cdf"``), so the Monte-Carlo interval converges
+to the exact one of ``exact_hierarchical_bootstrap``. ``mean`` is the plain grand mean of
+``values``. Both levels are resampled because sets and seeds are both sources of variation:
+resampling seeds alone would treat one set's seeds as the whole population.
+
+Exact distribution: the D set draws are independent, and each gives a seed-resample mean of a
+uniformly chosen set, so a replicate is the mean of D i.i.d. draws from the mixture
+``(1/D) sum_j P_j``, where ``P_j`` is the distribution of the mean of S seeds drawn with
+replacement from set j (all S**S ordered draws, equally likely). ``bootstrap_distribution``
+builds ``P_j`` by enumeration and the D-fold sum by convolution (atoms equal within
+1e-9 merged).
+NaN values are refused (a missing run must be dealt with by the caller, not averaged away).
 """
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Sequence
 from statistics import NormalDist
-from typing import Sequence, Union
+from typing import Union
 
 import numpy as np
 
-ArrayLike = Union[np.ndarray, Sequence]
+ArrayLike = Union[np.ndarray, Sequence]  # noqa: UP007  (kept: re-exported alias)
 
 
 def _t_cdf(x: float, df: float) -> float:
@@ -99,3 +120,103 @@ def wilson_interval(successes, trials, level: float = 0.95):
     centre = (p + z * z / (2 * n)) / denom
     half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return p, np.clip(centre - half, 0, 1), np.clip(centre + half, 0, 1)
+
+
+# ----------------------------------------------------------------------------- hierarchical
+
+_EXACT_MAX_ATOMS = 2_000_000
+
+
+def _check_two_level(values, name: str = "values") -> np.ndarray:
+    v = np.asarray(values, dtype=float)
+    if v.ndim < 2 or v.shape[0] < 1 or v.shape[1] < 1:
+        raise ValueError(f"{name} must be [sets, seeds, ...] with >= 1 of each, got {v.shape}")
+    if np.isnan(v).any():
+        raise ValueError(f"{name} contains NaN ({int(np.isnan(v).sum())} entries); "
+                         f"the hierarchical bootstrap needs every (set, seed) value")
+    return v
+
+
+def _interval(mean, lo, hi, shape) -> dict:
+    conv = (lambda a: float(a)) if np.ndim(mean) == 0 else np.asarray
+    return {"mean": conv(mean), "lo": conv(lo), "hi": conv(hi), "n_sets": int(shape[0]),
+            "n_seeds": int(shape[1])}
+
+
+def hierarchical_bootstrap(values, n_boot: int = 10000, seed: int = 0, level: float = 0.95,
+                           exact: bool = False) -> dict:
+    """Grand mean of ``values [D, S, ...]`` with its two-level bootstrap percentile interval.
+
+    Returns ``{"mean", "lo", "hi", "n_sets", "n_seeds"}``: floats for ``[D, S]`` input,
+    arrays of the trailing shape otherwise. ``exact=True`` uses the exact replicate
+    distribution (``[D, S]`` only, small D and S) instead of ``n_boot`` Monte-Carlo replicates
+    from ``numpy.random.default_rng(seed)``.
+    """
+    v = _check_two_level(values)
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    if exact:
+        return exact_hierarchical_bootstrap(v, level)
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
+    D, S = v.shape[:2]
+    rng = np.random.default_rng(seed)
+    sets = rng.integers(0, D, size=(n_boot, D))
+    seeds = rng.integers(0, S, size=(n_boot, D, S))
+    reps = v[sets[:, :, None], seeds].mean(axis=(1, 2))  # [n_boot, ...]
+    q = np.quantile(reps, [(1 - level) / 2, (1 + level) / 2], axis=0, method="inverted_cdf")
+    return _interval(v.mean(axis=(0, 1)), q[0], q[1], v.shape)
+
+
+def bootstrap_distribution(values) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distribution of the two-level bootstrap replicate mean of ``values [D, S]``.
+
+    Returns ``(support [K] ascending, prob [K])``. Cost grows as ``S**S`` and with the
+    number of distinct sums; refused beyond ~2e6 atoms.
+    """
+    v = _check_two_level(values)
+    if v.ndim != 2:
+        raise ValueError(f"the exact bootstrap takes [sets, seeds], got {v.shape}")
+    D, S = v.shape
+    if S ** S * D > _EXACT_MAX_ATOMS:
+        raise ValueError(f"exact bootstrap too large for D={D}, S={S}; use n_boot")
+    draws = np.array(list(itertools.product(range(S), repeat=S)))  # [S**S, S]
+    mixture = _merge(v[:, draws].mean(-1).reshape(-1), np.full(D * S ** S, 1.0 / (D * S ** S)))
+    support, prob = np.zeros(1), np.ones(1)
+    for _ in range(D):
+        if support.size * mixture[0].size > _EXACT_MAX_ATOMS:
+            raise ValueError(f"exact bootstrap too large for D={D}, S={S}; use n_boot")
+        support, prob = _merge((support[:, None] + mixture[0][None]).reshape(-1),
+                               (prob[:, None] * mixture[1][None]).reshape(-1))
+    return support / D, prob
+
+
+def _merge(x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Atoms ``x`` with masses ``p`` -> sorted distinct atoms (equal within 1e-9) and masses."""
+    order = np.argsort(x, kind="stable")
+    x, p = x[order], p[order]
+    new = np.concatenate([[True], np.diff(x) > 1e-9 * max(1.0, float(np.abs(x).max()))])
+    group = np.cumsum(new) - 1
+    return x[new], np.bincount(group, weights=p)
+
+
+def exact_hierarchical_bootstrap(values, level: float = 0.95) -> dict:
+    """``hierarchical_bootstrap`` with the exact replicate distribution (small ``[D, S]``)."""
+    v = _check_two_level(values)
+    support, prob = bootstrap_distribution(v)
+    cdf = np.cumsum(prob)
+    # inverse CDF; the 1e-12 slack keeps float round-off in the cumsum from skipping an atom
+    lo = support[np.searchsorted(cdf, (1 - level) / 2 - 1e-12)]
+    hi = support[min(np.searchsorted(cdf, (1 + level) / 2 - 1e-12), len(support) - 1)]
+    return _interval(v.mean(), lo, hi, v.shape)
+
+
+def paired_difference(a, b, n_boot: int = 10000, seed: int = 0, level: float = 0.95,
+                      exact: bool = False) -> dict:
+    """Hierarchical bootstrap of the paired difference ``a - b`` (both ``[D, S, ...]``, paired
+    by (set, seed)); same return as ``hierarchical_bootstrap``."""
+    a = _check_two_level(a, "a")
+    b = _check_two_level(b, "b")
+    if a.shape != b.shape:
+        raise ValueError(f"paired difference needs equal shapes, got {a.shape} and {b.shape}")
+    return hierarchical_bootstrap(a - b, n_boot=n_boot, seed=seed, level=level, exact=exact)
