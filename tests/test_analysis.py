@@ -1,8 +1,9 @@
-"""Tests for fsrnn_jax.analysis (PCA, Lyapunov exponents) and fsrnn_jax.plots.
+"""Tests for fsrnn_jax.analysis (PCA, Lyapunov exponents, episode events, attractor visits)
+and fsrnn_jax.plots.
 
 References are independent of the code under test: closed-form spectra (linear maps, the
 logistic and Henon maps), numpy's covariance eigendecomposition, a plain-Python QR loop in
-float64, and the analytic Jacobian determinant of a tanh RNN.
+float64, the analytic Jacobian determinant of a tanh RNN, and hand-made episodes.
 """
 import functools
 import math
@@ -15,14 +16,15 @@ import pytest
 from fsrnn_jax import plots
 from fsrnn_jax.analysis import (
     PCA,
+    attractors,
     default_frame,
+    events,
     fit_pca,
     inverse_transform,
     lyapunov_along,
     lyapunov_spectrum,
     transform,
 )
-
 
 # ----------------------------------------------------------------------------- PCA
 
@@ -111,7 +113,9 @@ def test_linear_map_exponents_are_log_eigenvalues():
     p = rng.standard_normal((3, 3))
     a = p @ np.diag([2.0, 0.5, 0.9]) @ np.linalg.inv(p)
     a = jnp.asarray(a, jnp.float32)
-    step = lambda h, u: a @ h
+    def step(h, u):
+        return a @ h
+
     res = jax.jit(lambda h0: lyapunov_spectrum(step, h0, None, T=200, burn_in=50))(
         jnp.zeros(3))
     expected = np.log([2.0, 0.9, 0.5])
@@ -158,7 +162,9 @@ def _tanh_rnn(d=6, m=2, seed=4):
     u = jnp.asarray(rng.standard_normal((d, m)), jnp.float32)
     b = jnp.asarray(0.1 * rng.standard_normal(d), jnp.float32)
     xs = jnp.asarray(np.sin(np.arange(120)[:, None] * np.array([0.1, 0.23])), jnp.float32)
-    step = lambda h, x: jnp.tanh(w @ h + u @ x + b)
+    def step(h, x):
+        return jnp.tanh(w @ h + u @ x + b)
+
     return step, w, xs
 
 
@@ -285,3 +291,134 @@ def test_plots_write_pngs(tmp_path):
     fig.canvas.draw()
     box = ax.title.get_window_extent(fig.canvas.get_renderer())
     assert box.x0 >= 0 and box.x1 <= fig.bbox.width
+
+
+# ----------------------------------------------------------------------------- events
+
+def _hand_episodes():
+    """Three 30-step episodes with their events worked out by hand.
+
+    0: grasps at 5, lets go at 10, grasps again at 13; door > 0.02 from 25: delay 20 > 15,
+       re-grasp, success -> recovery.
+    1: grasps at 8 and holds; door > 0.02 from 12 (0.02 itself at 11 does not count): delay 4,
+       success, no recovery.
+    2: never grasps, door never moves, failure.
+    """
+    T = 30
+    grasped = np.zeros((3, T), bool)
+    grasped[0, 5:10] = True
+    grasped[0, 13:] = True
+    grasped[1, 8:] = True
+    opening = np.zeros((3, T))
+    opening[0, 25:] = np.linspace(0.03, 0.6, 5)
+    opening[1, 11] = 0.02
+    opening[1, 12:] = np.linspace(0.05, 0.7, 18)
+    success = np.array([1.0, 1.0, 0.0])
+    want = [{"grasp": 5, "onset": 25, "delay": 20, "regrasp": True, "recovery": True},
+            {"grasp": 8, "onset": 12, "delay": 4, "regrasp": False, "recovery": False},
+            {"grasp": None, "onset": None, "delay": None, "regrasp": False, "recovery": False}]
+    return grasped, opening, success, want
+
+
+def test_episode_events_hand_made():
+    grasped, opening, success, want = _hand_episodes()
+    for i in range(3):
+        assert events.episode_events(grasped[i], opening[i], success[i]) == want[i]
+    assert events.first_true(np.array([0, 0, 1, 1])) == 2
+    assert events.first_true(np.zeros(4)) is None
+    # a late success without re-grasp: delay exactly 15 is not a recovery, 16 is
+    g = np.zeros(40, bool)
+    g[10:] = True
+    for onset, rec in ((25, False), (26, True)):
+        op = np.where(np.arange(40) >= onset, 0.5, 0.0)
+        assert events.episode_events(g, op, 1.0)["recovery"] is rec
+
+
+def test_episode_events_batch_matches_scalar():
+    grasped, opening, success, want = _hand_episodes()
+    b = events.episode_events_batch(grasped[None], opening[None], success[None])  # [1, 3]
+    np.testing.assert_array_equal(b["grasp"][0], [5, 8, -1])
+    np.testing.assert_array_equal(b["onset"][0], [25, 12, -1])
+    np.testing.assert_array_equal(b["delay"][0], [20, 4, -1])
+    np.testing.assert_array_equal(b["regrasp"][0], [True, False, False])
+    np.testing.assert_array_equal(b["recovery"][0], [True, False, False])
+    rng = np.random.default_rng(0)  # random flickering grasps against the scalar function
+    g = rng.uniform(size=(4, 6, 25)) < 0.3
+    op = np.cumsum(rng.uniform(size=(4, 6, 25)) * 0.004, -1)
+    s = rng.uniform(size=(4, 6)) < 0.5
+    b = events.episode_events_batch(g, op, s)
+    for i in range(4):
+        for j in range(6):
+            e = events.episode_events(g[i, j], op[i, j], float(s[i, j]))
+            assert b["grasp"][i, j] == (-1 if e["grasp"] is None else e["grasp"])
+            assert b["onset"][i, j] == (-1 if e["onset"] is None else e["onset"])
+            assert b["regrasp"][i, j] == e["regrasp"]
+            assert b["recovery"][i, j] == e["recovery"]
+
+
+def test_blocked_and_moving_masks_hand_made():
+    T = 22
+    grasped = np.zeros(T, bool)
+    grasped[3:] = True
+    opening = np.zeros(T)
+    opening[13:16] = [0.05, 0.10, 0.15]   # moving at 13, 14, 15 (increments 0.05)
+    opening[16:] = 0.15                   # held again from 16
+    opening[17:] += 5e-4                  # increment 5e-4 at 17: below MOVING_EPS, still blocked
+    opening[20:] -= 0.01                  # closing at 20 (-0.01): neither blocked nor moving
+    # blocked: grasped, >= 3 + 6 = 9, |increment| < 1e-3: 9..12, 16..19 and 21
+    np.testing.assert_array_equal(np.flatnonzero(events.blocked_mask(grasped, opening)),
+                                  [9, 10, 11, 12, 16, 17, 18, 19, 21])
+    np.testing.assert_array_equal(np.flatnonzero(events.moving_mask(opening)), [13, 14, 15])
+    assert not events.blocked_mask(np.zeros(T, bool), np.zeros(T)).any()  # never grasped
+    np.testing.assert_array_equal(events.onset_steps(opening[None]), [13])
+    np.testing.assert_array_equal(events.grasp_steps(np.stack([grasped, ~grasped | True])),
+                                  [3, 0])
+
+
+# ----------------------------------------------------------------------------- attractors
+
+def _attractor_case():
+    """Centroids by hand: type 0 demo, onset 2: (10, 0), (10, 0) -> (10, 0); type 1, onset 1:
+    (0, 10), (0, 10), (0, 13) -> (0, 11); type 2, onset 3: (-10, 0). Pre-onset states (100,
+    100) are excluded (they would pull every centroid far away)."""
+    demo_h = np.full((3, 4, 2), 100.0)
+    demo_h[0, 2:] = [10, 0]
+    demo_h[1, 1:] = [[0, 10], [0, 10], [0, 13]]
+    demo_h[2, 3] = [-10, 0]
+    demo_type, demo_onset = np.array([0, 1, 2]), np.array([2, 1, 3])
+    # online, 5 steps. ep0 (push, grasp 1, success): (9,0) (0,9) (9,1) (8,0) -> labels 0 1 0 0:
+    # multi, last = 0 = true. ep1 (pull, never grasps, failure). ep2 (slide, grasp 2,
+    # success): (0,12) x3 -> 1 1 1: one attractor, last 1 != 2; its pre-grasp states sit on
+    # the slide attractor and must not count. ep3 (pull, grasp 0, failure): (-9,0) (0,11) ...
+    # -> 2 1 ...: multi.
+    on = np.zeros((4, 5, 2))
+    on[0, 1:] = [[9, 0], [0, 9], [9, 1], [8, 0]]
+    on[2, :2] = [-10, 0]
+    on[2, 2:] = [0, 12]
+    on[3] = [[-9, 0], [0, 11], [0, 11], [0, 11], [0, 11]]
+    door = np.array([0, 1, 2, 1])
+    success = np.array([1, 0, 1, 0])
+    return demo_h, demo_type, demo_onset, on, door, success
+
+
+def test_attractor_visits_hand_made():
+    demo_h, demo_type, demo_onset, on, door, success = _attractor_case()
+    np.testing.assert_allclose(attractors.centroids(demo_h, demo_type, demo_onset, 3),
+                               [[10, 0], [0, 11], [-10, 0]])
+    want = {"multi": 0.5, "correct": 0.5, "episodes": 4, "successes": 2,
+            "multi_among_grasped": 2 / 3, "grasped_episodes": 3}
+    for grasp in ([1, None, 2, 0], np.array([1, -1, 2, 0])):
+        r = attractors.attractor_visits(demo_h, demo_type, demo_onset, on, grasp, success, door)
+        assert r == pytest.approx(want)
+    per = attractors.episode_visits(demo_h, demo_type, demo_onset, on, [1, -1, 2, 0],
+                                    success, door)
+    np.testing.assert_array_equal(per["n_visited"], [2, 0, 1, 2])
+    pooled = attractors.summarise_visits([per, per])
+    assert pooled["episodes"] == 8 and pooled["successes"] == 4
+    assert pooled["multi"] == 0.5 and pooled["correct"] == 0.5
+    none = attractors.attractor_visits(demo_h, demo_type, demo_onset, on, [-1] * 4, success,
+                                       door)
+    assert none["correct"] is None and none["multi_among_grasped"] is None
+    assert none["multi"] == 0.0
+    with pytest.raises(ValueError, match="door type 2"):
+        attractors.centroids(demo_h[:2], demo_type[:2], demo_onset[:2], 3)
