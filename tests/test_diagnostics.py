@@ -1,0 +1,196 @@
+"""Tests for fsrnn_jax.diagnostics on hand-made arrays whose answers are worked out by hand
+(the worked values are in each test's comments)."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from fsrnn_jax import diagnostics
+
+D = 6  # 4 arm joints, gripper, 1 feature
+
+
+def test_groups_split_the_dims():
+    sl = {n: diagnostics.group_slice(n) for n in diagnostics.GROUPS}
+    assert [list(range(D))[s] for s in sl.values()] == [[0, 1, 2, 3], [4], [5]]
+
+
+def test_variance_split_hand_made():
+    # demo 0: grasp 8, onset 10, T 20. Observation-step windows: approach 1..5, branch 6..13,
+    # after 15..19 -> var indices 0..4, 5..12, 14..18 (var[19] unused). Arm var[t] = t:
+    # approach mean(0..4) = 2, branch mean(5..12) = 8.5, after mean(14..18) = 16; peak at
+    # var[18] = observation step 19. Gripper 100 on var[5..12], else 1: 1, 100, 1; peak at
+    # step 6. Feature 3 everywhere.
+    # demo 1: grasp 3 (approach 1..0 empty: left out), onset 5, everything 7 (arm, feature)
+    # and 1 (gripper); peaks at step 1 (first maximum).
+    T = 20
+    var = np.zeros((2, T, D))
+    var[0, :, :4] = np.arange(T)[:, None]
+    var[0, :, 4] = 1.0
+    var[0, 5:13, 4] = 100.0
+    var[0, :, 5] = 3.0
+    var[1, :, :4] = 7.0
+    var[1, :, 4] = 1.0
+    var[1, :, 5] = 7.0
+    r = diagnostics.variance_split(var, np.array([8, 3]), np.array([10, 5]))
+    assert r["arm"] == pytest.approx({"approach": 2.0, "branch": (8.5 + 7) / 2,
+                                      "after": (16 + 7) / 2,
+                                      "branch_over_approach": 7.75 / 2.0,
+                                      "peak_step_mean": (19 + 1) / 2})
+    assert r["gripper"] == pytest.approx({"approach": 1.0, "branch": 50.5, "after": 1.0,
+                                          "branch_over_approach": 50.5,
+                                          "peak_step_mean": (6 + 1) / 2})
+    assert r["features"]["approach"] == 3.0 and r["features"]["branch"] == 5.0
+    assert (r["grasp_mean"], r["onset_mean"], r["n_demos"]) == (5.5, 7.5, 2)
+    json.dumps(r)
+    assert "arm variance 2 approach" in diagnostics.describe("variance_split", r)
+    with pytest.raises(ValueError, match="grasp and an onset"):
+        diagnostics.variance_split(var, np.array([8, -1]), np.array([10, 5]))
+
+
+def _trigger_record():
+    # one episode, T 22: grasp at 3; door moves at 13, 14, 15 (+0.05 each), held from 16
+    # (blocked 9..12 and 16..21 by analysis.events; 21 = T-1 has no next f and is dropped).
+    T = 22
+    grasped = np.zeros((1, 1, T), bool)
+    grasped[..., 3:] = True
+    opening = np.zeros((1, 1, T))
+    opening[..., 13:16] = [0.05, 0.10, 0.15]
+    opening[..., 16:] = 0.15
+    noise_std = np.arange(T, dtype=float)[None, None] / 100   # f[t] = t / 100
+    var = np.zeros((1, 1, T, D))
+    var[..., :4] = np.arange(T)[:, None] * 1e-3              # arm var[t] = t * 1e-3
+    var[..., 4] = 1.0
+    var[..., 5] = 2.0
+    return {"grasped": grasped, "opening": opening, "noise_std": noise_std, "var": var}
+
+
+def test_trigger_hand_made():
+    # blocked states t = 9, 10, 11, 12, 16, 17, 18, 19, 20; moving 13, 14, 15.
+    # f at the next step: blocked mean(10..13, 17..21) / 100 = (46 + 95) / 9 / 100;
+    # moving mean(14, 15, 16) / 100 = 0.15. Arm var[t]: blocked mean(9..12, 16..20) e-3 =
+    # 132 / 9 e-3; moving 14e-3.
+    r = diagnostics.trigger(_trigger_record())
+    assert (r["n_blocked"], r["n_moving"]) == (9, 3)
+    assert r["f"]["blocked"] == pytest.approx(141 / 900)
+    assert r["f"]["moving"] == pytest.approx(0.15)
+    assert r["f"]["blocked_over_moving"] == pytest.approx(141 / 135)
+    assert r["var"]["arm"]["blocked"] == pytest.approx(132 / 9 * 1e-3)
+    assert r["var"]["arm"]["moving"] == pytest.approx(14e-3)
+    assert r["var"]["gripper"] == {"blocked": 1.0, "moving": 1.0, "blocked_over_moving": 1.0}
+    json.dumps(r)
+    diagnostics.describe("trigger", r)
+    rec = _trigger_record()
+    rec["noise_std"] = np.zeros_like(rec["noise_std"])        # no foresight: f = 0
+    assert diagnostics.trigger(rec)["f"]["blocked_over_moving"] is None
+    rec["opening"] = np.zeros_like(rec["opening"])            # door never moves
+    r = diagnostics.trigger(rec)
+    assert r["n_moving"] == 0 and r["f"]["moving"] is None
+    with pytest.raises(ValueError, match="lacks"):
+        diagnostics.trigger({"grasped": rec["grasped"]})
+
+
+def test_candidate_diversity_hand_made():
+    # 3 candidates, horizon 2, 2 steps. Step 0 final arm means (0,0), (6,0), (0,8) in the
+    # first two arm dims: centroid (2, 8/3); distances 10/3, sqrt(208)/3, sqrt(292)/3; max
+    # pairwise |(6,0) - (0,8)| = 10. Step 1: all equal -> 0. Gripper / features differ wildly
+    # and must not count; horizon step 0 must not count either.
+    mean = np.zeros((3, 2, 2, D))
+    mean[:, 0] = np.random.default_rng(0).normal(size=(3, 2, D)) * 50
+    mean[:, -1, 0, :2] = [[0, 0], [6, 0], [0, 8]]
+    mean[:, -1, :, 4:] = np.arange(3)[:, None, None] * 100.0
+    cen0 = (10 + math.sqrt(208) + math.sqrt(292)) / 9
+    r = diagnostics.candidate_diversity({"mean": mean}, branch=np.array([True, False]))
+    assert r["centroid"] == pytest.approx({"all": cen0 / 2, "branch": cen0, "other": 0.0,
+                                           "branch_over_other": None})
+    assert r["max_pairwise"]["branch"] == pytest.approx(10.0)
+    assert (r["n_candidates"], r["horizon"]) == (3, 2)
+    json.dumps(r)
+    diagnostics.describe("candidate_diversity", r)
+    grip = diagnostics.candidate_diversity({"mean": mean}, group="gripper")
+    assert grip["max_pairwise"]["all"] == pytest.approx(200.0)
+    with pytest.raises(ValueError, match="branch mask"):
+        diagnostics.candidate_diversity({"mean": mean}, branch=np.array([True]))
+
+
+def _share_search():
+    # 2 candidates, horizon 2, 3 steps; final variances (arm x4, gripper, feature):
+    # step 0: c0 (1,1,1,1, 2, 0) stat 1; c1 (1,1,1,1, 8, 6) stat 3. Range 2: arm 0, gripper
+    #   (8-2)/6 = 1, feature 1 -> shares 0, 1/2, 1/2. Two candidates: Var = (range/2)^2 = 1,
+    #   Cov_g = (diff_g / 2)(range / 2): 0, 1/2, 1/2.
+    # step 1: c0 (0,0,0,0, 1, 1) stat 2/6; c1 (6,6,6,6, 1, 1) stat 26/6. Range 4, all arm;
+    #   Var 4, Cov_arm 4.
+    # step 2: both candidates equal (a tie: no spread).
+    # pooled range: arm 4/6, gripper 1/6, feature 1/6; pooled variance: arm 4/5, gripper
+    # 0.5/5, feature 0.5/5; per-step mean over the 2 steps with spread: (1/2, 1/4, 1/4).
+    var = np.zeros((2, 2, 3, D))
+    var[0, -1, 0] = [1, 1, 1, 1, 2, 0]
+    var[1, -1, 0] = [1, 1, 1, 1, 8, 6]
+    var[0, -1, 1] = [0, 0, 0, 0, 1, 1]
+    var[1, -1, 1] = [6, 6, 6, 6, 1, 1]
+    var[:, -1, 2] = [0.5, 0.5, 0.5, 0.5, 0.5, 0.5]
+    var[:, 0] = 9.0  # intermediate horizon steps do not enter the statistic
+    return {"var": var, "stat": var[:, -1].mean(-1)}
+
+
+def test_argmin_share_hand_made():
+    s = _share_search()
+    r = diagnostics.argmin_share(s)
+    assert r["range"] == pytest.approx({"arm": 4 / 6, "gripper": 1 / 6, "features": 1 / 6})
+    assert r["variance"] == pytest.approx({"arm": 0.8, "gripper": 0.1, "features": 0.1})
+    assert r["variance_step_mean"] == pytest.approx({"arm": 0.5, "gripper": 0.25,
+                                                     "features": 0.25})
+    assert (r["steps"], r["steps_with_spread"]) == (3, 2)
+    json.dumps(r)
+    assert "arm 80%" in diagnostics.describe("argmin_share", r)
+    only0 = diagnostics.argmin_share(s, mask=np.array([True, False, True]))
+    assert only0["range"] == pytest.approx({"arm": 0.0, "gripper": 0.5, "features": 0.5})
+    # an arm-only statistic: the arm is the whole spread wherever there is one
+    arm = {"var": s["var"], "stat": s["var"][:, -1, :, :4].mean(-1)}
+    ra = diagnostics.argmin_share(arm, dims=(0, 4))
+    assert ra["variance"] == {"arm": 1.0, "gripper": 0.0, "features": 0.0}
+    assert ra["steps_with_spread"] == 1
+    with pytest.raises(ValueError, match="not the mean"):
+        diagnostics.argmin_share(arm)  # the recorded stat is not the all-dims mean
+    tie = {"var": np.ones((1, 2, 3, D))}
+    assert diagnostics.argmin_share(tie)["variance"]["arm"] is None
+
+
+def test_closed_loop_behaviour_hand_made():
+    # 2 members x 3 episodes (push, pull, slide), 30 steps.
+    # member 0: push success (grasp 5, door moves 8); pull failure, never grasped; slide
+    #   failure, grasped at 6, door never moves.
+    # member 1: push success (grasp 4, moves 24: delay 20 -> recovery); pull success (grasp 3,
+    #   moves 6); slide failure, never grasped.
+    # success 3/6; grasped 4/6; moved 3/6; given a grasp 3/4; failures (3): never grasped 2,
+    # grasped not opened 1; median grasp of (5, 6, 4, 3) = 4.5.
+    T = 30
+    grasped = np.zeros((2, 3, T), bool)
+    opening = np.zeros((2, 3, T))
+    for (m, e), (g, o) in {(0, 0): (5, 8), (0, 2): (6, None), (1, 0): (4, 24),
+                           (1, 1): (3, 6)}.items():
+        grasped[m, e, g:] = True
+        if o is not None:
+            opening[m, e, o:] = 0.6
+    rec = {"final_success": np.array([[1, 0, 0], [1, 1, 0]], float), "grasped": grasped,
+           "opening": opening, "door_type": np.array([0, 1, 2])}
+    r = diagnostics.closed_loop_behaviour(rec, ["push", "pull", "slide"])
+    assert (r["success"], r["grasped"], r["door_moved"]) == (0.5, 4 / 6, 0.5)
+    assert r["success_given_grasp"] == 0.75 and r["episodes"] == 6
+    assert r["failures_never_grasped"] == pytest.approx(2 / 3)
+    assert r["failures_grasped_not_opened"] == pytest.approx(1 / 3)
+    assert (r["recoveries"], r["regrasps"], r["median_grasp_step"]) == (1, 0, 4.5)
+    assert r["success_per_member"] == pytest.approx([1 / 3, 2 / 3])
+    assert r["per_type"]["push"] == {"episodes": 2, "success": 1.0, "grasped": 1.0,
+                                     "door_moved": 1.0, "success_given_grasp": 1.0}
+    assert r["per_type"]["pull"] == {"episodes": 2, "success": 0.5, "grasped": 0.5,
+                                     "door_moved": 0.5, "success_given_grasp": 1.0}
+    assert r["per_type"]["slide"] == {"episodes": 2, "success": 0.0, "grasped": 0.5,
+                                      "door_moved": 0.0, "success_given_grasp": 0.0}
+    json.dumps(r)
+    assert diagnostics.describe("closed_loop_behaviour", r).startswith("success 50%, grasped 67%")
+    with pytest.raises(ValueError, match="no name"):
+        diagnostics.closed_loop_behaviour(rec, ["push", "pull"])
+    with pytest.raises(ValueError, match="no text"):
+        diagnostics.describe("nope", r)
