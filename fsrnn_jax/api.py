@@ -4,6 +4,7 @@ Evaluator recipe (all pure functions, jit/vmap friendly)::
 
     run = load_run(RUN)                       # configs, normaliser, frozen CAE params
     params = restore(RUN, step)               # RNN params of one checkpoint (list_steps(RUN))
+    params = member(params, i)                # member i, if run.seeds (stacked [S, ...] params)
     carry = models.init_carry(run.model_cfg, (n_envs,))
     x = make_input(run, image_uint8, joints)  # [n_envs, D] = (normalised joints, features)
     carry, mean, var, aux = models.model_step(params, run.model_cfg, carry, x, key)
@@ -16,17 +17,17 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fsrnn_jax import cae as C
-from fsrnn_jax import checkpoint as ck
-from fsrnn_jax import closed_loop
-from fsrnn_jax import models as M
-from fsrnn_jax import train as T
+from fsrnn_jax import cae as cae_lib
+from fsrnn_jax import checkpoint, closed_loop, models, multiseed
+from fsrnn_jax import dataset as dataset_lib
+from fsrnn_jax import train as train_lib
 from fsrnn_jax.checkpoint import list_steps, restore  # noqa: F401  (re-exported)
 from fsrnn_jax.normalize import JointNormalizer
 
@@ -34,20 +35,30 @@ from fsrnn_jax.normalize import JointNormalizer
 @dataclass(frozen=True)
 class Run:
     run_dir: str
-    config: ck.RunConfig
+    config: checkpoint.RunConfig
     cae_params: dict
 
     @property
-    def model_cfg(self) -> M.ModelConfig:
+    def model_cfg(self) -> models.ModelConfig:
         return self.config.model
 
     @property
-    def cae_cfg(self) -> C.CAEConfig:
+    def cae_cfg(self) -> cae_lib.CAEConfig:
         return self.config.cae
 
     @property
     def normalizer(self) -> JointNormalizer:
         return self.config.normalizer
+
+    @property
+    def seeds(self) -> tuple[int, ...] | None:
+        """Training seed of each stacked member, or None for a single run."""
+        return self.config.seeds
+
+    @property
+    def members(self) -> tuple[int, ...]:
+        """The training seed of every model the run holds (one for a single run)."""
+        return self.seeds if self.seeds is not None else (self.config.train.seed,)
 
     @property
     def policy_spec(self) -> closed_loop.PolicySpec:
@@ -57,13 +68,18 @@ class Run:
 
 def load_run(run_dir: str) -> Run:
     """Configs, joint normaliser and CAE params of a run (RNN params: ``restore``)."""
-    rc = ck.read_config(run_dir)
-    return Run(run_dir, rc, ck.restore_cae(run_dir, rc.cae))
+    rc = checkpoint.read_config(run_dir)
+    return Run(run_dir, rc, checkpoint.restore_cae(run_dir, rc.cae))
+
+
+def member(params, i: int):
+    """Member ``i`` of a stacked run's params (leaves ``[S, ...]`` -> ``[...]``)."""
+    return multiseed.unstack(params, i)
 
 
 def encode_images(run: Run, images):
     """uint8 ``[..., H, W, 3]`` -> features ``[..., F]``."""
-    return C.encode(run.cae_params, run.cae_cfg, images)
+    return cae_lib.encode(run.cae_params, run.cae_cfg, images)
 
 
 def make_input(run: Run, images, joints):
@@ -77,82 +93,121 @@ def joint_targets(run: Run, mean):
     return run.normalizer.denormalize(mean[..., : run.model_cfg.joint_dim])
 
 
-def sequences_to_inputs(cae_params, cae_cfg: C.CAEConfig, normalizer: JointNormalizer,
+def sequences_to_inputs(cae_params, cae_cfg: cae_lib.CAEConfig, normalizer: JointNormalizer,
                         images, joints, chunk: int = 256):
     """Dataset arrays (uint8 ``[N, T, H, W, 3]``, ``[N, T, J]``) -> model inputs ``[N, T, D]``."""
-    N, T_ = joints.shape[:2]
+    n, t = joints.shape[:2]
     flat = np.asarray(images).reshape((-1,) + images.shape[2:])
-    enc = jax.jit(lambda p, im: C.encode(p, cae_cfg, im))
+    enc = jax.jit(lambda p, im: cae_lib.encode(p, cae_cfg, im))
     feats = np.concatenate([np.asarray(enc(cae_params, flat[i:i + chunk]))
                             for i in range(0, len(flat), chunk)])
-    feats = feats.reshape(N, T_, cae_cfg.feature_dim)
+    feats = feats.reshape(n, t, cae_cfg.feature_dim)
     return jnp.concatenate([normalizer.normalize(jnp.asarray(joints, jnp.float32)), feats], -1)
 
 
-def train_run(run_dir: str, images, joints, meta: dict, model_cfg: M.ModelConfig,
-              tcfg: T.TrainConfig, cae_cfg: C.CAEConfig = C.CAEConfig(),
-              cae_tcfg: C.CAETrainConfig = C.CAETrainConfig(), ckpt_every: int = 50,
-              progress: bool = True, data_info: dict | None = None) -> T.TrainState:
-    """Pre-train (or restore) the CAE, then train (or resume) the RNN, all inside ``run_dir``.
-
-    images uint8 ``[N, T, H, W, 3]``, joints ``[N, T, J]``; ``meta`` needs joint_low/high.
-    ``model_cfg``'s input_dim/joint_dim and ``cae_cfg.image_size`` are set from the data.
-    Checkpoints: epoch 0, every ``ckpt_every`` epochs, and the last epoch. Resuming an
-    existing ``run_dir`` continues from its latest checkpoint; the result equals an
-    uninterrupted run with the same configs. Raises ValueError for an incompatible run_dir.
-    """
+def run_config(images, joints, meta: dict, model_cfg: models.ModelConfig,
+               tcfg: train_lib.TrainConfig, cae_cfg: cae_lib.CAEConfig | None = None,
+               cae_tcfg: cae_lib.CAETrainConfig | None = None,
+               door_type=None, data_info: dict | None = None) -> checkpoint.RunConfig:
+    """The RunConfig of training ``model_cfg`` on these arrays (validated; raises a one-line
+    ValueError). ``model_cfg``'s input_dim/joint_dim and ``cae_cfg.image_size`` are set from
+    the data; ``data['fingerprint']`` is ``dataset.fingerprint`` of images, joints and
+    door_type (zeros when not given). Configs left None are the defaults."""
+    cae_cfg = cae_cfg or cae_lib.CAEConfig()
+    cae_tcfg = cae_tcfg or cae_lib.CAETrainConfig()
     images = np.asarray(images)
     joints = np.asarray(joints, np.float32)
     if images.ndim != 5 or images.shape[-1] != 3 or images.shape[2] != images.shape[3]:
         raise ValueError(f"images must be uint8 [N, T, H, H, 3], got {images.shape}")
     if joints.shape[:2] != images.shape[:2]:
         raise ValueError(f"joints {joints.shape} and images {images.shape} disagree on [N, T]")
-    J, H = joints.shape[-1], images.shape[2]
+    door_type = np.zeros(len(images), np.int32) if door_type is None else np.asarray(door_type)
+    if door_type.shape != images.shape[:1]:
+        raise ValueError(f"door_type {door_type.shape} and images {images.shape} disagree on N")
+    n_joints, size = joints.shape[-1], images.shape[2]
     norm = JointNormalizer.from_meta(meta)
-    if norm.dim != J:
-        raise ValueError(f"meta has bounds for {norm.dim} joints, data has {J}")
-    cae_cfg = dataclasses.replace(cae_cfg, image_size=H)
-    model_cfg = dataclasses.replace(model_cfg, input_dim=J + cae_cfg.feature_dim, joint_dim=J)
-    info = {"joint_dim": J, "image_size": H, "feature_dim": cae_cfg.feature_dim,
+    if norm.dim != n_joints:
+        raise ValueError(f"meta has bounds for {norm.dim} joints, data has {n_joints}")
+    cae_cfg = dataclasses.replace(cae_cfg, image_size=size)
+    model_cfg = dataclasses.replace(model_cfg, input_dim=n_joints + cae_cfg.feature_dim,
+                                    joint_dim=n_joints)
+    info = {"joint_dim": n_joints, "image_size": size, "feature_dim": cae_cfg.feature_dim,
             "n_sequences": int(joints.shape[0]), "seq_len": int(joints.shape[1]),
+            "fingerprint": dataset_lib.fingerprint(
+                {"images": images, "joints": joints, "door_type": door_type}),
             **{k: meta[k] for k in ("door_types", "joint_names", "control_dt", "env_config")
                if k in meta},
             **(data_info or {})}
-    rc = ck.RunConfig(model_cfg, tcfg, cae_cfg, cae_tcfg, norm, info)
-    if os.path.exists(os.path.join(run_dir, ck.CONFIG)):
-        ck.check_compatible(ck.read_config(run_dir), rc, run_dir)
-    ck.write_config(run_dir, rc)
+    return checkpoint.RunConfig(model_cfg, tcfg, cae_cfg, cae_tcfg, norm, info)
+
+
+def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelConfig,
+              tcfg: train_lib.TrainConfig, cae_cfg: cae_lib.CAEConfig | None = None,
+              cae_tcfg: cae_lib.CAETrainConfig | None = None,
+              ckpt_every: int = 50, progress: bool = True, data_info: dict | None = None,
+              door_type=None, log: Callable[[str], None] | None = None
+              ) -> train_lib.TrainState:
+    """Pre-train (or restore) the CAE, then train (or resume) the RNN, all inside ``run_dir``.
+
+    images uint8 ``[N, T, H, W, 3]``, joints ``[N, T, J]``, door_type ``[N]`` (optional, part
+    of the dataset fingerprint); ``meta`` needs joint_low/high. Checkpoints: epoch 0, every
+    ``ckpt_every`` epochs, and the last epoch. Resuming an existing ``run_dir`` continues from
+    its latest checkpoint; the result equals an uninterrupted run with the same configs. The
+    run's config.json is (re)written only once the CAE and the RNN state are restored, so a
+    failed resume leaves the run as it was. Raises ValueError (one line) for an incompatible
+    run_dir or other data (by fingerprint). ``log(line)``: what happened (CAE trained or
+    restored, resumed from epoch N).
+    """
+    if ckpt_every < 1:
+        raise ValueError(f"ckpt_every must be >= 1, got {ckpt_every}")
+    log = log or (lambda line: None)
+    rc = run_config(images, joints, meta, model_cfg, tcfg, cae_cfg, cae_tcfg, door_type,
+                    data_info)
+    model_cfg, cae_cfg = rc.model, rc.cae
+    images = np.asarray(images)
+    resuming = checkpoint.is_run_dir(run_dir)
+    if resuming:
+        checkpoint.check_compatible(checkpoint.read_config(run_dir), rc, run_dir)
+    else:
+        checkpoint.write_config(run_dir, rc)
 
     if os.path.isdir(os.path.join(run_dir, "cae")):
-        cae_params = ck.restore_cae(run_dir, cae_cfg)
+        cae_params = checkpoint.restore_cae(run_dir, cae_cfg)
+        log(f"CAE restored from {os.path.join(run_dir, 'cae')}")
     else:
         cae_log = os.path.join(run_dir, "cae_metrics.jsonl")
         if os.path.exists(cae_log):
             os.remove(cae_log)
-        cae_params, _ = C.train_cae(images.reshape((-1,) + images.shape[2:]), cae_cfg, cae_tcfg,
-                                    on_epoch=lambda r: ck.append_jsonl(cae_log, r),
-                                    progress=progress)
-        ck.save_cae(run_dir, cae_params)
-    x = sequences_to_inputs(cae_params, cae_cfg, norm, images, joints)
+        cae_params, hist = cae_lib.train_cae(
+            images.reshape((-1,) + images.shape[2:]), cae_cfg, cae_tcfg,
+            on_epoch=lambda r: checkpoint.append_jsonl(cae_log, r), progress=progress)
+        checkpoint.save_cae(run_dir, cae_params)
+        if hist:
+            log(f"CAE trained {len(hist)} epochs, reconstruction MSE {hist[-1]['recon_mse']:.5f}")
 
     metrics = os.path.join(run_dir, "metrics.jsonl")
-    steps = ck.list_steps(run_dir)
+    steps = checkpoint.list_steps(run_dir)
     if steps:
-        state = ck.restore_state(run_dir, steps[-1])
-        ck.truncate_metrics(metrics, state.epoch)
+        state = checkpoint.restore_state(run_dir, steps[-1])
+        log(f"resumed from epoch {state.epoch}")
     else:
-        state = T.init_train_state(model_cfg, tcfg)
-        ck.truncate_metrics(metrics, 0)
-        ck.save_state(run_dir, state)
+        state = checkpoint.init_state(rc)
+    if resuming:  # the restores succeeded: now the new config (e.g. more epochs) may replace
+        checkpoint.write_config(run_dir, rc)
+    checkpoint.truncate_metrics(metrics, state.epoch)
+    if not steps:
+        checkpoint.save_state(run_dir, state)
+    x = sequences_to_inputs(cae_params, cae_cfg, rc.normalizer, images, joints)
 
-    def on_epoch(st: T.TrainState, m: dict):
-        ck.append_jsonl(metrics, m)
+    def on_epoch(st: train_lib.TrainState, m: dict):
+        checkpoint.append_jsonl(metrics, m)
         if st.epoch % ckpt_every == 0 or st.epoch == tcfg.epochs:
-            ck.save_state(run_dir, st)
+            checkpoint.save_state(run_dir, st)
 
     try:
-        state, _ = T.train(x, model_cfg, tcfg, state, on_epoch=on_epoch, progress=progress)
+        state, _ = train_lib.train(x, model_cfg, tcfg, state, on_epoch=on_epoch,
+                                   progress=progress)
     except FloatingPointError as e:
         raise FloatingPointError(f"{e}; last good checkpoint in {run_dir}: "
-                                 f"step {ck.list_steps(run_dir)[-1]}") from None
+                                 f"step {checkpoint.list_steps(run_dir)[-1]}") from None
     return state

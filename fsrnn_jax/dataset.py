@@ -7,14 +7,19 @@ replays exactly by `env.reset(reset_keys[n], door_type[n])` and stepping its act
 
 This module does not depend on `envs`: metadata (door type names, joint names and bounds,
 control rate, the env config) travels inside the file as a JSON string.
+
+`fingerprint` identifies the demonstrations a model is trained on (images, joints, door types):
+a run stores it and refuses to resume on other data of the same shape.
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import tempfile
 import zipfile
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -71,6 +76,27 @@ class Dataset:
     @property
     def joint_high(self) -> np.ndarray:
         return np.asarray(self.meta["joint_high"], np.float32)
+
+
+# what a model is trained on, with the dtypes training casts them to
+_FINGERPRINTED = (("images", np.uint8), ("joints", np.float32), ("door_type", np.int32))
+
+
+def fingerprint(arrays: Mapping[str, np.ndarray] | Dataset) -> str:
+    """sha256 (hex) over images ``[N, T, H, W, 3]``, joints ``[N, T, J]`` and door_type ``[N]``,
+    each as name, dtype, shape and C-order bytes after casting to uint8 / float32 / int32.
+
+    ``arrays``: a mapping with those keys, or a ``Dataset``. Two datasets of the same shapes
+    but different content get different fingerprints; reordering the demos changes it too
+    (minibatches differ, so it is other training data)."""
+    get = arrays.__getitem__ if isinstance(arrays, Mapping) else (
+        lambda k: getattr(arrays, k))
+    h = hashlib.sha256()
+    for name, dtype in _FINGERPRINTED:
+        a = np.ascontiguousarray(np.asarray(get(name), dtype))
+        h.update(f"{name}|{a.dtype.str}|{a.shape};".encode())
+        h.update(memoryview(a).cast("B"))
+    return h.hexdigest()
 
 
 def _check(arrays: dict[str, np.ndarray], meta: dict[str, Any], where: str) -> None:

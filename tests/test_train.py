@@ -77,16 +77,15 @@ def test_resume_equals_uninterrupted_run(tmp_path, data):
 
 def test_nan_stops_with_last_checkpoint_intact(tmp_path, data):
     images, joints, meta = data
-    _run(tmp_path, data, 2)
     bad = joints.copy()
     bad[1, 4, 0] = np.nan
-    with pytest.raises(FloatingPointError, match=r"non-finite .* epoch 3.*step 2"):
+    with pytest.raises(FloatingPointError, match=r"non-finite .* epoch 1.*step 0"):
         _run(tmp_path, data, 4, arrays=(images, bad, meta))
-    assert ck.list_steps(tmp_path) == [0, 2]
+    assert ck.list_steps(tmp_path) == [0]
     st = ck.restore_state(str(tmp_path))
-    assert st.epoch == 2
+    assert st.epoch == 0
     assert all(np.isfinite(a).all() for a in jax.tree_util.tree_leaves(st.params))
-    assert [r["epoch"] for r in ck.read_jsonl(tmp_path / "metrics.jsonl")] == [1, 2]
+    assert ck.read_jsonl(tmp_path / "metrics.jsonl") == []
 
 
 def test_bad_configs_raise_one_line_errors(tmp_path, data):
