@@ -25,6 +25,8 @@ Order of one step (``model_step``), with ``H_t`` the state before reading ``x_t`
     H_t --(noise_rnn: + noise | fsrnn: foresight(H_t, o_t^var, x_t))--> H~_t
     H~_t, x_t --cell--> H_{t+1}, o_{t+1} = (mean, var)
 
+``H~_t`` is ``H_t`` for rnn/srnn; the step records it as ``aux['cell_state']``.
+
 The carry passed between steps is ``{'rnn': H_t, 'var': o_t^var}``; ``o_t^var`` is what the
 foresight's noise scale needs. Before the first step ``var`` is ``const_var`` (1.0), i.e. the
 first step is treated as maximally uncertain (noise scale ``noise_max``).
@@ -36,7 +38,7 @@ from dataclasses import dataclass, field
 import jax
 import jax.numpy as jnp
 
-from fsrnn_jax import foresight as fs
+from fsrnn_jax import foresight
 
 MODELS = ("rnn", "noise_rnn", "srnn", "fsrnn")
 CELLS = ("lstm", "hier")
@@ -65,7 +67,7 @@ class ModelConfig:
     const_var: float = 1.0
     hidden_noise_std: float = 0.1
     perturb: str = "hc"
-    foresight: fs.ForesightConfig = field(default_factory=fs.ForesightConfig)
+    foresight: foresight.ForesightConfig = field(default_factory=foresight.ForesightConfig)
 
     def __post_init__(self):
         if self.model not in MODELS:
@@ -77,8 +79,8 @@ class ModelConfig:
                              f"{self.input_dim}")
         if self.cell == "hier" and not (0 < self.joint_dim < self.input_dim):
             raise ValueError("cell='hier' needs joints and features: 0 < joint_dim < input_dim")
-        if self.perturb not in fs.PARTS:
-            raise ValueError(f"unknown perturb {self.perturb!r}; use one of {fs.PARTS}")
+        if self.perturb not in foresight.PARTS:
+            raise ValueError(f"unknown perturb {self.perturb!r}; use one of {foresight.PARTS}")
         if self.var_floor <= 0:
             raise ValueError("var_floor must be > 0")
 
@@ -197,19 +199,22 @@ def state_vector(cfg: ModelConfig, state):
 # ----------------------------------------------------------------------------- policy
 
 def empty_aux(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
-    """``aux`` of ``model_step`` for every model (zeros where a model has no foresight), so
-    scans over steps have one structure: cand_var [..., n], chosen [...], noise_std [...]."""
+    """``aux`` of ``model_step`` with one structure for every model, so scans over steps have
+    one structure: ``cand_var [..., n]``, ``chosen [...]`` int32, ``noise_std [...]`` (the
+    foresight's; zeros for the other models) and ``cell_state`` (``H~_t``, the state fed to the
+    cell; here zeros, leaves ``[..., H]``)."""
     n = cfg.foresight.n
     return {"cand_var": jnp.zeros(batch_shape + (n,), jnp.float32),
             "chosen": jnp.zeros(batch_shape, jnp.int32),
-            "noise_std": jnp.zeros(batch_shape, jnp.float32)}
+            "noise_std": jnp.zeros(batch_shape, jnp.float32),
+            "cell_state": init_state(cfg, batch_shape)}
 
 
 def noise_rnn_perturb(cfg: ModelConfig, state, key, batch_shape: tuple[int, ...] = ()):
     """``noise_rnn``'s per-step state noise: ``H_t + hidden_noise_std * eps`` (``perturb``
     leaves only), ``eps`` drawn from ``key``."""
-    z = jax.tree_util.tree_map(lambda a: a[0], fs.unit_noise(key, state, 1, cfg.perturb))
-    return fs.add_noise(state, z, jnp.full(batch_shape, cfg.hidden_noise_std))
+    z = jax.tree_util.tree_map(lambda a: a[0], foresight.unit_noise(key, state, 1, cfg.perturb))
+    return foresight.add_noise(state, z, jnp.full(batch_shape, cfg.hidden_noise_std))
 
 
 def model_step(params, cfg: ModelConfig, carry, x, key):
@@ -222,6 +227,8 @@ def model_step(params, cfg: ModelConfig, carry, x, key):
     Returns:
       ``(carry_{t+1}, mean [..., D], var [..., D], aux)``: ``mean``/``var`` predict
       ``x_{t+1}``; ``mean[..., :J]`` denormalised are the next joint position targets.
+      ``aux`` as ``empty_aux``, with ``cell_state = H~_t``: ``cell(H~_t, x_t)`` is exactly
+      ``carry_{t+1}['rnn']`` and ``(mean, var)``.
     """
     state = carry["rnn"]
     batch_shape = x.shape[:-1]
@@ -230,6 +237,9 @@ def model_step(params, cfg: ModelConfig, carry, x, key):
         state = noise_rnn_perturb(cfg, state, key, batch_shape)
     elif cfg.model == "fsrnn":
         cell_fn = lambda p, s, inp: cell(p, cfg, s, inp)  # noqa: E731
-        state, aux = fs.refine(cell_fn, params, state, x, carry["var"], key, cfg.foresight)
+        state, fs_aux = foresight.refine(cell_fn, params, state, x, carry["var"], key,
+                                         cfg.foresight)
+        aux.update(fs_aux)
+    aux["cell_state"] = state
     state, (mean, var) = cell(params, cfg, state, x)
     return {"rnn": state, "var": var}, mean, var, aux

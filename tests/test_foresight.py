@@ -1,4 +1,5 @@
-"""Foresight vs a slow Python-loop reference; noise-scale map; gradient path."""
+"""Foresight vs a slow Python-loop reference; noise-scale map; calibration; dims; gradient path."""
+import dataclasses
 import math
 
 import jax
@@ -6,88 +7,181 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fsrnn_jax import foresight as fs
-from fsrnn_jax import models as M
+from fsrnn_jax import foresight, models
+
+# door-world layout: 4 arm joints, the gripper (dim 4), then image features
+D, J = 9, 5
 
 
-def _setup(cell, B=3, seed=0):
-    cfg = M.ModelConfig(model="fsrnn", input_dim=5, joint_dim=2, cell=cell, hidden=8,
-                        hier_sizes=(6, 5, 4),
-                        foresight=fs.ForesightConfig(n=6, horizon=4))
+def _setup(cell, B=3, seed=0, fcfg=None):
+    cfg = models.ModelConfig(model="fsrnn", input_dim=D, joint_dim=J, cell=cell, hidden=8,
+                             hier_sizes=(6, 5, 4),
+                             foresight=fcfg or foresight.ForesightConfig(n=6, horizon=4))
     k = jax.random.split(jax.random.PRNGKey(seed), 5)
-    params = M.init_params(k[0], cfg)
+    params = models.init_params(k[0], cfg)
     state = jax.tree_util.tree_map(
         lambda a: jax.random.normal(jax.random.fold_in(k[1], a.size), a.shape) * 0.5,
-        M.init_state(cfg, (B,)))
-    x = jax.random.uniform(k[2], (B, 5), minval=-0.9, maxval=0.9)
-    var = jnp.exp(jax.random.uniform(k[3], (B, 5), minval=-8.0, maxval=0.0))
+        models.init_state(cfg, (B,)))
+    x = jax.random.uniform(k[2], (B, D), minval=-0.9, maxval=0.9)
+    var = jnp.exp(jax.random.uniform(k[3], (B, D), minval=-8.0, maxval=0.0))
     return cfg, params, state, x, var, k[4]
+
+
+def _stat(v, fc):
+    """The statistic by hand on one numpy variance vector [D]."""
+    v = np.asarray(v, np.float64)
+    if fc.dims is not None:
+        v = v[fc.dims[0]:fc.dims[1]]
+    return float(v.max() if fc.statistic == "max" else v.mean())
+
+
+def _perturb(state_b, noise, k, b, std):
+    """Candidate ``k`` of batch element ``b``: ``H_t + std * eps_k`` leaf by leaf."""
+    return jax.tree_util.tree_map(lambda a, z: a + std * np.asarray(z[k, b]), state_b, noise)
 
 
 def _reference(cfg, params, state, x, var, key):
     """Enumerate batch elements, candidates and foresight steps one by one."""
     fc = cfg.foresight
-    z_all = fs.unit_noise(key, state, fc.n, fc.parts)  # the documented draw: [n, B, H] leaves
-    B = x.shape[0]
-    chosen, refined, cand_stats = [], [], []
-    for b in range(B):
-        s = float(np.mean(np.asarray(var[b])))
-        u = (math.log(s) - math.log(fc.var_lo)) / (math.log(fc.var_hi) - math.log(fc.var_lo))
+    z_all = foresight.unit_noise(key, state, fc.n, fc.parts)  # the documented draw
+    out = {"std": [], "mean": [], "var": [], "stat": [], "chosen": [], "refined": []}
+    for b in range(x.shape[0]):
+        u = ((math.log(_stat(var[b], fc)) - math.log(fc.var_lo))
+             / (math.log(fc.var_hi) - math.log(fc.var_lo)))
         std = fc.noise_min + min(max(u, 0.0), 1.0) * (fc.noise_max - fc.noise_min)
-        state_b = jax.tree_util.tree_map(lambda a: np.asarray(a[b]), state)
-        finals = []
+        state_b = jax.tree_util.tree_map(lambda a, b=b: np.asarray(a[b]), state)
+        means, variances, finals = [], [], []
         for k in range(fc.n):
-            cand = jax.tree_util.tree_map(lambda a, z: a + std * np.asarray(z[k, b]),
-                                          state_b, z_all)
-            inp = x[b]
+            cand = _perturb(state_b, z_all, k, b, std)
+            inp, m_k, v_k = x[b], [], []
             for _ in range(fc.horizon):
-                cand, (mean, v) = M.cell(params, cfg, cand, inp)
+                cand, (mean, v) = models.cell(params, cfg, cand, inp)
                 inp = mean
-            finals.append(float(np.mean(np.asarray(v))))
+                m_k.append(np.asarray(mean))
+                v_k.append(np.asarray(v))
+            means.append(m_k)
+            variances.append(v_k)
+            finals.append(_stat(v_k[-1], fc))
         kstar = int(np.argmin(finals))
-        chosen.append(kstar)
-        cand_stats.append(finals)
-        refined.append(jax.tree_util.tree_map(lambda a, z: a + std * np.asarray(z[kstar, b]),
-                                              state_b, z_all))
-    return np.array(chosen), refined, np.array(cand_stats)
+        out["std"].append(std)
+        out["mean"].append(means)
+        out["var"].append(variances)
+        out["stat"].append(finals)
+        out["chosen"].append(kstar)
+        out["refined"].append(_perturb(state_b, z_all, kstar, b, std))
+    # reference arrays [B, n, T, D] / [B, n] -> the documented layout [n, T, B, D] / [n, B]
+    return {"std": np.array(out["std"]),
+            "mean": np.array(out["mean"]).transpose(1, 2, 0, 3),
+            "var": np.array(out["var"]).transpose(1, 2, 0, 3),
+            "stat": np.array(out["stat"]).T, "chosen": np.array(out["chosen"]),
+            "refined": out["refined"]}
+
+
+def _cell_fn(cfg):
+    return lambda p, s, inp: models.cell(p, cfg, s, inp)
 
 
 @pytest.mark.parametrize("cell", ["lstm", "hier"])
-def test_foresight_matches_python_loop_reference(cell):
+def test_search_matches_python_loop_reference(cell):
     cfg, params, state, x, var, key = _setup(cell)
-    cell_fn = lambda p, s, inp: M.cell(p, cfg, s, inp)  # noqa: E731
-    refine = jax.jit(lambda p, s, x, v, k: fs.refine(cell_fn, p, s, x, v, k, cfg.foresight))
+    search = jax.jit(lambda p, s, x, v, k: foresight.search(_cell_fn(cfg), p, s, x, v, k,
+                                                            cfg.foresight))
+    got = search(params, state, x, var, key)
+    ref = _reference(cfg, params, state, x, var, key)
+    fc, B = cfg.foresight, x.shape[0]
+    np.testing.assert_allclose(got["noise_std"], ref["std"], rtol=1e-5)
+    assert got["mean"].shape == got["var"].shape == (fc.n, fc.horizon, B, D)
+    np.testing.assert_allclose(got["mean"], ref["mean"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got["var"], ref["var"], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(got["stat"], ref["stat"], rtol=1e-5)
+    np.testing.assert_array_equal(got["chosen"], ref["chosen"])
+    assert got["chosen"].dtype == jnp.int32
+    jax.tree_util.tree_map(lambda c, s, z: np.testing.assert_allclose(
+        c, s + np.asarray(got["noise_std"])[:, None] * z, rtol=1e-6, atol=1e-6),
+        got["candidates"], state, got["noise"])
+    # the search must actually matter on random params: the candidates' statistics differ
+    assert float(np.ptp(ref["stat"], axis=0).min()) > 0
+
+
+@pytest.mark.parametrize("cell", ["lstm", "hier"])
+def test_refine_is_search_plus_choice(cell):
+    cfg, params, state, x, var, key = _setup(cell)
+    refine = jax.jit(lambda p, s, x, v, k: foresight.refine(_cell_fn(cfg), p, s, x, v, k,
+                                                            cfg.foresight))
     got, aux = refine(params, state, x, var, key)
-    chosen, refined, stats = _reference(cfg, params, state, x, var, key)
-    np.testing.assert_array_equal(np.asarray(aux["chosen"]), chosen)
-    np.testing.assert_allclose(np.asarray(aux["cand_var"]), stats, rtol=1e-5)
+    ref = _reference(cfg, params, state, x, var, key)
+    np.testing.assert_array_equal(aux["chosen"], ref["chosen"])
+    np.testing.assert_allclose(aux["cand_var"], ref["stat"].T, rtol=1e-5)
+    np.testing.assert_allclose(aux["noise_std"], ref["std"], rtol=1e-5)
     for b in range(x.shape[0]):
         jax.tree_util.tree_map(
-            lambda g, r: np.testing.assert_allclose(np.asarray(g[b]), r, rtol=1e-6, atol=1e-6),
-            got, refined[b])
-    # the search must actually matter on random params: not every element picks candidate 0
-    assert len(set(stats.argmin(1).tolist())) > 1 or stats.std() > 0
+            lambda g, r, b=b: np.testing.assert_allclose(g[b], r, rtol=1e-6, atol=1e-6),
+            got, ref["refined"][b])
+
+
+@pytest.mark.parametrize("dims", [(0, 4), (J, D), (4, 5)])
+@pytest.mark.parametrize("statistic", ["mean", "max"])
+def test_dims_restrict_the_statistic(dims, statistic):
+    fc = foresight.ForesightConfig(n=5, horizon=2, dims=dims, statistic=statistic)
+    cfg, params, state, x, var, key = _setup("lstm", fcfg=fc)
+    v = np.asarray(var)
+    np.testing.assert_allclose(foresight.variance_statistic(var, fc),
+                               [_stat(v[b], fc) for b in range(v.shape[0])], rtol=1e-6)
+    got = foresight.search(_cell_fn(cfg), params, state, x, var, key, fc)
+    ref = _reference(cfg, params, state, x, var, key)
+    np.testing.assert_allclose(got["stat"], ref["stat"], rtol=1e-5)
+    np.testing.assert_array_equal(got["chosen"], ref["chosen"])
+    # the restriction matters: the statistic over all dims differs
+    assert not np.allclose(got["stat"], foresight.variance_statistic(
+        got["var"][:, -1], dataclasses.replace(fc, dims=None)))
+
+
+def test_dims_errors():
+    with pytest.raises(ValueError, match="dims"):
+        foresight.ForesightConfig(dims=(4, 4))
+    with pytest.raises(ValueError, match="exceed"):
+        foresight.variance_statistic(jnp.ones((2, D)), foresight.ForesightConfig(dims=(5, D + 1)))
 
 
 def test_noise_std_map():
-    fc = fs.ForesightConfig()
+    fc = foresight.ForesightConfig()
     v = jnp.array([[1e-5] * 3, [fc.var_lo] * 3, [math.sqrt(fc.var_lo * fc.var_hi)] * 3,
                    [fc.var_hi] * 3, [10.0] * 3])
-    np.testing.assert_allclose(fs.noise_std(v, fc), [0.05, 0.05, 0.10, 0.15, 0.15], rtol=1e-5)
-    fv = fs.ForesightConfig(as_std=False)
-    np.testing.assert_allclose(fs.noise_std(v, fv), np.sqrt([0.05, 0.05, 0.10, 0.15, 0.15]),
+    np.testing.assert_allclose(foresight.noise_std(v, fc), [0.05, 0.05, 0.10, 0.15, 0.15],
                                rtol=1e-5)
+    fv = foresight.ForesightConfig(as_std=False)
+    np.testing.assert_allclose(foresight.noise_std(v, fv),
+                               np.sqrt([0.05, 0.05, 0.10, 0.15, 0.15]), rtol=1e-5)
+
+
+def test_calibrate_hand_computed():
+    # 1..100: linear percentile p sits at rank (p/100) * 99 -> 5th = 5 + 0.95, 95th = 95 + 0.05
+    values = np.arange(1.0, 101.0).reshape(4, 25)
+    lo, hi = foresight.calibrate(values)
+    assert lo == pytest.approx(5.95) and hi == pytest.approx(95.05)
+    assert foresight.calibrate([2.0, 4.0, 8.0], 0, 100) == (2.0, 8.0)
+    assert foresight.calibrate([2.0, 4.0], 25, 50) == pytest.approx((2.5, 3.0))
+    fc = foresight.calibrated(foresight.ForesightConfig(n=3), [1e-4, 1e-2], 0, 100)
+    assert (fc.var_lo, fc.var_hi, fc.n) == (1e-4, 1e-2, 3)
+    # the map itself is unchanged: the geometric middle of the bounds gets the middle noise
+    np.testing.assert_allclose(foresight.noise_std(jnp.full((1, 2), 1e-3), fc), [0.10],
+                               rtol=1e-5)
+    for bad in ([], [1.0, 0.0], [1.0, np.nan], [3.0, 3.0]):
+        with pytest.raises(ValueError, match="calibrate"):
+            foresight.calibrate(bad)
+    with pytest.raises(ValueError, match="lo_pct"):
+        foresight.calibrate([1.0, 2.0], 90, 10)
 
 
 def test_unperturbed_candidate_and_parts():
     cfg, params, state, x, var, key = _setup("lstm")
-    cell_fn = lambda p, s, inp: M.cell(p, cfg, s, inp)  # noqa: E731
-    fc = fs.ForesightConfig(n=4, horizon=3, include_unperturbed=True, parts="h")
-    z = fs.unit_noise(key, state, fc.n, fc.parts)
+    fc = foresight.ForesightConfig(n=4, horizon=3, include_unperturbed=True, parts="h")
+    z = foresight.candidate_noise(key, state, fc)
     assert float(jnp.abs(z["c"]).max()) == 0.0 and float(jnp.abs(z["h"]).max()) > 0.0
+    assert float(jnp.abs(z["h"][0]).max()) == 0.0 and float(jnp.abs(z["h"][1:]).min()) > 0.0
     # with a single candidate that is the unperturbed one, refine is the identity
-    out, aux = fs.refine(cell_fn, params, state, x, var, key,
-                         fs.ForesightConfig(n=1, include_unperturbed=True))
+    out, aux = foresight.refine(_cell_fn(cfg), params, state, x, var, key,
+                                foresight.ForesightConfig(n=1, include_unperturbed=True))
     jax.tree_util.tree_map(np.testing.assert_array_equal, out, state)
     assert aux["cand_var"].shape == (3, 1)
 
@@ -98,18 +192,30 @@ def test_gradient_flows_through_chosen_candidate():
     carry = {"rnn": state, "var": var}
 
     def loss(p):
-        _, mean, v, aux = M.model_step(p, cfg, carry, x, key)
+        _, mean, v, aux = models.model_step(p, cfg, carry, x, key)
         return jnp.sum(mean ** 2 + v), aux["chosen"]
 
     g, chosen = jax.grad(loss, has_aux=True)(params)
-    z = fs.unit_noise(key, state, fc.n, fc.parts)
-    std = fs.noise_std(var, fc)
+    z = foresight.unit_noise(key, state, fc.n, fc.parts)
+    std = foresight.noise_std(var, fc)
     fixed = jax.tree_util.tree_map(
         lambda s, a: s + std[:, None] * a[chosen, jnp.arange(2)], state, z)
 
     def loss_fixed(p):
-        _, (mean, v) = M.cell(p, cfg, fixed, x)
+        _, (mean, v) = models.cell(p, cfg, fixed, x)
         return jnp.sum(mean ** 2 + v)
 
     jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
                            g, jax.grad(loss_fixed)(params))
+    # and through H_t: d loss / d H_t is the cell's gradient at the chosen state (f, eps fixed)
+    def loss_state(s):
+        _, mean, v, _ = models.model_step(params, cfg, {"rnn": s, "var": var}, x, key)
+        return jnp.sum(mean ** 2 + v)
+
+    def loss_state_fixed(s):
+        moved = jax.tree_util.tree_map(lambda a, f: a + (f - jax.lax.stop_gradient(a)), s, fixed)
+        _, (mean, v) = models.cell(params, cfg, moved, x)
+        return jnp.sum(mean ** 2 + v)
+
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+                           jax.grad(loss_state)(state), jax.grad(loss_state_fixed)(state))

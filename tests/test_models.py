@@ -1,30 +1,29 @@
-"""Shapes, dtypes, purity, no recompilation, config errors, and every model learns."""
+"""Shapes, dtypes, purity, no recompilation, the recorded cell input, config errors, and every
+model learns."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fsrnn_jax import cae as C
-from fsrnn_jax import foresight as fs
-from fsrnn_jax import models as M
+from fsrnn_jax import cae, foresight, models
 from fsrnn_jax.train import TrainConfig, fit, predict
 
-SMALL_FS = fs.ForesightConfig(n=3, horizon=2)
+SMALL_FS = foresight.ForesightConfig(n=3, horizon=2)
 
 
 def _cfg(model, cell="lstm"):
-    return M.ModelConfig(model=model, input_dim=5, joint_dim=2, cell=cell, hidden=8,
+    return models.ModelConfig(model=model, input_dim=5, joint_dim=2, cell=cell, hidden=8,
                          hier_sizes=(6, 5, 4), foresight=SMALL_FS)
 
 
-@pytest.mark.parametrize("cell", M.CELLS)
-@pytest.mark.parametrize("model", M.MODELS)
+@pytest.mark.parametrize("cell", models.CELLS)
+@pytest.mark.parametrize("model", models.MODELS)
 def test_step_shapes_dtypes_purity(model, cell):
     cfg = _cfg(model, cell)
-    params = M.init_params(jax.random.PRNGKey(0), cfg)
-    carry = M.init_carry(cfg, (4,))
+    params = models.init_params(jax.random.PRNGKey(0), cfg)
+    carry = models.init_carry(cfg, (4,))
     x = jnp.linspace(-0.5, 0.5, 20, dtype=jnp.float32).reshape(4, 5)
-    step = jax.jit(M.model_step, static_argnames="cfg")
+    step = jax.jit(models.model_step, static_argnames="cfg")
     key = jax.random.PRNGKey(1)
     c1, mean, var, aux = step(params, cfg, carry, x, key)
     n_compiled = step._cache_size()
@@ -43,25 +42,63 @@ def test_step_shapes_dtypes_purity(model, cell):
     else:
         np.testing.assert_array_equal(m_other, mean)
     # unbatched call works too
-    c0, m0, _, _ = M.model_step(params, cfg, M.init_carry(cfg), x[0], key)
+    c0, m0, _, _ = models.model_step(params, cfg, models.init_carry(cfg), x[0], key)
     assert m0.shape == (5,)
+
+
+@pytest.mark.parametrize("cell", models.CELLS)
+@pytest.mark.parametrize("model", models.MODELS)
+def test_aux_records_the_state_fed_to_the_cell(model, cell):
+    cfg = _cfg(model, cell)
+    params = models.init_params(jax.random.PRNGKey(0), cfg)
+    k_state, k_var, key = jax.random.split(jax.random.PRNGKey(3), 3)
+    state = jax.tree_util.tree_map(
+        lambda a: jax.random.normal(jax.random.fold_in(k_state, a.size), a.shape) * 0.5,
+        models.init_state(cfg, (4,)))
+    var = jnp.exp(jax.random.uniform(k_var, (4, 5), minval=-8.0, maxval=0.0))
+    carry = {"rnn": state, "var": var}
+    x = jnp.linspace(-0.5, 0.5, 20, dtype=jnp.float32).reshape(4, 5)
+    step = jax.jit(models.model_step, static_argnames="cfg")
+    new, mean, var_out, aux = step(params, cfg, carry, x, key)
+    assert (jax.tree_util.tree_structure(aux)
+            == jax.tree_util.tree_structure(models.empty_aux(cfg, (4,))))
+    fed, (m2, v2) = models.cell(params, cfg, aux["cell_state"], x)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6),
+                           new["rnn"], fed)
+    np.testing.assert_allclose(mean, m2, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(var_out, v2, rtol=1e-6, atol=1e-6)
+    moved = max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+        lambda a, b: float(jnp.abs(a - b).max()), aux["cell_state"], state)))
+    if model in ("rnn", "srnn"):
+        assert moved == 0.0  # H~_t = H_t
+        return
+    assert moved > 0.0
+    if model == "fsrnn":
+        cell_fn = lambda p, s, inp: models.cell(p, cfg, s, inp)  # noqa: E731
+        found = foresight.search(cell_fn, params, state, x, var, key, cfg.foresight)
+        chosen = foresight.apply_choice(state, found["noise"], found["chosen"],
+                                        found["noise_std"])
+        np.testing.assert_array_equal(aux["chosen"], found["chosen"])
+        jax.tree_util.tree_map(
+            lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6),
+            aux["cell_state"], chosen)
 
 
 def test_config_errors():
     with pytest.raises(ValueError, match="unknown model"):
-        M.ModelConfig(model="transformer")
+        models.ModelConfig(model="transformer")
     with pytest.raises(ValueError, match="hier"):
-        M.ModelConfig(cell="hier", input_dim=4, joint_dim=4)
+        models.ModelConfig(cell="hier", input_dim=4, joint_dim=4)
     with pytest.raises(ValueError, match="statistic"):
-        fs.ForesightConfig(statistic="median")
+        foresight.ForesightConfig(statistic="median")
     with pytest.raises(ValueError, match="multiple"):
-        C.CAEConfig(image_size=20)
+        cae.CAEConfig(image_size=20)
     with pytest.raises(ValueError, match="mode"):
         cfg = _cfg("rnn")
-        predict(M.init_params(jax.random.PRNGKey(0), cfg), cfg, jnp.zeros((1, 3, 5)), mode="x")
+        predict(models.init_params(jax.random.PRNGKey(0), cfg), cfg, jnp.zeros((1, 3, 5)), mode="x")
 
 
-@pytest.mark.parametrize("model", M.MODELS)
+@pytest.mark.parametrize("model", models.MODELS)
 def test_models_loss_falls(model):
     t = np.arange(20)
     x = np.stack([0.7 * np.sin(2 * np.pi * t / 20 + p) for p in (0.0, 1.0, 2.0)], -1)
@@ -77,17 +114,17 @@ def test_models_loss_falls(model):
 
 @pytest.mark.parametrize("size", [16, 24])
 def test_cae_shapes_and_learning(size):
-    cfg = C.CAEConfig(image_size=size, feature_dim=4, channels=(8, 8, 8))
+    cfg = cae.CAEConfig(image_size=size, feature_dim=4, channels=(8, 8, 8))
     rng = np.random.default_rng(0)
     # a blob whose position varies: learnable structure
     yy, xx = np.mgrid[:size, :size]
     cx = rng.uniform(4, size - 4, 64)
     imgs = (255 * np.exp(-((xx[None] - cx[:, None, None]) ** 2) / 8.0))[..., None].repeat(3, -1)
     imgs = imgs.astype(np.uint8)
-    params, hist = C.train_cae(imgs, cfg, C.CAETrainConfig(epochs=15, batch_size=16, lr=3e-3),
+    params, hist = cae.train_cae(imgs, cfg, cae.CAETrainConfig(epochs=15, batch_size=16, lr=3e-3),
                                progress=False)
     assert hist[-1]["recon_mse"] < 0.7 * hist[0]["recon_mse"]
-    f = C.encode(params, cfg, imgs.reshape(4, 16, size, size, 3))
+    f = cae.encode(params, cfg, imgs.reshape(4, 16, size, size, 3))
     assert f.shape == (4, 16, 4) and f.dtype == jnp.float32 and float(jnp.abs(f).max()) <= 1.0
-    rec = C.decode(params, cfg, f)
+    rec = cae.decode(params, cfg, f)
     assert rec.shape == (4, 16, size, size, 3)
