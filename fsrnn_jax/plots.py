@@ -10,6 +10,9 @@ the user's backend, and the helpers are safe in scripts, tests and headless mach
   (Fig. 4).
 - ``plot_success_vs_epoch``: success rate over training, mean over seeds with a CI band.
 - ``plot_success_bars``: success per model per door type with CIs.
+- ``plot_success_vs_epoch_pooled``: success over training pooled over demonstration sets and
+  seeds, with the two-level (hierarchical) bootstrap band; per-set means as thin lines.
+- ``plot_effects``: forest plot of paired differences with their intervals (0 marked).
 
 Grids of frames (camera images, episodes) are ``fsrnn_jax.video.contact_sheet``.
 
@@ -21,26 +24,33 @@ from __future__ import annotations
 
 import os
 import textwrap
-from typing import Mapping, Optional, Sequence, Union
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from fsrnn_jax.stats import mean_ci, t_quantile, wilson_interval  # noqa: F401  (re-exported)
+from fsrnn_jax.stats import (  # noqa: F401  (mean_ci, t_quantile, wilson_interval re-exported)
+    hierarchical_bootstrap,
+    mean_ci,
+    t_quantile,
+    wilson_interval,
+)
 
 __all__ = [
     "plot_pca_trajectories",
     "plot_lyapunov",
     "plot_success_vs_epoch",
     "plot_success_bars",
+    "plot_success_vs_epoch_pooled",
+    "plot_effects",
     "mean_ci",
     "wilson_interval",
     "t_quantile",
 ]
 
-ArrayLike = Union[np.ndarray, Sequence]
-PathLike = Union[str, os.PathLike]
+ArrayLike = np.ndarray | Sequence
+PathLike = str | os.PathLike
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -49,7 +59,7 @@ _COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e
            "#7f7f7f", "#bcbd22", "#17becf"]
 
 
-def _color_map(names, colors: Optional[Mapping[str, str]] = None):
+def _color_map(names, colors: Mapping[str, str] | None = None):
     out = {}
     for i, name in enumerate(names):
         out[name] = (colors or {}).get(name, _COLORS[i % len(_COLORS)])
@@ -96,13 +106,13 @@ def _as_trajectories(x) -> list:
 
 def plot_pca_trajectories(
     demo_proj: Mapping[str, ArrayLike],
-    online_proj: Optional[Mapping[str, ArrayLike]],
+    online_proj: Mapping[str, ArrayLike] | None,
     path: PathLike,
     *,
     components: tuple = (0, 1),
-    explained_variance_ratio: Optional[ArrayLike] = None,
-    title: Optional[str] = None,
-    colors: Optional[Mapping[str, str]] = None,
+    explained_variance_ratio: ArrayLike | None = None,
+    title: str | None = None,
+    colors: Mapping[str, str] | None = None,
 ) -> str:
     """Hidden-state trajectories in PCA coordinates, one colour per door type.
 
@@ -147,14 +157,14 @@ def plot_pca_trajectories(
 
 def plot_lyapunov(
     per_step: Mapping[str, ArrayLike],
-    event_times: Optional[Mapping] = None,
+    event_times: Mapping | None = None,
     path: PathLike = "lyapunov.png",
     *,
-    dt: Optional[float] = None,
+    dt: float | None = None,
     stacked: bool = True,
     ylabel: str = "largest Lyapunov exponent",
-    title: Optional[str] = None,
-    colors: Optional[Mapping[str, str]] = None,
+    title: str | None = None,
+    colors: Mapping[str, str] | None = None,
 ) -> str:
     """Per-time-step Lyapunov exponents per model, with task events as vertical lines.
 
@@ -175,7 +185,8 @@ def plot_lyapunov(
     per_model = bool(event_times) and all(isinstance(v, Mapping) for v in event_times.values())
     event_names = sorted({e for v in event_times.values() for e in v}) if per_model \
         else list(event_times)
-    ev_styles = {e: ls for e, ls in zip(event_names, ["--", ":", "-.", (0, (5, 1, 1, 1))] * 4)}
+    ev_styles = {e: ls for e, ls in zip(event_names, ["--", ":", "-.", (0, (5, 1, 1, 1))] * 4,
+                                           strict=False)}
 
     n_panels = len(names) if stacked else 1
     fig = _new_figure((7.0, 1.0 + 1.8 * n_panels))
@@ -216,8 +227,8 @@ def plot_success_vs_epoch(
     *,
     level: float = 0.95,
     ylabel: str = "success rate",
-    title: Optional[str] = None,
-    colors: Optional[Mapping[str, str]] = None,
+    title: str | None = None,
+    colors: Mapping[str, str] | None = None,
 ) -> str:
     """Success rate over training epochs: mean over seeds with a ``level`` t-interval band.
 
@@ -254,11 +265,11 @@ def plot_success_bars(
     success: Mapping[str, Mapping[str, ArrayLike]],
     path: PathLike,
     *,
-    n_trials: Optional[int] = None,
+    n_trials: int | None = None,
     level: float = 0.95,
     ylabel: str = "success rate",
-    title: Optional[str] = None,
-    colors: Optional[Mapping[str, str]] = None,
+    title: str | None = None,
+    colors: Mapping[str, str] | None = None,
 ) -> str:
     """Grouped bars: door types on the x axis, one bar per model, with CIs.
 
@@ -299,6 +310,98 @@ def plot_success_bars(
     ax.set_ylim(0, 1.05)
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    if title:
+        _set_title(ax, title)
+    return _save(fig, path)
+
+
+def plot_success_vs_epoch_pooled(
+    epochs: ArrayLike,
+    curves: Mapping[str, ArrayLike],
+    path: PathLike,
+    title: str | None = None,
+    *,
+    level: float = 0.95,
+    n_boot: int = 10000,
+    seed: int = 0,
+    ylabel: str = "success rate",
+    colors: Mapping[str, str] | None = None,
+) -> str:
+    """Success over training pooled over demonstration sets and seeds.
+
+    Args:
+      epochs: ``[E]`` checkpoint epochs.
+      curves: ``model -> [D, S, E]`` success rates (D demonstration sets, S seeds each).
+    Thick line: the grand mean over all D x S runs; band: its ``level`` two-level bootstrap
+    interval (``stats.hierarchical_bootstrap``, the same replicates for every epoch); thin
+    lines: each set's mean over its seeds.
+    """
+    epochs = np.asarray(epochs, dtype=float)
+    cmap = _color_map(list(curves), colors)
+    fig = _new_figure((6.0, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    for name, c in curves.items():
+        c = np.asarray(c, dtype=float)
+        if c.ndim != 3 or c.shape[2] != epochs.shape[0]:
+            raise ValueError(f"{name}: curves must be [sets, seeds, {len(epochs)} epochs], "
+                             f"got {c.shape}")
+        r = hierarchical_bootstrap(c, n_boot=n_boot, seed=seed, level=level)
+        for per_set in c.mean(1):
+            ax.plot(epochs, per_set, color=cmap[name], lw=0.6, alpha=0.45)
+        ax.plot(epochs, r["mean"], color=cmap[name], lw=2.0, marker="o", ms=3,
+                label=f"{name} ({c.shape[0]} sets x {c.shape[1]} seeds)")
+        ax.fill_between(epochs, np.clip(r["lo"], 0, 1), np.clip(r["hi"], 0, 1),
+                        color=cmap[name], alpha=0.2, lw=0)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    _set_title(ax, title or f"pooled mean, {int(round(100 * level))}% hierarchical bootstrap "
+                            f"band; thin: per demonstration set")
+    return _save(fig, path)
+
+
+def plot_effects(
+    effects: Mapping[str, Mapping[str, float]],
+    path: PathLike,
+    title: str | None = None,
+    *,
+    xlabel: str = "difference in success rate",
+) -> str:
+    """Forest plot: one row per paired difference, its mean as a dot and ``[lo, hi]`` as a
+    bar, with a vertical line at 0.
+
+    Args:
+      effects: ``label -> {"mean", "lo", "hi"}`` (e.g. ``stats.paired_difference`` outputs),
+        drawn top to bottom in the given order.
+    """
+    labels = list(effects)
+    if not labels:
+        raise ValueError("plot_effects needs at least one effect")
+    vals = []
+    for k in labels:
+        missing = [f for f in ("mean", "lo", "hi") if effects[k].get(f) is None]
+        if missing:
+            raise ValueError(f"effect {k!r} lacks {missing}")
+        vals.append([float(effects[k][f]) for f in ("mean", "lo", "hi")])
+    m, lo, hi = np.asarray(vals).T
+    y = np.arange(len(labels))[::-1]
+    fig = _new_figure((7.0, 1.2 + 0.45 * len(labels)))
+    ax = fig.add_subplot(1, 1, 1)
+    ax.axvline(0.0, color="0.4", lw=1.0, ls="--")
+    ax.errorbar(m, y, xerr=np.stack([m - lo, hi - m]), fmt="o", color="k", ecolor="k",
+                capsize=3, lw=1.2, ms=5)
+    for yi, mi, li, hi_ in zip(y, m, lo, hi, strict=True):
+        ax.text(1.02, yi, f"{mi:+.2f} [{li:+.2f}, {hi_:+.2f}]", transform=ax.get_yaxis_transform(),
+                va="center", fontsize=8)
+    ax.set_yticks(y)
+    ax.set_yticklabels(labels, fontsize=9)
+    span = max(float(np.max(np.abs([lo, hi]))), 1e-3)
+    ax.set_xlim(-1.1 * span, 1.1 * span)
+    ax.set_ylim(-0.7, len(labels) - 0.3)
+    ax.set_xlabel(xlabel)
+    ax.grid(alpha=0.3, axis="x")
     if title:
         _set_title(ax, title)
     return _save(fig, path)

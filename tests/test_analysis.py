@@ -422,3 +422,26 @@ def test_attractor_visits_hand_made():
     assert none["multi"] == 0.0
     with pytest.raises(ValueError, match="door type 2"):
         attractors.centroids(demo_h[:2], demo_type[:2], demo_onset[:2], 3)
+
+
+def test_pooled_success_and_effects_plots(tmp_path):
+    rng = np.random.default_rng(8)
+    epochs = np.array([100, 200, 300])
+    curves = {"srnn": rng.uniform(size=(4, 5, 3)), "fsrnn": rng.uniform(size=(4, 5, 3))}
+    p = plots.plot_success_vs_epoch_pooled(epochs, curves, tmp_path / "pooled.png", "t",
+                                           n_boot=200)
+    with open(p, "rb") as f:
+        assert f.read(4) == b"\x89PNG"
+    with pytest.raises(ValueError, match="sets, seeds"):
+        plots.plot_success_vs_epoch_pooled(epochs, {"x": np.zeros((4, 3))}, tmp_path / "b.png")
+    with pytest.raises(ValueError, match="NaN"):
+        plots.plot_success_vs_epoch_pooled(epochs, {"x": np.full((2, 2, 3), np.nan)},
+                                           tmp_path / "c.png")
+    eff = {"fsrnn - srnn": {"mean": 0.12, "lo": 0.03, "hi": 0.2},
+           "fsrnn - noise_rnn": {"mean": -0.02, "lo": -0.1, "hi": 0.07}}
+    p = plots.plot_effects(eff, tmp_path / "sub" / "effects.png", "paired differences")
+    assert (tmp_path / "sub" / "effects.png").stat().st_size > 1000 and p.endswith(".png")
+    with pytest.raises(ValueError, match="lacks"):
+        plots.plot_effects({"a": {"mean": 0.1, "lo": None, "hi": 0.2}}, tmp_path / "d.png")
+    with pytest.raises(ValueError, match="at least one"):
+        plots.plot_effects({}, tmp_path / "e.png")
