@@ -191,15 +191,6 @@ def imagine(cell_fn: Callable, params, state, x, horizon: int):
     return means, variances, states
 
 
-def rollout(cell_fn: Callable, params, state, x, horizon: int):
-    """Closed-loop foresight from one state (``imagine``'s last step).
-
-    Returns the final ``(mean, var)`` of ``o_{t+horizon}``, each ``[..., D]``.
-    """
-    means, variances, _ = imagine(cell_fn, params, state, x, horizon)
-    return means[-1], variances[-1]
-
-
 def search(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig) -> dict:
     """The whole foresight search at one step, every intermediate kept.
 

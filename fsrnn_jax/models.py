@@ -6,19 +6,25 @@ Models (``ModelConfig.model``), all sharing one cell and one output structure
 
 - ``rnn``: deterministic, MSE loss. ``var`` is the constant ``const_var`` (1.0): it carries
   no information; it only keeps the out structure common to all four models.
-- ``noise_rnn``: ``rnn`` + Gaussian noise (std ``hidden_noise_std``) on the recurrent state
-  every step, in training and in evaluation.
+- ``noise_rnn``: ``rnn`` + Gaussian noise on the recurrent state every step, in training and
+  in evaluation: ``H~_t = H_t + hidden_noise_std * eps``, ``eps ~ N(0, I)`` on the ``perturb``
+  leaves.
 - ``srnn``: stochastic RNN (Murata et al. 2013): predicts mean and variance, trained with the
-  Gaussian NLL; ``var = softplus(.) + var_floor``.
-- ``fsrnn``: ``srnn`` + the foresight refinement (``fsrnn_jax.foresight``) at every step, in
-  training and in evaluation.
+  Gaussian NLL.
+- ``fsrnn``: ``srnn`` + the foresight refinement at every step, in training and in evaluation:
+  ``H~_t = H^_t = foresight.refine(H_t, o_t^var, x_t)`` (formulas in ``fsrnn_jax.foresight``).
 
 Cells (``ModelConfig.cell``):
 
-- ``lstm``: one LSTM over the concatenated input; two linear heads (tanh mean, softplus var).
+- ``lstm``: one LSTM over the concatenated input, ``z = x W_x + h W_h + b`` split into gates
+  ``i, f, g, o``; ``c' = sigmoid(f) c + sigmoid(i) tanh(g)``, ``h' = sigmoid(o) tanh(c')``
+  (forget-gate bias initialised +1). Heads on ``h'``: ``mean = tanh(h' W_m + b_m)``;
+  ``var = softplus(h' W_v + b_v) + var_floor`` for srnn/fsrnn (``b_v`` starts at
+  ``softplus^-1(var_init)``), ``const_var`` otherwise.
 - ``hier``: the stochastic hierarchical LSTM of UF-RNN: a joint LSTM reads (joints, union
   ``h_{t-1}``), an image LSTM reads (features, union ``h_{t-1}``), a union LSTM reads both of
-  their new ``h``; joint outputs come from the joint LSTM, feature outputs from the image LSTM.
+  their new ``h``; joint outputs come from the joint LSTM's heads, feature outputs from the
+  image LSTM's.
 
 Order of one step (``model_step``), with ``H_t`` the state before reading ``x_t``:
 
@@ -29,7 +35,12 @@ Order of one step (``model_step``), with ``H_t`` the state before reading ``x_t`
 
 The carry passed between steps is ``{'rnn': H_t, 'var': o_t^var}``; ``o_t^var`` is what the
 foresight's noise scale needs. Before the first step ``var`` is ``const_var`` (1.0), i.e. the
-first step is treated as maximally uncertain (noise scale ``noise_max``).
+first step is treated as maximally uncertain (noise scale ``noise_max`` for any ``var_hi``
+<= 1, the default 0.1 included).
+
+Shapes: ``x``, ``mean``, ``var`` ``[..., D]``; state leaves ``[..., H]`` (``{'h', 'c'}`` for
+``lstm``, ``{'joint', 'image', 'union'}`` of ``{'h', 'c'}`` for ``hier``); the leading ``...``
+(batch) dims are free.
 """
 from __future__ import annotations
 
@@ -51,9 +62,11 @@ class ModelConfig:
     input_dim: D = J + F. joint_dim: J, the first J dims are joints (the 'hier' cell needs
     0 < J < D). hidden: LSTM size ('lstm'); 'hier' uses ``hier_sizes`` = (joint, image, union).
     var_floor: added to the softplus variance (1e-4 = std 0.01 in normalised units, well
-    below the demonstrations' spread). hidden_noise_std: ``noise_rnn``'s per-step state noise
-    (0.1, the middle of the foresight's [0.05, 0.15], so the two are comparable). perturb:
-    which state leaves ``noise_rnn`` perturbs (same meaning as ``ForesightConfig.parts``).
+    below the demonstrations' spread). var_init: the initial predicted variance (the head's
+    bias). const_var: the variance rnn/noise_rnn output. hidden_noise_std: ``noise_rnn``'s
+    per-step state noise (0.1, the middle of the foresight's [0.05, 0.15], so the two are
+    comparable). perturb: which state leaves ``noise_rnn`` perturbs (same meaning as
+    ``ForesightConfig.parts``). foresight: the fsrnn's search (``foresight.ForesightConfig``).
     """
 
     model: str = "fsrnn"
@@ -199,8 +212,8 @@ def state_vector(cfg: ModelConfig, state):
 # ----------------------------------------------------------------------------- policy
 
 def empty_aux(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
-    """``aux`` of ``model_step`` with one structure for every model, so scans over steps have
-    one structure: ``cand_var [..., n]``, ``chosen [...]`` int32, ``noise_std [...]`` (the
+    """``aux`` of ``model_step``, one structure for every model (so scans over steps keep one
+    output structure): ``cand_var [..., n]``, ``chosen [...]`` int32, ``noise_std [...]`` (the
     foresight's; zeros for the other models) and ``cell_state`` (``H~_t``, the state fed to the
     cell; here zeros, leaves ``[..., H]``)."""
     n = cfg.foresight.n
