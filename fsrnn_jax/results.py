@@ -1,18 +1,17 @@
-"""Results of the reproduction: rows -> results.json / results.csv, verdict rules, RESULTS.md.
+"""Results of a study: rows -> pooled tables, paired effects, verdicts, results.json, RESULTS.md.
 
-Everything here is plain Python/numpy on already-measured numbers, so the verdict logic is
-unit-testable on synthetic data (tests/test_reproduce.py). RESULTS.md is *generated* from
-``results.json`` by ``write_results_md``; never edit it by hand.
+Rows (one per model variant, evaluation distribution, member, checkpoint epoch, door type;
+``fsrnn_jax.study.success_rows``)::
 
-Rows (one per model, seed, checkpoint epoch, door type)::
+    {model, dist, set, seed, epoch, door_type, episodes, success, grasped,
+     success_given_grasp, final_opening}
 
-    {model, seed, epoch, door_type, episodes, success, final_opening}
-
-``success`` is the fraction of that cell's episodes that opened the door (latched opening >=
-the env's success threshold), ``final_opening`` the mean opening at the episode's last step.
-
-Verdicts are one of ``holds`` / ``partly`` / ``does not hold`` (or ``no data``), decided by the
-explicit rules in ``RULES`` (also printed into RESULTS.md) from the numbers passed in.
+Everything here is plain Python/numpy on measured numbers. A pooled cell is the mean over the
+G = D x S members of the per-member value with its two-level bootstrap interval
+(``fsrnn_jax.stats.hierarchical_bootstrap``: sets resampled, then seeds within each set;
+10,000 replicates from a fixed generator seed); an effect is the paired difference of two
+variants per member, pooled the same way (``stats.paired_difference``). RESULTS.md is
+generated from ``results.json`` by ``write_results_md``; never edit it by hand.
 """
 from __future__ import annotations
 
@@ -20,86 +19,69 @@ import csv
 import json
 import math
 import os
-from typing import Any, Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
-from fsrnn_jax.stats import mean_ci
+from fsrnn_jax import stats, verdicts
 
-HOLDS, PARTLY, NOT, NODATA = "holds", "partly", "does not hold", "no data"
-CONVENTIONAL = ("rnn", "noise_rnn")
-ROW_FIELDS = ("model", "seed", "epoch", "door_type", "episodes", "success", "final_opening")
-
-# Thresholds of the rules (fixed before looking at any result; do not tune them to the data).
-EARLY_FRACTION = 0.2     # claim 1: "early" = first evaluated checkpoint at >= 20% of training
-EARLY_SUCCESS = 0.8      # claim 1: the paper's "over 80%"
-OPENS = 0.5              # claim 2: a model "opens" a door type if mean success >= 0.5
-MULTI_FRACTION = 0.5     # claim 3: share of episodes that must visit >= 2 attractors
-EVENT_WINDOW = 3         # claim 4: a peak "at" an event lies within +-3 control steps of it
-
-RULES = {
-    "claim1": (
-        f"e_early = first evaluated checkpoint >= {EARLY_FRACTION:.0%} of the training epochs. "
-        f"(a) fsrnn's success (all door types, mean over seeds) at e_early > {EARLY_SUCCESS}; "
-        f"(b) it exceeds the final-epoch success of both rnn and noise_rnn. holds: (a) and (b); "
-        f"partly: exactly one; does not hold: neither."),
-    "claim2": (
-        f"A model opens a door type if its final-epoch success on that type (mean over seeds) "
-        f">= {OPENS}. (a) fsrnn opens all three types; (b) rnn and noise_rnn each open at most "
-        f"two. holds: (a) and (b); partly: (a) without (b), or fsrnn opens more types than "
-        f"each conventional model; does not hold: otherwise ((b) alone, e.g. no model opening "
-        f"anything, is no support)."),
-    "claim3": (
-        "Attractor of door type d = centroid of the demonstrations' hidden states h (open-loop "
-        "prediction on the demos) of type d from the door-motion onset on. Each online fsrnn "
-        "step after the episode's grasp is labelled with the nearest attractor. (a) >= "
-        f"{MULTI_FRACTION:.0%} of the online episodes (final checkpoint) visit >= 2 attractors; "
-        "(b) in >= 2/3 of the successful episodes the last label is the true door type. "
-        "holds: (a) and (b); partly: exactly one; does not hold: neither."),
-    "claim4": (
-        "Largest per-step Lyapunov exponent of the driven map h -> cell(h, x_t) along online "
-        "episodes (final checkpoint). Per episode, its peak step (after a burn-in) is "
-        f"classified 'grasp' if within +-{EVENT_WINDOW} steps of the first grasped step and "
-        f"closer to it than to the door-motion onset (opening > 0.02), 'motion' likewise for "
-        "the onset, else 'other'. (a) rnn small throughout: the peak of rnn's episode-mean "
-        "curve is below those of fsrnn and noise_rnn; (b) fsrnn: 'grasp' is the most common "
-        "class; (c) noise_rnn: 'motion' is the most common class. holds: all three; partly: "
-        "one or two; does not hold: none."),
-    "ablation": (
-        "Foresight isolated (srnn = fsrnn without foresight): difference d = fsrnn - srnn in "
-        "final-epoch success (all door types), per seed, paired by seed; 95% t-interval of the "
-        "mean d. holds: interval above 0; partly: mean d > 0 but the interval includes 0; does "
-        "not hold: mean d <= 0."),
-}
+ROW_FIELDS = ("model", "dist", "set", "seed", "epoch", "door_type", "episodes", "success",
+              "grasped", "success_given_grasp", "final_opening")
+MEASURES = ("success", "grasped", "success_given_grasp")
+N_BOOT, BOOT_SEED = 10000, 0
+EARLY_FRACTION = 0.2  # claim 1: "early" = first evaluated checkpoint at >= 20% of training
+# (label, a, b): the paired difference a - b per member. The first two carry verdicts.
+EFFECTS = (
+    ("foresight: fsrnn - srnn", "fsrnn", "srnn"),
+    ("selection: fsrnn - fsrnn n=1", "fsrnn", "fsrnn n=1"),
+    ("fsrnn - noise_rnn", "fsrnn", "noise_rnn"),
+    ("fsrnn - rnn", "fsrnn", "rnn"),
+    ("horizon: fsrnn - fsrnn T=1", "fsrnn", "fsrnn T=1"),
+    ("arm-only statistic: fsrnn arm-only - fsrnn", "fsrnn arm-only statistic", "fsrnn"),
+    ("foresight at evaluation only: srnn + foresight - srnn",
+     "srnn + foresight at evaluation", "srnn"),
+)
 
 
-# ----------------------------------------------------------------------------- statistics
+# ----------------------------------------------------------------------------- pooling
 
-def ci(values: Sequence[float]) -> dict:
-    """Mean over seeds with a 95% Student-t interval (collapses to the mean for one seed)."""
-    v = np.asarray([x for x in values if x is not None and not math.isnan(x)], float)
-    if v.size == 0:
-        return {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "n": 0}
-    m, lo, hi = mean_ci(v)
-    return {"mean": float(m), "lo": float(lo), "hi": float(hi), "n": int(v.size)}
-
-
-def per_seed(rows: Iterable[Mapping], model: str, epoch: int, door_type: str) -> dict[int, float]:
-    """{seed: success} for one (model, epoch, door type); 'all' pools types by episodes."""
-    acc: dict[int, list[float]] = {}
+def member_values(rows: Sequence[Mapping], model: str, dist: str, epoch: int, door: str,
+                  sets: Sequence[int], seeds: Sequence[int], measure: str = "success"
+                  ) -> np.ndarray | None:
+    """``[D, S]`` per-member values of one cell; door 'all' pools the door types weighted by
+    episodes (success_given_grasp: by grasped episodes). None if any member is missing or
+    has no value (e.g. success given a grasp when it never grasped)."""
+    acc: dict[tuple[int, int], list[float]] = {}
     for r in rows:
-        if r["model"] != model or r["epoch"] != epoch:
+        if r["model"] != model or r["dist"] != dist or r["epoch"] != epoch:
             continue
-        if door_type != "all" and r["door_type"] != door_type:
+        if door != "all" and r["door_type"] != door:
             continue
-        s = acc.setdefault(int(r["seed"]), [0.0, 0.0])
-        s[0] += r["success"] * r["episodes"]
-        s[1] += r["episodes"]
-    return {k: v[0] / v[1] for k, v in sorted(acc.items()) if v[1] > 0}
+        w = r["episodes"] * (r["grasped"] if measure == "success_given_grasp" else 1.0)
+        v = r[measure]
+        if v is None or w == 0:
+            continue
+        a = acc.setdefault((int(r["set"]), int(r["seed"])), [0.0, 0.0])
+        a[0] += v * w
+        a[1] += w
+    try:
+        return np.array([[acc[(d, s)][0] / acc[(d, s)][1] for s in seeds] for d in sets])
+    except KeyError:
+        return None
 
 
-def epochs_of(rows: Iterable[Mapping], model: str) -> list[int]:
-    return sorted({int(r["epoch"]) for r in rows if r["model"] == model})
+def pooled(values: np.ndarray | None) -> dict | None:
+    """Pooled mean of ``[D, S]`` with its two-level bootstrap interval and per-set means."""
+    if values is None:
+        return None
+    out = stats.hierarchical_bootstrap(values, N_BOOT, BOOT_SEED)
+    out["per_set"] = [float(v) for v in values.mean(1)]
+    return out
+
+
+def epochs_of(rows: Sequence[Mapping], model: str, dist: str = "random") -> list[int]:
+    return sorted({int(r["epoch"]) for r in rows if r["model"] == model and r["dist"] == dist})
 
 
 def early_epoch(epochs: Sequence[int], total_epochs: int, fraction: float = EARLY_FRACTION):
@@ -108,160 +90,102 @@ def early_epoch(epochs: Sequence[int], total_epochs: int, fraction: float = EARL
     return later[0] if later else None
 
 
-def success_table(rows: Sequence[Mapping], models: Sequence[str], door_types: Sequence[str],
-                  epoch_for: Mapping[str, int]) -> dict:
-    """{model: {door: ci dict + 'seeds'}} at ``epoch_for[model]``."""
+def tables(rows, models, doors, dist, epoch_for, sets, seeds) -> dict:
+    """``{model: {door or 'all': {measure: pooled}}}`` at ``epoch_for[model]``."""
     out = {}
     for m in models:
         if epoch_for.get(m) is None:
             continue
-        out[m] = {}
-        for d in list(door_types) + ["all"]:
-            ps = per_seed(rows, m, epoch_for[m], d)
-            out[m][d] = {**ci(list(ps.values())), "seeds": list(ps.values())}
+        out[m] = {d: {k: pooled(member_values(rows, m, dist, epoch_for[m], d, sets, seeds, k))
+                      for k in MEASURES} for d in list(doors) + ["all"]}
     return out
+
+
+def effects(rows, dist, epoch_for, sets, seeds) -> dict:
+    """Every ``EFFECTS`` difference whose two variants were run: ``{label: paired diff}``."""
+    out = {}
+    for label, a, b in EFFECTS:
+        va, vb = (member_values(rows, m, dist, epoch_for.get(m, -1), "all", sets, seeds)
+                  for m in (a, b))
+        if va is not None and vb is not None:
+            out[label] = {**stats.paired_difference(va, vb, N_BOOT, BOOT_SEED),
+                          "per_set": [float(v) for v in (va - vb).mean(1)], "a": a, "b": b}
+    return out
+
+
+def curves(rows, models, dist, sets, seeds) -> tuple[list[int], dict]:
+    """Success (all types) at the checkpoints every model shares: (epochs, {m: [D, S, E]})."""
+    common = sorted(set.intersection(*[set(epochs_of(rows, m, dist)) for m in models]))
+    return common, {m: np.stack([member_values(rows, m, dist, e, "all", sets, seeds)
+                                 for e in common], -1) for m in models}
 
 
 # ----------------------------------------------------------------------------- verdicts
 
-def _verdict(parts: Sequence[bool], partly_extra: bool = False) -> str:
-    k = sum(bool(p) for p in parts)
-    if k == len(parts):
-        return HOLDS
-    if k > 0 or partly_extra:
-        return PARTLY
-    return NOT
-
-
-def verdict_claim1(fsrnn_early: float | None, rnn_final: float | None,
-                   noise_final: float | None, early_epoch_: int | None = None) -> dict:
-    """Claim 1 from overall success rates (means over seeds)."""
-    if fsrnn_early is None or rnn_final is None or noise_final is None or (
-            isinstance(fsrnn_early, float) and math.isnan(fsrnn_early)):
-        return {"verdict": NODATA, "rule": RULES["claim1"]}
-    a = fsrnn_early > EARLY_SUCCESS
-    b = fsrnn_early > max(rnn_final, noise_final)
-    return {"verdict": _verdict([a, b]), "rule": RULES["claim1"],
-            "numbers": {"early_epoch": early_epoch_, "fsrnn_early": fsrnn_early,
-                        "rnn_final": rnn_final, "noise_rnn_final": noise_final,
-                        "a_fsrnn_early_gt_0.8": a, "b_beats_conventional_final": b}}
-
-
-def doors_opened(final_by_type: Mapping[str, float]) -> list[str]:
-    return [d for d, v in final_by_type.items() if v >= OPENS]
-
-
-def verdict_claim2(final: Mapping[str, Mapping[str, float]]) -> dict:
-    """Claim 2 from ``{model: {door_type: final success mean}}`` (door types only)."""
-    if "fsrnn" not in final or any(m not in final for m in CONVENTIONAL):
-        return {"verdict": NODATA, "rule": RULES["claim2"]}
-    opened = {m: doors_opened(v) for m, v in final.items()}
-    n_types = len(final["fsrnn"])
-    a = len(opened["fsrnn"]) == n_types
-    b = all(len(opened[m]) <= n_types - 1 for m in CONVENTIONAL)
-    more = len(opened["fsrnn"]) > max(len(opened[m]) for m in CONVENTIONAL)
-    v = HOLDS if (a and b) else PARTLY if (a or more) else NOT
-    return {"verdict": v, "rule": RULES["claim2"],
-            "numbers": {"opened": opened, "a_fsrnn_opens_all": a,
-                        "b_conventional_at_most_two": b, "fsrnn_opens_more": more}}
-
-
-def verdict_claim3(multi_fraction: float | None, final_label_correct: float | None,
-                   n_episodes: int = 0, n_success: int = 0,
-                   others: Mapping[str, float] | None = None) -> dict:
-    """Claim 3 from the share of online fsrnn episodes visiting >= 2 attractors and the share
-    of successful ones ending in the true type's attractor (None: no successful episode)."""
-    if multi_fraction is None or n_episodes == 0:
-        return {"verdict": NODATA, "rule": RULES["claim3"]}
-    a = multi_fraction >= MULTI_FRACTION
-    b = final_label_correct is not None and final_label_correct >= 2 / 3
-    return {"verdict": _verdict([a, b]), "rule": RULES["claim3"],
-            "numbers": {"episodes": n_episodes, "successful": n_success,
-                        "visit_ge2_attractors": multi_fraction,
-                        "final_label_correct_in_successes": final_label_correct,
-                        "a": a, "b": b,
-                        # same statistic for the other models (reported, not part of the
-                        # rule: shows whether the property is specific to fsrnn)
-                        "other_models_visit_ge2": dict(others or {})}}
-
-
-def classify_peak(peak: int, grasp: int | None, onset: int | None,
-                  window: int = EVENT_WINDOW) -> str:
-    """'grasp' / 'motion' / 'other' for one episode's peak step."""
-    dg = abs(peak - grasp) if grasp is not None else math.inf
-    do = abs(peak - onset) if onset is not None else math.inf
-    if dg <= window and dg < do:
-        return "grasp"
-    if do <= window and do < dg:
-        return "motion"
-    if dg <= window and dg == do:  # both events at the same step: count as both
-        return "grasp+motion"
-    return "other"
-
-
-def peak_classes(classes: Sequence[str]) -> dict[str, float]:
-    n = max(len(classes), 1)
-    out = {c: 0.0 for c in ("grasp", "motion", "other")}
-    for c in classes:
-        for part in c.split("+"):
-            out[part] += 1.0 / n
-    return out
-
-
-def verdict_claim4(curve_peak: Mapping[str, float],
-                   classes: Mapping[str, Mapping[str, float]]) -> dict:
-    """Claim 4 from each model's episode-mean-curve peak and its peak-class shares."""
-    need = ("rnn", "noise_rnn", "fsrnn")
-    if any(m not in curve_peak or m not in classes for m in need):
-        return {"verdict": NODATA, "rule": RULES["claim4"]}
-    a = curve_peak["rnn"] < min(curve_peak["fsrnn"], curve_peak["noise_rnn"])
-    top = lambda m: max(classes[m], key=lambda c: classes[m][c])  # noqa: E731
-    b = top("fsrnn") == "grasp"
-    c = top("noise_rnn") == "motion"
-    return {"verdict": _verdict([a, b, c]), "rule": RULES["claim4"],
-            "numbers": {"curve_peak": dict(curve_peak), "peak_classes": {
-                m: dict(v) for m, v in classes.items()}, "a_rnn_small": a,
-                "b_fsrnn_peaks_at_grasp": b, "c_noise_rnn_peaks_at_motion": c}}
-
-
-def verdict_ablation(fsrnn_final: Mapping[int, float], srnn_final: Mapping[int, float]) -> dict:
-    """Foresight ablation from per-seed final success (all types), paired by seed."""
-    seeds = sorted(set(fsrnn_final) & set(srnn_final))
-    if not seeds:
-        return {"verdict": NODATA, "rule": RULES["ablation"]}
-    d = ci([fsrnn_final[s] - srnn_final[s] for s in seeds])
-    if d["mean"] <= 0:
-        v = NOT
-    elif d["n"] > 1 and d["lo"] > 0:
-        v = HOLDS
-    else:
-        v = PARTLY
-    return {"verdict": v, "rule": RULES["ablation"], "numbers": {"diff": d, "seeds": seeds}}
+def finalize(res: dict) -> dict:
+    """Tables, effects and verdicts of a results dict (as stored in results.json), recomputed
+    from its rows and analysis numbers by the rules in ``fsrnn_jax.verdicts``."""
+    rows, doors = res["rows"], list(res["door_types"])
+    sets, seeds = list(range(res["config"]["demo_sets"])), list(res["config"]["seeds"])
+    labels = [v["label"] for v in res["config"]["variants"]]
+    final = {m: max(epochs_of(rows, m)) for m in labels if epochs_of(rows, m)}
+    curve = [v["label"] for v in res["config"]["variants"] if v["curve"]]
+    early = {m: early_epoch(epochs_of(rows, m), res["config"]["train"]["epochs"]) for m in curve}
+    t = {dist: tables(rows, labels, doors, dist, final, sets, seeds) for dist in res["dists"]}
+    t_early = tables(rows, curve, doors, "random", early, sets, seeds)
+    eff = {dist: effects(rows, dist, final, sets, seeds) for dist in res["dists"]}
+    mean = lambda tab, m, d="all": (tab.get(m, {}).get(d, {}).get("success") or {}).get("mean")  # noqa: E731
+    tr = t["random"]
+    att = res["analysis"]["attractor"]
+    ly = res["analysis"]["lyapunov"]
+    res["tables"] = {"final": t, "early": t_early, "final_epoch": final, "early_epoch": early}
+    res["effects"] = eff
+    res["verdicts"] = {
+        "claim1": verdicts.verdict_claim1(mean(t_early, "fsrnn"), mean(tr, "rnn"),
+                                          mean(tr, "noise_rnn"), early.get("fsrnn")),
+        "claim2": verdicts.verdict_claim2({m: {d: mean(tr, m, d) for d in doors}
+                                           for m in ("rnn", "noise_rnn", "fsrnn") if m in tr}),
+        "claim3": verdicts.verdict_claim3(
+            att.get("fsrnn", {}).get("multi"), att.get("fsrnn", {}).get("correct"),
+            att.get("fsrnn", {}).get("episodes", 0), att.get("fsrnn", {}).get("successes", 0),
+            {m: v.get("multi") for m, v in att.items() if m != "fsrnn"}),
+        "claim4": verdicts.verdict_claim4({m: ly[m]["curve_peak"] for m in ly},
+                                          {m: ly[m]["classes"] for m in ly}),
+    }
+    for dist in res["dists"]:
+        sfx = "" if dist == "random" else f" ({dist})"
+        res["verdicts"]["ablation" + sfx] = verdicts.verdict_effect(
+            eff[dist].get(EFFECTS[0][0]), "ablation")
+        res["verdicts"]["selection" + sfx] = verdicts.verdict_effect(
+            eff[dist].get(EFFECTS[1][0]), "selection")
+    res["verdicts"] = jsonable(res["verdicts"])
+    return res
 
 
 # ----------------------------------------------------------------------------- files
 
-def _jsonable(x):
+def jsonable(x: Any):
+    """``x`` with numpy scalars/arrays as Python values and NaN/inf as None (JSON-safe)."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, (np.floating, float)):
         f = float(x)
         return None if math.isnan(f) or math.isinf(f) else f
-    if isinstance(x, (np.integer,)):
+    if isinstance(x, np.integer):
         return int(x)
     if isinstance(x, np.bool_):
         return bool(x)
     if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
+        return jsonable(x.tolist())
     return x
 
 
 def write_json(path: str, obj: Any) -> str:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path + ".tmp", "w") as f:
-        json.dump(_jsonable(obj), f, indent=1)
+        json.dump(jsonable(obj), f, indent=1)
     os.replace(path + ".tmp", path)
     return path
 
@@ -277,22 +201,99 @@ def write_csv(path: str, rows: Sequence[Mapping]) -> str:
     return path
 
 
-def _fmt(c: Mapping) -> str:
-    if c.get("n", 0) == 0 or c["mean"] is None:
+def fmt_interval(c: Mapping | None, signed: bool = False) -> str:
+    """``mean [lo, hi]`` of a pooled cell (``n/a`` if absent)."""
+    if not c or c.get("mean") is None:
         return "n/a"
-    if c["n"] == 1:
-        return f"{c['mean']:.2f}"
-    return f"{c['mean']:.2f} [{max(c['lo'], 0):.2f}, {min(c['hi'], 1):.2f}]"
+    f = "{:+.2f}" if signed else "{:.2f}"
+    if c.get("lo") is None or c.get("n_sets", 1) * c.get("n_seeds", 1) == 1:
+        return f.format(c["mean"])
+    return f"{f.format(c['mean'])} [{f.format(c['lo'])}, {f.format(c['hi'])}]"
 
 
-def table_md(table: Mapping, door_types: Sequence[str], epoch_for: Mapping[str, int]) -> str:
-    cols = list(door_types) + ["all"]
-    lines = ["| model | epoch | " + " | ".join(cols) + " |",
-             "| --- | ---: | " + " | ".join(["---:"] * len(cols)) + " |"]
-    for m, row in table.items():
-        lines.append(f"| {m} | {epoch_for[m]} | " + " | ".join(_fmt(row[d]) for d in cols)
-                     + " |")
-    return "\n".join(lines)
+def md_table(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
+    """A markdown table (first column left-aligned, the others right-aligned)."""
+    lines = ["| " + " | ".join(header) + " |",
+             "| --- | " + " | ".join(["---:"] * (len(header) - 1)) + " |"]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in body])
+
+
+def success_md(table: Mapping, doors: Sequence[str], epoch_for: Mapping[str, int]) -> str:
+    cols = list(doors) + ["all"]
+    body = [[m, str(epoch_for[m])] + [fmt_interval(row[d]["success"]) for d in cols]
+            + [fmt_interval(row["all"]["grasped"]), fmt_interval(row["all"]["success_given_grasp"])]
+            for m, row in table.items()]
+    return md_table(["model", "epoch"] + cols + ["grasped", "success if grasped"], body)
+
+
+def effects_md(eff: Mapping) -> str:
+    body = [[k, fmt_interval(v, signed=True), ", ".join(f"{x:+.2f}" for x in v["per_set"])]
+            for k, v in eff.items()]
+    return md_table(["difference (final epoch, all door types)", "pooled [95% interval]",
+                     "per demo set"], body)
+
+
+def per_set_md(table: Mapping) -> str:
+    n = max(len(row["all"]["success"]["per_set"]) for row in table.values())
+    body = [[m] + [f"{x:.2f}" for x in row["all"]["success"]["per_set"]]
+            for m, row in table.items()]
+    return md_table(["model"] + [f"set {d}" for d in range(n)], body)
+
+
+POOLING_TEXT = (
+    "Every number below is pooled over the G = D x S members (demonstration set, training "
+    "seed). A success rate is the mean over members of the member's success rate; brackets "
+    "are 95% two-level bootstrap intervals (resample the D sets with replacement, then the S "
+    "seeds within each drawn set; 10,000 replicates, percentile interval). A difference "
+    "between two variants is paired within each member (same demonstrations, seed and "
+    "episodes) and pooled the same way. Verdict rules are the pre-registered ones (below); "
+    "only the pooling over sets and seeds is new relative to a single-set reproduction.")
+
+
+def write_results_md(path: str, res: Mapping) -> str:
+    """RESULTS.md from the results dict (as written to results.json)."""
+    doors, t = res["door_types"], res["tables"]
+    L = ["# Study results", "",
+         "<!-- generated by experiments/reproduce.py from results.json; do not edit by hand -->",
+         "", f"Command: `{res['command']}`  ",
+         f"Mode: **{res['mode']}**; device: {res['device']}; date: {res['date']}; total wall "
+         f"time **{res['wall_s']['total']:.0f} s**.", "", "## Design", "", res["design_text"],
+         "", POOLING_TEXT, ""]
+    if res["mode"] != "full":
+        L += ["> Reduced-scale run: the numbers below test the pipeline, not the paper. Run the "
+              "full mode for the real comparison.", ""]
+    L += ["## Verdicts", "", "| claim | verdict | numbers |", "| --- | --- | --- |"]
+    for k, v in res["verdicts"].items():
+        name = res["claims"].get(k.split(" ")[0], k) + k[len(k.split(" ")[0]):]
+        L.append(f"| {name} | **{v['verdict']}** | {_num(v.get('numbers', {}))} |")
+    L += ["", "Rules (fixed before the runs; thresholds are not tuned to the data):", ""]
+    L += [f"- **{k}**: {v}" for k, v in verdicts.RULES.items()]
+    for dist in res["dists"]:
+        L += ["", f"## Effects: {res['dist_text'][dist]}", "", effects_md(res["effects"][dist])]
+    L += ["", "## Success rates", ""]
+    for dist in res["dists"]:
+        L += [f"### Final epoch, {res['dist_text'][dist]}", "",
+              success_md(t["final"][dist], doors, t["final_epoch"]), ""]
+    L += [f"### Early epoch (first checkpoint >= {EARLY_FRACTION:.0%} of training), "
+          f"{res['dist_text']['random']}", "",
+          success_md(t["early"], doors, t["early_epoch"]), "",
+          "### Final epoch, all door types, per demonstration set (mean over seeds; random "
+          "placements)", "", per_set_md(t["final"]["random"]), "", "## Figures", ""]
+    for name, rel in res["figures"].items():
+        L += ([f"- {name}: [{rel}]({rel})"] if rel.endswith(".gif")
+              else [f"**{name}**", "", f"![{name}]({rel})", ""])
+    if res.get("missing_figures"):
+        L += ["", "Not produced: " + "; ".join(res["missing_figures"]), ""]
+    L += ["", "## Diagnostics", "", "Measured by the same run (no tuning of evaluation, seeds "
+          "or thresholds):", ""]
+    L += [f"- **{d['name']}**: {d['text']}" for d in res["diagnostics"]]
+    L += ["", "## Wall times", "", md_table(["phase", "seconds"],
+                                            [[k, f"{v:.1f}"] for k, v in res["wall_s"].items()])]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        f.write("\n".join(L) + "\n")
+    os.replace(path + ".tmp", path)
+    return path
 
 
 def _num(v) -> str:
@@ -307,49 +308,8 @@ def _num(v) -> str:
     return str(v)
 
 
-def write_results_md(path: str, res: Mapping) -> str:
-    """RESULTS.md from the results dict (as written to results.json)."""
-    door_types = res["door_types"]
-    L = ["# Reproduction results", "",
-         "<!-- generated by experiments/reproduce.py from results.json; do not edit by hand -->",
-         "",
-         f"Command: `{res['command']}`  ", f"Mode: **{res['mode']}**; device: {res['device']}; "
-         f"date: {res['date']}; total wall time **{res['wall_s']['total']:.0f} s**.", "",
-         "Setup: " + res["setup_text"], ""]
-    if res["mode"] != "full":
-        L += ["> Reduced-scale run: the numbers below are a smoke test of the pipeline, not a "
-              "test of the paper. Run the full mode for the real comparison.", ""]
-    L += ["## Verdicts", "", "| claim | verdict | numbers |", "| --- | --- | --- |"]
-    for k, v in res["verdicts"].items():
-        L.append(f"| {res['claims'][k]} | **{v['verdict']}** | "
-                 f"{_num(v.get('numbers', {}))} |")
-    L += ["", "Rules (fixed before the runs; thresholds are not tuned to the data):", ""]
-    L += [f"- **{k}**: {v['rule']}" for k, v in res["verdicts"].items()]
-    L += ["", "## Success rates", "",
-          "Mean over seeds of the per-seed success rate, 95% t-interval over seeds in "
-          f"brackets; {res['episodes_per_type']} episodes per door type per seed and "
-          f"checkpoint, {res['eval_steps']}-step episodes.", "",
-          "### Final epoch", "",
-          table_md(res["tables"]["final"], door_types, res["tables"]["final_epoch"]), "",
-          f"### Early epoch (first checkpoint >= {EARLY_FRACTION:.0%} of training)", "",
-          table_md(res["tables"]["early"], door_types, res["tables"]["early_epoch"]), "",
-          "## Figures", ""]
-    for name, rel in res["figures"].items():
-        if rel.endswith(".gif"):
-            L.append(f"- {name}: [{rel}]({rel})")
-        else:
-            L += [f"**{name}**", "", f"![{name}]({rel})", ""]
-    if res.get("missing_figures"):
-        L += ["", "Not produced: " + "; ".join(res["missing_figures"]), ""]
-    L += ["", "## Wall times", "", "| phase | seconds |", "| --- | ---: |"]
-    L += [f"| {k} | {v:.1f} |" for k, v in res["wall_s"].items()]
-    L += ["", "## Diagnostics", "", "Measured by the same run (no tuning of evaluation, seeds or "
-          "thresholds):", ""]
-    for d in res["diagnostics"]:
-        L.append(f"- **{d['name']}**: {d['text']}")
-    L.append("")
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path + ".tmp", "w") as f:
-        f.write("\n".join(L))
-    os.replace(path + ".tmp", path)
-    return path
+def write_outputs(out: str, res: dict) -> None:
+    """results.json, results.csv and RESULTS.md under ``out``."""
+    write_json(os.path.join(out, "results.json"), res)
+    write_csv(os.path.join(out, "results.csv"), res["rows"])
+    write_results_md(os.path.join(out, "RESULTS.md"), res)

@@ -1,0 +1,386 @@
+"""The pooled study: D demonstration sets x S training seeds, every model variant on every pair.
+
+Design (fixed in code before any run; ``StudyConfig``):
+
+- Members ``g = (set d, seed s)``, G = D * S, set-major (``members``). Demo set d is made by the
+  expert from ``PRNGKey(data_seed + d)``; each set has its own CAE (pre-trained once on the
+  set's frames, frozen) shared by every model variant of that set.
+- Every trained variant (``Variant`` with ``params_of=None``) is trained on all G members as
+  one vmapped program (``pipeline.train_models``), checkpoints every ``ckpt_every`` epochs.
+  An evaluation-only variant evaluates another variant's parameters under its own model
+  config (e.g. srnn's parameters with the foresight switched on).
+- Evaluation: all variants in one fused program (``pipeline.make_evaluator``). Two
+  distributions: ``random`` (door placement and start pose drawn from set d's evaluation
+  seed ``evaluation.seed + d``) and ``demo`` (set d's own demo placements and start poses,
+  every door type, ``demo_repeats`` model keys each). Within a set every variant and seed
+  meets the same episodes (common random numbers), so differences are paired per member.
+  ``curve`` variants are evaluated at every checkpoint on ``random``, all variants at the
+  final epoch on both.
+
+Persistence (``Work``): each stage's output lives in the work directory (demos and
+evaluation records as ``.npz``, models as orbax run directories ``models/set<d>/<variant>/``
+with a leading seed axis, readable by ``experiments.evaluate``), so a run cut short
+continues where it stopped; a work directory made with another config is refused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from fsrnn_jax import cae as cae_lib
+from fsrnn_jax import checkpoint, closed_loop, dataset, models, multiseed, pipeline
+from fsrnn_jax import foresight as foresight_lib
+from fsrnn_jax import train as train_lib
+from fsrnn_jax.normalize import JointNormalizer
+
+DISTRIBUTIONS = ("random", "demo")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One model variant of the study. ``foresight``: ``ForesightConfig`` overrides as
+    (name, value) pairs; ``params_of``: label of the variant whose trained parameters this
+    one evaluates (None: trained itself); ``curve``: evaluated at every checkpoint."""
+
+    label: str
+    model: str
+    foresight: tuple[tuple[str, Any], ...] = ()
+    params_of: str | None = None
+    curve: bool = False
+
+
+VARIANTS = (
+    Variant("rnn", "rnn", curve=True),
+    Variant("noise_rnn", "noise_rnn", curve=True),
+    Variant("srnn", "srnn", curve=True),
+    Variant("fsrnn", "fsrnn", curve=True),
+    # the same variance-scaled noise, no selection: isolates the selection
+    Variant("fsrnn n=1", "fsrnn", (("n", 1),)),
+    Variant("fsrnn T=1", "fsrnn", (("horizon", 1),)),
+    # noise scale and selection from the 4 arm joints' variance only (gripper excluded)
+    Variant("fsrnn arm-only statistic", "fsrnn", (("dims", (0, 4)),)),
+    Variant("srnn + foresight at evaluation", "fsrnn", params_of="srnn"),
+)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """episodes_per_type: random-distribution episodes per door type per member;
+    demo_repeats: model keys per (demo placement, door type); analysis_per_type: episodes per
+    type per member whose full state is kept for PCA / Lyapunov / attractor analysis."""
+
+    episodes_per_type: int = 50
+    steps: int = 160
+    demo_repeats: int = 10
+    seed: int = 1000
+    analysis_per_type: int = 10
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Everything that defines a study run. ``door`` / ``expert``: the environment's and the
+    demonstrator's configs (e.g. ``envs.door.DoorConfig``, ``envs.expert.ExpertConfig``; the
+    image size comes from ``door``). ``model``: the shared model settings (cell, sizes,
+    variance floor, foresight); each variant sets the model and its foresight overrides."""
+
+    door: Any
+    expert: Any
+    mode: str = "full"
+    demo_sets: int = 4
+    per_type: int = 5
+    data_seed: int = 0
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    cae: cae_lib.CAEConfig = field(default_factory=cae_lib.CAEConfig)
+    cae_train: cae_lib.CAETrainConfig = field(default_factory=cae_lib.CAETrainConfig)
+    model: models.ModelConfig = field(default_factory=models.ModelConfig)
+    train: train_lib.TrainConfig = field(default_factory=train_lib.TrainConfig)
+    ckpt_every: int = 200
+    variants: tuple[Variant, ...] = VARIANTS
+    evaluation: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self):
+        labels = [v.label for v in self.variants]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"variant labels repeat: {labels}")
+        trained = {v.label for v in self.variants if v.params_of is None}
+        for v in self.variants:
+            if v.params_of is not None and v.params_of not in trained:
+                raise ValueError(f"variant {v.label!r} evaluates {v.params_of!r}, which is "
+                                 f"not a trained variant")
+        if self.demo_sets < 1 or len(self.seeds) < 1 or self.ckpt_every < 1:
+            raise ValueError("need demo_sets >= 1, at least one seed and ckpt_every >= 1")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds repeat: {self.seeds}")
+
+    def to_json(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self), default=str))
+
+    def fingerprint(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()
+
+
+def members(cfg: StudyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(set index [G], training seed [G]) of the members, set-major."""
+    S = len(cfg.seeds)
+    return (np.repeat(np.arange(cfg.demo_sets), S),
+            np.tile(np.asarray(cfg.seeds, np.int64), cfg.demo_sets))
+
+
+def demo_key(cfg: StudyConfig, d: int):
+    """The expert's key of demo set ``d``."""
+    return jax.random.PRNGKey(cfg.data_seed + d)
+
+
+def variant_config(cfg: StudyConfig, v: Variant, feats: pipeline.Features) -> models.ModelConfig:
+    """The model config a variant runs with (input sizes from the features)."""
+    fcfg = dataclasses.replace(cfg.model.foresight, **dict(v.foresight))
+    return pipeline.model_config(feats, dataclasses.replace(cfg.model, model=v.model,
+                                                            foresight=fcfg))
+
+
+def slug(label: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in label).strip("_")
+
+
+# ----------------------------------------------------------------------------- work directory
+
+class Work:
+    """A study's work directory: timed phases (one tqdm bar), their outputs saved and reused."""
+
+    def __init__(self, root: str, cfg: StudyConfig, phases: list[str], progress: bool = True):
+        self.root, self.cfg = root, cfg
+        os.makedirs(root, exist_ok=True)
+        meta = os.path.join(root, "study.json")
+        if os.path.exists(meta):
+            with open(meta) as f:
+                old = json.load(f)
+            if old.get("fingerprint") != cfg.fingerprint():
+                raise ValueError(f"work directory {root} holds a study with another config; "
+                                 f"use another --work directory or delete it")
+        else:
+            with open(meta + ".tmp", "w") as f:
+                json.dump({"fingerprint": cfg.fingerprint(), "config": cfg.to_json()}, f,
+                          indent=1)
+            os.replace(meta + ".tmp", meta)
+        self.wall: dict[str, float] = {}
+        self.bar = tqdm(total=len(phases), desc="study", unit="phase", disable=not progress)
+
+    def path(self, *parts: str) -> str:
+        return os.path.join(self.root, *parts)
+
+    @contextmanager
+    def phase(self, name: str):
+        self.bar.set_postfix_str(name)
+        t0 = time.perf_counter()
+        yield
+        self.wall[name] = time.perf_counter() - t0
+        self.bar.update()
+
+    def cached_arrays(self, name: str, make) -> dict:
+        """``make()`` (a dict of arrays) saved as ``name.npz``, or loaded if already there."""
+        path = self.path(name + ".npz")
+        if os.path.exists(path):
+            with np.load(path) as z:
+                return {k: z[k] for k in z.files}
+        out = {k: np.asarray(v) for k, v in make().items()}
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        np.savez(path[:-4] + ".tmp.npz", **out)
+        os.replace(path[:-4] + ".tmp.npz", path)
+        return out
+
+    def close(self):
+        self.bar.close()
+
+
+# ----------------------------------------------------------------------------- stages
+
+def features(work: Work, demos: list[dict], normalizer: JointNormalizer) -> list[pipeline.Features]:
+    """One CAE per demo set (saved as ``cae/set<d>/``, restored when present)."""
+    out = []
+    for d, demo in enumerate(demos):
+        run_dir = work.path("cae", f"set{d}")
+        cae_cfg = dataclasses.replace(work.cfg.cae, image_size=demo["images"].shape[2])
+        params = checkpoint.restore_cae(run_dir, cae_cfg) if os.path.isdir(
+            os.path.join(run_dir, "cae")) else None
+        f = pipeline.make_features(demo["images"], demo["joints"], demo["door_type"],
+                                   normalizer, work.cfg.cae, work.cfg.cae_train,
+                                   cae_params=params)
+        if params is None:
+            checkpoint.save_cae(run_dir, f.cae_params)
+        out.append(f)
+    return out
+
+
+def _run_config(cfg: StudyConfig, mcfg, feats: pipeline.Features, demo: dict, d: int):
+    data = {"joint_dim": feats.joint_dim, "image_size": feats.cae_cfg.image_size,
+            "feature_dim": feats.cae_cfg.feature_dim, "n_sequences": int(feats.x.shape[0]),
+            "seq_len": int(feats.x.shape[1]), "demo_set": d,
+            "fingerprint": dataset.fingerprint(demo)}
+    return checkpoint.RunConfig(mcfg, cfg.train, feats.cae_cfg, cfg.cae_train,
+                                feats.normalizer, data, seeds=tuple(int(s) for s in cfg.seeds))
+
+
+def check_demos(demos: list[dict]) -> None:
+    """Refuse demonstration sets with a failed demo (the task learns from successes only)."""
+    for d, demo in enumerate(demos):
+        bad = np.flatnonzero(np.asarray(demo["success"]) < 0.5)
+        if bad.size:
+            raise ValueError(f"demo set {d}: demonstrations {bad.tolist()} did not open the "
+                             f"door")
+
+
+def train(work: Work, v: Variant, feats: list[pipeline.Features], demos: list[dict]):
+    """Train variant ``v`` on every member (or restore it from ``models/set<d>/<v>/``).
+    Returns ({epoch: params [G, ...]}, final-epoch training metrics {name: [G]})."""
+    cfg = work.cfg
+    set_index, seeds = members(cfg)
+    mcfg = variant_config(cfg, v, feats[0])
+    dirs = [work.path("models", f"set{d}", slug(v.label)) for d in range(cfg.demo_sets)]
+    want = _checkpoint_epochs(cfg)
+    fit_path = work.path("train", slug(v.label) + ".npz")
+    if os.path.exists(fit_path) and all(checkpoint.list_steps(r) == want for r in dirs):
+        ckpts = {e: jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[
+            checkpoint.restore(r, e) for r in dirs]) for e in want}
+        return ckpts, work.cached_arrays(os.path.join("train", slug(v.label)), dict)
+    ckpts: dict[int, dict] = {}
+    S = len(cfg.seeds)
+
+    def on_checkpoint(epoch, params, opt_state):
+        params, opt_state = jax.device_get((params, opt_state))
+        ckpts[epoch] = params
+        for d, run_dir in enumerate(dirs):
+            part = lambda t: jax.tree_util.tree_map(lambda a: a[d * S:(d + 1) * S], t)  # noqa
+            checkpoint.save_state(run_dir, train_lib.TrainState(part(params), part(opt_state),
+                                                                epoch))
+
+    for d, run_dir in enumerate(dirs):
+        checkpoint.write_config(run_dir, _run_config(cfg, mcfg, feats[d], demos[d], d))
+        checkpoint.save_cae(run_dir, feats[d].cae_params)
+    xs = pipeline.member_inputs(feats, set_index)
+    _, _, history = pipeline.train_models(xs, mcfg, cfg.train, [int(s) for s in seeds],
+                                          cfg.ckpt_every, on_checkpoint)
+    last = {k: np.asarray(v_) for k, v_ in history[-1].items() if isinstance(v_, list)}
+    return ckpts, work.cached_arrays(os.path.join("train", slug(v.label)), lambda: last)
+
+
+def _checkpoint_epochs(cfg: StudyConfig) -> list[int]:
+    e = list(range(0, cfg.train.epochs, cfg.ckpt_every))
+    return e + [cfg.train.epochs]
+
+
+FULL_FIELDS = ("final_success", "opening", "grasped", "noise_std", "chosen", "var", "mean",
+               "joints", "door_type")
+ANALYSIS_FIELDS = ("hidden", "x", "state", "cell_state", "qpos", "mocap_pos")
+
+
+def analysis_subset(types: np.ndarray, per_type: int) -> np.ndarray:
+    """Episode indices kept with their full state: the first ``per_type`` of each type."""
+    return np.concatenate([np.flatnonzero(types == t)[:per_type]
+                           for t in range(int(types.max()) + 1)])
+
+
+def evaluate(work: Work, env, feats: list[pipeline.Features], trained: dict,
+             demos: list[dict]) -> tuple[list[dict], dict]:
+    """Every variant in closed loop (see the module docstring). Returns (rows, records):
+    rows of per-member success per (variant, distribution, epoch, door type); records
+    ``{(label, dist): evaluated record}`` at the final epoch (``FULL_FIELDS`` for every
+    episode, ``ANALYSIS_FIELDS`` for ``analysis_subset``, members on axis 0)."""
+    cfg, ecfg = work.cfg, work.cfg.evaluation
+    set_index, seeds = members(cfg)
+    cfgs = [variant_config(cfg, v, feats[0]) for v in cfg.variants]
+    spec = closed_loop.PolicySpec(cfgs[-1], feats[0].cae_cfg, feats[0].normalizer)
+    ev = pipeline.make_evaluator(env, spec, cfgs, ecfg.steps, record_state=True)
+    cae = jax.tree_util.tree_map(lambda *a: np.stack(a), *[feats[i].cae_params
+                                                           for i in set_index])
+    fs_cfg = next(c for c in cfgs if c.stochastic)
+    template = jax.device_get(multiseed.init_states(fs_cfg, cfg.train, [0] * len(seeds))[0])
+    episodes = {
+        "random": pipeline.random_episode_keys([ecfg.seed + d for d in range(cfg.demo_sets)],
+                                               ecfg.episodes_per_type, set_index)[:2],
+        "demo": pipeline.demo_episode_keys([dm["reset_keys"] for dm in demos],
+                                           ecfg.demo_repeats, ecfg.seed, set_index)[:2]}
+    rows, records = [], {}
+    for vi, v in enumerate(cfg.variants):
+        ck = trained[v.params_of or v.label]
+        final = max(ck)
+        jobs = [("random", e) for e in sorted(ck) if e > 0 and (v.curve or e == final)]
+        jobs.append(("demo", final))
+        for dist, e in jobs:
+            name = f"eval/{slug(v.label)}_{dist}_e{e}"
+            keys, types = episodes[dist]
+
+            def run(p=ck[e], keys=keys, types=types, last=e == final):
+                out = ev(pipeline.eval_params(vi, pipeline.union_params(p, template), cae),
+                         keys, types)
+                if not last:
+                    return jax.device_get({k: out[k] for k in ("final_success", "grasped",
+                                                               "opening")})
+                sub = analysis_subset(types, ecfg.analysis_per_type)
+                out = jax.device_get(out)
+                rec = {k: out[k] for k in FULL_FIELDS}
+                rec.update({k: np.asarray(out[k])[:, sub] for k in ANALYSIS_FIELDS})
+                rec["analysis_index"] = sub
+                return rec
+
+            rec = work.cached_arrays(name, run)
+            rows += success_rows(v.label, dist, e, rec, np.asarray(types), set_index, seeds)
+            if e == final:
+                records[(v.label, dist)] = {**rec, "door_type": np.asarray(types),
+                                            "set_index": set_index, "seed": seeds}
+    return rows, records
+
+
+ROW_FIELDS = ("model", "dist", "set", "seed", "epoch", "door_type", "episodes", "success",
+              "grasped", "success_given_grasp", "final_opening")
+
+
+def success_rows(label: str, dist: str, epoch: int, rec: dict, types: np.ndarray,
+                 set_index: np.ndarray, seeds: np.ndarray, door_names=("push", "pull", "slide")
+                 ) -> list[dict]:
+    """One row per (member, door type): success, grasp rate, success among grasped episodes
+    (None if none grasped), mean final opening."""
+    succ = np.asarray(rec["final_success"]) > 0.5          # [G, B]
+    grasp = np.asarray(rec["grasped"]).any(-1)             # [G, B]
+    opening = np.asarray(rec["opening"])[..., -1]
+    rows = []
+    for g in range(succ.shape[0]):
+        for t, name in enumerate(door_names):
+            m = types == t
+            ng = int(grasp[g, m].sum())
+            rows.append({"model": label, "dist": dist, "set": int(set_index[g]),
+                         "seed": int(seeds[g]), "epoch": int(epoch), "door_type": name,
+                         "episodes": int(m.sum()), "success": float(succ[g, m].mean()),
+                         "grasped": float(grasp[g, m].mean()),
+                         "success_given_grasp": float(succ[g, m & grasp[g]].mean()) if ng
+                         else None, "final_opening": float(opening[g, m].mean())})
+    return rows
+
+
+def search_on_demos(params, cfg: models.ModelConfig, x, key):
+    """The foresight search at every step of the demos read open loop (``x [N, T, D]``,
+    params of one member): ``foresight.search``'s outputs with leading ``[N, T]``, plus the
+    input ``x``. The carry follows the model's own step (``models.model_step``)."""
+    fcfg = cfg.foresight
+
+    def one(xs, k):
+        def step(carry, inp):
+            x_t, kt = inp
+            cell_fn = lambda p, s, i: models.cell(p, cfg, s, i)  # noqa: E731
+            s = foresight_lib.search(cell_fn, params, carry["rnn"], x_t, carry["var"], kt,
+                                     fcfg)
+            carry, _, _, _ = models.model_step(params, cfg, carry, x_t, kt)
+            return carry, {k_: v for k_, v in s.items() if k_ not in ("noise", "candidates")}
+        return jax.lax.scan(step, models.init_carry(cfg), (xs, jax.random.split(k, len(xs))))[1]
+
+    keys = jax.random.split(key, x.shape[0])
+    return jax.jit(jax.vmap(one))(x, keys)

@@ -1,0 +1,102 @@
+"""The pipeline's pieces against independent references: member training against the
+single-run trainer, the multi-model multi-member evaluator against the single-policy one, and
+the demo-placement episodes against the demonstrations' own reset states."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fsrnn_jax import cae as cae_lib
+from fsrnn_jax import closed_loop, models, pipeline
+from fsrnn_jax import foresight as foresight_lib
+from fsrnn_jax import train as train_lib
+from fsrnn_jax.normalize import JointNormalizer
+from tests.conftest_env import expert_demos, small_env
+
+STEPS = 8
+
+
+def test_members_train_as_their_single_runs():
+    """Member g of one vmapped program = train.train on member g's own data and seed."""
+    xs = jax.random.uniform(jax.random.PRNGKey(3), (3, 4, 9, 5), minval=-0.8, maxval=0.8)
+    cfg = models.ModelConfig(model="fsrnn", input_dim=5, joint_dim=2, hidden=8,
+                             foresight=foresight_lib.ForesightConfig(n=3, horizon=2))
+    tcfg = train_lib.TrainConfig(epochs=5)
+    seeds = (0, 4, 0)   # a seed may repeat across members with other data
+    seen = []
+    params, opt_state, hist = pipeline.train_models(
+        xs, cfg, tcfg, seeds, ckpt_every=2, on_checkpoint=lambda e, p, o: seen.append(e))
+    assert seen == [0, 2, 4, 5] and len(hist) == 5
+    for g, seed in enumerate(seeds):
+        st, h = train_lib.train(xs[g], cfg, dataclasses.replace(tcfg, seed=seed),
+                                progress=False)
+        for a, b in zip(jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda t: t[g], params)),
+                        jax.tree_util.tree_leaves(st.params)):
+            np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
+        np.testing.assert_allclose([r["loss"][g] for r in hist], [r["loss"] for r in h],
+                                   rtol=1e-4)
+    with pytest.raises(ValueError, match="2 members but 3 seeds"):
+        pipeline.train_models(xs[:2], cfg, tcfg, seeds, ckpt_every=2)
+
+
+def _member_policy(env, model, seed):
+    cae_cfg = cae_lib.CAEConfig(image_size=env.config.image_size, feature_dim=4, channels=(8, 8))
+    norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
+    cfg = models.ModelConfig(model=model, input_dim=norm.dim + 4, joint_dim=norm.dim, hidden=16,
+                             foresight=foresight_lib.ForesightConfig(n=3, horizon=2))
+    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+    return cfg, cae_cfg, norm, models.init_params(k1, cfg), cae_lib.init_params(k2, cae_cfg)
+
+
+def test_multi_evaluator_equals_single_policy_evaluator():
+    env = small_env()
+    members = [_member_policy(env, "fsrnn", s) for s in (0, 1)]
+    cfg_f, cae_cfg, norm = members[0][:3]
+    cfg_r = dataclasses.replace(cfg_f, model="rnn")
+    spec = closed_loop.PolicySpec(cfg_f, cae_cfg, norm)
+    stack = lambda i: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[m[i] for m in members])  # noqa
+    keys, types = pipeline.random_episode_keys([5, 6], 1, [0, 1])        # [3, 2, 2, 2], [3]
+    assert keys.shape == (3, 2, 2, 2)
+    ev = pipeline.make_evaluator(env, spec, [cfg_r, cfg_f], STEPS)
+    out = jax.device_get(ev(pipeline.eval_params(1, stack(3), stack(4)), keys, types))
+    single = closed_loop.make_evaluator(env, spec, STEPS)
+    for g, m in enumerate(members):
+        ref = jax.device_get(single({"rnn": m[3], "cae": m[4]}, keys[:, g], types))
+        for k in ("mean", "var", "joints", "chosen", "noise_std"):
+            np.testing.assert_allclose(out[k][g], ref[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    # model 0 (rnn) runs on the union structure: its variance head is ignored (const 1)
+    rnn = jax.device_get(ev(pipeline.eval_params(0, stack(3), stack(4)), keys, types))
+    np.testing.assert_array_equal(rnn["var"], 1.0)
+
+
+def test_random_keys_shared_within_a_set():
+    keys, types = pipeline.random_episode_keys([7, 8], 2, [0, 0, 1])
+    np.testing.assert_array_equal(keys[:, 0], keys[:, 1])
+    assert not np.array_equal(keys[:, 0], keys[:, 2])
+    ref, ref_types = closed_loop.episode_keys(7, 2)
+    k_env, k_model = jax.vmap(closed_loop.split_episode_key)(ref)
+    np.testing.assert_array_equal(keys[:, 0, 0], k_env)
+    np.testing.assert_array_equal(keys[:, 0, 1], k_model)
+    np.testing.assert_array_equal(types, ref_types)
+
+
+def test_demo_episodes_start_from_the_demos_reset_states():
+    env = small_env()
+    demos = expert_demos()
+    keys, types, placement = pipeline.demo_episode_keys([demos["reset_keys"]], 2, 0, [0])
+    per_type = len(demos["door_type"]) // 3
+    assert keys.shape == (3 * per_type * 2, 1, 2, 2)
+    np.testing.assert_array_equal(np.bincount(types), [per_type * 2] * 3)
+    spec = closed_loop.PolicySpec(*_member_policy(env, "fsrnn", 0)[:3])
+    start = jax.jit(lambda k, d: closed_loop.episode_start(env, spec, k, d)[0])
+    for b in range(len(types)):
+        # demo i of each type shares its placement; take the demo of this episode's type
+        n = int(np.flatnonzero(demos["door_type"] == types[b])[placement[b]])
+        s = start(jnp.asarray(keys[b, 0]), jnp.int32(types[b]))
+        np.testing.assert_array_equal(np.asarray(s.obs["image"]), demos["images"][n, 0])
+        np.testing.assert_array_equal(np.asarray(s.obs["joints"]), demos["joints"][n, 0])
+    # the repeats differ only in the model key
+    np.testing.assert_array_equal(keys[0, 0, 0], keys[1, 0, 0])
+    assert not np.array_equal(keys[0, 0, 1], keys[1, 0, 1])

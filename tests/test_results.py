@@ -1,0 +1,97 @@
+"""Verdict rules on synthetic numbers and the pooling of member rows (hand-computed cases)."""
+import numpy as np
+import pytest
+
+from fsrnn_jax import results, stats, verdicts
+
+H, P, N, NO = verdicts.HOLDS, verdicts.PARTLY, verdicts.NOT, verdicts.NODATA
+
+
+def test_claim1_cases():
+    assert verdicts.verdict_claim1(0.9, 0.5, 0.6)["verdict"] == H
+    assert verdicts.verdict_claim1(0.7, 0.5, 0.6)["verdict"] == P     # beats them, not > 0.8
+    assert verdicts.verdict_claim1(0.85, 0.9, 0.6)["verdict"] == P    # > 0.8, rnn better
+    assert verdicts.verdict_claim1(0.3, 0.5, 0.6)["verdict"] == N
+    assert verdicts.verdict_claim1(None, 0.5, 0.6)["verdict"] == NO
+
+
+def test_claim2_cases():
+    full = {"push": 0.9, "pull": 0.8, "slide": 0.7}
+    two = {"push": 0.9, "pull": 0.8, "slide": 0.1}
+    one = {"push": 0.9, "pull": 0.1, "slide": 0.1}
+    v = verdicts.verdict_claim2
+    assert v({"fsrnn": full, "rnn": two, "noise_rnn": one})["verdict"] == H
+    assert v({"fsrnn": full, "rnn": full, "noise_rnn": one})["verdict"] == P
+    assert v({"fsrnn": two, "rnn": one, "noise_rnn": one})["verdict"] == P
+    assert v({"fsrnn": one, "rnn": full, "noise_rnn": full})["verdict"] == N
+    zero = {"push": 0.0, "pull": 0.0, "slide": 0.0}
+    assert v({"fsrnn": zero, "rnn": zero, "noise_rnn": zero})["verdict"] == N
+
+
+def test_claim3_and_claim4_cases():
+    assert verdicts.verdict_claim3(0.7, 0.9, 10, 5)["verdict"] == H
+    assert verdicts.verdict_claim3(0.7, None, 10, 0)["verdict"] == P
+    assert verdicts.verdict_claim3(0.2, 0.1, 10, 5)["verdict"] == N
+    assert verdicts.verdict_claim3(None, None, 0, 0)["verdict"] == NO
+    assert verdicts.classify_peak(20, 21, 30) == "grasp"
+    assert verdicts.classify_peak(29, 21, 30) == "motion"
+    assert verdicts.classify_peak(50, 21, 30) == "other"
+    assert verdicts.peak_classes(["grasp", "grasp", "motion", "other"]) == {
+        "grasp": 0.5, "motion": 0.25, "other": 0.25}
+    peaks = {"rnn": 0.1, "fsrnn": 0.5, "noise_rnn": 0.4}
+    good = {"rnn": {"grasp": 0.2, "motion": 0.2, "other": 0.6},
+            "fsrnn": {"grasp": 0.6, "motion": 0.2, "other": 0.2},
+            "noise_rnn": {"grasp": 0.1, "motion": 0.7, "other": 0.2}}
+    assert verdicts.verdict_claim4(peaks, good)["verdict"] == H
+    swapped = dict(good, fsrnn=good["noise_rnn"], noise_rnn=good["fsrnn"])
+    assert verdicts.verdict_claim4(peaks, swapped)["verdict"] == P   # only (a)
+    assert verdicts.verdict_claim4({"rnn": 0.9, "fsrnn": 0.5, "noise_rnn": 0.4},
+                                   swapped)["verdict"] == N
+
+
+def test_effect_verdicts():
+    d = lambda m, lo, hi: {"mean": m, "lo": lo, "hi": hi, "n_sets": 4, "n_seeds": 5}  # noqa
+    assert verdicts.verdict_effect(d(0.1, 0.02, 0.2))["verdict"] == H
+    assert verdicts.verdict_effect(d(0.1, -0.02, 0.2), "selection")["verdict"] == P
+    assert verdicts.verdict_effect(d(-0.01, -0.1, 0.05))["verdict"] == N
+    assert verdicts.verdict_effect(None)["verdict"] == NO
+    one = {"mean": 0.3, "lo": 0.3, "hi": 0.3, "n_sets": 1, "n_seeds": 1}
+    assert verdicts.verdict_effect(one)["verdict"] == P   # no interval from one member
+
+
+def _rows(model, values, grasped=1.0):
+    """values[set][seed] = (push, pull, slide) success, 4 episodes each."""
+    return [{"model": model, "dist": "random", "set": d, "seed": s, "epoch": 10,
+             "door_type": door, "episodes": 4, "success": v, "grasped": grasped,
+             "success_given_grasp": v / grasped if grasped else None, "final_opening": 0.0}
+            for d, per_set in enumerate(values) for s, vals in enumerate(per_set)
+            for door, v in zip(("push", "pull", "slide"), vals)]
+
+
+def test_member_values_pool_door_types_by_episodes():
+    rows = _rows("m", [[(1.0, 0.5, 0.0), (1.0, 1.0, 0.5)], [(0.0, 0.0, 0.0), (0.25, 0.5, 0.75)]])
+    v = results.member_values(rows, "m", "random", 10, "all", [0, 1], [0, 1])
+    np.testing.assert_allclose(v, [[0.5, 2.5 / 3], [0.0, 0.5]])
+    np.testing.assert_allclose(results.member_values(rows, "m", "random", 10, "push",
+                                                     [0, 1], [0, 1]), [[1.0, 1.0], [0.0, 0.25]])
+    assert results.member_values(rows, "m", "random", 10, "all", [0, 1, 2], [0, 1]) is None
+    assert results.member_values(rows, "m", "demo", 10, "all", [0, 1], [0, 1]) is None
+
+
+def test_effects_are_paired_per_member():
+    a = _rows("fsrnn", [[(1, 1, 1), (1, 0, 0)], [(0, 0, 0), (1, 1, 0)]])
+    b = _rows("srnn", [[(1, 1, 0), (0, 0, 0)], [(0, 0, 0), (1, 0, 0)]])
+    eff = results.effects(a + b, "random", {"fsrnn": 10, "srnn": 10}, [0, 1], [0, 1])
+    e = eff["foresight: fsrnn - srnn"]
+    diff = np.array([[1 / 3, 1 / 3], [0.0, 1 / 3]])
+    assert e["mean"] == pytest.approx(diff.mean())
+    ref = stats.paired_difference(diff + 0.5, np.full((2, 2), 0.5), results.N_BOOT,
+                                  results.BOOT_SEED)
+    assert (e["lo"], e["hi"]) == pytest.approx((ref["lo"], ref["hi"]))
+    assert e["per_set"] == pytest.approx([1 / 3, 1 / 6])
+    assert set(eff) == {"foresight: fsrnn - srnn"}   # only effects whose variants ran
+
+
+def test_early_epoch():
+    assert results.early_epoch([0, 10, 20, 30], 100) == 20
+    assert results.early_epoch([0, 10], 100) is None

@@ -1,0 +1,95 @@
+"""The whole study on the tiny config (D = 2 demo sets x S = 2 seeds): outputs, pooling,
+resume from the work directory, rewrite, and the trained models readable as run directories."""
+import csv
+import dataclasses
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from fsrnn_jax import checkpoint, study, verdicts
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from experiments import reproduce
+    out = str(tmp_path_factory.mktemp("study_out"))
+    work = str(tmp_path_factory.mktemp("study_work"))
+    res = reproduce.run(reproduce.TINY, out, work, progress=False)
+    return reproduce.TINY, out, work, res
+
+
+def test_tiny_study_outputs(tiny):
+    cfg, out, work, res = tiny
+    for f in ("results.json", "results.csv", "RESULTS.md"):
+        assert os.path.exists(os.path.join(out, f)), f
+    with open(os.path.join(out, "results.csv")) as f:
+        rows = list(csv.DictReader(f))
+    G = cfg.demo_sets * len(cfg.seeds)
+    curve = [v for v in cfg.variants if v.curve]
+    n_ckpt = cfg.train.epochs // cfg.ckpt_every
+    # curve variants: every checkpoint on random + final on demo; others: final on both
+    expected = 3 * G * (len(curve) * (n_ckpt + 1) + (len(cfg.variants) - len(curve)) * 2)
+    assert len(rows) == len(res["rows"]) == expected
+    assert {r["model"] for r in rows} == {v.label for v in cfg.variants}
+    for r in res["rows"]:
+        assert 0.0 <= r["success"] <= 1.0 and 0.0 <= r["grasped"] <= 1.0
+    md = open(os.path.join(out, "RESULTS.md")).read()
+    assert "## Design" in md and md.index("two-level bootstrap") < md.index("## Verdicts")
+    for k in ("claim1", "claim2", "claim3", "claim4", "ablation", "selection",
+              "ablation (demo)", "selection (demo)"):
+        assert res["verdicts"][k]["verdict"] in (verdicts.HOLDS, verdicts.PARTLY, verdicts.NOT,
+                                                 verdicts.NODATA), k
+    for rel in res["figures"].values():
+        assert os.path.exists(os.path.join(out, rel)), rel
+    for name in ("success_vs_epoch.png", "success_bars_random.png", "effects_demo.png",
+                 "lyapunov.png", "pca_fsrnn.png"):
+        assert os.path.exists(os.path.join(out, "figures", name)), name
+    names = [d["name"] for d in res["diagnostics"]]
+    for prefix in ("closed-loop behaviour: fsrnn", "trigger", "predicted variance around",
+                   "candidate diversity (open loop on demos): srnn + foresight",
+                   "what decides the argmin"):
+        assert any(n.startswith(prefix) for n in names), prefix
+    fin = res["tables"]["final"]["random"]["fsrnn"]["all"]["success"]
+    assert len(fin["per_set"]) == cfg.demo_sets and fin["n_seeds"] == len(cfg.seeds)
+
+
+def test_tiny_models_are_run_directories(tiny):
+    cfg, _, work, res = tiny
+    run_dir = os.path.join(work, "models", "set1", "fsrnn_n_1")
+    rc = checkpoint.read_config(run_dir)
+    assert rc.seeds == cfg.seeds and rc.model.foresight.n == 1 and rc.data["demo_set"] == 1
+    assert checkpoint.list_steps(run_dir) == list(range(0, cfg.train.epochs + 1,
+                                                        cfg.ckpt_every))
+    p = checkpoint.restore(run_dir)
+    assert {a.shape[0] for a in __import__("jax").tree_util.tree_leaves(p)} == {len(cfg.seeds)}
+
+
+def test_resume_reuses_every_stage_and_refuses_another_config(tiny, tmp_path):
+    from experiments import reproduce
+    cfg, out, work, res = tiny
+    out2 = str(tmp_path / "again")
+    again = reproduce.run(cfg, out2, work, progress=False)
+    assert again["rows"] == res["rows"]
+    assert again["wall_s"]["train:fsrnn"] < res["wall_s"]["train:fsrnn"]
+    other = dataclasses.replace(cfg, seeds=(0, 2))
+    with pytest.raises(ValueError, match="another config"):
+        study.Work(work, other, [], progress=False)
+
+
+def test_rewrite_redraws_success_figures_and_drops_absent_ones(tiny, tmp_path):
+    from experiments import reproduce
+    _, out, _, res = tiny
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    for name in ("success_vs_epoch.png", "pca_srnn.png"):
+        os.remove(copy / "figures" / name)
+    assert reproduce.main(["--rewrite", "--out", str(copy)]) == 0
+    js = json.loads((copy / "results.json").read_text())
+    assert (copy / "figures" / "success_vs_epoch.png").exists()
+    assert "PCA of hidden states: srnn" not in js["figures"]
+    assert any(m.startswith("PCA of hidden states: srnn") for m in js["missing_figures"])
+    assert js["verdicts"] == res["verdicts"]
+    np.testing.assert_equal(js["tables"]["final_epoch"], res["tables"]["final_epoch"])
