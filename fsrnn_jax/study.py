@@ -50,13 +50,17 @@ DISTRIBUTIONS = ("random", "demo")
 class Variant:
     """One model variant of the study. ``foresight``: ``ForesightConfig`` overrides as
     (name, value) pairs; ``params_of``: label of the variant whose trained parameters this
-    one evaluates (None: trained itself); ``curve``: evaluated at every checkpoint."""
+    one evaluates (None: trained itself); ``curve``: evaluated at every checkpoint;
+    ``calibrate``: percentiles (lo, hi) of the foresight's statistic of the predicted variance
+    on the demonstrations (open loop, final epoch, pooled over the members) that replace the
+    fixed ``var_lo``/``var_hi`` of the noise map at evaluation (``foresight.calibrated``)."""
 
     label: str
     model: str
     foresight: tuple[tuple[str, Any], ...] = ()
     params_of: str | None = None
     curve: bool = False
+    calibrate: tuple[float, float] | None = None
 
 
 VARIANTS = (
@@ -146,6 +150,23 @@ def variant_config(cfg: StudyConfig, v: Variant, feats: pipeline.Features) -> mo
     fcfg = dataclasses.replace(cfg.model.foresight, **dict(v.foresight))
     return pipeline.model_config(feats, dataclasses.replace(cfg.model, model=v.model,
                                                             foresight=fcfg))
+
+
+def calibrated_config(cfg: StudyConfig, v: Variant, feats: list[pipeline.Features],
+                      trained: dict) -> models.ModelConfig:
+    """``variant_config``, with the noise map calibrated when ``v.calibrate`` is set: the
+    statistic of the variance predicted for observation steps 1.. of every member's demos."""
+    mcfg = variant_config(cfg, v, feats[0])
+    if v.calibrate is None:
+        return mcfg
+    ck = trained[v.params_of or v.label]
+    final = ck[max(ck)]
+    predict = jax.jit(lambda p, x: train_lib.predict(p, mcfg, x, "open")[1])
+    stat = [np.asarray(foresight_lib.variance_statistic(predict(
+        multiseed.unstack(final, g), feats[d].x)[:, :-1], mcfg.foresight)).ravel()
+        for g, d in enumerate(members(cfg)[0])]
+    fcfg = foresight_lib.calibrated(mcfg.foresight, np.concatenate(stat), *v.calibrate)
+    return dataclasses.replace(mcfg, foresight=fcfg)
 
 
 def slug(label: str) -> str:
@@ -297,7 +318,7 @@ def evaluate(work: Work, env, feats: list[pipeline.Features], trained: dict,
     episode, ``ANALYSIS_FIELDS`` for ``analysis_subset``, members on axis 0)."""
     cfg, ecfg = work.cfg, work.cfg.evaluation
     set_index, seeds = members(cfg)
-    cfgs = [variant_config(cfg, v, feats[0]) for v in cfg.variants]
+    cfgs = [calibrated_config(cfg, v, feats, trained) for v in cfg.variants]
     spec = closed_loop.PolicySpec(cfgs[-1], feats[0].cae_cfg, feats[0].normalizer)
     ev = pipeline.make_evaluator(env, spec, cfgs, ecfg.steps, record_state=True)
     cae = jax.tree_util.tree_map(lambda *a: np.stack(a), *[feats[i].cae_params

@@ -60,7 +60,7 @@ def claims_analysis(cfg, feats, demos, trained, records, figdir: str, out: str):
     attractor, lyap, figures = {}, {}, {}
     for label in [m for m in BASE if (m, "random") in records]:
         v = next(x for x in cfg.variants if x.label == label)
-        mcfg = study.variant_config(cfg, v, feats[0])
+        mcfg = study.calibrated_config(cfg, v, feats, trained)
         rec = records[(label, "random")]
         final = trained[label][max(trained[label])]
         sub = rec["analysis_index"]
@@ -138,7 +138,7 @@ def mechanism(cfg, feats, demos, trained, fit, records) -> list[dict]:
     for v in cfg.variants:
         if v.model not in ("srnn", "fsrnn") or v.params_of is not None:
             continue
-        mcfg = study.variant_config(cfg, v, feats[0])
+        mcfg = study.calibrated_config(cfg, v, feats, trained)
         final = trained[v.label][max(trained[v.label])]
         splits = [diagnostics.variance_split(np.asarray(_open_loop(_member(final, g), mcfg,
                                                                    feats[d].x)[1]),
@@ -150,7 +150,7 @@ def mechanism(cfg, feats, demos, trained, fit, records) -> list[dict]:
         v = next((x for x in cfg.variants if x.label == label), None)
         if v is None or params_of not in trained:
             continue
-        mcfg = study.variant_config(cfg, v, feats[0])
+        mcfg = study.calibrated_config(cfg, v, feats, trained)
         final = trained[params_of][max(trained[params_of])]
         div, share = [], []
         for g, d in enumerate(set_index):
