@@ -173,7 +173,8 @@ def _get(d, *keys):
 
 
 def _cell(c: Mapping | None) -> dict | None:
-    return None if not c else {k: c.get(k) for k in ("mean", "lo", "hi", "n_sets", "n_seeds")}
+    return None if not c else {k: c[k] for k in ("mean", "lo", "hi", "n_sets", "n_seeds")
+                               if k in c}
 
 
 def effect(res: Mapping, a: str, b: str, dist: str) -> dict | None:

@@ -1,0 +1,146 @@
+"""The premise grid: when does uncertainty-driven foresight help? (``fsrnn_jax.premise``)
+
+    python -m experiments.premise [--quick] [--out results/premise] [--work runs/premise_work]
+                                  [--conditions a,b] [--report-only]
+
+Each condition of the grid is one pooled study (``experiments.reproduce.run`` on the
+condition's config), written to OUT/<condition>/ (results.json, RESULTS.md, figures) with its
+own work directory WORK/<condition>/. A condition whose OUT/<condition>/results.json holds the
+same config is read back instead of rerun, and a study cut short resumes from its work
+directory, so the grid runs in phases (``--conditions``). A condition whose demonstrations and
+CAE are those of a finished one (same door, expert, demo sets and CAE settings) starts from
+copies of them. The report (OUT/REPORT.md, premise.json, figures/) always covers the whole
+grid; conditions not run yet are listed as such.
+
+Modes: full (one GPU): ``reproduce.FULL`` with the grid's variants, all conditions. --quick
+(2-core CPU): ``reproduce.QUICK`` with the grid's variants and ``QUICK_EPOCHS`` training
+epochs, the conditions ``premise.QUICK_CONDITIONS``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import sys
+
+import jax
+
+from experiments import reproduce
+from fsrnn_jax import premise
+
+QUICK_EPOCHS = 240
+FULL = premise.grid_base(reproduce.FULL)
+QUICK = premise.grid_base(dataclasses.replace(
+    reproduce.QUICK, train=dataclasses.replace(reproduce.QUICK.train, epochs=QUICK_EPOCHS)))
+PRESETS = {"full": (FULL, None), "quick": (QUICK, premise.QUICK_CONDITIONS)}
+# fields that fix a study's demonstrations and CAE (its "demos" and "cae" stages)
+DATA_FIELDS = ("door", "expert", "demo_sets", "per_type", "data_seed", "cae", "cae_train")
+
+
+def load_finished(out: str, cfg) -> dict | None:
+    """The condition's results.json if it holds ``cfg``'s study; None if absent."""
+    path = os.path.join(out, "results.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        res = json.load(f)
+    if res.get("config") != cfg.to_json():
+        raise ValueError(f"{path} holds a study with another config; use another --out or "
+                         f"delete it")
+    return res
+
+
+def share_data(work: str, out: str, name: str, cfg, finished: dict) -> str | None:
+    """Seed WORK/<name>/ with the demos and CAE of a finished condition whose ``DATA_FIELDS``
+    equal ``cfg``'s (only when WORK/<name>/ does not exist yet). Returns the donor's name."""
+    target = os.path.join(work, name)
+    if os.path.exists(target):
+        return None
+    want = {k: cfg.to_json()[k] for k in DATA_FIELDS}
+    for other, ocfg in finished.items():
+        src = os.path.join(work, other)
+        if ({k: ocfg.to_json()[k] for k in DATA_FIELDS} == want
+                and os.path.exists(os.path.join(out, other, "results.json"))
+                and all(os.path.isdir(os.path.join(src, d)) for d in ("demos", "cae"))):
+            tmp = target + ".tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            for d in ("demos", "cae"):
+                shutil.copytree(os.path.join(src, d), os.path.join(tmp, d))
+            os.replace(tmp, target)
+            return other
+    return None
+
+
+def run(base, names, out: str, work: str, mode: str, command: str = "", progress: bool = True,
+        report_only: bool = False, grid_names=None) -> dict:
+    """Run (or read back) the conditions ``names`` of the grid ``grid_names`` (None: all),
+    then write the report of the whole grid. Returns the summary (premise.json)."""
+    grid = premise.select(premise.conditions(base), grid_names)
+    todo = premise.select(grid, names)
+    outcomes, finished = {}, {}
+    for c in grid:
+        cfg = premise.apply(base, c)
+        cout = os.path.join(out, c.name)
+        res = load_finished(cout, cfg)
+        if res is None and c in todo and not report_only:
+            donor = share_data(work, out, c.name, cfg, finished)
+            print(f"condition {c.name}: running" + (f" (demos and CAE of {donor})" if donor
+                                                    else ""), flush=True)
+            try:
+                res = reproduce.run(cfg, cout, os.path.join(work, c.name), command, progress)
+            except ValueError as e:
+                res = f"failed: {e}"
+        if isinstance(res, dict):
+            finished[c.name] = cfg
+        if res is not None:
+            outcomes[c.name] = res
+    summary = premise.summarise(mode, grid, outcomes)
+    return premise.write_report(out, summary, command)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="the reduced 2-core CPU grid")
+    p.add_argument("--out", default=None, help="results directory (default results/premise, "
+                   "with --quick results/premise_quick)")
+    p.add_argument("--work", default=None, help="work directory (default runs/premise_work, "
+                   "with --quick runs/premise_work_quick); a rerun resumes from it")
+    p.add_argument("--conditions", default=None, help="comma-separated conditions to run "
+                   "(default: the whole grid); the report covers the whole grid")
+    p.add_argument("--report-only", action="store_true", help="only rebuild the report from the "
+                   "conditions' saved results")
+    p.add_argument("--cache", default=".jax_cache", help="persistent compilation cache "
+                   "directory ('' disables)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    a = p.parse_args(argv)
+    mode = "quick" if a.quick else "full"
+    base, grid_names = PRESETS[mode]
+    suffix = "" if mode == "full" else f"_{mode}"
+    out, work = a.out or f"results/premise{suffix}", a.work or f"runs/premise_work{suffix}"
+    names = None if a.conditions is None else [n for n in a.conditions.split(",") if n]
+    if a.cache and not a.report_only:
+        jax.config.update("jax_compilation_cache_dir", a.cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    cmd = "python -m experiments.premise " + " ".join(argv if argv is not None else sys.argv[1:])
+    try:
+        if names is not None:
+            premise.select(premise.select(premise.conditions(base), grid_names), names)
+        summary = run(base, names, out, work, mode, cmd.strip(), not a.no_progress,
+                      a.report_only, grid_names)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    for r in summary["conditions"]:
+        v = r.get("verdicts") or {}
+        print(f"{r['name']}: {r['status']}" + (f"; premise {v['premise']}, {v['helps']}"
+                                               if v else ""))
+    print(summary["headline"])
+    print(f"wrote {out}/REPORT.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""The premise grid: its definition, decision rules and report writer (no training)."""
+import dataclasses
+import json
+import os
+
+import pytest
+
+from experiments import premise as cli
+from fsrnn_jax import premise
+
+
+def flatten(d, prefix=""):
+    """Dotted path -> leaf of a nested dict (lists are leaves)."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, prefix + k + "."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+@pytest.mark.parametrize("base", [cli.FULL, cli.QUICK], ids=["full", "quick"])
+def test_every_condition_changes_exactly_its_declared_fields(base):
+    ref = flatten(base.to_json())
+    conds = premise.conditions(base)
+    assert len({c.name for c in conds}) == len(conds)
+    for c in conds:
+        new = flatten(premise.apply(base, c).to_json())
+        assert set(new) == set(ref)
+        changed = {k for k in ref if new[k] != ref[k]}
+        assert changed == set(c.fields), c.name
+        assert len(set(c.fields)) == len(c.fields), c.name
+    assert conds[0].name == "default" and conds[0].changes == ()
+
+
+def test_condition_values_by_hand():
+    by = {c.name: flatten(premise.apply(cli.FULL, c).to_json()) for c in
+          premise.conditions(cli.FULL)}
+    assert by["sharp_onset"]["expert.opening_profile"] == "sharp"
+    assert by["var_floor_1e-6"]["model.var_floor"] == 1e-6
+    assert by["input_noise_0.005"]["train.input_noise_std"] == 0.005
+    assert by["stat_arm"]["model.foresight.dims"] == [0, 4]
+    # 4 arm joints + gripper, then the CAE's 12 features: dims 5..16
+    assert by["stat_features"]["model.foresight.dims"] == [5, 17]
+    assert by["cell_hier"]["model.cell"] == "hier"
+    cal = {v["label"]: v["calibrate"] for v in by["f_map_calibrated"]["variants"]}
+    assert cal == {"srnn": None, "fsrnn": [5.0, 95.0], "fsrnn n=1": [5.0, 95.0],
+                   "srnn + foresight at evaluation": [5.0, 95.0]}
+    comb = by["combined"]
+    for part in premise.COMBINED:
+        for path, _ in next(c for c in premise.conditions(cli.FULL) if c.name == part).changes:
+            assert comb[path] == by[part][path]
+
+
+def test_grid_variants_and_presets():
+    v = {x.label: x for x in cli.FULL.variants}
+    assert list(v) == ["srnn", "fsrnn", "fsrnn n=1", "srnn + foresight at evaluation"]
+    assert v["srnn + foresight at evaluation"].params_of == "srnn"
+    assert v["fsrnn n=1"].foresight == (("n", 1),)
+    assert cli.FULL.ckpt_every == cli.FULL.train.epochs
+    assert cli.FULL.demo_sets >= 4 and len(cli.FULL.seeds) >= 5
+    names = [c.name for c in premise.conditions(cli.QUICK)]
+    assert set(premise.QUICK_CONDITIONS) <= set(names)
+
+
+def test_apply_and_select_refuse_bad_input():
+    bad = premise.Condition("bad", (("model.no_such_field", 1),), "")
+    with pytest.raises(ValueError, match="no field 'no_such_field'"):
+        premise.apply(cli.FULL, bad)
+    with pytest.raises(ValueError, match="unknown conditions"):
+        premise.select(premise.conditions(cli.FULL), ["nope"])
+
+
+def m_(arm, f, lo):
+    return {"arm_ratio": arm, "f_ratio": f,
+            "effects": {"random": {"selection": None if lo is None else
+                                   {"mean": lo + 0.1, "lo": lo, "hi": lo + 0.2}}}}
+
+
+def test_rules_on_hand_made_numbers():
+    assert premise.premise_verdict(m_(2.0, 1.3, 0)) == premise.HOLDS      # thresholds included
+    assert premise.premise_verdict(m_(1.99, 5.0, 0)) == premise.NOT
+    assert premise.premise_verdict(m_(5.0, 1.29, 0)) == premise.NOT
+    assert premise.premise_verdict(m_(None, 2.0, 0)) == premise.NODATA
+    assert premise.helps_verdict(m_(1, 1, 0.01)) == premise.HELPS
+    assert premise.helps_verdict(m_(1, 1, 0.0)) == premise.NO_HELP         # lo must be > 0
+    assert premise.helps_verdict(m_(1, 1, None)) == premise.NODATA
+    h = premise.headline({"a": {"premise": "holds", "helps": "helps"},
+                          "b": {"premise": "holds", "helps": "does not help"},
+                          "c": {"premise": "does not hold", "helps": "helps"}})
+    assert "holds in 2 of the 3" in h and "helps in 1 of them (a)" in h and "(a, c)" in h
+    h = premise.headline({"a": {"premise": "does not hold", "helps": "does not help"}})
+    assert "holds in none of the 1" in h
+
+
+def fake_results(cfg, arm, f, sel_lo, per_member):
+    """A results dict with the keys premise.measure reads. ``per_member``: {label: [[D x S]]}
+    final success; the 'training' effect is left to be computed from these rows."""
+    diag = [{"name": premise.DIAG["variance"] + "fsrnn",
+             "data": {"arm": {"branch_over_approach": arm}}},
+            {"name": premise.DIAG["trigger"] + "fsrnn",
+             "data": {"f": {"blocked": 0.1 * f, "moving": 0.1, "blocked_over_moving": f},
+                      "var": {"arm": {"blocked_over_moving": 1.1}}}},
+            {"name": premise.DIAG["diversity"] + "fsrnn", "data": {"centroid": {"branch": 0.004}}},
+            {"name": premise.DIAG["argmin"] + "fsrnn",
+             "data": {"variance": {"arm": 0.1, "gripper": 0.5, "features": 0.4}}}]
+    rows = [{"model": m, "dist": "random", "set": d, "seed": s, "epoch": 10, "door_type": "push",
+             "episodes": 4, "success": v[d][i], "grasped": 1.0}
+            for m, v in per_member.items() for d in range(2) for i, s in enumerate(cfg.seeds)]
+    cell = lambda x: {"mean": x, "lo": x - 0.1, "hi": x + 0.1, "n_sets": 2, "n_seeds": 2}  # noqa
+    sel = {"mean": sel_lo + 0.05, "lo": sel_lo, "hi": sel_lo + 0.1, "a": "fsrnn", "b": "fsrnn n=1"}
+    return {"config": cfg.to_json(), "mode": "quick", "design_text": "two sets", "rows": rows,
+            "wall_s": {"total": 12.0}, "diagnostics": diag,
+            "tables": {"final_epoch": {m: 10 for m in per_member},
+                       "final": {"random": {m: {"all": {"success": cell(0.5)}}
+                                            for m in per_member}}},
+            "effects": {"random": {"selection: fsrnn - fsrnn n=1": sel}}}
+
+
+def test_report_writer_on_synthetic_results(tmp_path):
+    base = dataclasses.replace(cli.QUICK, seeds=(3, 7))
+    conds = premise.conditions(base)
+    pm = {"fsrnn": [[0.5, 0.7], [0.6, 0.8]], "srnn + foresight at evaluation": [[0.4, 0.5],
+                                                                                [0.6, 0.6]]}
+    outcomes = {"default": fake_results(base, 1.2, 1.0, -0.1, pm),
+                "sharp_onset": fake_results(base, 2.5, 1.5, 0.02, pm),
+                "cell_hier": "failed: demo set 0: demonstrations [1] did not open the door"}
+    s = premise.write_report(str(tmp_path), premise.summarise("quick", conds, outcomes), "cmd")
+    by = {r["name"]: r for r in s["conditions"]}
+    assert by["default"]["verdicts"] == {"premise": "does not hold", "helps": "does not help"}
+    assert by["sharp_onset"]["verdicts"] == {"premise": "holds", "helps": "helps"}
+    assert by["cell_hier"]["status"].startswith("failed")
+    assert by["stat_arm"]["status"] == "not run"
+    tr = by["default"]["measurements"]["effects"]["random"]["training"]
+    assert tr["mean"] == pytest.approx((0.1 + 0.2 + 0.0 + 0.2) / 4)   # from the rows
+    assert by["default"]["measurements"]["effects"]["random"]["foresight"] is None
+    assert by["default"]["measurements"]["diversity_eval_only"] is None
+    assert "holds in 1 of the 2 measured conditions (sharp_onset)" in s["headline"]
+    md = (tmp_path / "REPORT.md").read_text()
+    for c in conds:
+        assert f"| {c.name} |" in md
+    assert s["headline"] in md and "Reduced-scale" in md
+    assert os.path.getsize(tmp_path / s["figure"]) > 0
+    assert set(s["figure_left_out"]) == {c.name for c in conds} - {"default", "sharp_onset"}
+    assert json.loads((tmp_path / "premise.json").read_text())["headline"] == s["headline"]
+
+
+def test_cli_reads_back_finished_conditions_and_shares_data(tmp_path, monkeypatch):
+    out, work = tmp_path / "out", tmp_path / "work"
+    conds = {c.name: c for c in premise.conditions(cli.QUICK)}
+    cfg = premise.apply(cli.QUICK, conds["default"])
+    res = fake_results(cfg, 3.0, 2.0, 0.05, {"fsrnn": [[1, 1], [1, 1]]})
+    os.makedirs(out / "default")
+    (out / "default" / "results.json").write_text(json.dumps(res))
+    for d in ("demos", "cae/set0"):
+        os.makedirs(work / "default" / d)
+    (work / "default" / "demos" / "set0.npz").write_bytes(b"x")
+
+    def no_training(*a, **k):
+        raise AssertionError("a finished condition was rerun")
+    monkeypatch.setattr(cli.reproduce, "run", no_training)
+    s = cli.run(cli.QUICK, ["default"], str(out), str(work), "quick", grid_names=["default"])
+    assert s["conditions"][0]["verdicts"]["premise"] == "holds"
+    finished = {"default": cfg}
+    floor = premise.apply(cli.QUICK, conds["var_floor_1e-6"])
+    sharp = premise.apply(cli.QUICK, conds["sharp_onset"])
+    assert cli.share_data(str(work), str(out), "sharp_onset", sharp, finished) is None
+    assert cli.share_data(str(work), str(out), "floor", floor, finished) == "default"
+    assert (work / "floor" / "demos" / "set0.npz").read_bytes() == b"x"
+    assert (work / "floor" / "cae" / "set0").is_dir()
+    with pytest.raises(ValueError, match="another config"):
+        cli.load_finished(str(out / "default"), floor)
