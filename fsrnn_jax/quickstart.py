@@ -1,37 +1,32 @@
-"""A small end-to-end pipeline for the notebooks: demos -> CAE -> RNNs -> closed-loop evaluation.
+"""The notebooks' end-to-end run: demos -> CAE -> RNNs -> closed-loop evaluation, small sizes.
 
-Everything here is a thin composition of the library's own pieces, sized so that a 2-core CPU
-runs the whole pipeline in minutes::
+A thin layer over the library, sized so that a 2-core CPU runs everything in minutes::
 
     cfg = quickstart.config_from_env()              # DEFAULT, or TINY if FSRNN_NOTEBOOK_TINY=1
-    env = quickstart.make_env(cfg)                  # envs.door.DoorEnv at cfg.image_size
+    env = quickstart.make_env(cfg)                  # envs.door.DoorEnv(cfg.door)
     demos = quickstart.make_demo_data(env, cfg)     # envs.expert.make_demos (numpy dict)
-    feats = quickstart.fit_features(env, demos, cfg)   # one CAE, shared by every model
-    res = quickstart.fit_model(feats, "fsrnn", cfg)    # fsrnn_jax.train.fit on CAE features
-    out = quickstart.evaluate(env, feats, res, cfg)    # closed_loop.make_evaluator, all types
+    feats = quickstart.fit_features(env, demos, cfg)   # pipeline.make_features: one CAE
+    res = quickstart.fit_model(feats, "fsrnn", cfg)    # train.train on the CAE features
+    out, summary = quickstart.evaluate(env, feats, res, cfg)  # pipeline.evaluate, all types
 
-The CAE is trained once and frozen, and every RNN reads the same features (as in
-``api.train_run``, which trains one CAE per run directory instead). Nothing is written to disk
-here; the notebooks choose where figures go (``output_dir``).
+The CAE is pre-trained once and frozen; every RNN reads the same features. The foresight is
+opened up with ``foresight_search`` (``foresight.search`` at one step of a trained model).
+Nothing is written to disk here; the notebooks choose where figures go (``output_dir``).
 """
 from __future__ import annotations
 
 import dataclasses
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from envs import expert as expert_lib
 from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
-from fsrnn_jax import api
 from fsrnn_jax import cae as cae_lib
-from fsrnn_jax import closed_loop
-from fsrnn_jax import foresight as fs
-from fsrnn_jax import models as M
+from fsrnn_jax import closed_loop, foresight, models, pipeline
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.normalize import JointNormalizer
 
@@ -41,36 +36,64 @@ OUTPUT_ENV = "FSRNN_NOTEBOOK_OUT"
 
 @dataclass(frozen=True)
 class QuickConfig:
-    """Sizes of the notebook pipeline. ``eval_steps``: closed-loop control steps an episode
-    (the env's default is 160; the demos are 64 long and the expert has opened the door by
-    step ~50, so 100 leaves time for a late start)."""
+    """The notebooks' run, composed of the library's own configs.
 
-    image_size: int = 32
+    door: the door world; its ``image_size`` is the camera's and so the CAE's (``cae`` is
+    given it on construction), its ``demo_steps`` the demonstrations' length. per_type,
+    demo_seed: demonstrations per door type and the expert's key. cae, cae_train: the
+    autoencoder and its pre-training. model: the settings every RNN shares (sizes,
+    foresight); ``fit_model`` sets the model and the input sizes. train: RNN training.
+    episodes_per_type, eval_steps: the closed-loop evaluation, episodes per door type and
+    control steps an episode (the expert has opened the door by step ~50 of its 64, so 100
+    leaves time for a late start).
+    """
+
+    door: DoorConfig = field(default_factory=lambda: DoorConfig(image_size=32))
     per_type: int = 5
-    demo_steps: int | None = None  # None: the env's demo_steps (64)
-    cae_epochs: int = 20
-    cae_batch: int = 64
-    feature_dim: int = 8
-    hidden: int = 48
-    rnn_epochs: int = 300
-    foresight_n: int = 8
-    foresight_horizon: int = 5
+    demo_seed: int = 0
+    cae: cae_lib.CAEConfig = field(
+        default_factory=lambda: cae_lib.CAEConfig(feature_dim=8))
+    cae_train: cae_lib.CAETrainConfig = field(
+        default_factory=lambda: cae_lib.CAETrainConfig(epochs=20, batch_size=64))
+    model: models.ModelConfig = field(default_factory=lambda: models.ModelConfig(
+        hidden=48, foresight=foresight.ForesightConfig(n=8, horizon=5)))
+    train: train_lib.TrainConfig = field(
+        default_factory=lambda: train_lib.TrainConfig(epochs=300))
     episodes_per_type: int = 4
     eval_steps: int = 100
-    seed: int = 0
+
+    def __post_init__(self):
+        # the image size has one home, the door's camera
+        object.__setattr__(self, "cae", dataclasses.replace(self.cae,
+                                                            image_size=self.door.image_size))
+        if self.per_type < 1 or self.episodes_per_type < 1 or self.eval_steps < 1:
+            raise ValueError("need per_type, episodes_per_type and eval_steps >= 1")
 
 
 DEFAULT = QuickConfig()
 # For the test suite: smallest sizes that still exercise every code path.
-TINY = QuickConfig(image_size=16, per_type=2, cae_epochs=2, cae_batch=32,
-                   feature_dim=4, hidden=16, rnn_epochs=20, foresight_n=4, foresight_horizon=3,
-                   episodes_per_type=1, eval_steps=40)
+TINY = QuickConfig(
+    door=DoorConfig(image_size=16), per_type=2,
+    cae=cae_lib.CAEConfig(feature_dim=4, channels=(16, 32)),
+    cae_train=cae_lib.CAETrainConfig(epochs=2, batch_size=32),
+    model=models.ModelConfig(hidden=16, foresight=foresight.ForesightConfig(n=4, horizon=3)),
+    train=train_lib.TrainConfig(epochs=20), episodes_per_type=1, eval_steps=40)
 
 
 def config_from_env() -> QuickConfig:
     """``TINY`` when the environment variable FSRNN_NOTEBOOK_TINY is set to a true value."""
     return TINY if os.environ.get(TINY_ENV, "0").lower() not in ("", "0", "false", "no") \
         else DEFAULT
+
+
+def describe(cfg: QuickConfig) -> str:
+    """One line with the sizes that set the run's cost."""
+    fc = cfg.model.foresight
+    return (f"{cfg.door.image_size}x{cfg.door.image_size} camera, {cfg.per_type} demos per door "
+            f"type x {cfg.door.demo_steps} steps, CAE {cfg.cae.feature_dim} features "
+            f"({cfg.cae_train.epochs} epochs), LSTM {cfg.model.hidden} "
+            f"({cfg.train.epochs} epochs), foresight n={fc.n} T={fc.horizon}, evaluation "
+            f"{cfg.episodes_per_type} episodes per type x {cfg.eval_steps} steps")
 
 
 def output_dir() -> str:
@@ -87,72 +110,53 @@ def output_dir() -> str:
 
 
 def make_env(cfg: QuickConfig) -> DoorEnv:
-    """The door world at ``cfg.image_size`` (all else the env's defaults: the closed-loop
-    horizon is passed to the evaluator instead, so the compiled env is the same one the test
-    suite and ``make_demos`` build, and a persistent compilation cache is shared with them)."""
-    return DoorEnv(DoorConfig(image_size=cfg.image_size))
+    """The door world of ``cfg.door`` (the closed-loop horizon is the evaluator's
+    ``cfg.eval_steps``, not the env's)."""
+    return DoorEnv(cfg.door)
 
 
 def make_demo_data(env: DoorEnv, cfg: QuickConfig) -> dict[str, np.ndarray]:
     """``cfg.per_type`` scripted demos of each door type (see ``envs.expert.make_demos``)."""
-    return expert_lib.make_demos(env, jax.random.PRNGKey(cfg.seed), cfg.per_type,
-                                 steps=cfg.demo_steps)
-
-
-@dataclass(frozen=True)
-class Features:
-    """Demos turned into model inputs: ``x [N, T, D]`` = (normalised joints, CAE features)."""
-
-    x: np.ndarray
-    door_type: np.ndarray  # [N]
-    cae_cfg: cae_lib.CAEConfig
-    cae_params: dict
-    normalizer: JointNormalizer
-    cae_history: list
+    return expert_lib.make_demos(env, jax.random.PRNGKey(cfg.demo_seed), cfg.per_type)
 
 
 def fit_features(env: DoorEnv, demos: dict, cfg: QuickConfig, progress: bool = False
-                 ) -> Features:
-    """Pre-train the CAE on every demo frame, then encode the demos."""
-    images = demos["images"]
-    cae_cfg = cae_lib.CAEConfig(image_size=cfg.image_size, feature_dim=cfg.feature_dim,
-                                channels=(16, 32) if cfg.image_size <= 16 else (16, 32, 64))
-    cae_tcfg = cae_lib.CAETrainConfig(epochs=cfg.cae_epochs, batch_size=cfg.cae_batch,
-                                      seed=cfg.seed)
-    params, hist = cae_lib.train_cae(images.reshape((-1,) + images.shape[2:]), cae_cfg,
-                                     cae_tcfg, progress=progress)
-    norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
-    x = api.sequences_to_inputs(params, cae_cfg, norm, images, demos["joints"])
-    return Features(np.asarray(x), np.asarray(demos["door_type"]), cae_cfg, params, norm, hist)
+                 ) -> pipeline.Features:
+    """``pipeline.make_features`` of the demos: the CAE pre-trained on every demo frame, then
+    the demos encoded as ``x [N, T, J + F]`` (joints normalised by the env's joint range)."""
+    normalizer = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
+    return pipeline.make_features(demos["images"], demos["joints"], demos["door_type"],
+                                  normalizer, cfg.cae, cfg.cae_train, progress=progress)
 
 
-def fit_model(feats: Features, model: str, cfg: QuickConfig, progress: bool = False,
+def fit_model(feats: pipeline.Features, model: str, cfg: QuickConfig, progress: bool = False,
               **model_kwargs) -> train_lib.TrainResult:
-    """``fsrnn_jax.train.fit`` of one of the four models on the demo features."""
-    kw = dict(hidden=cfg.hidden,
-              foresight=fs.ForesightConfig(n=cfg.foresight_n, horizon=cfg.foresight_horizon))
-    kw.update(model_kwargs)
-    return train_lib.fit(feats.x, model=model, epochs=cfg.rnn_epochs, seed=cfg.seed,
-                         joint_dim=feats.normalizer.dim, progress=progress, **kw)
+    """``train.train`` of one of the four models on the demo features: ``cfg.model`` with
+    ``model`` (and any ``model_kwargs`` overrides of ``ModelConfig``), ``cfg.train``."""
+    model_cfg = pipeline.model_config(
+        feats, dataclasses.replace(cfg.model, model=model, **model_kwargs))
+    state, history = train_lib.train(feats.x, model_cfg, cfg.train, progress=progress)
+    return train_lib.TrainResult(state.params, model_cfg, cfg.train, history)
 
 
-def policy(feats: Features, res: train_lib.TrainResult):
-    """(PolicySpec, params) of a trained model for ``closed_loop.make_evaluator``."""
+def policy(feats: pipeline.Features, res: train_lib.TrainResult):
+    """(PolicySpec, params) of a trained model for the closed-loop evaluator."""
     spec = closed_loop.PolicySpec(res.cfg, feats.cae_cfg, feats.normalizer)
     return spec, {"rnn": res.params, "cae": feats.cae_params}
 
 
-def evaluate(env: DoorEnv, feats: Features, res: train_lib.TrainResult, cfg: QuickConfig,
-             record_frames: bool = True, seed: int = 0):
-    """Closed-loop episodes on all door types in one jitted program.
+def evaluate(env: DoorEnv, feats: pipeline.Features, res: train_lib.TrainResult,
+             cfg: QuickConfig, record_frames: bool = True, seed: int = 0):
+    """Closed-loop episodes on all door types in one jitted program (``pipeline.evaluate``;
+    ``closed_loop.episode_keys(seed, ...)``: every model meets the same episodes).
 
     Returns ``(out, summary)``: the evaluator's numpy arrays ``[B, ...]`` (frames included if
     ``record_frames``) and ``closed_loop.summarize`` of them.
     """
     spec, params = policy(feats, res)
     keys, types = closed_loop.episode_keys(seed, cfg.episodes_per_type, len(DOOR_TYPES))
-    fn = closed_loop.make_evaluator(env, spec, cfg.eval_steps, record_frames=record_frames)
-    out = jax.tree_util.tree_map(np.asarray, jax.device_get(fn(params, keys, types)))
+    out = pipeline.evaluate(env, spec, params, keys, types, cfg.eval_steps,
+                            record_frames=record_frames)
     return out, closed_loop.summarize(out, DOOR_TYPES)
 
 
@@ -165,67 +169,38 @@ def branch_step(demos: dict, n: int | None = None) -> int:
     return int(first.max() if n is None else first[n])
 
 
-def replace(cfg: QuickConfig, **kw) -> QuickConfig:
-    return dataclasses.replace(cfg, **kw)
-
-
 # ----------------------------------------------------------------------------- foresight, opened up
 
 @partial(jax.jit, static_argnames=("cfg", "t"))
-def carry_at(params, cfg: M.ModelConfig, x, t: int, key):
+def carry_at(params, cfg: models.ModelConfig, x, t: int, key):
     """The model's carry *before* step ``t`` of one sequence ``x [T, D]`` read open loop (every
     input is the data; foresight/noise applied as in ``train.predict`` with the same ``key``):
-    ``{'rnn': H_t, 'var': o_t^var [D]}``. Also returns the per-step foresight ``aux`` of steps
+    ``{'rnn': H_t, 'var': o_t^var [D]}``. Also returns ``model_step``'s ``aux`` of steps
     ``0..t-1`` (leaves ``[t, ...]``)."""
     keys = jax.random.split(key, x.shape[0])[:t]
 
     def step(carry, inp):
         x_t, k = inp
-        carry, _, _, aux = M.model_step(params, cfg, carry, x_t, k)
+        carry, _, _, aux = models.model_step(params, cfg, carry, x_t, k)
         return carry, aux
 
-    return jax.lax.scan(step, M.init_carry(cfg), (x[:t], keys))
-
-
-def imagine(params, cfg: M.ModelConfig, state, x, horizon: int):
-    """``foresight.imagine`` for a model of ``cfg``: read ``x [..., D]`` from ``state`` (``H``),
-    then feed back the own mean ``horizon - 1`` times. Returns ``mean, var [..., horizon, D]``
-    and ``hidden [..., horizon, Hsum]``; index ``k`` is ``o_{t+k+1}``."""
-    mean, var, states = fs.imagine(lambda p, s, i: M.cell(p, cfg, s, i), params, state, x,
-                                   horizon)
-    hidden = M.hidden_vector(cfg, states)
-    return tuple(jnp.moveaxis(a, 0, -2) for a in (mean, var, hidden))
-
-
-@partial(jax.jit, static_argnames=("cfg",))
-def foresight_candidates(params, cfg: M.ModelConfig, carry, x, key):
-    """The foresight of one step, every intermediate kept (unbatched ``carry``/``x [D]``).
-
-    Follows ``foresight.refine`` line by line with the same ``key`` (so the same noise), and
-    also calls ``refine`` itself so callers can check both agree. Returns a dict:
-      noise_std []: f(o_t^var); candidates: pytree of ``[n, H]`` leaves (H_t + f * eps_k);
-      mean, var ``[n, T, D]``: each candidate's imagined o_{t+1}..o_{t+T};
-      hidden ``[n, T, Hsum]``; cand_stat ``[n]``: the statistic of o_{t+T}^var that is
-      minimised; chosen []: argmin; refined: H^_t; refine_chosen / refine_state: ``refine``'s
-      own answer.
-    """
-    fcfg = cfg.foresight
-    state = carry["rnn"]
-    std = fs.noise_std(carry["var"], fcfg)
-    z = fs.candidate_noise(key, state, fcfg)
-    cands = fs.add_noise(state, z, std)
-    mean, var, hidden = jax.vmap(lambda c: imagine(params, cfg, c, x, fcfg.horizon))(cands)
-    stat = fs.variance_statistic(var[:, -1], fcfg)
-    chosen = jnp.argmin(stat)
-    refined = jax.tree_util.tree_map(lambda a: a[chosen], cands)
-    cell_fn = lambda p, s, inp: M.cell(p, cfg, s, inp)  # noqa: E731
-    ref_state, ref_aux = fs.refine(cell_fn, params, state, x, carry["var"], key, fcfg)
-    return {"noise_std": std, "candidates": cands, "mean": mean, "var": var, "hidden": hidden,
-            "cand_stat": stat, "chosen": chosen, "refined": refined,
-            "refine_chosen": ref_aux["chosen"], "refine_state": ref_state,
-            "refine_cand_var": ref_aux["cand_var"]}
+    return jax.lax.scan(step, models.init_carry(cfg), (x[:t], keys))
 
 
 def step_key(key, T: int, t: int):
     """The key ``train.predict`` (and ``carry_at``) gives step ``t`` of a length-``T`` run."""
     return jax.random.split(key, T)[t]
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def foresight_search(params, cfg: models.ModelConfig, carry, x, key):
+    """``foresight.search`` of a model of ``cfg`` at one step (``carry`` from ``carry_at``,
+    ``x`` ``[..., D]``), plus ``hidden``: ``models.hidden_vector`` of the imagined states
+    ``[n, T, ..., Hsum]``, and ``refined``: ``H^_t = apply_choice(...)``, the state the model
+    step feeds its cell (its ``aux['cell_state']`` with the same ``key``)."""
+    found = foresight.search(lambda p, s, i: models.cell(p, cfg, s, i), params, carry["rnn"],
+                             x, carry["var"], key, cfg.foresight)
+    found["hidden"] = models.hidden_vector(cfg, found["states"])
+    found["refined"] = foresight.apply_choice(carry["rnn"], found["noise"], found["chosen"],
+                                              found["noise_std"])
+    return found
