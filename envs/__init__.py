@@ -1,6 +1,14 @@
 """The MJX door world: scene, pure reset/step, in-jit camera and scripted expert."""
 from envs.camera import CameraConfig, render
-from envs.door import DOOR_TYPES, DoorConfig, DoorEnv, State, door_type_index, rollout_actions
+from envs.door import (
+    DOOR_TYPES,
+    DoorConfig,
+    DoorEnv,
+    State,
+    door_type_index,
+    rollout_actions,
+)
+from envs.physics import PhysicsConfig
 
-__all__ = ["CameraConfig", "render", "DOOR_TYPES", "DoorConfig", "DoorEnv", "State",
-           "door_type_index", "rollout_actions"]
+__all__ = ["CameraConfig", "render", "DOOR_TYPES", "DoorConfig", "DoorEnv", "PhysicsConfig",
+           "State", "door_type_index", "rollout_actions"]

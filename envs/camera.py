@@ -39,9 +39,9 @@ class CameraConfig:
 
     height: int = 64
     width: int = 64
-    # Above, behind and to the hinge side of the robot (the arm is seen in profile), looking at the door: the whole frame is
-    # in view, and swings (x motion of the free edge) and slides (y motion) both move the panel
-    # and handle across the image.
+    # Above, behind and to the hinge side of the robot (the arm is seen in profile), looking at
+    # the door: the whole frame is in view, and swings (x motion of the free edge) and slides
+    # (y motion) both move the panel and handle across the image.
     pos: tuple[float, float, float] = (-0.45, -0.65, 0.95)
     lookat: tuple[float, float, float] = (0.42, -0.17, 0.33)
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)

@@ -21,8 +21,9 @@ Modelling choices (see also envs/assets/door.xml):
   writes `mocap_pos` into the frame's `body_pos` before every MJX call: a per-world model
   derived purely from the data (under vmap only that one field becomes batched).
 * Control. Actions are absolute joint position targets [J] (4 arm joints + gripper opening)
-  sent to position actuators at `control_dt`; physics runs `substeps` implicitfast steps per
-  control step. Observations are measured joint positions and a ray-cast camera image.
+  sent to position actuators at `control_dt`; physics runs `physics.substeps` implicitfast steps
+  per control step (envs/mjc_reference.py steps the same model in MuJoCo C). Observations are
+  measured joint positions and a ray-cast camera image.
 """
 from __future__ import annotations
 
@@ -38,7 +39,10 @@ from flax import struct
 from mujoco import mjx
 
 from envs import camera as camera_lib
-from envs import step_rewrites
+from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg, substep_fn
+
+__all__ = ["DOOR_TYPES", "LINALG", "SOLVER_LOOPS", "DoorConfig", "DoorEnv", "PhysicsConfig",
+           "State", "door_type_index", "load_mj_model", "resolve_linalg", "rollout_actions"]
 
 DOOR_TYPES: tuple[str, ...] = ("push", "pull", "slide")
 ASSET_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "door.xml")
@@ -48,8 +52,6 @@ ARM_JOINTS: tuple[str, ...] = ("yaw", "shoulder", "elbow", "wrist", "finger")
 DOOR_JOINTS: tuple[str, ...] = ("door_push", "door_pull", "door_slide")
 LOCKS: tuple[str, ...] = ("lock_push", "lock_pull", "lock_slide")
 GRASP_EQ = "grasp"
-SOLVER_LOOPS: tuple[str, ...] = ("while", "fixed")
-LINALG: tuple[str, ...] = ("auto", "library", "unrolled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +60,6 @@ class DoorConfig:
 
     image_size: int = 64
     control_dt: float = 0.1  # 10 Hz control
-    substeps: int = 10  # physics timestep = control_dt / substeps
     demo_steps: int = 64  # length of a scripted demonstration
     eval_steps: int = 160  # closed-loop evaluation horizon (2.5x demo_steps)
     placement_noise: float = 0.03  # door frame offset in x and y, uniform +-
@@ -68,34 +69,18 @@ class DoorConfig:
     finger_closed: float = 0.01  # finger opening below which the gripper counts as closed
     success_opening: float = 0.5  # fraction of the free joint's travel
     render: bool = True  # False skips the camera (obs image is zeros)
-    # Constraint solver budget (mjOption iterations / ls_iterations; MuJoCo's defaults are
-    # 100 / 50). MJX runs the line search as a fixed-length scan of ls_iterations trips (under
-    # vmap every trip executes), so this budget is most of a physics step's GPU time at small
-    # batch. Newton converges here in <= 2 iterations of <= 4 line-search steps: 4 / 6 give
-    # qpos identical to 100 / 50 (and within 3e-4 of MuJoCo C at the defaults) on the demos
-    # and blocked-door replays; 1 iteration is NOT enough (MJX's single-step path diverges on
-    # a blocked door). See BENCHMARKS.md, "Performance notes".
-    solver_iterations: int = 4
-    ls_iterations: int = 6
-    # Unroll factor of the substep loop: the same arithmetic with fewer loop trips (each trip
-    # is a device loop iteration, which costs launch latency at GPU batch 1), for a longer
-    # compile. 1 = a rolled loop.
-    substep_unroll: int = 1
-    # Trace-time rewrites of mjx.step for launch-bound GPU batches (envs/step_rewrites.py).
-    # solver_loop: "while" (MJX's lax.while_loop: stops at convergence but, on a GPU, waits on
-    # the host for its predicate every trip) or "fixed" (exactly solver_iterations guarded
-    # trips; same results). linalg: "library" (cuSOLVER/LAPACK Cholesky and triangular solves),
-    # "unrolled" (the nv x nv factorisations written out so XLA fuses them; same maths, float32
-    # rounding differences) or "auto": "unrolled" on a GPU, where it is 29% faster at batch 1
-    # and 25% at 4096 (H100), "library" on the CPU, where LAPACK wins at batch 1
-    # (BENCHMARKS.md, change 5a).
-    solver_loop: str = "while"
-    linalg: str = "auto"
+    physics: PhysicsConfig = PhysicsConfig()
     camera: camera_lib.CameraConfig = camera_lib.CameraConfig()
 
     @property
     def timestep(self) -> float:
-        return self.control_dt / self.substeps
+        """Physics timestep (s): control_dt / physics.substeps."""
+        return self.control_dt / self.physics.substeps
+
+    @property
+    def substeps(self) -> int:
+        """physics.substeps (read-only shortcut)."""
+        return self.physics.substeps
 
     @property
     def camera_config(self) -> camera_lib.CameraConfig:
@@ -103,16 +88,22 @@ class DoorConfig:
         return dataclasses.replace(self.camera, height=self.image_size, width=self.image_size)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly dict (nested camera config included)."""
+        """JSON-friendly dict (nested physics and camera configs included)."""
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DoorConfig":
-        """Inverse of `to_dict` (accepts lists where tuples are expected, as after JSON)."""
-        tup = lambda kv: {k: tuple(v) if isinstance(v, list) else v for k, v in kv.items()}
+    def from_dict(cls, d: dict[str, Any]) -> DoorConfig:
+        """Inverse of `to_dict` (accepts lists where tuples are expected, as after JSON). The
+        flat layout of files written before the physics knobs were nested is read too."""
+        def tup(kv):
+            return {k: tuple(v) if isinstance(v, list) else v for k, v in kv.items()}
         d = dict(d)
+        physics = dict(d.pop("physics", {}))
+        for name in (f.name for f in dataclasses.fields(PhysicsConfig)):
+            if name in d:
+                physics[name] = d.pop(name)
         cam = camera_lib.CameraConfig(**tup(d.pop("camera", {})))
-        return cls(**tup(d), camera=cam)
+        return cls(**tup(d), physics=PhysicsConfig(**physics), camera=cam)
 
 
 @struct.dataclass
@@ -142,8 +133,8 @@ def load_mj_model(config: DoorConfig = DoorConfig()) -> mujoco.MjModel:
     """The MuJoCo C model with the config's physics timestep and solver budget."""
     model = mujoco.MjModel.from_xml_path(ASSET_PATH)
     model.opt.timestep = config.timestep
-    model.opt.iterations = config.solver_iterations
-    model.opt.ls_iterations = config.ls_iterations
+    model.opt.iterations = config.physics.solver_iterations
+    model.opt.ls_iterations = config.physics.ls_iterations
     return model
 
 
@@ -172,15 +163,6 @@ def door_type_index(door_type: Any) -> jax.Array:
     return arr.astype(jnp.int32)
 
 
-def resolve_linalg(linalg: str, backend: str | None = None) -> str:
-    """DoorConfig.linalg with "auto" resolved for `backend` (default: JAX's default backend)."""
-    if linalg not in LINALG:
-        raise ValueError(f"linalg must be one of {LINALG}, got {linalg!r}")
-    if linalg != "auto":
-        return linalg
-    return "library" if (backend or jax.default_backend()) == "cpu" else "unrolled"
-
-
 def _id(model: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> int:
     i = mujoco.mj_name2id(model, obj, name)
     if i < 0:
@@ -193,29 +175,19 @@ class DoorEnv:
 
     Attributes:
       config: DoorConfig.
-      mj_model: mujoco.MjModel (C), for reference simulation and viewers.
+      mj_model: mujoco.MjModel (C), for reference simulation (envs/mjc_reference.py) and
+        viewers.
       mjx_model: mjx.Model, the same model on the JAX side.
-      linalg: config.linalg with "auto" resolved ("library" or "unrolled").
+      linalg: config.physics.linalg with "auto" resolved ("library" or "unrolled").
     """
 
     def __init__(self, config: DoorConfig = DoorConfig()):
-        if config.solver_loop not in SOLVER_LOOPS:
-            raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got "
-                             f"{config.solver_loop!r}")
-        linalg = resolve_linalg(config.linalg)
-        if not isinstance(config.substep_unroll, int) or config.substep_unroll < 1:
-            raise ValueError(
-                f"substep_unroll must be an int >= 1, got {config.substep_unroll!r}")
+        phys = config.physics
         self.config = config
         self.mj_model = load_mj_model(config)
         self.mjx_model = mjx.put_model(self.mj_model)
-        self.linalg = linalg
-        self._substep = mjx.step
-        if config.solver_loop != "while" or self.linalg != "library":
-            self._substep = step_rewrites.rewrite(
-                mjx.step,
-                while_trips=config.solver_iterations if config.solver_loop == "fixed" else None,
-                unroll_linalg=self.mj_model.nv if self.linalg == "unrolled" else 0)
+        self.linalg = resolve_linalg(phys.linalg)
+        self._substep = substep_fn(phys, self.mj_model.nv)
         m = self.mj_model
         J = mujoco.mjtObj
         self.arm_joint_ids = np.array([_id(m, J.mjOBJ_JOINT, n) for n in ARM_JOINTS])
@@ -326,33 +298,18 @@ class DoorEnv:
         )
         return mjx.kinematics(self.world_model(data), data)
 
-    def mujoco_data(self, data: mjx.Data) -> mujoco.MjData:
-        """A MuJoCo C copy of one episode's ``data`` (unbatched): joints, controls, door-frame
-        placement and active constraints (locks, grasp), kinematics computed; for
-        ``step_mujoco``."""
-        d = mujoco.MjData(self.mj_model)
-        d.qpos[:] = np.asarray(data.qpos)
-        d.ctrl[:] = np.asarray(data.ctrl)
-        d.mocap_pos[:] = np.asarray(data.mocap_pos)
-        d.eq_active[:] = np.asarray(data.eq_active)
-        mujoco.mj_forward(self.mj_model, d)
-        return d
-
-    def step_mujoco(self, d: mujoco.MjData, action: np.ndarray, grasped: bool) -> bool:
-        """The same control step in MuJoCo C (float64, in place on ``d``): clipped targets,
-        ``substeps`` x ``mj_step``, then the grasp rule on measured state, written out in numpy
-        (an independent reference for ``step``, and the physics of C-side loops). Returns the
-        new grasp flag, already applied to ``d.eq_active``."""
-        cfg = self.config
-        d.ctrl[:] = np.clip(action, self._low, self._high)
-        for _ in range(cfg.substeps):
-            mujoco.mj_step(self.mj_model, d)
-        mujoco.mj_kinematics(self.mj_model, d)
-        closed = d.qpos[self.arm_qadr[-1]] < cfg.finger_closed
-        gap = np.linalg.norm(d.site_xpos[self.grip_site] - d.site_xpos[self.handle_site])
-        grasped = bool(closed and (grasped or gap < cfg.grasp_radius))
-        d.eq_active[self.grasp_id] = grasped
-        return grasped
+    def render_qpos(self, qpos: jax.Array, mocap_pos: jax.Array) -> jax.Array:
+        """Camera image uint8 [H, W, 3] of the world posed at qpos [nq] with the door frame at
+        mocap_pos [nmocap, 3] (kinematics from these positions; velocities and constraints
+        play no part). jit/vmap-able; zeros when not rendering."""
+        m = self.mj_model
+        if qpos.shape[-1:] != (m.nq,) or mocap_pos.shape[-2:] != (m.nmocap, 3):
+            raise ValueError(f"render_qpos needs qpos [{m.nq}] and mocap_pos [{m.nmocap}, 3], "
+                             f"got {qpos.shape} and {mocap_pos.shape}")
+        data = self._data0.replace(qpos=jnp.asarray(qpos, jnp.float32),
+                                   mocap_pos=jnp.asarray(mocap_pos, jnp.float32))
+        data = mjx.kinematics(self.world_model(data), data)
+        return self.observe(data)["image"]
 
     # ----------------------------------------------------------------------------- API
     def reset(self, key: jax.Array, door_type: Any) -> State:
@@ -391,8 +348,9 @@ class DoorEnv:
         m = self.world_model(state.data)
         ctrl = jnp.clip(action.astype(jnp.float32), self._low, self._high)
         data = state.data.replace(ctrl=ctrl)
-        data = jax.lax.fori_loop(0, self.config.substeps, lambda _, d: self._substep(m, d), data,
-                                 unroll=self.config.substep_unroll)
+        phys = self.config.physics
+        data = jax.lax.fori_loop(0, phys.substeps, lambda _, d: self._substep(m, d), data,
+                                 unroll=phys.substep_unroll)
         # mjx.step leaves kinematics at the pre-integration state; refresh for obs and grasp.
         data = mjx.kinematics(m, data)
         grasped = self.grasp_rule(data, state.info["grasped"])

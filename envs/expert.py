@@ -8,7 +8,10 @@ gripper. Phases (durations drawn from the plan key):
   reach     straight line from the pre-grasp point to the handle
   close     gripper closes on the handle (the env's grasp rule then engages the connect)
   open      the handle follows the mechanism's path: an arc away (push), an arc towards (pull)
-            or a line sideways (slide), to `target_opening` of the joint's travel
+            or a line sideways (slide), to `target_opening` of the joint's travel, along
+            `opening_profile`: "min_jerk" (every phase's profile, s = 10a^3 - 15a^4 + 6a^5 of
+            the phase's elapsed fraction a; the door starts slowly) or "sharp" (s = a, constant
+            speed from the first open step: the door types' motions part right after the grasp)
   hold      keep the final pose
 
 The approach, reach and close depend only on the key, never on the door type, so the three
@@ -28,6 +31,7 @@ import numpy as np
 from envs.door import DOOR_TYPES, DoorEnv
 
 FINGER_OPEN = 0.04
+OPENING_PROFILES: tuple[str, ...] = ("min_jerk", "sharp")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +44,12 @@ class ExpertConfig:
     open_steps: tuple[int, int] = (20, 27)
     pregrasp_distance: float = 0.08  # metres in front of the handle, along the approach ray
     target_opening: float = 0.7  # fraction of the free joint's travel reached at the end
+    opening_profile: str = "min_jerk"  # "min_jerk" | "sharp" (module docstring)
+
+    def __post_init__(self):
+        if self.opening_profile not in OPENING_PROFILES:
+            raise ValueError(f"opening_profile must be one of {OPENING_PROFILES}, got "
+                             f"{self.opening_profile!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +80,10 @@ class DoorGeometry:
 
 def arm_geometry(env: DoorEnv) -> ArmGeometry:
     m = env.mj_model
-    body = lambda n: m.body_pos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)]
+
+    def body(n):
+        return m.body_pos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)]
+
     grip = m.site_pos[env.grip_site]
     return ArmGeometry(shoulder_height=float(body("turret")[2] + body("upper_arm")[2]),
                        upper=float(body("forearm")[0]), fore=float(body("hand")[0]),
@@ -135,7 +148,10 @@ def handle_position(door: DoorGeometry, frame_pos: jax.Array, door_type: jax.Arr
 def sample_plan(key: jax.Array, cfg: ExpertConfig) -> dict[str, jax.Array]:
     """Phase end times (int32 [] each, exclusive, in control steps) from the key."""
     ka, kr, ko = jax.random.split(key, 3)
-    rand = lambda k, lohi: jax.random.randint(k, (), lohi[0], lohi[1])
+
+    def rand(k, lohi):
+        return jax.random.randint(k, (), lohi[0], lohi[1])
+
     t_approach = rand(ka, cfg.approach_steps)
     t_reach = t_approach + rand(kr, cfg.reach_steps)
     t_close = t_reach + cfg.close_steps
@@ -155,8 +171,11 @@ def expert_action(arm: ArmGeometry, door: DoorGeometry, cfg: ExpertConfig,
 
     start: measured joints [5] at reset; frame_pos: door frame position [3].
     """
+    def elapsed(t0, t1):
+        return (t + 1 - t0) / jnp.maximum(t1 - t0, 1)
+
     def progress(t0, t1):
-        return _min_jerk((t + 1 - t0) / jnp.maximum(t1 - t0, 1))
+        return _min_jerk(elapsed(t0, t1))
 
     handle0 = handle_position(door, frame_pos, door_type, 0.0)  # same for every type
     radial = handle0[:2] / jnp.linalg.norm(handle0[:2])
@@ -165,7 +184,10 @@ def expert_action(arm: ArmGeometry, door: DoorGeometry, cfg: ExpertConfig,
     q_pre = inverse_kinematics(arm, pregrasp)
     q_approach = start[:4] + progress(0, plan["approach"]) * (q_pre - start[:4])
     p_reach = pregrasp + progress(plan["approach"], plan["reach"]) * (handle0 - pregrasp)
-    s_open = cfg.target_opening * progress(plan["close"], plan["open"])
+    if cfg.opening_profile == "sharp":
+        s_open = cfg.target_opening * jnp.clip(elapsed(plan["close"], plan["open"]), 0.0, 1.0)
+    else:
+        s_open = cfg.target_opening * progress(plan["close"], plan["open"])
     p_open = handle_position(door, frame_pos, door_type, s_open)
 
     in_approach = t < plan["approach"]

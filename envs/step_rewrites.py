@@ -27,7 +27,7 @@ Nested `jit`s are inlined so that the targets inside them are reached.
 from __future__ import annotations
 
 import contextlib
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -114,13 +114,13 @@ class _Rewriter:
         def read(v):
             return v.val if isinstance(v, jex_core.Literal) else env[v]
 
-        for v, x in zip(jaxpr.constvars, consts):
+        for v, x in zip(jaxpr.constvars, consts, strict=True):
             env[v] = x
-        for v, x in zip(jaxpr.invars, args):
+        for v, x in zip(jaxpr.invars, args, strict=True):
             env[v] = x
         for eqn in jaxpr.eqns:
             outvals = self.eqn(eqn, [read(v) for v in eqn.invars])
-            for v, x in zip(eqn.outvars, outvals):
+            for v, x in zip(eqn.outvars, outvals, strict=True):
                 if not isinstance(v, jex_core.DropVar):
                     env[v] = x
         return [read(v) for v in jaxpr.outvars]
@@ -154,14 +154,19 @@ class _Rewriter:
         nc, nb = params["cond_nconsts"], params["body_nconsts"]
         cond_consts, body_consts, init = invals[:nc], invals[nc:nc + nb], invals[nc + nb:]
         cond_j, body_j = params["cond_jaxpr"], params["body_jaxpr"]
-        cond = lambda c: self.eval(cond_j.jaxpr, cond_j.consts, [*cond_consts, *c])[0]
-        body = lambda c: self.eval(body_j.jaxpr, body_j.consts, [*body_consts, *c])
+
+        def cond(c):
+            return self.eval(cond_j.jaxpr, cond_j.consts, [*cond_consts, *c])[0]
+
+        def body(c):
+            return self.eval(body_j.jaxpr, body_j.consts, [*body_consts, *c])
+
         if self.while_trips is None:
             return jax.lax.while_loop(cond, body, list(init))
 
         def trip(_, carry):
             go, new = cond(carry), body(carry)
-            return [jnp.where(go, n, c) for n, c in zip(new, carry)]
+            return [jnp.where(go, n, c) for n, c in zip(new, carry, strict=True)]
 
         return jax.lax.fori_loop(0, self.while_trips, trip, list(init))
 

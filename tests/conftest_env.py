@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 
 from envs import expert as expert_lib
+from envs import mjc_reference
 from envs.door import DoorConfig, DoorEnv, rollout_actions
 
 IMAGE_SIZE = 16
@@ -32,6 +33,13 @@ def expert_demos() -> dict[str, np.ndarray]:
 
 
 @functools.cache
+def sharp_demos() -> dict[str, np.ndarray]:
+    """The same demos (same keys) with the expert's "sharp" opening profile."""
+    cfg = expert_lib.ExpertConfig(opening_profile="sharp")
+    return expert_lib.make_demos(small_env(), jax.random.PRNGKey(SEED), PER_TYPE, cfg)
+
+
+@functools.cache
 def batched_replay():
     """jit(vmap(rollout_actions)) over (reset_keys [B,2], door_type [B], actions [B,T,J])."""
     env = small_env()
@@ -40,8 +48,9 @@ def batched_replay():
 
 def c_rollout(env: DoorEnv, reset_key: np.ndarray, door_type: int, actions: np.ndarray,
               mocap_pos: np.ndarray, qpos0: np.ndarray) -> dict[str, np.ndarray]:
-    """Reference: MuJoCo C (float64 mj_step; DoorEnv.step_mujoco, the grasp rule in numpy)
-    stepped in a plain Python loop. Returns qpos [T, nq] observed before each action, grasped [T]."""
+    """Reference: MuJoCo C (float64 mj_step; mjc_reference.step_mujoco, the grasp rule in
+    numpy) stepped in a plain Python loop. Returns qpos [T, nq] observed before each action,
+    grasped [T]."""
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = qpos0
@@ -56,7 +65,7 @@ def c_rollout(env: DoorEnv, reset_key: np.ndarray, door_type: int, actions: np.n
     for a in actions:
         qpos.append(d.qpos.copy())
         flags.append(grasped)
-        grasped = env.step_mujoco(d, a, grasped)
+        grasped = mjc_reference.step_mujoco(env, d, a, grasped)
     return {"qpos": np.array(qpos), "grasped": np.array(flags)}
 
 

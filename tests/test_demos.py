@@ -7,8 +7,16 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest_env import (
+    IMAGE_SIZE,
+    PER_TYPE,
+    SEED,
+    batched_replay,
+    expert_demos,
+    sharp_demos,
+    small_env,
+)
 
-from conftest_env import IMAGE_SIZE, PER_TYPE, SEED, batched_replay, expert_demos, small_env
 from envs import expert as expert_lib
 from fsrnn_jax import dataset as dataset_lib
 
@@ -67,6 +75,39 @@ def test_approach_and_grasp_identical_across_types():
         # ...and they diverge once the handle is held.
         a = demos["actions"][rows, -1]
         assert np.abs(a[0] - a[1]).max() > 0.05 and np.abs(a[0] - a[2]).max() > 0.05
+
+
+def _type_spread(demos: dict, lag: int) -> np.ndarray:
+    """Per key: the largest joint difference [PER_TYPE] between two door types, `lag` steps
+    after the first grasped step (the same step for every type of a key)."""
+    grasp_t = demos["grasped"].argmax(axis=1)
+    out = []
+    for i in range(PER_TYPE):
+        rows = [k * PER_TYPE + i for k in range(3)]
+        j = demos["joints"][rows, grasp_t[rows[0]] + lag]
+        out.append(max(np.abs(j[a] - j[b]).max() for a in range(3) for b in range(a + 1, 3)))
+    return np.asarray(out)
+
+
+def test_sharp_opening_profile_parts_the_types_right_after_the_grasp():
+    smooth, sharp = expert_demos(), sharp_demos()
+    assert np.all(sharp["success"] == 1), expert_lib.summarize(sharp)
+    grasp_t = sharp["grasped"].argmax(axis=1)
+    np.testing.assert_array_equal(grasp_t, smooth["grasped"].argmax(axis=1))
+    for i in range(PER_TYPE):
+        rows = [k * PER_TYPE + i for k in range(3)]
+        t = grasp_t[rows[0]]
+        assert len(set(grasp_t[rows])) == 1 and t > 5
+        for r in rows:  # the approach: the same across types, and the same as min-jerk's
+            np.testing.assert_array_equal(sharp["actions"][r, :t], sharp["actions"][rows[0], :t])
+            np.testing.assert_array_equal(sharp["actions"][r, :t], smooth["actions"][r, :t])
+            np.testing.assert_allclose(sharp["joints"][r, :t + 1],
+                                       sharp["joints"][rows[0], :t + 1], atol=1e-5)
+    spread_sharp, spread_smooth = _type_spread(sharp, 2), _type_spread(smooth, 2)
+    assert np.all(spread_sharp > 0.02) and np.all(spread_sharp > 5 * spread_smooth), (
+        spread_sharp, spread_smooth)
+    with pytest.raises(ValueError, match="opening_profile must be one of"):
+        expert_lib.ExpertConfig(opening_profile="linear")
 
 
 def test_timing_varies_with_the_key():

@@ -1,12 +1,15 @@
 """Door world physics and observations: MJX against MuJoCo C, locks, grasp, images, errors."""
 import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest_env import c_rollout, cross_replay, expert_demos, small_env
+
+from envs import mjc_reference
 from envs.door import DoorConfig, DoorEnv, door_type_index
+from envs.physics import PhysicsConfig
 
 
 @pytest.fixture(scope="module")
@@ -27,15 +30,28 @@ def test_properties(env):
 
 def test_config_roundtrip_through_json():
     import json
-    cfg = DoorConfig(image_size=24, substeps=5)
-    assert DoorConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    cfg = DoorConfig(image_size=24, physics=PhysicsConfig(substeps=5, solver_loop="fixed"))
+    d = json.loads(json.dumps(cfg.to_dict()))
+    assert d["physics"]["substeps"] == 5 and "substeps" not in d
+    assert DoorConfig.from_dict(d) == cfg
+    assert cfg.timestep == cfg.control_dt / 5 and cfg.substeps == 5
+    # the flat layout of files written before the physics knobs were nested reads the same
+    flat = {k: v for k, v in d.items() if k != "physics"} | d["physics"]
+    assert DoorConfig.from_dict(flat) == cfg
+
+
+@pytest.mark.parametrize("field, bad", [("substeps", 0), ("substep_unroll", 1.5),
+                                        ("solver_iterations", True), ("ls_iterations", -1)])
+def test_bad_physics_config_raises(field, bad):
+    with pytest.raises(ValueError, match=f"PhysicsConfig.{field} must be an int >= 1"):
+        PhysicsConfig(**{field: bad})
 
 
 def test_unknown_door_type_raises(env):
     key = jax.random.PRNGKey(0)
     for bad in ("revolving", 3, -1, 1.5):
         with pytest.raises(ValueError, match="push"):
-            jax.eval_shape(lambda k: env.reset(k, bad), key)
+            jax.eval_shape(lambda k, bad=bad: env.reset(k, bad), key)
     assert int(door_type_index("slide")) == 2 and int(door_type_index(np.int64(1))) == 1
 
 
@@ -82,7 +98,7 @@ def test_mjx_matches_mujoco_c_on_blocked_door(env):
                     np.asarray(state.data.mocap_pos), np.asarray(state.data.qpos))
     np.testing.assert_allclose(rep["qpos"][3 * demo + k], ref["qpos"], atol=5e-3)
     # the C copy of the reset state (used by the benchmark's C loops): same locks and pose
-    d = env.mujoco_data(state.data)
+    d = mjc_reference.mujoco_data(env, state.data)
     assert [bool(d.eq_active[lock]) for lock in env.lock_ids] == [j != k for j in range(3)]
     assert not d.eq_active[env.grasp_id]
     np.testing.assert_array_equal(d.qpos, np.asarray(state.data.qpos))
@@ -166,12 +182,33 @@ def test_render_shape_and_content_at_other_size():
 
 def test_unrolled_substeps_give_the_same_physics():
     """substep_unroll only changes the loop's shape: the state after a step is the same."""
-    cfg = DoorConfig(render=False, substeps=2)  # unroll 2 compiles two substep bodies, not 4
+    phys = PhysicsConfig(substeps=2)  # unroll 2 compiles two substep bodies, not 4
+    cfg = DoorConfig(render=False, physics=phys)
     action = jnp.asarray([0.1, 0.7, -1.7, 0.9, 0.01])
     out = []
     for unroll in (1, 2):
-        env = DoorEnv(dataclasses.replace(cfg, substep_unroll=unroll))
-        state = jax.jit(lambda k: env.step(env.reset(k, 1), action))(jax.random.PRNGKey(0))
+        env = DoorEnv(DoorConfig(render=False,
+                                 physics=dataclasses.replace(phys, substep_unroll=unroll)))
+        state = jax.jit(lambda k, env=env: env.step(env.reset(k, 1), action))(
+            jax.random.PRNGKey(0))
         out.append(np.asarray(state.data.qpos))
     np.testing.assert_allclose(out[0], out[1], atol=1e-6)
-    assert np.abs(out[0] - np.asarray(DoorEnv(cfg).reset(jax.random.PRNGKey(0), 1).data.qpos)).max() > 1e-3
+    start = DoorEnv(cfg).reset(jax.random.PRNGKey(0), 1).data.qpos
+    assert np.abs(out[0] - np.asarray(start)).max() > 1e-3
+
+
+def test_render_qpos_gives_the_recorded_frames(env):
+    """A demo's own frames from its replayed qpos and door placement alone (kinematics and the
+    one-pass camera; the episode drew them with the split camera after each step)."""
+    demos, rep = expert_demos(), cross_replay()
+    demo = 4  # a slide demo: the door moves in the frame
+    k = int(demos["door_type"][demo])
+    mocap = jax.jit(env.initial_data)(jnp.asarray(demos["reset_keys"][demo]), k).mocap_pos
+    render = jax.jit(jax.vmap(env.render_qpos, in_axes=(0, None)))
+    frames = np.asarray(render(jnp.asarray(rep["qpos"][3 * demo + k]), mocap))
+    assert frames.shape == demos["images"][demo].shape and frames.dtype == np.uint8
+    diff = np.abs(frames.astype(int) - demos["images"][demo])
+    assert diff.max() <= 1, diff.max()
+    assert np.abs(demos["images"][demo][-1].astype(int) - demos["images"][demo][0]).max() > 50
+    with pytest.raises(ValueError, match="render_qpos needs qpos"):
+        env.render_qpos(jnp.zeros(3), mocap)

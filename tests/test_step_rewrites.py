@@ -5,9 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest_env import expert_demos
-from envs.door import DoorConfig, DoorEnv, resolve_linalg, rollout_actions
+
+from envs.door import DoorConfig, DoorEnv, rollout_actions
+from envs.physics import PhysicsConfig, resolve_linalg
 from envs.step_rewrites import count_primitives, count_while_loops, fixed_trip_loops, rewrite
 
 TOL = 1e-6
@@ -125,8 +126,9 @@ def test_door_physics_with_both_rewrites_matches_mjx_as_it_is():
     actions = jnp.asarray(demos["actions"][[0, 0]])
     out = {}
     for loop, linalg in (("while", "library"), ("fixed", "unrolled")):
-        env = DoorEnv(DoorConfig(image_size=16, render=False, solver_loop=loop, linalg=linalg))
-        replay = jax.jit(jax.vmap(lambda k, d, a: rollout_actions(env, k, d, a)))
+        phys = PhysicsConfig(solver_loop=loop, linalg=linalg)
+        env = DoorEnv(DoorConfig(image_size=16, render=False, physics=phys))
+        replay = jax.jit(jax.vmap(lambda k, d, a, env=env: rollout_actions(env, k, d, a)))
         out[loop] = jax.device_get(replay(keys, types, actions))
     counts = count_primitives(env.step, env.reset(jax.random.PRNGKey(0), 0),
                               jnp.zeros(env.action_size))
@@ -139,9 +141,9 @@ def test_door_physics_with_both_rewrites_matches_mjx_as_it_is():
     np.testing.assert_array_equal(out["fixed"]["grasped"], base["grasped"])
     np.testing.assert_array_equal(out["fixed"]["success"], base["success"])
     with pytest.raises(ValueError, match="solver_loop must be one of"):
-        DoorEnv(dataclasses.replace(env.config, solver_loop="scan"))
+        dataclasses.replace(env.config.physics, solver_loop="scan")
     with pytest.raises(ValueError, match="linalg must be one of"):
-        DoorEnv(dataclasses.replace(env.config, linalg="cusolver"))
+        dataclasses.replace(env.config.physics, linalg="cusolver")
 
 
 def test_auto_linalg_is_the_library_on_the_cpu_and_unrolled_elsewhere():
@@ -149,7 +151,7 @@ def test_auto_linalg_is_the_library_on_the_cpu_and_unrolled_elsewhere():
     assert resolve_linalg("auto", "gpu") == "unrolled"
     assert resolve_linalg("library", "gpu") == "library"
     assert resolve_linalg("unrolled", "cpu") == "unrolled"
-    assert DoorConfig().linalg == "auto"
+    assert DoorConfig().physics.linalg == "auto"
     assert resolve_linalg("auto") == ("library" if jax.default_backend() == "cpu" else "unrolled")
     with pytest.raises(ValueError, match="linalg must be one of"):
         resolve_linalg("fused", "cpu")
