@@ -1,20 +1,21 @@
 """Batch-1 latency under build variants: which lever moves a control step's wall time.
 
 At batch 1 a GPU control step is bound by the number of tiny kernels and host round trips, not
-FLOPs (experiments/profile_step.py shows which), so the levers are how XLA runs loops (CUDA-graph
+FLOPs (benchmarks/profile_step.py shows which), so the levers are how XLA runs loops (CUDA-graph
 command buffers, incl. conditional nodes for while loops), how many loop trips the program has
 (unrolling the physics substeps), whether a loop waits on the host for its predicate (the
 solver's convergence loop, `--solver-loop fixed`) and whether the physics' 8x8 factorisations are
 library calls or fused code (`--linalg unrolled`). XLA reads its flags once per process, so each
-variant runs `experiments.bench --sections physics,latency --batches 1` in its own subprocess
+variant runs `benchmarks --sections physics,latency --batches 1` in its own subprocess
 (no persistent cache: a cached executable could come from another variant's flags) and the rows
 are collected into one table.
 
-    python -m experiments.latency_probe [--variants default,unroll10,...] [--sections physics]
+    python -m benchmarks.latency_probe [--variants default,unroll10,...] [--sections physics]
         [--json FILE]
+    python -m benchmarks.latency_probe --table FILE.json [FILE2.json ...] [--out BENCHMARKS.md]
 
-Physics and latency for three variants take ~10 min on a GPU, mostly compiles; physics alone
-is a fraction of that.
+Each variant's physics and latency rows are mostly compile time; physics alone is a fraction
+of it.
 """
 from __future__ import annotations
 
@@ -26,12 +27,11 @@ import sys
 import tempfile
 import time
 
-from experiments.bench import LATENCY_KINDS  # the row names summary_line reads
+from benchmarks import latency, physics, report
 
 _CMDBUF_LOOPS = ("--xla_gpu_enable_command_buffer="
                  "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL")
-# "default" is MJX as it is (library linalg: DoorConfig's default before change 5a; names kept
-# so that earlier probe JSONs read the same).
+# "default" is MJX as it is (library linalg; the names are those of the saved probe JSONs).
 VARIANTS = {  # name -> (extra XLA_FLAGS, --substep-unroll, --solver-loop, --linalg)
     "default": ("", 1, "while", "library"),
     "no_command_buffers": ("--xla_gpu_enable_command_buffer=", 1, "while", "library"),
@@ -50,7 +50,7 @@ def run_variant(name: str, timeout: float, sections: str = "physics,latency") ->
     env["XLA_FLAGS"] = " ".join(f for f in (env.get("XLA_FLAGS", ""), flags) if f)
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "b.json")
-        cmd = [sys.executable, "-m", "experiments.bench", "--sections", sections,
+        cmd = [sys.executable, "-m", "benchmarks", "--sections", sections,
                "--batches", "1", "--cache", "", "--substep-unroll", str(unroll),
                "--solver-loop", solver_loop, "--linalg", linalg,
                "--out", os.path.join(tmp, "b.md"), "--json", out]
@@ -72,12 +72,12 @@ def run_variant(name: str, timeout: float, sections: str = "physics,latency") ->
 
 def summary_line(res: dict) -> str:
     by = {r["section"]: r for r in res["rows"]}
-    phys = by.get("physics (MJX)")
+    phys = by.get(physics.LABEL)
     cells = [f"{res['variant']:<30}", f"rc={res['rc']}", f"{res['wall_s']:>6.1f} s"]
     if phys:
         cells.append(f"physics {phys['ms_per_control_step']:.2f} ms/ctrl "
                      f"(c {phys['compile_s']:.0f} s)")
-    for kind in LATENCY_KINDS:
+    for kind in latency.KINDS:
         for m in ("srnn", "fsrnn"):
             r = by.get(f"{kind} ({m})")
             if r:
@@ -88,6 +88,26 @@ def summary_line(res: dict) -> str:
     return " | ".join(cells)
 
 
+def markdown_table(results: list[dict]) -> str:
+    """One line per variant: its build, physics ms per control step and the latency rows."""
+    kinds = [(k, m) for k in latency.KINDS for m in latency.MODELS]
+    head = ["variant", "XLA_FLAGS", "substep unroll", "solver loop", "linalg",
+            "physics ms/ctrl step", *(f"{k.replace(' latency', '')} {m} ms" for k, m in kinds),
+            "exit"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for res in results:
+        by = {r["section"]: r for r in res["rows"]}
+        phys = by.get(physics.LABEL)
+        cells = [res["variant"], res["xla_flags"].replace("--xla_gpu_", "") or "-",
+                 str(res["substep_unroll"]), res.get("solver_loop", "while"),
+                 res.get("linalg", "library"),
+                 f"{phys['ms_per_control_step']:.2f}" if phys else "n/a"]
+        cells += [f"{by[f'{k} ({m})']['rate']:.2f}" if f"{k} ({m})" in by else "n/a"
+                  for k, m in kinds]
+        lines.append("| " + " | ".join(cells + [str(res["rc"])]) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--variants", default="default,unrolled_linalg,fixed_solver+unrolled_linalg")
@@ -96,7 +116,27 @@ def main(argv=None):
     p.add_argument("--sections", default="physics,latency",
                    help="bench sections per variant (physics alone compiles in a fraction of "
                    "the time)")
+    p.add_argument("--table", nargs="+", default=None, metavar="JSON", help="only print a "
+                   "markdown table of probe results saved by --json, measuring nothing")
+    p.add_argument("--out", default=None, help="with --table: also write it into this Markdown "
+                   "file (its latency-probe block, replaced if present)")
+    p.add_argument("--note", action="append", default=[], help="with --out: a line under the "
+                   "table's heading (card, date)")
     args = p.parse_args(argv)
+    if args.table:
+        results = []
+        for path in args.table:
+            with open(path) as f:
+                results += json.load(f)
+        table = markdown_table(results)
+        print(table)
+        if args.out:
+            report.write_block(args.out, "latency-probe", "\n".join([
+                "## Batch-1 build variants", "",
+                f"`python -m benchmarks.latency_probe --table {' '.join(args.table)}`", "",
+                *[f"- {n}" for n in args.note], *([""] if args.note else []),
+                table]))
+        return
     names = args.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:

@@ -2,28 +2,29 @@
 
 Runs one of four programs under the JAX profiler and reads the trace back with
 `jax.profiler.ProfileData`:
-- `--target physics` (default): bench's physics rollout, `steps` control steps of the door scene
-  in one jitted scan, camera off;
+- `--target physics` (default): the benchmark's physics rollout, `steps` control steps of the
+  door scene in one jitted scan, camera off;
 - `--target replay`: physics alone (camera off) stepping the actions `--model` takes in the
   fused target's episodes, from the same start states: the physics share of those steps
-  (bench's physics rows step a fixed sweep instead, and the solver's work depends on the
+  (the physics rows step a fixed sweep instead, and the solver's work depends on the
   motion);
 - `--target fused`: the fused closed loop (camera + encoder + cell + foresight + physics) of a
   randomly initialised `--model`, `steps` control steps in one scan;
 - `--target stepper`: the same control step called `steps` times from Python through
-  `closed_loop.make_stepper` (packed state), each call synchronised: the bench's
+  `closed_loop.make_stepper` (packed state), each call synchronised: the benchmark's
   "control-step latency, packed state" row. Against `fused` at batch 1 it says whether the
   per-call step's extra time is kernels or host gaps.
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
 device was busy (union of kernel intervals) and so the time it sat idle between launches. When
 busy << wall the step waits on the host (launch gaps, loop predicates) and the levers are CUDA
-graphs and loops without host round trips; when busy ~ wall (the door scene at batch 1 on an
-H100, BENCHMARKS.md) only fewer or cheaper kernels help.
+graphs and loops without host round trips; when busy ~ wall (BENCHMARKS.md) only fewer or
+cheaper kernels help.
 
-    python -m experiments.profile_step [--target physics|replay|fused|stepper] [--model fsrnn]
+    python -m benchmarks.profile_step [--target physics|replay|fused|stepper] [--model fsrnn]
         [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled] [--substep-unroll N]
-        [--substeps N] [--jsonl FILE] [--trace-dir DIR] [--table FILE]
+        [--substeps N] [--jsonl FILE] [--trace-dir DIR]
+    python -m benchmarks.profile_step --table FILE.jsonl [FILE2.jsonl ...] [--out BENCHMARKS.md]
 
 XLA_FLAGS from the environment apply, so the same command A/Bs command-buffer flags. On a CPU
 there is no device plane in the trace; the script says so and reports the wall time only.
@@ -42,8 +43,9 @@ import time
 import jax
 import numpy as np
 
-from envs.door import LINALG, SOLVER_LOOPS, DoorConfig, DoorEnv, rollout_actions
-from experiments import bench
+from benchmarks import report, workloads
+from envs.door import DoorConfig, DoorEnv, rollout_actions
+from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig
 from fsrnn_jax import closed_loop
 
 TARGETS = ("physics", "replay", "fused", "stepper")
@@ -124,22 +126,19 @@ def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
     call (stepper)."""
     t0 = time.perf_counter()
     if target == "physics":
-        states = bench.reset_batch(env, batch)
-        compiled = bench.physics_rollout(env, steps).lower(states).compile()
+        states = workloads.reset_batch(env, batch)
+        compiled = workloads.physics_rollout(env, steps).lower(states).compile()
         return (lambda: jax.block_until_ready(compiled(states))), time.perf_counter() - t0
-    spec, params = bench.random_policy(env, model)
-    keys = jax.random.split(jax.random.PRNGKey(1), batch)
-    types = jax.numpy.arange(batch, dtype=jax.numpy.int32) % 3
+    spec, params = workloads.random_policy(env, model)
+    keys, types = workloads.episode_inputs(batch)
     if target == "replay":
         args = (keys, types, policy_actions(env, spec, params, keys, types, steps))
         t0 = time.perf_counter()
         compiled = replay_rollout(env).lower(*args).compile()
         return (lambda: jax.block_until_ready(compiled(*args))), time.perf_counter() - t0
     if target == "fused":
-        fn = closed_loop.make_evaluator(env, spec, steps, devices=1)
-        compiled = fn.lower(params, keys, types).compile()
-        args = fn._place(params, keys, types)[0]
-        return (lambda: jax.block_until_ready(compiled(*args))), time.perf_counter() - t0
+        fn = closed_loop.make_evaluator(env, spec, steps, devices=1).compile(params, keys, types)
+        return (lambda: jax.block_until_ready(fn(params, keys, types))), time.perf_counter() - t0
     if batch != 1:
         raise ValueError(f"--target stepper runs one episode: --batch must be 1, got {batch}")
     stepper = closed_loop.make_stepper(env, spec)
@@ -154,21 +153,23 @@ def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
 
 
 def markdown_table(results: list[dict]) -> str:
-    """One row per profiled variant (as written by --jsonl), for BENCHMARKS.md."""
+    """One row per profiled variant (as written by --jsonl)."""
     head = ("| device | target | batch | substeps | solver loop | linalg | substep unroll | "
             "XLA_FLAGS | compile s | wall ms/ctrl step | kernels/step | D2H copies/step | "
             "busy ms | idle ms |")
     lines = [head, "| " + " | ".join(["---"] * (head.count("|") - 1)) + " |"]
+    def num(r, k, f):
+        return f.format(r[k]) if k in r else "n/a"
+
     for r in results:
-        num = lambda k, f: f.format(r[k]) if k in r else "n/a"
         target = " ".join(filter(None, (r.get("target", "physics"), r.get("model"))))
         lines.append(
             f"| {r['device']} | {target} | {r['batch']} | {r.get('substeps', 10)} "
             f"| {r['solver_loop']} | {r.get('linalg', 'library')} | {r['substep_unroll']} "
             f"| {r['xla_flags'].replace('--xla_gpu_', '') or '-'} "
             f"| {r['compile_s']:.0f} | {r['wall_ms_per_step']:.3f} "
-            f"| {num('kernels_per_step', '{:.0f}')} | {num('d2h_copies_per_step', '{:.1f}')} "
-            f"| {num('busy_ms_per_step', '{:.3f}')} | {num('idle_ms_per_step', '{:.3f}')} |")
+            f"| {num(r, 'kernels_per_step', '{:.0f}')} | {num(r, 'd2h_copies_per_step', '{:.1f}')} "
+            f"| {num(r, 'busy_ms_per_step', '{:.3f}')} | {num(r, 'idle_ms_per_step', '{:.3f}')} |")
     return "\n".join(lines)
 
 
@@ -180,24 +181,43 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--steps", type=int, default=20, help="control steps per rollout")
     p.add_argument("--calls", type=int, default=3, help="profiled rollouts")
-    p.add_argument("--solver-loop", default="while", choices=SOLVER_LOOPS)
-    p.add_argument("--linalg", default="auto", choices=LINALG)
-    p.add_argument("--substep-unroll", type=int, default=1)
-    p.add_argument("--substeps", type=int, default=DoorConfig.substeps)
+    phys = PhysicsConfig()
+    p.add_argument("--solver-loop", default=phys.solver_loop, choices=SOLVER_LOOPS)
+    p.add_argument("--linalg", default=phys.linalg, choices=LINALG)
+    p.add_argument("--substep-unroll", type=int, default=phys.substep_unroll)
+    p.add_argument("--substeps", type=int, default=phys.substeps)
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
     p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
-    p.add_argument("--table", default=None, metavar="JSONL", help="only print a markdown table "
-                   "of the results in this file (written by --jsonl), measuring nothing")
+    p.add_argument("--table", nargs="+", default=None, metavar="JSONL", help="only print a "
+                   "markdown table of the results in these files (written by --jsonl), "
+                   "measuring nothing")
+    p.add_argument("--out", default=None, help="with --table: also write the table into this "
+                   "Markdown file (its profile block, replaced if present)")
+    p.add_argument("--note", action="append", default=[], help="with --out: a line under the "
+                   "table's heading (card, date)")
     args = p.parse_args(argv)
     if args.table:
-        with open(args.table) as f:
-            print(markdown_table([json.loads(line) for line in f if line.strip()]))
+        results = []
+        for path in args.table:
+            with open(path) as f:
+                results += [json.loads(line) for line in f if line.strip()]
+        table = markdown_table(results)
+        print(table)
+        if args.out:
+            report.write_block(args.out, "profile", "\n".join([
+                "## Profile of one control step", "",
+                f"`python -m benchmarks.profile_step --table {' '.join(args.table)}`", "",
+                *[f"- {n}" for n in args.note], *([""] if args.note else []),
+                table]))
         return
-    if min(args.batch, args.steps, args.calls, args.substep_unroll, args.substeps) < 1:
-        p.error("--batch, --steps, --calls, --substeps and --substep-unroll must be >= 1")
-    cfg = DoorConfig(render=args.target in ("fused", "stepper"), solver_loop=args.solver_loop,
-                     linalg=args.linalg, substep_unroll=args.substep_unroll,
-                     substeps=args.substeps)
+    if min(args.batch, args.steps, args.calls) < 1:
+        p.error("--batch, --steps and --calls must be >= 1")
+    try:
+        cfg = DoorConfig(render=args.target in ("fused", "stepper"), physics=PhysicsConfig(
+            substeps=args.substeps, substep_unroll=args.substep_unroll,
+            solver_loop=args.solver_loop, linalg=args.linalg))
+    except ValueError as e:
+        p.error(str(e))
     env = DoorEnv(cfg)
     try:
         run, compile_s = program(args.target, env, args.batch, args.steps, args.model)
@@ -224,7 +244,7 @@ def main(argv=None):
                substep_unroll=args.substep_unroll,
                xla_flags=os.environ.get("XLA_FLAGS", ""),
                compile_s=round(compile_s, 1), wall_ms_per_step=wall_ms,
-               substeps=cfg.substeps)
+               substeps=cfg.physics.substeps)
     if events:
         res.update(summarize(events, args.calls, args.steps))
         res["idle_ms_per_step"] = wall_ms - res["busy_ms_per_step"]

@@ -1,5 +1,6 @@
 """The benchmark's reference camera (MuJoCo C mj_multiRay + shared shading) against the JAX
-camera, and the table plumbing of experiments/bench.py (no timing here)."""
+camera, and the plumbing of the benchmarks package: config, derived rows, merged runs, tables
+(no timing here)."""
 import json
 
 import jax
@@ -7,9 +8,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest_env import expert_demos, small_env
 from mujoco import mjx
 
-from conftest_env import expert_demos, small_env
 from envs import camera as camera_lib
 
 
@@ -54,9 +55,8 @@ def test_mujoco_c_camera_equals_jax_camera():
     assert n_checked == 3
 
 
-def test_ratio_and_breakdown_rows_and_markdown(tmp_path):
-    from experiments import bench
-    rows = [
+def _rows():
+    return [
         dict(section="physics (MJX)", batch=1, rate=1, unit="physics steps/s", extra="",
              compile_s=0, ms_per_control_step=2.0),
         dict(section="fused closed loop (fsrnn)", batch=1, rate=1, unit="control steps/s",
@@ -67,64 +67,109 @@ def test_ratio_and_breakdown_rows_and_markdown(tmp_path):
              unit="control steps/s", extra="", compile_s=0, episodes_per_s=0.01,
              model="fsrnn"),
         dict(section="control-step latency (srnn)", batch=1, rate=1.0, unit="ms median",
-             extra="", compile_s=0, model="srnn"),
+             extra="p95 1.500 ms over 30 steps", compile_s=0, model="srnn"),
         dict(section="control-step latency (fsrnn)", batch=1, rate=1.2, unit="ms median",
-             extra="", compile_s=0, model="fsrnn"),
+             extra="p95 1.700 ms over 30 steps", compile_s=0, model="fsrnn"),
         dict(section="control-step latency, packed state (srnn)", batch=1, rate=0.5,
              unit="ms median", extra="", compile_s=0, model="srnn"),
         dict(section="control-step latency, packed state (fsrnn)", batch=1, rate=0.7,
              unit="ms median", extra="", compile_s=0, model="fsrnn"),
     ]
-    ratios = {r["section"]: r["rate"] for r in bench.ratio_rows(rows)}
+
+
+def test_ratio_and_breakdown_rows_and_merged_runs():
+    from benchmarks import breakdown, report
+    rows = _rows()
+    ratios = {r["section"]: r["rate"] for r in report.ratio_rows(rows)}
     assert abs(ratios["ratio: fused / reference episodes/s (fsrnn)"] - 200) < 1e-9
     assert abs(ratios["ratio: full loop (fsrnn) / physics-only steps/s"] - 50) < 1e-9
-    assert abs(ratios["ratio: fsrnn / srnn control-step latency (batch 1)"] - 1.2) < 1e-9
-    assert abs(ratios["ratio: fsrnn / srnn control-step latency, packed state (batch 1)"]
+    assert abs(ratios["ratio: fsrnn / srnn control-step latency"] - 1.2) < 1e-9
+    assert abs(ratios["ratio: fsrnn / srnn control-step latency, packed state"]
                - 1.4) < 1e-9  # each kind matched exactly, not by prefix
-    derived = bench.with_derived_rows(rows)  # a run cut short: derive, once
-    meta = dict(device="gpu", date="d", command="c", versions="v", notes=["n"])
-    newer = [dict(rows[0], ms_per_control_step=1.0)]  # a later run re-measured physics only
-    merged, mmeta = bench.merge_runs([dict(meta=meta, rows=derived),
-                                      dict(meta=meta, rows=newer)])
-    mr = {r["section"]: r["rate"] for r in merged}
-    assert abs(mr["ratio: full loop (fsrnn) / physics-only steps/s"] - 25) < 1e-9  # re-derived
-    assert len(merged) == len(derived) and "(run 1) n" in mmeta["notes"]
-    with pytest.raises(ValueError, match="different devices"):
-        bench.merge_runs([dict(meta=meta, rows=rows), dict(meta=dict(meta, device="cpu"),
-                                                           rows=rows)])
-    assert len(bench.with_derived_rows(derived)) == len(derived) > len(rows)
+    derived = report.with_derived_rows(rows)
+    assert len(report.with_derived_rows(derived)) == len(derived) > len(rows)  # derived afresh
     assert {r["section"] for r in derived} >= set(ratios) | {"breakdown: encoder (CAE)"}
-    br = {r["section"]: r for r in bench.breakdown_rows(rows, [1])}
+    br = {r["section"]: r for r in breakdown.derived_rows(rows, [1])}
     assert br["breakdown: encoder (CAE)"]["extra"].startswith("12%")
     assert br["breakdown: physics only (MJX)"]["extra"].startswith("50%")
+    meta = dict(device="gpu", date="d", command="c", versions="v", notes=["n", "shared"])
+    newer = [dict(rows[0], ms_per_control_step=1.0)]  # a later run re-measured physics only
+    merged, mmeta = report.merge_runs([dict(meta=meta, rows=derived),
+                                       dict(meta=dict(meta, notes=["shared"]), rows=newer)])
+    mr = {r["section"]: r["rate"] for r in merged}
+    assert abs(mr["ratio: full loop (fsrnn) / physics-only steps/s"] - 25) < 1e-9  # re-derived
+    assert len(merged) == len(derived)
+    assert "(run 1) n" in mmeta["notes"] and mmeta["notes"].count("shared") == 1
+    assert any(n.startswith("run 2: d, `c`; rows: physics") for n in mmeta["notes"])
+    with pytest.raises(ValueError, match="different devices"):
+        report.merge_runs([dict(meta=meta, rows=rows), dict(meta=dict(meta, device="cpu"),
+                                                            rows=rows)])
+
+
+def test_table_has_a_column_per_batch_and_blocks_are_replaced(tmp_path):
+    from benchmarks import report
+    rows = _rows() + [dict(_rows()[0], batch=64, rate=2000.0, compile_s=3.0)]
+    lines = report.format_table(rows).splitlines()
+    assert lines[0] == "| section | unit | batch 1 | batch 64 | detail | compile s |"
+    assert "| physics (MJX) | physics steps/s | 1 | 2,000 |  | 0.0-3.0 |" in lines
+    assert "| control-step latency (srnn) | ms median | 1.000 (p95 1.500 ms) |  |  | 0.0 |" \
+        in lines
+    assert len(lines) == 2 + len(_rows())  # one line per section
     out = tmp_path / "B.md"
+    out.write_text("# Benchmarks\n\nhand-written page\n")
     meta = {"platform": "cpu", "device": "test", "date": "d", "command": "c", "versions": "v",
             "notes": []}
-    bench.write_markdown(str(out), rows, meta)
-    bench.write_markdown(str(out), rows, meta)  # replaces, does not append
-    bench.write_markdown(str(out), rows, {**meta, "device": "other card"})  # kept side by side
+    report.write_markdown(str(out), rows, meta)
+    report.write_markdown(str(out), rows, meta)  # replaces, does not append
+    report.write_markdown(str(out), rows, {**meta, "device": "other card"})  # side by side
+    report.write_markdown(str(out), rows, meta, label="5 substeps")  # a second table, labelled
     text = out.read_text()
-    assert text.count("<!-- bench:cpu:test -->") == 2 and "| ratio" not in text
+    assert text.startswith("# Benchmarks\n\nhand-written page\n")
+    assert text.count("<!-- bench:cpu:test -->") == 2
     assert text.count("<!-- bench:cpu:other-card -->") == 2
+    assert text.count("<!-- bench:cpu:test:5-substeps -->") == 2
+    assert "## CPU: test, 5 substeps" in text
+
+
+def test_bench_config_validates_and_presets():
+    from benchmarks import config
+    from benchmarks import run as bench_run
+    assert config.preset(quick=True, gpu=False).batches == (1, 16)
+    assert config.preset(quick=False, gpu=True).batches[-1] == 4096
+    cfg = config.preset(quick=False, gpu=False, batches=(2,))
+    assert cfg.batches == (2,) and cfg.eval_steps == cfg.door.eval_steps
+    assert config.door_config(cfg, render=False).render is False and cfg.door.render
+    with pytest.raises(ValueError, match="BenchConfig.reps must be an int >= 1"):
+        config.BenchConfig(reps=0)
+    with pytest.raises(ValueError, match="batches must be ints >= 1"):
+        config.BenchConfig(batches=())
+    for bad in (["--sections", "physics,gpu"], ["--substeps", "0"], ["--batches", "0"]):
+        with pytest.raises(SystemExit):
+            p, args, _ = bench_run.parse_args(bad)
+            bench_run.build_config(p, args)
 
 
 def test_latency_probe_rejects_unknown_variants_and_summarises_rows(capsys):
-    from experiments import latency_probe as lp
+    from benchmarks import latency_probe as lp
     with pytest.raises(SystemExit):
         lp.main(["--variants", "default,nope"])
     assert "unknown variants ['nope']" in capsys.readouterr().err
-    res = dict(variant="unroll10", rc=0, wall_s=12.0, error="", rows=[
-        dict(section="physics (MJX)", ms_per_control_step=2.5, compile_s=13.0),
-        dict(section="policy-only latency (fsrnn)", rate=0.35,
-             extra="p95 0.370 ms over 100 steps")])
+    res = dict(variant="unroll10", xla_flags="", substep_unroll=10, solver_loop="while",
+               linalg="library", rc=0, wall_s=12.0, error="", rows=[
+                   dict(section="physics (MJX)", ms_per_control_step=2.5, compile_s=13.0),
+                   dict(section="policy-only latency (fsrnn)", rate=0.35,
+                        extra="p95 0.370 ms over 100 steps")])
     line = lp.summary_line(res)
     assert "physics 2.50 ms/ctrl" in line and "policy-only fsrnn 0.35 ms (p95 0.370 ms)" in line
+    table = lp.markdown_table([res]).splitlines()
+    assert len(table) == 3 and table[2].startswith("| unroll10 | - | 10 | while | library | 2.50 |")
+    assert table[2].endswith("| n/a | 0.35 | 0 |")
 
 
 def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys):
     """Counts and busy time from a synthetic device trace: 2 calls x 2 steps; overlapping kernels
     count once in the busy time; D2H copies are told apart from other copies."""
-    from experiments import profile_step as ps
+    from benchmarks import profile_step as ps
     events = [("fusion_1", 0, 10), ("fusion_2", 5, 10), ("MemcpyDtoH", 20, 5),
               ("Memcpy HtoD", 30, 5), ("fusion_1", 100, 10), ("MemcpyD2H", 120, 2)]
     res = ps.summarize(events, calls=2, steps=2)
@@ -134,24 +179,27 @@ def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys
     assert res["top_kernels"][0]["name"] == "fusion_1" and res["top_kernels"][0]["per_step"] == 0.5
     row = dict(device="gpu", batch=1, steps=2, solver_loop="fixed", linalg="unrolled",
                substep_unroll=1, xla_flags="", compile_s=3.0, wall_ms_per_step=1.0, **res)
-    f = tmp_path / "p.jsonl"
-    f.write_text(json.dumps(row) + "\n" + json.dumps({**row, "batch": 64}) + "\n")
-    ps.main(["--table", str(f)])
+    f, g = tmp_path / "p.jsonl", tmp_path / "q.jsonl"
+    f.write_text(json.dumps(row) + "\n")
+    g.write_text(json.dumps({**row, "batch": 64}) + "\n")
+    out = tmp_path / "B.md"
+    ps.main(["--table", str(f), str(g), "--out", str(out)])
     table = capsys.readouterr().out.strip().splitlines()
     assert len(table) == 4 and "| gpu | physics | 64 | 10 | fixed | unrolled |" in table[3]
+    assert out.read_text().count("<!-- bench:profile -->") == 2
 
 
 def test_profile_step_stepper_target_is_one_episode():
     """The stepper target replays the latency row's per-call loop, which has no batch axis."""
-    from experiments import profile_step as ps
+    from benchmarks import profile_step as ps
     with pytest.raises(ValueError, match="--batch must be 1"):
         ps.program("stepper", small_env(), 2, 3, "srnn")
 
 
 def test_from_json_renders_merged_runs_with_notes(tmp_path):
-    """`bench --from-json A --from-json B --note ...` measures nothing: it writes the merged
-    table of the saved runs, with the extra note, into --out."""
-    from experiments import bench
+    """`python -m benchmarks --from-json A --from-json B --note ...` measures nothing: it writes
+    the merged table of the saved runs, with the extra note, into --out."""
+    from benchmarks import run as bench_run
     meta = dict(device="card", platform="gpu", date="d", command="c", versions="v", notes=[])
     row = dict(section="physics (MJX)", batch=1, rate=10.0, unit="physics steps/s", extra="",
                compile_s=0.0, ms_per_control_step=2.0)
@@ -161,10 +209,11 @@ def test_from_json_renders_merged_runs_with_notes(tmp_path):
         saved = dict(meta=meta, rows=[dict(row, rate=rate)])
         (tmp_path / f"{i}.json").write_text(json.dumps(saved))
     out = tmp_path / "B.md"
-    bench.main(paths + ["--out", str(out), "--note", "run 1 was cut short"])
+    bench_run.main(paths + ["--out", str(out), "--note", "run 1 was cut short"])
     text = out.read_text()
-    assert "- run 1 was cut short" in text and "| physics (MJX) | 1 | 20 |" in text
-    assert "| physics (MJX) | 1 | 10 |" not in text  # the later run's row replaced it
+    assert "- run 1 was cut short" in text
+    assert "| physics (MJX) | physics steps/s | 20 |" in text  # the later run's row replaced it
+    assert "| physics (MJX) | physics steps/s | 10 |" not in text
 
 
 def test_profile_step_replay_steps_the_policys_own_episode():
@@ -172,12 +221,12 @@ def test_profile_step_replay_steps_the_policys_own_episode():
     the episodes' start states with the camera off gives the fused episodes' qpos."""
     import dataclasses
 
+    from benchmarks import profile_step as ps
+    from benchmarks import workloads
     from envs.door import DoorEnv
-    from experiments import bench
-    from experiments import profile_step as ps
     from fsrnn_jax import closed_loop
     env = small_env()
-    spec, params = bench.random_policy(env, "srnn")
+    spec, params = workloads.random_policy(env, "srnn")
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
     types = jnp.arange(2, dtype=jnp.int32)
     steps = 3

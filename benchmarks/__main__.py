@@ -1,0 +1,4 @@
+"""`python -m benchmarks`: the benchmark run (benchmarks/run.py)."""
+from benchmarks.run import main
+
+main()

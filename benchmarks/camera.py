@@ -1,0 +1,59 @@
+"""Section `camera`: the ray-cast camera alone, frames/s.
+
+`steps` frames per call in a scan (the geometry moves a little each frame so nothing is
+hoisted), amortising dispatch like the fused loop. Two rows per batch: one cast against every
+geom (`camera.render`), and the env's per-step path (`camera.render_split`: the
+episode-static geoms' hits come from reset).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks import timing, workloads
+from benchmarks.config import BenchConfig
+from envs import camera as camera_lib
+from envs.door import DoorEnv
+
+
+def _program(env: DoorEnv, split: bool, steps: int):
+    cam = env.config.camera_config
+
+    @jax.jit
+    def render(data, hits):
+        def body(acc, t):
+            d = data.replace(geom_xpos=data.geom_xpos + 1e-4 * t)
+            if split:
+                img = jax.vmap(lambda dd, h: camera_lib.render_split(
+                    env.mjx_model, dd, h, cam))(d, hits)
+            else:
+                img = jax.vmap(lambda dd: camera_lib.render(env.mjx_model, dd, cam))(d)
+            return acc + img[:, 0, 0, 0].astype(jnp.int32), ()
+        return jax.lax.scan(body, jnp.zeros(data.qpos.shape[0], jnp.int32),
+                            jnp.arange(steps, dtype=jnp.float32))[0]
+
+    return render
+
+
+def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None], steps: int = 10) -> list[dict]:
+    env = DoorEnv(cfg.door)
+    size = cfg.door.image_size
+    states = [workloads.reset_batch(env, b) for b in cfg.batches]
+    variants = [(f"camera {size}x{size}", _program(env, False, steps)),
+                (f"camera {size}x{size}, moving geoms (static cast at reset)",
+                 _program(env, True, steps))]
+    args = [(st.data, st.info["static_hits"]) for st in states]
+    jobs = [lambda fn=fn, a=a: fn.lower(*a).compile() for _, fn in variants for a in args]
+    compiled = iter(timing.compile_all(jobs, cfg.compile_threads))
+    rows = []
+    for label, _ in variants:
+        for b, a in zip(cfg.batches, args, strict=True):
+            program, tc = next(compiled)
+            t = timing.time_compiled(program, a, cfg.reps) / steps
+            rows.append(dict(section=label, batch=b, compile_s=tc, rate=b / t, unit="frames/s",
+                             extra=f"{t * 1e3:.3f} ms per batch frame",
+                             ms_per_control_step=t * 1e3))
+    emit(rows)
+    return rows

@@ -1,0 +1,58 @@
+"""The benchmark's configuration: one frozen object passed to every section.
+
+`BenchConfig.door` is the door world every section builds on (physics knobs, image size); a
+section changes what it must (e.g. `render=False`) with `door_config(cfg, ...)`. Sizes:
+`batches` are the batch sizes of the batched sections, `steps` the control steps of a physics
+rollout, `eval_steps` the fused closed loop's episode length, `reps` the timed runs per
+program (their median is reported), `latency_steps` the calls per latency row, `train_reps`
+the timed epochs per training row.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+from envs.door import DoorConfig
+
+SECTIONS = ("physics", "camera", "mjc", "fused", "latency", "train", "ref", "breakdown")
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    door: DoorConfig = DoorConfig()
+    batches: tuple[int, ...] = (1, 64, 1024)
+    steps: int = 100
+    reps: int = 3
+    eval_steps: int = 160
+    latency_steps: int = 100
+    train_reps: int = 2
+    compile_threads: int = 1  # programs compiled at a time (XLA compiles outside the GIL)
+    data_dir: str | None = None  # dataset of the train section (None: demos made in-process)
+    quick: bool = False  # fewer fused programs (rnn and srnn at the largest batch only)
+
+    def __post_init__(self):
+        sizes = dict(steps=self.steps, reps=self.reps, eval_steps=self.eval_steps,
+                     latency_steps=self.latency_steps, train_reps=self.train_reps,
+                     compile_threads=self.compile_threads)
+        for name, v in sizes.items():
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"BenchConfig.{name} must be an int >= 1, got {v!r}")
+        if not self.batches or any(not isinstance(b, int) or b < 1 for b in self.batches):
+            raise ValueError(f"BenchConfig.batches must be ints >= 1, got {self.batches!r}")
+
+
+def preset(quick: bool, gpu: bool, door: DoorConfig | None = None, **changes) -> BenchConfig:
+    """The default sizes: `quick` for a 2-core CPU (batches 1, 16; 20-step rollouts and
+    episodes), else the full run (batches up to 4096 on a GPU, 1024 on a CPU)."""
+    door = DoorConfig() if door is None else door
+    if quick:
+        base = BenchConfig(door=door, batches=(1, 16), steps=20, reps=2, eval_steps=20,
+                           latency_steps=30, train_reps=1, quick=True)
+    else:
+        base = BenchConfig(door=door, batches=(1, 64, 1024, 4096) if gpu else (1, 64, 1024),
+                           eval_steps=door.eval_steps)
+    return dataclasses.replace(base, **changes)
+
+
+def door_config(cfg: BenchConfig, **changes) -> DoorConfig:
+    """`cfg.door` with `changes` (DoorConfig fields) applied."""
+    return dataclasses.replace(cfg.door, **changes)

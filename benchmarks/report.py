@@ -1,0 +1,223 @@
+"""Tables of benchmark rows: derived rows, merging saved runs, Markdown blocks.
+
+A row is a dict: section, batch, rate, unit, extra, compile_s (plus ms_per_control_step,
+episodes_per_s, model where they apply). A run saved as JSON is {"meta", "rows"}; meta holds
+device, platform, date, command, versions and notes. Breakdown and ratio rows are derived from
+the measured rows, never saved as measurements: rendering a saved run derives them again.
+
+    python -m benchmarks.report RUN.json [RUN2.json ...] [--note TEXT] [--label TEXT]
+        [--out BENCHMARKS.md]
+
+renders the runs (merged, later rows replacing earlier ones of the same section and batch)
+into --out under a heading for their device (and label), replacing that block if present.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import re
+import sys
+
+import jax
+import mujoco
+
+from benchmarks import breakdown, fused, latency, physics
+
+DERIVED = ("breakdown:", "ratio:")
+
+
+def ratio_rows(rows: list[dict]) -> list[dict]:
+    """fused / reference episodes/s per batch; full loop / physics-only control steps/s at
+    every batch both were measured at; fsrnn / srnn per latency kind."""
+    out = []
+    ref = {r["model"]: r["episodes_per_s"] for r in rows if r["section"].startswith("reference")}
+    for r in rows:
+        if r["section"].startswith("fused closed loop") and r.get("model") in ref:
+            out.append(dict(section=f"ratio: fused / reference episodes/s ({r['model']})",
+                            batch=r["batch"], compile_s=0.0,
+                            rate=r["episodes_per_s"] / ref[r["model"]], unit="x", extra=""))
+    phys = {r["batch"]: r["ms_per_control_step"] for r in rows if r["section"] == physics.LABEL}
+    for model in fused.MODELS[::-1]:
+        full = {r["batch"]: r["ms_per_control_step"] for r in rows
+                if r["section"] == fused.label(model)}
+        for b in sorted(set(phys) & set(full)):
+            out.append(dict(section=f"ratio: full loop ({model}) / physics-only steps/s",
+                            batch=b, compile_s=0.0, rate=100 * phys[b] / full[b], unit="%",
+                            extra=""))
+    for kind in latency.KINDS:
+        lat = {r["model"]: r["rate"] for r in rows
+               if "model" in r and r["section"] == f"{kind} ({r['model']})"}
+        if "fsrnn" in lat and "srnn" in lat:
+            out.append(dict(section=f"ratio: fsrnn / srnn {kind}", batch=1, compile_s=0.0,
+                            rate=lat["fsrnn"] / lat["srnn"], unit="x", extra=""))
+    return out
+
+
+def with_derived_rows(rows: list[dict]) -> list[dict]:
+    """The measured rows of `rows` plus their breakdown and ratio rows (derived afresh)."""
+    measured = [r for r in rows if not r["section"].startswith(DERIVED)]
+    batches = sorted({r["batch"] for r in measured if r["section"].startswith("fused closed")})
+    out = list(measured)
+    if batches:
+        out += breakdown.derived_rows(measured, batches)
+    return out + ratio_rows(measured)
+
+
+def merge_runs(saved: list[dict]) -> tuple[list[dict], dict]:
+    """One table from several runs' JSONs (oldest first): a later run's row replaces an earlier
+    one of the same (section, batch); derived rows come from the merged rows; the notes say
+    which run gave which sections (notes shared by every run are listed once)."""
+    devices = {run["meta"]["device"] for run in saved}
+    if len(devices) > 1:  # absolute times are only comparable on one kind of card
+        raise ValueError(f"merge_runs: runs from different devices {sorted(devices)}; render "
+                         "them one by one (each device kind has its own table)")
+    if len(saved) == 1:
+        return with_derived_rows(saved[0]["rows"]), dict(saved[0]["meta"])
+    merged: dict[tuple[str, int], dict] = {}
+    for i, run in enumerate(saved, 1):
+        for r in run["rows"]:
+            if not r["section"].startswith(DERIVED):
+                merged[(r["section"], r["batch"])] = dict(r, run=i)
+    shared = [n for n in saved[0]["meta"]["notes"]
+              if all(n in run["meta"]["notes"] for run in saved)]
+    notes = [f"merged from {len(saved)} runs: later rows replace earlier ones of the same "
+             "section and batch; breakdown and ratio rows are derived from the merged rows"]
+    for i, run in enumerate(saved, 1):
+        m = run["meta"]
+        secs = sorted({re.sub(r" \(.*", "", r["section"]) for r in merged.values()
+                       if r["run"] == i})
+        notes.append(f"run {i}: {m['date']}, `{m['command']}`; rows: "
+                     f"{', '.join(secs) if secs else 'none (all replaced)'}")
+        notes += [f"(run {i}) {n}" for n in m["notes"] if n not in shared]
+    rows = [{k: v for k, v in r.items() if k != "run"} for r in merged.values()]
+    meta = dict(saved[-1]["meta"])
+    meta["command"] = " + ".join(f"run {i}" for i in range(1, len(saved) + 1))
+    meta["notes"] = notes + shared
+    return with_derived_rows(rows), meta
+
+
+def device_description() -> str:
+    dev = jax.devices()[0]
+    if dev.platform == "cpu":
+        return f"CPU ({os.cpu_count()} cores, {platform.processor() or platform.machine()})"
+    return f"{getattr(dev, 'device_kind', dev.platform)} x{jax.device_count()}"
+
+
+def run_meta(command: str, notes: list[str]) -> dict:
+    """Where and how a table was measured (stored beside the rows)."""
+    return {"device": device_description(), "platform": jax.devices()[0].platform,
+            "date": datetime.date.today().isoformat(), "command": command,
+            "versions": f"jax {jax.__version__}, mujoco {mujoco.__version__}, "
+                        f"python {platform.python_version()}",
+            "notes": notes}
+
+
+def _rate(r: dict) -> str:
+    u, x = r["unit"], r["rate"]
+    if u.startswith("ms") or u == "s/epoch":
+        return f"{x:,.3f}"
+    if u in ("x", "%"):
+        return f"{x:,.1f}" if x >= 10 else f"{x:,.2f}"
+    return f"{x:,.0f}"
+
+
+def format_row(r: dict) -> str:
+    """One row in full (section, batch, rate, unit, detail, compile s): the console's log."""
+    return (f"| {r['section']} | {r['batch']} | {_rate(r)} | {r['unit']} | {r['extra']} "
+            f"| {r['compile_s']:.1f} |")
+
+
+def format_table(rows: list[dict]) -> str:
+    """Markdown, one line per section and a column per batch size. A cell is the rate, with
+    the p95 of a latency row or the share of a breakdown row in brackets; `detail` is the
+    row's own detail where the section has one batch; compile s is the range over batches."""
+    batches = sorted({r["batch"] for r in rows})
+    sections: dict[str, list[dict]] = {}
+    for r in rows:
+        sections.setdefault(r["section"], []).append(r)
+    head = ["section", "unit", *(f"batch {b}" for b in batches), "detail", "compile s"]
+    lines = ["| " + " | ".join(head) + " |",
+             "| --- | --- |" + " ---: |" * len(batches) + " --- | ---: |"]
+    for sec, rs in sections.items():
+        by = {r["batch"]: r for r in rs}
+        cells = []
+        for b in batches:
+            r = by.get(b)
+            if r is None:
+                cells.append("")
+                continue
+            note = r["extra"].split(" over")[0] if r["extra"].startswith("p95") else ""
+            note = r["extra"].split(" of")[0] if sec.startswith("breakdown:") else note
+            cells.append(_rate(r) + (f" ({note})" if note else ""))
+        detail = rs[0]["extra"] if len(rs) == 1 and not rs[0]["extra"].startswith("p95") \
+            and not sec.startswith("breakdown:") else ""
+        comp = sorted(r["compile_s"] for r in rs)
+        comp_s = f"{comp[0]:.1f}" if comp[-1] - comp[0] < 0.05 else \
+            f"{comp[0]:.1f}-{comp[-1]:.1f}"
+        lines.append(f"| {sec} | {rs[0]['unit']} | " + " | ".join(cells)
+                     + f" | {detail} | {comp_s} |")
+    return "\n".join(lines)
+
+
+def write_block(path: str, key: str, body: str) -> None:
+    """Insert or replace the block `key` (between two `<!-- bench:key -->` markers) in the
+    Markdown file at `path`; other blocks and text are kept; a new block goes at the end."""
+    text = open(path).read() if os.path.exists(path) else "# Benchmarks\n"
+    marker = f"<!-- bench:{key} -->"
+    block = f"{marker}\n{body.rstrip()}\n{marker}\n"
+    pattern = re.compile(re.escape(marker) + ".*?" + re.escape(marker) + "\n", re.S)
+    text = pattern.sub(lambda _: block, text) if pattern.search(text) else text + "\n" + block
+    with open(path + ".tmp", "w") as f:
+        f.write(text)
+    os.replace(path + ".tmp", path)
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
+
+
+def write_markdown(path: str, rows: list[dict], meta: dict, label: str = "") -> None:
+    """This device's (and label's) table with its date, command, versions and notes."""
+    title = f"{meta['platform'].upper()}: {meta['device']}" + (f", {label}" if label else "")
+    body = "\n".join([
+        f"## {title}", "",
+        f"- date: {meta['date']}",
+        f"- command: `{meta['command']}`",
+        f"- {meta['versions']}",
+        *[f"- {n}" for n in meta["notes"]], "",
+        format_table(rows)])
+    key = f"{meta['platform']}:{slug(meta['device'])}" + (f":{slug(label)}" if label else "")
+    write_block(path, key, body)
+
+
+def render(paths: list[str], out: str, notes: list[str] = (), label: str = "") -> list[dict]:
+    """Measure nothing: merge the saved runs at `paths` and write their table into `out`."""
+    saved = []
+    for p in paths:
+        with open(p) as f:
+            saved.append(json.load(f))
+    rows, meta = merge_runs(saved)
+    meta["notes"] = list(meta["notes"]) + list(notes)
+    write_markdown(out, rows, meta, label)
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("runs", nargs="+", help="JSON files written by `python -m benchmarks --json`")
+    p.add_argument("--out", default="BENCHMARKS.md")
+    p.add_argument("--note", action="append", default=[], help="extra line for the notes")
+    p.add_argument("--label", default="", help="tells this table from another of the device")
+    args = p.parse_args(argv)
+    try:
+        rows = render(args.runs, args.out, args.note, args.label)
+    except (OSError, ValueError, KeyError) as e:
+        p.error(f"{type(e).__name__}: {e}")
+    print(format_table(rows))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
