@@ -1,28 +1,44 @@
-"""Evaluate a training run's checkpoints in closed loop on all three door types.
+"""Evaluate trained runs in closed loop on all three door types.
 
-    python -m experiments.evaluate --run RUN [--step S | --all-steps] --episodes-per-type K \
-        [--seed 0] [--steps N] --out FILE.json [--video DIR] [--videos-per-type 2]
+examples:
+    python -m experiments.evaluate --run runs/fsrnn_s0
+    python -m experiments.evaluate --run runs/fsrnn_s0 --all-steps --out runs/fsrnn_s0/eval.json
+    python -m experiments.evaluate --run WORK/models --select 'set0/*' --video gifs
+
+--run is a run directory (one model, or several training seeds stacked in one run as the
+reproduction trains them) or any directory with run directories below it: every run found is
+evaluated, or those whose path below --run matches a --select glob (e.g. 'set0/*', '*/fsrnn').
 
 One compiled program (vmapped episodes, scanned control steps, camera and physics inside)
-evaluates every requested checkpoint: parameters are arguments, not constants. Every checkpoint
-meets the same episodes (door placements, start poses, model noise keys) for a given seed.
-Prints a table of success per door type with 95% Wilson intervals and writes JSON records
-``{model, step, seed, episodes, success: {push, pull, slide, all}, ci95, final_opening, ...}``.
+evaluates every checkpoint and member: parameters are arguments, not constants. Every
+checkpoint, member and run meets the same episodes (door placements, start poses, model noise
+keys) for a given --seed. The table gives the success rate per door type with its Wilson 95%
+interval in brackets; a stacked run has one row per member (its training seed) and a pooled
+row over all its members' episodes. --out writes the rows as JSON records
+{run, model, member, train_seed, step, seed, success, ci95, episodes, final_opening, ...}.
+
+Exit status: 0 done, 2 bad arguments, 1 a run's files cannot be read.
 """
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import os
 import sys
 import time
 
+from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
+
+# isort: split
 import jax
 import numpy as np
 from tqdm.auto import tqdm
 
 from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
-from fsrnn_jax import api, closed_loop
+from fsrnn_jax import api, checkpoint, closed_loop
+
+POOLED = "pooled"
 
 
 def env_for_run(run: api.Run) -> DoorEnv:
@@ -31,88 +47,162 @@ def env_for_run(run: api.Run) -> DoorEnv:
     cfg = DoorConfig.from_dict(env_cfg) if env_cfg else DoorConfig(
         image_size=run.cae_cfg.image_size)
     if cfg.image_size != run.cae_cfg.image_size:
-        raise ValueError(f"run's CAE expects {run.cae_cfg.image_size}px images, env renders "
-                         f"{cfg.image_size}px")
+        raise ValueError(f"run {run.run_dir}: its CAE expects {run.cae_cfg.image_size}px "
+                         f"images, its env renders {cfg.image_size}px")
     return DoorEnv(cfg)
+
+
+def find_runs(root: str, select: list[str] | None = None) -> list[str]:
+    """``root`` if it is a run directory, else every run directory below it (sorted; a run's
+    own subfolders are not searched), keeping those whose path relative to ``root`` matches
+    one of the ``select`` globs."""
+    if not os.path.isdir(root):
+        raise cli.UsageError(f"--run {root} does not exist")
+    if checkpoint.is_run_dir(root):
+        return [root]
+    found = []
+    for d, subdirs, _ in os.walk(root):
+        subdirs.sort()
+        if checkpoint.is_run_dir(d):
+            found.append(d)
+            subdirs.clear()
+    if not found:
+        raise cli.UsageError(f"--run {root} is not a run directory and holds none "
+                             f"(no {checkpoint.CONFIG} below it)")
+    if select:
+        found = [d for d in found
+                 if any(fnmatch.fnmatch(os.path.relpath(d, root), g) for g in select)]
+        if not found:
+            raise cli.UsageError(f"no run below {root} matches --select {' '.join(select)}")
+    return found
+
+
+def run_label(root: str, run_dir: str) -> str:
+    rel = os.path.relpath(run_dir, root)
+    return os.path.basename(os.path.abspath(run_dir)) if rel == "." else rel
 
 
 def resolve_steps(run_dir: str, step: int | None, all_steps: bool) -> list[int]:
     steps = api.list_steps(run_dir)
     if not steps:
-        raise ValueError(f"run {run_dir} has no checkpoints")
+        raise cli.UsageError(f"run {run_dir} has no checkpoints")
     if all_steps:
         return steps
     if step is None:
         return steps[-1:]
     if step not in steps:
-        raise ValueError(f"run {run_dir} has no checkpoint {step}; it has {steps}")
+        raise cli.UsageError(f"run {run_dir} has no checkpoint {step}; it has {steps}")
     return [step]
+
+
+def _evaluator(cache: dict, env: DoorEnv, spec: closed_loop.PolicySpec, num_steps: int,
+               record_frames: bool = False):
+    """One compiled program per (env, policy structure, length), shared across runs."""
+    key = (env.config, spec, num_steps, record_frames)
+    if key not in cache:
+        cache[key] = closed_loop.make_evaluator(env, spec, num_steps,
+                                                record_frames=record_frames)
+    return cache[key]
+
+
+def _member_params(run: api.Run, params, i: int):
+    return params if run.seeds is None else api.member(params, i)
 
 
 def evaluate_run(run_dir: str, steps: list[int] | None = None, episodes_per_type: int = 50,
                  seed: int = 0, num_steps: int | None = None, progress: bool = True,
-                 keep: tuple[str, ...] = ()):
-    """Evaluate checkpoints ``steps`` (default: all) of a run.
+                 keep: tuple[str, ...] = (), label: str | None = None,
+                 cache: dict | None = None):
+    """Evaluate checkpoints ``steps`` (default: all) of a run, every member of a stacked run.
 
-    Returns (records, raw): one summary dict per checkpoint, and per checkpoint the evaluator
+    Returns (records, raw): one summary dict per (checkpoint, member), plus a pooled one per
+    checkpoint of a stacked run (``member`` = 'pooled'), and per (step, member) the evaluator
     arrays named in ``keep`` (e.g. ('hidden', 'opening')) as numpy, for analysis.
     """
-    if not os.path.isdir(run_dir):
-        raise ValueError(f"run directory {run_dir} does not exist")
     run = api.load_run(run_dir)
-    steps = resolve_steps(run_dir, None, True) if steps is None else steps
+    steps = api.list_steps(run_dir) if steps is None else steps
     env = env_for_run(run)
-    spec = run.policy_spec
     num_steps = num_steps or env.config.eval_steps
     keys, types = closed_loop.episode_keys(seed, episodes_per_type, len(DOOR_TYPES))
-    fn = closed_loop.make_evaluator(env, spec, num_steps)
+    fn = _evaluator({} if cache is None else cache, env, run.policy_spec, num_steps)
+    base = {"run": label or run_dir, "model": run.model_cfg.model, "seed": seed,
+            "episodes_per_type": episodes_per_type, "control_steps": num_steps}
     records, raw = [], {}
-    for s in tqdm(steps, desc=f"evaluate {run.model_cfg.model}", disable=not progress):
-        params = {"rnn": api.restore(run_dir, s), "cae": run.cae_params}
-        t0 = time.perf_counter()
-        out = jax.device_get(fn(params, keys, types))
-        rec = {"model": run.model_cfg.model, "run": run_dir, "step": int(s), "seed": seed,
-               "episodes_per_type": episodes_per_type, "control_steps": num_steps,
-               **closed_loop.summarize(out, DOOR_TYPES),
-               "wall_s": time.perf_counter() - t0}
-        records.append(rec)
-        if keep:
-            raw[int(s)] = {k: np.asarray(out[k]) for k in keep + ("door_type",)}
+    todo = [(s, i) for s in steps for i in range(len(run.members))]
+    bar = tqdm(total=len(todo), desc=f"evaluate {label or run_dir}", disable=not progress)
+    for s in steps:
+        stacked = api.restore(run_dir, s)
+        outs = []
+        for i, train_seed in enumerate(run.members):
+            t0 = time.perf_counter()
+            out = jax.device_get(fn({"rnn": _member_params(run, stacked, i),
+                                     "cae": run.cae_params}, keys, types))
+            outs.append(out)
+            records.append({**base, "member": i, "train_seed": train_seed, "step": int(s),
+                            **closed_loop.summarize(out, DOOR_TYPES),
+                            "wall_s": time.perf_counter() - t0})
+            if keep:
+                raw[(int(s), i)] = {k: np.asarray(out[k]) for k in keep + ("door_type",)}
+            bar.update()
+        if run.seeds is not None:
+            pooled = {k: np.concatenate([np.asarray(o[k]) for o in outs])
+                      for k in ("final_success", "door_type", "opening")}
+            records.append({**base, "member": POOLED, "train_seed": None, "step": int(s),
+                            **closed_loop.summarize(pooled, DOOR_TYPES),
+                            "wall_s": sum(r["wall_s"] for r in records[-len(outs):])})
+    bar.close()
     return records, raw
 
 
 def format_table(records) -> str:
+    """Rows of success per door type, each cell 'rate [Wilson 95% interval]'."""
     cols = list(DOOR_TYPES) + ["all"]
-    lines = [f"{'model':<10} {'step':>6} " + " ".join(f"{c:>19}" for c in cols)]
+    width = max([len("run")] + [len(str(r["run"])) for r in records])
+    lines = ["success rate per door type, [Wilson 95% interval] of it; episodes per row: "
+             + ", ".join(sorted({f"{r['episodes']['all']}" for r in records})),
+             f"{'run':<{width}} {'model':<9} {'train seed':>10} {'step':>6} "
+             + " ".join(f"{c:>17}" for c in cols)]
     for r in records:
         cells = []
         for c in cols:
             lo, hi = r["ci95"][c]
-            cells.append(f"{r['success'][c]:>5.2f} [{lo:.2f},{hi:.2f}]".rjust(19))
-        lines.append(f"{r['model']:<10} {r['step']:>6} " + " ".join(cells))
+            cells.append(f"{r['success'][c]:.2f} [{lo:.2f},{hi:.2f}]".rjust(17))
+        who = POOLED if r["member"] == POOLED else str(r["train_seed"])
+        lines.append(f"{str(r['run']):<{width}} {r['model']:<9} {who:>10} {r['step']:>6} "
+                     + " ".join(cells))
     return "\n".join(lines)
 
 
 def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int,
-                 num_steps: int | None = None) -> list[str]:
+                 num_steps: int | None = None, member: int = 0, progress: bool = True,
+                 cache: dict | None = None) -> list[str]:
     """GIFs of the first ``per_type`` evaluation episodes of each door type (the same episodes
-    the table counts), captioned with door type, step and outcome."""
+    the table counts), of member ``member`` of a stacked run, captioned with door type and
+    outcome."""
     from fsrnn_jax import video
 
     run = api.load_run(run_dir)
     env = env_for_run(run)
-    spec = run.policy_spec
     num_steps = num_steps or env.config.eval_steps
     keys, types = closed_loop.episode_keys(seed, per_type, len(DOOR_TYPES))
-    fn = closed_loop.make_evaluator(env, spec, num_steps, record_frames=True)
-    out = jax.device_get(fn({"rnn": api.restore(run_dir, step), "cae": run.cae_params},
-                            keys, types))
+    fn = _evaluator({} if cache is None else cache, env, run.policy_spec, num_steps, True)
+    if progress:
+        print(f"videos: running {len(types)} recorded episodes of {run_dir} (compiling the "
+              f"recording program first)", flush=True)
+    t0 = time.perf_counter()
+    params = _member_params(run, api.restore(run_dir, step), member)
+    out = jax.device_get(fn({"rnn": params, "cae": run.cae_params}, keys, types))
+    if progress:
+        print(f"videos: episodes done in {time.perf_counter() - t0:.0f} s; writing GIFs",
+              flush=True)
     os.makedirs(out_dir, exist_ok=True)
+    tag = "" if run.seeds is None else f"_seed{run.members[member]}"
     paths = []
-    for i in range(len(types)):
+    for i in tqdm(range(len(types)), desc="GIFs", disable=not progress):
         name = DOOR_TYPES[int(types[i])]
         ok = bool(out["final_success"][i] > 0.5)
-        path = os.path.join(out_dir, f"{run.model_cfg.model}_step{step}_{name}_{i % per_type}.gif")
+        path = os.path.join(out_dir, f"{run.model_cfg.model}{tag}_step{step}_{name}_"
+                            f"{i % per_type}.gif")
         video.write_gif(path, out["frames"][i], out["opening"][i],
                         f"{run.model_cfg.model} | {name} door | "
                         f"{'opened' if ok else 'failed'}",
@@ -121,47 +211,88 @@ def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int
     return paths
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--run", required=True)
+def build_parser() -> argparse.ArgumentParser:
+    p = cli.parser(__doc__, prog="python -m experiments.evaluate")
+    p.add_argument("--run", required=True, metavar="DIR",
+                   help="a run directory, or a directory with run directories below it")
+    p.add_argument("--select", action="append", metavar="GLOB",
+                   help="evaluate only runs whose path below --run matches (repeatable); "
+                        "default: every run found")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--step", type=int, default=None, help="checkpoint (default: latest)")
-    g.add_argument("--all-steps", action="store_true")
-    p.add_argument("--episodes-per-type", type=int, default=50)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=None, help="control steps per episode "
-                   "(default: the env's eval_steps)")
-    p.add_argument("--out", default=None, help="JSON file for the records")
-    p.add_argument("--video", default=None, help="directory for GIFs (of the last checkpoint)")
-    p.add_argument("--videos-per-type", type=int, default=2)
-    p.add_argument("--no-progress", action="store_true")
-    a = p.parse_args(argv)
-    try:
-        if a.episodes_per_type <= 0:
-            raise ValueError(f"--episodes-per-type must be positive, got {a.episodes_per_type}")
-        if a.steps is not None and a.steps <= 0:
-            raise ValueError(f"--steps must be positive, got {a.steps}")
-        if not os.path.isdir(a.run):
-            raise ValueError(f"run directory {a.run} does not exist")
-        steps = resolve_steps(a.run, a.step, a.all_steps)
+    g.add_argument("--step", type=int, default=None,
+                   help="checkpoint (epoch) to evaluate; default: each run's latest")
+    g.add_argument("--all-steps", action="store_true", help="evaluate every checkpoint")
+    p.add_argument("--episodes-per-type", type=int, default=50, metavar="K",
+                   help="episodes per door type and row")
+    p.add_argument("--seed", type=int, default=0,
+                   help="evaluation seed: door placements, start poses and model noise")
+    p.add_argument("--steps", type=int, default=None, metavar="N",
+                   help="control steps per episode; default: the env's eval_steps")
+    p.add_argument("--out", default=None, metavar="FILE.json",
+                   help="write the table's rows as JSON records; default: not written")
+    p.add_argument("--video", default=None, metavar="DIR",
+                   help="write GIFs of the last evaluated checkpoint (one folder per run "
+                        "when several); default: none")
+    p.add_argument("--videos-per-type", type=int, default=2, metavar="K",
+                   help="GIFs per door type (the table's first K episodes of each type)")
+    p.add_argument("--video-member", type=int, default=0, metavar="I",
+                   help="which member of a stacked run the GIFs show (index into its seeds)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def _validate(a) -> tuple[list[str], dict[str, list[int]]]:
+    """Every argument checked (cli.UsageError) before anything is computed."""
+    cli.check(a.episodes_per_type >= 1,
+              f"--episodes-per-type must be positive, got {a.episodes_per_type}")
+    cli.check(a.steps is None or a.steps >= 1, f"--steps must be positive, got {a.steps}")
+    cli.check(a.videos_per_type >= 1,
+              f"--videos-per-type must be positive, got {a.videos_per_type}")
+    cli.check(a.video_member >= 0, f"--video-member must be >= 0, got {a.video_member}")
+    if a.out:
+        cli.check(not os.path.isdir(a.out), f"--out {a.out} is a directory, not a file")
+    runs = find_runs(a.run, a.select)
+    steps = {}
+    for r in runs:
+        rc = checkpoint.read_config(r)
+        n = 1 if rc.seeds is None else len(rc.seeds)
+        cli.check(not a.video or a.video_member < n,
+                  f"--video-member {a.video_member}: run {r} has {n} member(s)")
+        steps[r] = resolve_steps(r, a.step, a.all_steps)
+    return runs, steps
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
+
+    def body():
+        runs, steps = _validate(a)
         t0 = time.perf_counter()
-        records, _ = evaluate_run(a.run, steps, a.episodes_per_type, a.seed, a.steps,
-                                  progress=not a.no_progress)
+        cache, records = {}, []
+        for r in runs:
+            recs, _ = evaluate_run(r, steps[r], a.episodes_per_type, a.seed, a.steps,
+                                   progress=not a.no_progress, label=run_label(a.run, r),
+                                   cache=cache)
+            records += recs
         print(format_table(records))
-        print(f"{len(steps)} checkpoint(s) x {3 * a.episodes_per_type} episodes in "
+        n_members = sum(1 for r in records if r["member"] != POOLED)
+        print(f"{len(runs)} run(s), {n_members} model checkpoint(s) x "
+              f"{len(DOOR_TYPES) * a.episodes_per_type} episodes in "
               f"{time.perf_counter() - t0:.1f} s (compile included)")
         if a.out:
             os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
             with open(a.out + ".tmp", "w") as f:
                 json.dump(records, f, indent=1)
             os.replace(a.out + ".tmp", a.out)
+            print(f"wrote {len(records)} records to {a.out}")
         if a.video:
-            paths = write_videos(a.run, steps[-1], a.video, a.videos_per_type, a.seed, a.steps)
-            print(f"wrote {len(paths)} GIFs to {a.video}")
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+            for r in runs:
+                out_dir = a.video if len(runs) == 1 else os.path.join(a.video, run_label(a.run, r))
+                paths = write_videos(r, steps[r][-1], out_dir, a.videos_per_type, a.seed,
+                                     a.steps, a.video_member, not a.no_progress, cache)
+                print(f"wrote {len(paths)} GIFs to {out_dir}")
+
+    return cli.run(body)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,87 @@
+"""Conventions shared by the command-line programs in ``experiments/``.
+
+- Exit codes: 0 success, 2 bad usage (an argument is invalid: a value out of range, a path that
+  does not exist, a checkpoint the run does not have), 1 failure at run time (a file's content
+  is damaged or does not fit, training diverged).
+- Every error is one line on stderr, ``error: <file>: <what is wrong>``, and nothing is written.
+- ``--help`` shows each option's default and keeps the description's example lines as written.
+
+Importing this module first also imports ``mujoco.mjx`` with the optional Warp backend's
+"Failed to import warp / mujoco_warp" lines (printed to stdout by mujoco when the ``warp``
+package is absent; the backend is not used here) filtered out; any other output passes.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import sys
+from collections.abc import Callable, Sequence
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+_WARP_LINES = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def _import_mjx_quietly() -> None:
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        import mujoco.mjx  # noqa: F401
+    rest = [line for line in buf.getvalue().splitlines(keepends=True)
+            if not line.startswith(_WARP_LINES)]
+    sys.stdout.write("".join(rest))
+
+
+_import_mjx_quietly()
+
+
+class UsageError(ValueError):
+    """An invalid argument (exit code 2)."""
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Description verbatim (example lines keep their breaks) and every default shown. An
+    option without a value by default (None) says in its help what happens then; a flag's
+    default is off."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (``prog: error: ...``) and exit 2."""
+
+    def error(self, message):
+        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
+        sys.exit(EXIT_USAGE)
+
+
+def parser(doc: str, prog: str | None = None) -> Parser:
+    """A parser with ``doc`` (a module docstring) as its description."""
+    return Parser(prog=prog, description=doc, formatter_class=_Formatter)
+
+
+def check(cond: bool, message: str) -> None:
+    """Raise ``UsageError(message)`` unless ``cond``."""
+    if not cond:
+        raise UsageError(message)
+
+
+def one_line(message: object) -> str:
+    return " ".join(str(message).split())
+
+
+def run(body: Callable[[], int | None],
+        failures: Sequence[type[BaseException]] = (ValueError, OSError, FloatingPointError)
+        ) -> int:
+    """Call ``body()`` and map its errors to the exit-code convention, printing one line:
+    ``UsageError`` -> 2, ``failures`` -> 1. Returns the exit code."""
+    try:
+        return body() or EXIT_OK
+    except UsageError as e:
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return EXIT_USAGE
+    except tuple(failures) as e:
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return EXIT_FAILURE
