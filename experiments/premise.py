@@ -12,14 +12,14 @@ CAE are those of a finished one (same door, expert, demo sets and CAE settings) 
 copies of them. The report (OUT/REPORT.md, premise.json, figures/) always covers the whole
 grid; conditions not run yet are listed as such.
 
-Modes: full (one GPU): ``reproduce.FULL`` with the grid's variants, all conditions. --quick
-(2-core CPU): ``reproduce.QUICK`` with the grid's variants and ``QUICK_EPOCHS`` training
-epochs, the conditions ``premise.QUICK_CONDITIONS``.
+Modes: full (one GPU): ``reproduce.FULL`` (4 demo sets x 5 seeds) with the grid's variants,
+all nine conditions. --quick (2-core CPU): ``reproduce.QUICK`` (2 x 2, 32 px, 240 epochs) with
+the grid's variants, the five conditions ``premise.QUICK_CONDITIONS`` (default, sharp_onset,
+var_floor_1e-6, f_map_calibrated, combined).
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import shutil
@@ -30,10 +30,8 @@ import jax
 from experiments import reproduce
 from fsrnn_jax import premise
 
-QUICK_EPOCHS = 240
 FULL = premise.grid_base(reproduce.FULL)
-QUICK = premise.grid_base(dataclasses.replace(
-    reproduce.QUICK, train=dataclasses.replace(reproduce.QUICK.train, epochs=QUICK_EPOCHS)))
+QUICK = premise.grid_base(reproduce.QUICK)
 PRESETS = {"full": (FULL, None), "quick": (QUICK, premise.QUICK_CONDITIONS)}
 # fields that fix a study's demonstrations and CAE (its "demos" and "cae" stages)
 DATA_FIELDS = ("door", "expert", "demo_sets", "per_type", "data_seed", "cae", "cae_train")

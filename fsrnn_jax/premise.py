@@ -251,8 +251,10 @@ def headline(verdicts: Mapping[str, Mapping[str, str]]) -> str:
     else:
         s = (f"The premise holds in {len(holds)} of the {len(measured)} measured conditions "
              f"({names(holds)}); the method helps in {len(both)} of them ({names(both)})")
-    return s + (f"; the selection effect's interval is above 0 in {len(helps)} condition(s) "
-                f"in all ({names(helps)}).")
+    tail = (f"in none of the {len(measured)}" if not helps else
+            f"in {len(helps)} of the {len(measured)} ({names(helps)})")
+    return s + f"; over all measured conditions the selection effect's interval lies above 0 " \
+        f"{tail}."
 
 
 # ----------------------------------------------------------------------------- report

@@ -89,9 +89,10 @@ def test_rules_on_hand_made_numbers():
     h = premise.headline({"a": {"premise": "holds", "helps": "helps"},
                           "b": {"premise": "holds", "helps": "does not help"},
                           "c": {"premise": "does not hold", "helps": "helps"}})
-    assert "holds in 2 of the 3" in h and "helps in 1 of them (a)" in h and "(a, c)" in h
+    assert "holds in 2 of the 3" in h and "helps in 1 of them (a)" in h
+    assert "above 0 in 2 of the 3 (a, c)" in h
     h = premise.headline({"a": {"premise": "does not hold", "helps": "does not help"}})
-    assert "holds in none of the 1" in h
+    assert "holds in none of the 1" in h and "above 0 in none of the 1" in h
 
 
 def fake_results(cfg, arm, f, sel_lo, per_member):
