@@ -14,8 +14,8 @@ grid; conditions not run yet are listed as such.
 
 Modes: full (one GPU): ``reproduce.FULL`` (4 demo sets x 5 seeds) with the grid's variants,
 all nine conditions. --quick (2-core CPU): ``reproduce.QUICK`` (2 x 2, 32 px, 240 epochs) with
-the grid's variants, the five conditions ``premise.QUICK_CONDITIONS`` (default, sharp_onset,
-var_floor_1e-6, f_map_calibrated, combined).
+the grid's variants, the three conditions ``premise.QUICK_CONDITIONS`` (default, sharp_onset,
+combined).
 """
 from __future__ import annotations
 
