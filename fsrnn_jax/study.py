@@ -389,8 +389,9 @@ def success_rows(label: str, dist: str, epoch: int, rec: dict, types: np.ndarray
 
 def search_on_demos(params, cfg: models.ModelConfig, x, key):
     """The foresight search at every step of the demos read open loop (``x [N, T, D]``,
-    params of one member): ``foresight.search``'s outputs with leading ``[N, T]``, plus the
-    input ``x``. The carry follows the model's own step (``models.model_step``)."""
+    params of one member): ``foresight.search``'s noise_std, mean, var, stat and chosen with
+    leading ``[N, T]`` (mean/var ``[N, T, n, horizon, D]``). The carry follows the model's
+    own step (``models.model_step``, same key, so the same candidates)."""
     fcfg = cfg.foresight
 
     def one(xs, k):
@@ -400,7 +401,7 @@ def search_on_demos(params, cfg: models.ModelConfig, x, key):
             s = foresight_lib.search(cell_fn, params, carry["rnn"], x_t, carry["var"], kt,
                                      fcfg)
             carry, _, _, _ = models.model_step(params, cfg, carry, x_t, kt)
-            return carry, {k_: v for k_, v in s.items() if k_ not in ("noise", "candidates")}
+            return carry, {k_: s[k_] for k_ in ("noise_std", "mean", "var", "stat", "chosen")}
         return jax.lax.scan(step, models.init_carry(cfg), (xs, jax.random.split(k, len(xs))))[1]
 
     keys = jax.random.split(key, x.shape[0])
