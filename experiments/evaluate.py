@@ -59,6 +59,9 @@ def find_runs(root: str, select: list[str] | None = None) -> list[str]:
     if not os.path.isdir(root):
         raise cli.UsageError(f"--run {root} does not exist")
     if checkpoint.is_run_dir(root):
+        if select:
+            raise cli.UsageError(f"--select picks runs below a directory of runs, but --run "
+                                 f"{root} is a run directory itself")
         return [root]
     found = []
     for d, subdirs, _ in os.walk(root):

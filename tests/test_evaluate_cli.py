@@ -156,7 +156,7 @@ def test_video_of_a_member_shows_progress(work_dir, tmp_path, capsys):
     (["--step", "7"], "has no checkpoint 7"),
     (["--episodes-per-type", "0"], "must be positive"),
     (["--steps", "-1"], "--steps must be positive"),
-    (["--select", "nothing*"], "matches --select nothing*"),
+    (["--select", "nothing*"], "is a run directory itself"),
     (["--video", "v", "--video-member", "2"], "has 1 member"),
 ])
 def test_bad_arguments_give_one_line_errors(run_dir, capsys, args, message):
@@ -166,11 +166,14 @@ def test_bad_arguments_give_one_line_errors(run_dir, capsys, args, message):
     assert message in err and len(err.splitlines()) == 1, err
 
 
-def test_directory_without_runs_and_unknown_option(tmp_path, capsys):
+def test_directory_without_runs_and_unknown_option(work_dir, tmp_path, capsys):
     (tmp_path / "empty" / "sub").mkdir(parents=True)
     assert evaluate.main(["--run", str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err.strip()
     assert "holds none" in err and len(err.splitlines()) == 1
+    assert evaluate.main(["--run", str(work_dir), "--select", "nothing*"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no run below" in err and "matches --select nothing*" in err
     with pytest.raises(SystemExit) as e:
         evaluate.main(["--run", str(tmp_path), "--bogus"])
     assert e.value.code == 2
