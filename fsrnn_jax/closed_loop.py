@@ -24,16 +24,16 @@ imports a concrete environment.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from fsrnn_jax import cae as cae_lib
-from fsrnn_jax import models
-from fsrnn_jax import packing
+from fsrnn_jax import models, packing
 from fsrnn_jax import sharding as sharding_lib
 from fsrnn_jax.normalize import JointNormalizer
 from fsrnn_jax.stats import wilson_interval
@@ -215,7 +215,7 @@ class Evaluator:
         """``jax.jit(...).lower`` on the placed (padded) arguments (AOT compile, HLO dumps)."""
         return self._jit.lower(*self._place(params, keys, door_types)[0])
 
-    def compile(self, params, keys, door_types) -> "Evaluator":
+    def compile(self, params, keys, door_types) -> Evaluator:
         """Compile ahead of time for these argument shapes; later calls with the same shapes
         run that executable (other shapes are then refused, as by any ``Compiled``)."""
         self._jit = self.lower(params, keys, door_types).compile()

@@ -31,6 +31,7 @@ import os
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import jax
@@ -161,9 +162,9 @@ def calibrated_config(cfg: StudyConfig, v: Variant, feats: list[pipeline.Feature
         return mcfg
     ck = trained[v.params_of or v.label]
     final = ck[max(ck)]
-    predict = jax.jit(lambda p, x: train_lib.predict(p, mcfg, x, "open")[1])
-    stat = [np.asarray(foresight_lib.variance_statistic(predict(
-        multiseed.unstack(final, g), feats[d].x)[:, :-1], mcfg.foresight)).ravel()
+    stat = [np.asarray(foresight_lib.variance_statistic(train_lib.predict(
+        multiseed.unstack(final, g), mcfg, feats[d].x, "open")[1][:, :-1],
+        mcfg.foresight)).ravel()
         for g, d in enumerate(members(cfg)[0])]
     fcfg = foresight_lib.calibrated(mcfg.foresight, np.concatenate(stat), *v.calibrate)
     return dataclasses.replace(mcfg, foresight=fcfg)
@@ -340,7 +341,7 @@ def evaluate(work: Work, env, feats: list[pipeline.Features], trained: dict,
             name = f"eval/{slug(v.label)}_{dist}_e{e}"
             keys, types = episodes[dist]
 
-            def run(p=ck[e], keys=keys, types=types, last=e == final):
+            def run(vi=vi, p=ck[e], keys=keys, types=types, last=e == final):
                 out = ev(pipeline.eval_params(vi, pipeline.union_params(p, template), cae),
                          keys, types)
                 if not last:
@@ -387,6 +388,7 @@ def success_rows(label: str, dist: str, epoch: int, rec: dict, types: np.ndarray
     return rows
 
 
+@partial(jax.jit, static_argnames=("cfg",))
 def search_on_demos(params, cfg: models.ModelConfig, x, key):
     """The foresight search at every step of the demos read open loop (``x [N, T, D]``,
     params of one member): ``foresight.search``'s noise_std, mean, var, stat and chosen with
@@ -405,4 +407,4 @@ def search_on_demos(params, cfg: models.ModelConfig, x, key):
         return jax.lax.scan(step, models.init_carry(cfg), (xs, jax.random.split(k, len(xs))))[1]
 
     keys = jax.random.split(key, x.shape[0])
-    return jax.jit(jax.vmap(one))(x, keys)
+    return jax.vmap(one)(x, keys)

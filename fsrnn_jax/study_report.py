@@ -22,6 +22,7 @@ import datetime
 import json
 import os
 import platform
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -51,7 +52,22 @@ def demo_events(demo: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _open_loop(params, cfg, x):
-    return jax.jit(lambda p, xx: train_lib.predict(p, cfg, xx, "open"))(params, x)
+    """(mean, var, hidden) of the demos read open loop (``train.predict``, jitted per cfg)."""
+    return train_lib.predict(params, cfg, x, "open")
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def lyapunov_curves(params, cfg, cell_states, xs):
+    """Largest per-step Lyapunov exponent of ``h -> cell(h, x_t)`` along recorded episodes:
+    cell inputs ``H~_t`` flat ``[E, T, S]`` (``models.state_vector``), inputs ``[E, T, D]``
+    -> ``[E, T]``."""
+    _, unravel = ravel_pytree(models.init_state(cfg))
+
+    def one(s, x):
+        return lyapunov_lib.lyapunov_along(lambda h, u: models.cell(params, cfg, h, u)[0],
+                                           jax.vmap(unravel)(s), x, k=1).per_step[:, 0]
+
+    return jax.vmap(one)(cell_states, xs)
 
 
 def claims_analysis(cfg, feats, demos, trained, records, figdir: str, out: str):
@@ -64,11 +80,6 @@ def claims_analysis(cfg, feats, demos, trained, records, figdir: str, out: str):
         rec = records[(label, "random")]
         final = trained[label][max(trained[label])]
         sub = rec["analysis_index"]
-        _, unravel = ravel_pytree(models.init_state(mcfg))
-        step = lambda p, h, u, c=mcfg: models.cell(p, c, h, u)[0]  # noqa: E731
-        lyap_fn = jax.jit(jax.vmap(lambda p, s, xs: lyapunov_lib.lyapunov_along(
-            lambda h, u: step(p, h, u), jax.vmap(unravel)(s), xs, k=1).per_step[:, 0],
-            in_axes=(None, 0, 0)))
         visits, curves, classes = [], [], []
         for g, d in enumerate(set_index):
             p = _member(final, g)
@@ -79,8 +90,8 @@ def claims_analysis(cfg, feats, demos, trained, records, figdir: str, out: str):
             visits.append(attractors.episode_visits(
                 np.asarray(demo_h), feats[d].door_type, onset, rec["hidden"][g],
                 ev["grasp"], rec["final_success"][g][sub], rec["door_type"][sub]))
-            ls = np.asarray(lyap_fn(p, jnp.asarray(rec["cell_state"][g]),
-                                    jnp.asarray(rec["x"][g])))
+            ls = np.asarray(lyapunov_curves(p, mcfg, jnp.asarray(rec["cell_state"][g]),
+                                            jnp.asarray(rec["x"][g])))
             curves.append(ls)
             for j in range(ls.shape[0]):
                 pk = LYAP_BURN_IN + int(np.argmax(ls[j, LYAP_BURN_IN:]))
@@ -232,9 +243,9 @@ def results_dict(cfg, rows, report, wall, command) -> dict:
     G = cfg.demo_sets * len(cfg.seeds)
     e = cfg.evaluation
     design = (
-        f"{cfg.demo_sets} demonstration sets (expert keys {cfg.data_seed}..{cfg.data_seed + cfg.demo_sets - 1}) x "
-        f"{len(cfg.seeds)} training seeds {list(cfg.seeds)} = {G} members; {cfg.per_type} demos per "
-        f"door type per set ({cfg.door.image_size}x{cfg.door.image_size} px), one CAE per set "
+        f"{cfg.demo_sets} demonstration sets (expert keys {cfg.data_seed}.."
+        f"{cfg.data_seed + cfg.demo_sets - 1}) x {len(cfg.seeds)} training seeds "
+        f"{list(cfg.seeds)} = {G} members; {cfg.per_type} demos per door type per set ({cfg.door.image_size}x{cfg.door.image_size} px), one CAE per set "
         f"({cfg.cae.feature_dim} features, {cfg.cae_train.epochs} epochs), frozen; "
         f"{cfg.model.cell} cell, {cfg.model.hidden} units; foresight n={cfg.model.foresight.n}, "
         f"T={cfg.model.foresight.horizon}; {cfg.train.epochs} epochs, checkpoints every "

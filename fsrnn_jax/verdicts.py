@@ -37,11 +37,13 @@ EVENT_WINDOW = 3         # claim 4: a peak "at" an event lies within +-3 control
 RULES = {
     "claim1": (
         f"e_early = first evaluated checkpoint >= {EARLY_FRACTION:.0%} of the training epochs. "
-        f"(a) fsrnn's success (all door types, pooled mean over members) at e_early > {EARLY_SUCCESS}; "
+        f"(a) fsrnn's success (all door types, pooled mean over members) at e_early > "
+        f"{EARLY_SUCCESS}; "
         f"(b) it exceeds the final-epoch success of both rnn and noise_rnn. holds: (a) and (b); "
         f"partly: exactly one; does not hold: neither."),
     "claim2": (
-        f"A model opens a door type if its final-epoch success on that type (pooled mean over members) "
+        f"A model opens a door type if its final-epoch success on that type (pooled mean over "
+        f"members) "
         f">= {OPENS}. (a) fsrnn opens all three types; (b) rnn and noise_rnn each open at most "
         f"two. holds: (a) and (b); partly: (a) without (b), or fsrnn opens more types than "
         f"each conventional model; does not hold: otherwise ((b) alone, e.g. no model opening "
