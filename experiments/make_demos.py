@@ -1,26 +1,38 @@
 """Scripted demonstrations of the door world -> DIR/demos.npz, a GIF and a contact sheet.
 
-    python -m experiments.make_demos --out data/demos [--per-type 5] [--seed 0] [--image-size 64]
+examples:
+    python -m experiments.make_demos --out data/demos
+    python -m experiments.make_demos --out data/demos16 --per-type 2 --image-size 16 --force
 
 Writes DIR/demos.npz + DIR/meta.json (fsrnn_jax.dataset format), DIR/demos.gif (demo 0 of
 each door type side by side) and DIR/contact_sheet.png (rows = door types, columns = time).
-Fails (exit 1) unless every demonstration succeeds.
+Everything is written to a temporary directory beside DIR and renamed into place at the end,
+so DIR is never half written. An existing dataset in DIR is kept unless --force replaces it.
+
+Exit status: 0 done, 2 bad arguments (DIR holds a dataset and no --force, or is a non-empty
+directory without one), 1 the expert failed on a demonstration (nothing written).
 """
 from __future__ import annotations
 
-import argparse
 import os
+import shutil
 import sys
+import tempfile
 import time
 
+from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
+
+# isort: split
 import jax
 import numpy as np
 from tqdm import tqdm
 
-from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
 from envs import expert as expert_lib
+from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
 from fsrnn_jax import dataset as dataset_lib
 from fsrnn_jax import video
+
+MIN_IMAGE_SIZE = 8
 
 
 def write_gif(path: str, demos: dict[str, np.ndarray], control_dt: float) -> None:
@@ -40,13 +52,80 @@ def write_contact_sheet(path: str, demos: dict[str, np.ndarray], columns: int = 
     video.contact_sheet(path, rows, columns, scale=max(1, 96 // demos["images"].shape[3]))
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True, help="output directory")
+def check_out(out: str, force: bool) -> None:
+    """Refuse (cli.UsageError) an --out that would lose data: a dataset without ``force``,
+    or a non-empty directory that holds no dataset, or a file."""
+    if not os.path.exists(out):
+        return
+    cli.check(os.path.isdir(out), f"--out {out} is a file, not a directory")
+    if os.path.exists(os.path.join(out, dataset_lib.FILENAME)):
+        cli.check(force, f"--out {out} already holds a dataset "
+                  f"({os.path.join(out, dataset_lib.FILENAME)}); pass --force to replace it")
+    else:
+        cli.check(not os.listdir(out), f"--out {out} is a non-empty directory without a "
+                  f"dataset; choose another")
+
+
+def write_dataset(out: str, demos: dict[str, np.ndarray], env: DoorEnv) -> str:
+    """Dataset and media of ``demos`` written to a temporary sibling of ``out``, then renamed
+    to ``out`` (replacing what was there only once the new one is complete). Returns the npz
+    path."""
+    parent = os.path.dirname(os.path.abspath(out))
+    os.makedirs(parent, exist_ok=True)
+    name = os.path.basename(os.path.abspath(out))
+    tmp = tempfile.mkdtemp(dir=parent, prefix=f".{name}.tmp-")
+    old = None
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700 directories
+        config = env.config
+        dataset_lib.save_dataset(
+            tmp, images=demos["images"], joints=demos["joints"], actions=demos["actions"],
+            door_type=demos["door_type"], reset_keys=demos["reset_keys"],
+            opening=demos["opening"], door_types=DOOR_TYPES, joint_names=env.joint_names,
+            joint_low=env.joint_low, joint_high=env.joint_high, control_dt=config.control_dt,
+            env_config=config.to_dict())
+        write_gif(os.path.join(tmp, "demos.gif"), demos, config.control_dt)
+        write_contact_sheet(os.path.join(tmp, "contact_sheet.png"), demos)
+        if os.path.isdir(out):
+            old = tempfile.mkdtemp(dir=parent, prefix=f".{name}.old-")
+            os.rmdir(old)
+            os.rename(out, old)
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and not os.path.exists(out):
+            os.rename(old, out)
+        raise
+    if old is not None:
+        shutil.rmtree(old)
+    return os.path.join(out, dataset_lib.FILENAME)
+
+
+def build_parser():
+    p = cli.parser(__doc__, prog="python -m experiments.make_demos")
+    p.add_argument("--out", required=True, metavar="DIR", help="output dataset directory")
     p.add_argument("--per-type", type=int, default=5, help="demonstrations per door type")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--image-size", type=int, default=64)
-    args = p.parse_args(argv)
+    p.add_argument("--seed", type=int, default=0,
+                   help="expert seed (door placements, start poses, timing)")
+    p.add_argument("--image-size", type=int, default=DoorConfig.image_size,
+                   help="camera image side in pixels")
+    p.add_argument("--force", action="store_true",
+                   help="replace a dataset already in --out")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return cli.run(lambda: _run(args))
+
+
+def _run(args) -> int:
+    cli.check(args.per_type >= 1, f"--per-type must be >= 1, got {args.per_type}")
+    cli.check(args.image_size >= MIN_IMAGE_SIZE,
+              f"--image-size must be >= {MIN_IMAGE_SIZE}, got {args.image_size}")
+    check_out(args.out, args.force)
 
     t_start = time.time()
     bar = tqdm(total=4, desc="make_demos", unit="phase")
@@ -70,26 +149,14 @@ def main(argv: list[str] | None = None) -> int:
     if not demos["success"].all():
         bar.close()
         failed = np.nonzero(demos["success"] < 1)[0].tolist()
-        print(f"error: expert failed on demos {failed} ({stats}); nothing written",
-              file=sys.stderr)
-        return 1
+        raise ValueError(f"expert failed on demos {failed} ({stats}); nothing written")
 
-    bar.set_postfix_str("write dataset")
-    path = dataset_lib.save_dataset(
-        args.out, images=demos["images"], joints=demos["joints"], actions=demos["actions"],
-        door_type=demos["door_type"], reset_keys=demos["reset_keys"],
-        opening=demos["opening"], door_types=DOOR_TYPES, joint_names=env.joint_names,
-        joint_low=env.joint_low, joint_high=env.joint_high, control_dt=config.control_dt,
-        env_config=config.to_dict())
-    bar.update()
-
-    bar.set_postfix_str("write media")
+    bar.set_postfix_str("write")
+    path = write_dataset(args.out, demos, env)
+    bar.update(2)
+    bar.close()
     gif = os.path.join(args.out, "demos.gif")
     sheet = os.path.join(args.out, "contact_sheet.png")
-    write_gif(gif, demos, config.control_dt)
-    write_contact_sheet(sheet, demos)
-    bar.update()
-    bar.close()
 
     n, steps = demos["images"].shape[:2]
     grasp_t = demos["grasped"].argmax(axis=1)

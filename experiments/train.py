@@ -1,54 +1,104 @@
 """Train one model on a demonstration dataset, everything in one run directory.
 
-    python -m experiments.train --data DIR --model fsrnn --epochs 1000 --out runs/fsrnn_s0 \
-        [--seed 0] [--ckpt-every 50] [--cell lstm] [--cae-epochs 100]
+examples:
+    python -m experiments.train --data data/demos --model fsrnn --out runs/fsrnn_s0
+    python -m experiments.train --data data/demos --model rnn --epochs 300 --out runs/rnn_s1 \\
+        --seed 1 --ckpt-every 25
 
-Re-running the same command on an existing --out resumes from its latest checkpoint (and can
-extend --epochs). See fsrnn_jax/api.py for how to restore a run.
+The CAE is pre-trained on the dataset's frames first, then the RNN; --out receives
+config.json, cae/, ckpt/<epoch>/ and metrics.jsonl (see fsrnn_jax/checkpoint.py). Re-running
+the same command on an existing --out resumes from its latest checkpoint (and can extend
+--epochs); a different model config or another dataset (by content fingerprint) is refused.
+Evaluate the result with `python -m experiments.evaluate --run OUT`.
+
+Exit status: 0 done, 2 bad arguments, 1 the dataset or the run cannot be used or training
+diverged. Nothing is written unless every argument and the dataset are valid.
 """
 from __future__ import annotations
 
-import argparse
+import os
 import sys
 
-from fsrnn_jax import api
-from fsrnn_jax import cae as C
-from fsrnn_jax import models as M
-from fsrnn_jax import train as T
+from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
+
+# isort: split
+from fsrnn_jax import api, checkpoint, models
+from fsrnn_jax import cae as cae_lib
+from fsrnn_jax import dataset as dataset_lib
+from fsrnn_jax import train as train_lib
+
+
+def build_parser():
+    p = cli.parser(__doc__, prog="python -m experiments.train")
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="dataset directory holding demos.npz (from experiments.make_demos)")
+    p.add_argument("--model", required=True, choices=models.MODELS, help="which model")
+    p.add_argument("--out", required=True, metavar="RUN",
+                   help="run directory: created, or resumed if it holds a run")
+    p.add_argument("--epochs", type=int, default=train_lib.TrainConfig.epochs,
+                   help="total RNN epochs of the run")
+    p.add_argument("--seed", type=int, default=0, help="training seed (RNN and CAE)")
+    p.add_argument("--ckpt-every", type=int, default=50, metavar="E",
+                   help="checkpoint every E epochs (epoch 0 and the last are always kept)")
+    p.add_argument("--cell", choices=models.CELLS, default="lstm", help="recurrent cell")
+    p.add_argument("--hidden", type=int, default=models.ModelConfig.hidden,
+                   help="hidden units of the cell")
+    p.add_argument("--lr", type=float, default=train_lib.TrainConfig.lr,
+                   help="Adam learning rate of the RNN")
+    p.add_argument("--batch-size", type=int, default=0,
+                   help="sequences per RNN step; 0 = all sequences in one batch")
+    p.add_argument("--feature-dim", type=int, default=cae_lib.CAEConfig.feature_dim,
+                   help="image features the CAE encodes each frame to")
+    p.add_argument("--cae-epochs", type=int, default=cae_lib.CAETrainConfig.epochs,
+                   help="CAE pre-training epochs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def validate(a) -> None:
+    """Every argument checked (cli.UsageError) before anything is read or written."""
+    for name, value, low in (("--epochs", a.epochs, 1), ("--ckpt-every", a.ckpt_every, 1),
+                             ("--hidden", a.hidden, 1), ("--batch-size", a.batch_size, 0),
+                             ("--feature-dim", a.feature_dim, 1),
+                             ("--cae-epochs", a.cae_epochs, 1)):
+        cli.check(value >= low, f"{name} must be >= {low}, got {value}")
+    cli.check(a.lr > 0, f"--lr must be positive, got {a.lr}")
+    cli.check(os.path.exists(a.data), f"--data {a.data} does not exist")
+    npz = os.path.join(a.data, dataset_lib.FILENAME) if os.path.isdir(a.data) else a.data
+    cli.check(os.path.isfile(npz), f"--data {a.data} holds no {dataset_lib.FILENAME} (make "
+              f"one with `python -m experiments.make_demos --out {a.data}`)")
+    if os.path.exists(a.out):
+        cli.check(os.path.isdir(a.out), f"--out {a.out} is a file, not a run directory")
+        cli.check(checkpoint.is_run_dir(a.out) or not os.listdir(a.out),
+                  f"--out {a.out} is neither a run directory nor empty; choose another")
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--data", required=True)
-    p.add_argument("--model", required=True, choices=M.MODELS)
-    p.add_argument("--epochs", type=int, default=T.TrainConfig.epochs)
-    p.add_argument("--out", required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ckpt-every", type=int, default=50)
-    p.add_argument("--cell", choices=M.CELLS, default="lstm")
-    p.add_argument("--hidden", type=int, default=M.ModelConfig.hidden)
-    p.add_argument("--lr", type=float, default=T.TrainConfig.lr)
-    p.add_argument("--batch-size", type=int, default=0)
-    p.add_argument("--feature-dim", type=int, default=C.CAEConfig.feature_dim)
-    p.add_argument("--cae-epochs", type=int, default=C.CAETrainConfig.epochs)
-    p.add_argument("--no-progress", action="store_true")
-    a = p.parse_args(argv)
+    a = build_parser().parse_args(argv)
 
-    from fsrnn_jax.dataset import load_dataset  # written alongside; imported late on purpose
-    ds = load_dataset(a.data)
-    try:
-        api.train_run(
+    def body():
+        validate(a)
+        ds = dataset_lib.load_dataset(a.data)
+        print(f"training {a.model} ({a.cell}, hidden {a.hidden}, seed {a.seed}) to epoch "
+              f"{a.epochs} on {a.data} ({ds.num_demos} demos x {ds.num_steps} steps, "
+              f"{ds.images.shape[2]}px images) -> {a.out}", flush=True)
+        state = api.train_run(
             a.out, ds.images, ds.joints, ds.meta,
-            M.ModelConfig(model=a.model, cell=a.cell, hidden=a.hidden),
-            T.TrainConfig(epochs=a.epochs, lr=a.lr, batch_size=a.batch_size, seed=a.seed),
-            C.CAEConfig(feature_dim=a.feature_dim),
-            C.CAETrainConfig(epochs=a.cae_epochs, seed=a.seed),
+            models.ModelConfig(model=a.model, cell=a.cell, hidden=a.hidden),
+            train_lib.TrainConfig(epochs=a.epochs, lr=a.lr, batch_size=a.batch_size,
+                                  seed=a.seed),
+            cae_lib.CAEConfig(feature_dim=a.feature_dim),
+            cae_lib.CAETrainConfig(epochs=a.cae_epochs, seed=a.seed),
             ckpt_every=a.ckpt_every, progress=not a.no_progress,
-            data_info={"path": str(a.data)})
-    except (ValueError, FloatingPointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    return 0
+            data_info={"path": str(a.data)}, door_type=ds.door_type,
+            log=lambda line: print(line, flush=True))
+        last = (checkpoint.read_jsonl(os.path.join(a.out, "metrics.jsonl")) or [{}])[-1]
+        loss = f"{last['loss']:.4f}" if "loss" in last else "n/a"
+        print(f"done: {a.model} trained to epoch {state.epoch}, final loss {loss}; "
+              f"checkpoints {checkpoint.list_steps(a.out)} in {os.path.join(a.out, 'ckpt')}")
+        print(f"evaluate it: python -m experiments.evaluate --run {a.out}")
+
+    return cli.run(body)
 
 
 if __name__ == "__main__":

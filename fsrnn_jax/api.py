@@ -20,12 +20,10 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from fsrnn_jax import cae as cae_lib
-from fsrnn_jax import checkpoint, closed_loop, models, multiseed
+from fsrnn_jax import checkpoint, closed_loop, models, multiseed, pipeline
 from fsrnn_jax import dataset as dataset_lib
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.checkpoint import list_steps, restore  # noqa: F401  (re-exported)
@@ -91,18 +89,6 @@ def make_input(run: Run, images, joints):
 def joint_targets(run: Run, mean):
     """Predicted mean ``[..., D]`` -> next joint position targets in robot units ``[..., J]``."""
     return run.normalizer.denormalize(mean[..., : run.model_cfg.joint_dim])
-
-
-def sequences_to_inputs(cae_params, cae_cfg: cae_lib.CAEConfig, normalizer: JointNormalizer,
-                        images, joints, chunk: int = 256):
-    """Dataset arrays (uint8 ``[N, T, H, W, 3]``, ``[N, T, J]``) -> model inputs ``[N, T, D]``."""
-    n, t = joints.shape[:2]
-    flat = np.asarray(images).reshape((-1,) + images.shape[2:])
-    enc = jax.jit(lambda p, im: cae_lib.encode(p, cae_cfg, im))
-    feats = np.concatenate([np.asarray(enc(cae_params, flat[i:i + chunk]))
-                            for i in range(0, len(flat), chunk)])
-    feats = feats.reshape(n, t, cae_cfg.feature_dim)
-    return jnp.concatenate([normalizer.normalize(jnp.asarray(joints, jnp.float32)), feats], -1)
 
 
 def run_config(images, joints, meta: dict, model_cfg: models.ModelConfig,
@@ -197,7 +183,7 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
     checkpoint.truncate_metrics(metrics, state.epoch)
     if not steps:
         checkpoint.save_state(run_dir, state)
-    x = sequences_to_inputs(cae_params, cae_cfg, rc.normalizer, images, joints)
+    x = pipeline.encode_sequences(cae_params, cae_cfg, rc.normalizer, images, joints)
 
     def on_epoch(st: train_lib.TrainState, m: dict):
         checkpoint.append_jsonl(metrics, m)

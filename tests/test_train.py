@@ -8,17 +8,16 @@ import jax
 import numpy as np
 import pytest
 
-from fsrnn_jax import api
-from fsrnn_jax import cae as C
-from fsrnn_jax import checkpoint as ck
-from fsrnn_jax import foresight as fs
-from fsrnn_jax import models as M
-from fsrnn_jax import train as T
+from fsrnn_jax import api, checkpoint, foresight, models
+from fsrnn_jax import cae as cae_lib
+from fsrnn_jax import dataset as dataset_lib
+from fsrnn_jax import train as train_lib
 
 N, TT, H, J = 3, 10, 16, 2
-MODEL = M.ModelConfig(model="fsrnn", hidden=8, foresight=fs.ForesightConfig(n=3, horizon=2))
-CAE = C.CAEConfig(feature_dim=3, channels=(4, 4, 4))
-CAE_T = C.CAETrainConfig(epochs=2, batch_size=10)
+MODEL = models.ModelConfig(model="fsrnn", hidden=8,
+                           foresight=foresight.ForesightConfig(n=3, horizon=2))
+CAE = cae_lib.CAEConfig(feature_dim=3, channels=(4, 4, 4))
+CAE_T = cae_lib.CAETrainConfig(epochs=2, batch_size=10)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +33,7 @@ def data():
 
 def _run(d, data, epochs, model=MODEL, **kw):
     images, joints, meta = kw.pop("arrays", data)
-    return api.train_run(str(d), images, joints, meta, model, T.TrainConfig(epochs=epochs),
+    return api.train_run(str(d), images, joints, meta, model, train_lib.TrainConfig(epochs=epochs),
                          CAE, CAE_T, ckpt_every=2, progress=False, **kw)
 
 
@@ -51,23 +50,23 @@ def test_resume_equals_uninterrupted_run(tmp_path, data):
     assert resumed.epoch == full.epoch == 5
     _assert_trees_equal(full.params, resumed.params)
     _assert_trees_equal(full.opt_state, resumed.opt_state)
-    assert ck.list_steps(tmp_path / "full") == [0, 2, 4, 5]
-    assert ck.list_steps(tmp_path / "cut") == [0, 2, 3, 4, 5]
-    m_full = ck.read_jsonl(tmp_path / "full" / "metrics.jsonl")
-    m_cut = ck.read_jsonl(tmp_path / "cut" / "metrics.jsonl")
+    assert checkpoint.list_steps(tmp_path / "full") == [0, 2, 4, 5]
+    assert checkpoint.list_steps(tmp_path / "cut") == [0, 2, 3, 4, 5]
+    m_full = checkpoint.read_jsonl(tmp_path / "full" / "metrics.jsonl")
+    m_cut = checkpoint.read_jsonl(tmp_path / "cut" / "metrics.jsonl")
     assert [r["epoch"] for r in m_cut] == [1, 2, 3, 4, 5]
     np.testing.assert_allclose([r["loss"] for r in m_cut], [r["loss"] for r in m_full], atol=1e-6)
 
     # the evaluator restores everything from the run directory alone
     run = api.load_run(str(tmp_path / "full"))
-    assert run.model_cfg == ck.read_config(str(tmp_path / "cut")).model
+    assert run.model_cfg == checkpoint.read_config(str(tmp_path / "cut")).model
     assert run.model_cfg.input_dim == J + CAE.feature_dim
     _assert_trees_equal(api.restore(str(tmp_path / "full"), 5), full.params, atol=0)
     images, joints, _ = data
     x = api.make_input(run, images[:, 0], joints[:, 0])
     assert x.shape == (N, J + CAE.feature_dim) and float(abs(x).max()) <= 1.0
-    carry = M.init_carry(run.model_cfg, (N,))
-    carry, mean, var, aux = M.model_step(full.params, run.model_cfg, carry, x,
+    carry = models.init_carry(run.model_cfg, (N,))
+    carry, mean, var, aux = models.model_step(full.params, run.model_cfg, carry, x,
                                          jax.random.PRNGKey(0))
     q = api.joint_targets(run, mean)
     assert q.shape == (N, J)
@@ -81,19 +80,19 @@ def test_nan_stops_with_last_checkpoint_intact(tmp_path, data):
     bad[1, 4, 0] = np.nan
     with pytest.raises(FloatingPointError, match=r"non-finite .* epoch 1.*step 0"):
         _run(tmp_path, data, 4, arrays=(images, bad, meta))
-    assert ck.list_steps(tmp_path) == [0]
-    st = ck.restore_state(str(tmp_path))
+    assert checkpoint.list_steps(tmp_path) == [0]
+    st = checkpoint.restore_state(str(tmp_path))
     assert st.epoch == 0
     assert all(np.isfinite(a).all() for a in jax.tree_util.tree_leaves(st.params))
-    assert ck.read_jsonl(tmp_path / "metrics.jsonl") == []
+    assert checkpoint.read_jsonl(tmp_path / "metrics.jsonl") == []
 
 
 def test_bad_configs_raise_one_line_errors(tmp_path, data):
     images, joints, meta = data
     _run(tmp_path, data, 1)
     cases = [
-        dict(model=M.ModelConfig(model="fsrnn", hidden=16, foresight=MODEL.foresight)),
-        dict(model=M.ModelConfig(model="srnn", hidden=8)),
+        dict(model=models.ModelConfig(model="fsrnn", hidden=16, foresight=MODEL.foresight)),
+        dict(model=models.ModelConfig(model="srnn", hidden=8)),
         dict(arrays=(images, joints[..., :1], {**meta, "joint_low": [-1.0],
                                                "joint_high": [1.0]})),
         dict(arrays=(np.zeros((N, TT, 8, 8, 3), np.uint8), joints, meta)),
@@ -111,7 +110,7 @@ def test_bad_configs_raise_one_line_errors(tmp_path, data):
     leaked = []
     with mock.patch("sys.unraisablehook", leaked.append):
         with pytest.raises(ValueError, match=r"does not match.*stored as") as e:
-            ck.restore_state(str(tmp_path))
+            checkpoint.restore_state(str(tmp_path))
         gc.collect()
     assert "\n" not in str(e.value)
     # no half-finished orbax reads left to surface later as unraisable exceptions
@@ -121,26 +120,29 @@ def test_bad_configs_raise_one_line_errors(tmp_path, data):
     with pytest.raises(ValueError, match="no checkpoint 7"):
         d["model"]["hidden"] = 8
         cfg_path.write_text(json.dumps(d))
-        ck.restore_state(str(tmp_path), 7)
+        checkpoint.restore_state(str(tmp_path), 7)
     assert os.path.isdir(tmp_path / "cae")
 
 
 def test_cli_end_to_end(tmp_path, data, capsys):
-    dataset = pytest.importorskip("fsrnn_jax.dataset")
     from experiments.train import main
 
     images, joints, meta = data
-    dataset.save_dataset(str(tmp_path / "demos"), images=images, joints=joints, actions=joints,
-                         door_type=np.arange(N) % 2, reset_keys=np.zeros((N, 2), np.uint32),
-                         opening=np.zeros((N, TT), np.float32), door_types=meta["door_types"],
-                         joint_names=meta["joint_names"], joint_low=meta["joint_low"],
-                         joint_high=meta["joint_high"], control_dt=0.1, env_config={})
+    dataset_lib.save_dataset(
+        str(tmp_path / "demos"), images=images, joints=joints, actions=joints,
+        door_type=np.arange(N) % 2, reset_keys=np.zeros((N, 2), np.uint32),
+        opening=np.zeros((N, TT), np.float32), door_types=meta["door_types"],
+        joint_names=meta["joint_names"], joint_low=meta["joint_low"],
+        joint_high=meta["joint_high"], control_dt=0.1, env_config={})
     args = ["--data", str(tmp_path / "demos"), "--model", "srnn", "--out", str(tmp_path / "run"),
             "--feature-dim", "3", "--cae-epochs", "1", "--no-progress"]
     assert main(args + ["--hidden", "8", "--epochs", "3", "--ckpt-every", "2"]) == 0
-    assert ck.list_steps(tmp_path / "run") == [0, 2, 3]
-    assert len(ck.read_jsonl(tmp_path / "run" / "metrics.jsonl")) == 3
-    assert ck.read_config(str(tmp_path / "run")).data["path"] == str(tmp_path / "demos")
+    assert checkpoint.list_steps(tmp_path / "run") == [0, 2, 3]
+    assert len(checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")) == 3
+    info = checkpoint.read_config(str(tmp_path / "run")).data
+    assert info["path"] == str(tmp_path / "demos")
+    assert info["fingerprint"] == dataset_lib.fingerprint(
+        dataset_lib.load_dataset(str(tmp_path / "demos")))
     # same --out with another model config: refused with a one-line message
     assert main(args + ["--hidden", "16", "--epochs", "4"]) == 1
     err = capsys.readouterr().err.strip()
