@@ -107,3 +107,21 @@ def test_tampered_file_rejected_on_load(tmp_path):
     np.savez(path, **arrays)
     with pytest.raises(ValueError, match="missing metadata"):
         dataset_lib.load_dataset(str(path))
+
+
+def test_fingerprint_tells_same_shaped_datasets_apart(tmp_path):
+    a, b = _arrays(0), _arrays(1)
+    fa = dataset_lib.fingerprint(a)
+    assert len(fa) == 64 and int(fa, 16) >= 0
+    assert dataset_lib.fingerprint(b) != fa
+    _save(tmp_path)
+    assert dataset_lib.fingerprint(dataset_lib.load_dataset(str(tmp_path))) == fa
+    # what training sees: float64 joints are cast to float32 as training casts them
+    assert dataset_lib.fingerprint({**a, "joints": a["joints"].astype(np.float64)}) == fa
+    one_pixel = a["images"].copy()
+    one_pixel[0, 0, 0, 0, 0] ^= 1
+    assert dataset_lib.fingerprint({**a, "images": one_pixel}) != fa
+    assert dataset_lib.fingerprint({**a, "door_type": a["door_type"][::-1]}) != fa
+    # the same bytes in another shape are other data
+    flat = {**a, "joints": a["joints"].reshape(N, T * J, 1)}
+    assert dataset_lib.fingerprint(flat) != fa
