@@ -14,10 +14,12 @@ and member); --quick (2-core CPU: 2 x 2, 32 px, 240 epochs, 6 episodes per door 
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 
+from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
+
+# isort: split
 import jax
 
 from envs import expert
@@ -75,12 +77,10 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=type("F", (argparse.RawDescriptionHelpFormatter,
-                                                        argparse.ArgumentDefaultsHelpFormatter),
-                                                  {}))
-    p.add_argument("--quick", action="store_true", help="the 2-core CPU config (< 20 min)")
-    p.add_argument("--tiny", action="store_true", help="smallest config (a smoke test)")
+    p = cli.parser(__doc__, prog="python -m experiments.reproduce")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="the 2-core CPU config (< 20 min)")
+    mode.add_argument("--tiny", action="store_true", help="smallest config (a smoke test)")
     p.add_argument("--out", default=None, help="results directory (default runs/study[_MODE])")
     p.add_argument("--work", default=None, help="work directory: demos, models (orbax run "
                    "directories, readable by experiments.evaluate), evaluation records "
@@ -91,33 +91,26 @@ def main(argv=None) -> int:
     p.add_argument("--rewrite", action="store_true", help="only regenerate OUT/RESULTS.md, the "
                    "verdicts and the success figures from OUT/results.json")
     a = p.parse_args(argv)
-    if a.quick and a.tiny:
-        p.error("--quick and --tiny are exclusive")
-    mode = "quick" if a.quick else "tiny" if a.tiny else "full"
-    suffix = "" if mode == "full" else f"_{mode}"
+    name = "quick" if a.quick else "tiny" if a.tiny else "full"
+    suffix = "" if name == "full" else f"_{name}"
     out = a.out or f"runs/study{suffix}"
-    if a.rewrite:
-        try:
+
+    def body():
+        if a.rewrite:
             res = study_report.rewrite(out)
-        except (OSError, ValueError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 1
-    else:
-        if a.cache:
-            jax.config.update("jax_compilation_cache_dir", a.cache)
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-        cmd = "python -m experiments.reproduce " + " ".join(
-            argv if argv is not None else sys.argv[1:])
-        try:
-            res = run(PRESETS[mode], out, a.work or f"runs/study_work{suffix}", cmd.strip(),
+        else:
+            if a.cache:
+                jax.config.update("jax_compilation_cache_dir", a.cache)
+                jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+            cmd = "python -m experiments.reproduce " + " ".join(
+                argv if argv is not None else sys.argv[1:])
+            res = run(PRESETS[name], out, a.work or f"runs/study_work{suffix}", cmd.strip(),
                       not a.no_progress)
-        except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 1
-    for k, v in res["verdicts"].items():
-        print(f"{k}: {v['verdict']}")
-    print(f"wrote {out}/RESULTS.md")
-    return 0
+        for k, v in res["verdicts"].items():
+            print(f"{k}: {v['verdict']}")
+        print(f"wrote {out}/RESULTS.md")
+
+    return cli.run(body)
 
 
 if __name__ == "__main__":

@@ -41,6 +41,9 @@ EFFECTS = (
     ("arm-only statistic: fsrnn arm-only - fsrnn", "fsrnn arm-only statistic", "fsrnn"),
     ("foresight at evaluation only: srnn + foresight - srnn",
      "srnn + foresight at evaluation", "srnn"),
+    # the same foresight at evaluation, with and without it in training
+    ("foresight in training: fsrnn - (srnn + foresight)", "fsrnn",
+     "srnn + foresight at evaluation"),
 )
 
 
@@ -115,6 +118,8 @@ def effects(rows, dist, epoch_for, sets, seeds) -> dict:
 
 def curves(rows, models, dist, sets, seeds) -> tuple[list[int], dict]:
     """Success (all types) at the checkpoints every model shares: (epochs, {m: [D, S, E]})."""
+    if not models:
+        return [], {}
     common = sorted(set.intersection(*[set(epochs_of(rows, m, dist)) for m in models]))
     return common, {m: np.stack([member_values(rows, m, dist, e, "all", sets, seeds)
                                  for e in common], -1) for m in models}

@@ -278,14 +278,17 @@ def success_figures(res: dict, out: str) -> dict:
     sets, seeds = list(range(cfg["demo_sets"])), list(cfg["seeds"])
     curve = [v["label"] for v in cfg["variants"] if v["curve"]]
     epochs, c = results.curves(rows, curve, "random", sets, seeds)
-    figs = {"Success vs epoch": plots.plot_success_vs_epoch_pooled(
-        epochs, c, os.path.join(figdir, "success_vs_epoch.png"),
-        title="success (all door types), random placements: pooled mean, 95% band; thin: "
-              "per demo set")}
+    figs = {}
+    if len(epochs) > 1:
+        figs["Success vs epoch"] = plots.plot_success_vs_epoch_pooled(
+            epochs, c, os.path.join(figdir, "success_vs_epoch.png"),
+            title="success (all door types), random placements: pooled mean, 95% band; thin: "
+                  "per demo set")
+    labels = [v["label"] for v in cfg["variants"]]
     final = res["tables"]["final_epoch"]
     for dist in res["dists"]:
         bars = {m: {d: results.member_values(rows, m, dist, final[m], d, sets, seeds).reshape(-1)
-                    for d in list(res["door_types"]) + ["all"]} for m in curve}
+                    for d in list(res["door_types"]) + ["all"]} for m in labels}
         figs[f"Final success per door type ({dist})"] = plots.plot_success_bars(
             bars, os.path.join(figdir, f"success_bars_{dist}.png"),
             title=f"final-epoch success per door type, {DIST_TEXT[dist]} (members)")

@@ -93,3 +93,15 @@ def test_rewrite_redraws_success_figures_and_drops_absent_ones(tiny, tmp_path):
     assert any(m.startswith("PCA of hidden states: srnn") for m in js["missing_figures"])
     assert js["verdicts"] == res["verdicts"]
     np.testing.assert_equal(js["tables"]["final_epoch"], res["tables"]["final_epoch"])
+
+
+def test_evaluate_reads_the_study_models(tiny, capsys):
+    """experiments.evaluate on a variant the study trained: one row per seed and a pooled one."""
+    from experiments import evaluate
+    cfg, _, work, _ = tiny
+    run_dir = os.path.join(work, "models", "set0", "fsrnn")
+    assert evaluate.main(["--run", run_dir, "--episodes-per-type", "1", "--steps", "10",
+                          "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if " fsrnn " in line]
+    assert len(rows) == len(cfg.seeds) + 1 and "pooled" in rows[-1], out
