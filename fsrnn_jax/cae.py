@@ -12,9 +12,9 @@ whose side is divisible by ``2**len(channels)`` (64 by default; 16/24/32 in test
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
-from typing import Callable
 
 import flax.linen as nn
 import jax

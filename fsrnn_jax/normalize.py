@@ -25,7 +25,7 @@ class JointNormalizer:
     def __post_init__(self):
         if len(self.low) != len(self.high):
             raise ValueError(f"joint_low has {len(self.low)} entries, joint_high {len(self.high)}")
-        if any(h <= l for l, h in zip(self.low, self.high)):
+        if any(hi <= lo for lo, hi in zip(self.low, self.high, strict=True)):
             raise ValueError("every joint needs joint_high > joint_low")
 
     @property
@@ -33,12 +33,12 @@ class JointNormalizer:
         return len(self.low)
 
     @classmethod
-    def from_bounds(cls, low, high) -> "JointNormalizer":
+    def from_bounds(cls, low, high) -> JointNormalizer:
         """From per-joint bounds (arrays or sequences), e.g. ``env.joint_low, env.joint_high``."""
         return cls(tuple(float(v) for v in low), tuple(float(v) for v in high))
 
     @classmethod
-    def from_meta(cls, meta: dict) -> "JointNormalizer":
+    def from_meta(cls, meta: dict) -> JointNormalizer:
         return cls.from_bounds(meta["joint_low"], meta["joint_high"])
 
     def normalize(self, q):

@@ -74,7 +74,7 @@ def pack(tree: Any, spec: PackSpec) -> tuple[jax.Array, ...]:
         raise ValueError(f"pack: tree structure differs from the spec's:\n{treedef}\nvs\n"
                          f"{spec.treedef}")
     parts: list[list[jax.Array]] = [[] for _ in spec.dtypes]
-    for leaf, shape, (b, _, _) in zip(leaves, spec.shapes, spec.slots):
+    for leaf, shape, (b, _, _) in zip(leaves, spec.shapes, spec.slots, strict=True):
         if tuple(leaf.shape) != shape or np.dtype(leaf.dtype).name != spec.dtypes[b]:
             raise ValueError(f"pack: leaf {leaf.shape} {leaf.dtype} does not match the spec's "
                              f"{shape} {spec.dtypes[b]}")
@@ -87,5 +87,5 @@ def unpack(buffers: tuple[jax.Array, ...], spec: PackSpec) -> Any:
     if len(buffers) != len(spec.dtypes):
         raise ValueError(f"unpack: {len(buffers)} buffers for a spec of {len(spec.dtypes)}")
     leaves = [jax.lax.slice_in_dim(buffers[b], off, off + n).reshape(shape)
-              for shape, (b, off, n) in zip(spec.shapes, spec.slots)]
+              for shape, (b, off, n) in zip(spec.shapes, spec.slots, strict=True)]
     return jax.tree_util.tree_unflatten(spec.treedef, leaves)

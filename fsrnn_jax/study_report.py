@@ -245,7 +245,8 @@ def results_dict(cfg, rows, report, wall, command) -> dict:
     design = (
         f"{cfg.demo_sets} demonstration sets (expert keys {cfg.data_seed}.."
         f"{cfg.data_seed + cfg.demo_sets - 1}) x {len(cfg.seeds)} training seeds "
-        f"{list(cfg.seeds)} = {G} members; {cfg.per_type} demos per door type per set ({cfg.door.image_size}x{cfg.door.image_size} px), one CAE per set "
+        f"{list(cfg.seeds)} = {G} members; {cfg.per_type} demos per door type per set "
+        f"({cfg.door.image_size}x{cfg.door.image_size} px), one CAE per set "
         f"({cfg.cae.feature_dim} features, {cfg.cae_train.epochs} epochs), frozen; "
         f"{cfg.model.cell} cell, {cfg.model.hidden} units; foresight n={cfg.model.foresight.n}, "
         f"T={cfg.model.foresight.horizon}; {cfg.train.epochs} epochs, checkpoints every "

@@ -150,7 +150,8 @@ def test_summary_and_keys():
     assert keys.shape == (12, 2) and types.tolist() == [0] * 4 + [1] * 4 + [2] * 4
     with pytest.raises(ValueError, match="episodes per type"):
         closed_loop.episode_keys(0, 0)
-    res = {"final_success": np.array([1, 1, 0, 0, 1, 0.]), "door_type": np.array([0, 0, 1, 1, 2, 2]),
+    res = {"final_success": np.array([1, 1, 0, 0, 1, 0.]),
+           "door_type": np.array([0, 0, 1, 1, 2, 2]),
            "opening": np.zeros((6, 3))}
     s = closed_loop.summarize(res, ("push", "pull", "slide"))
     assert s["success"] == {"push": 1.0, "pull": 0.0, "slide": 0.5, "all": 0.5}

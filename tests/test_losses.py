@@ -15,7 +15,7 @@ def test_gaussian_nll_matches_formula_and_gradient():
     y, mu = rng.normal(size=(2, 5, 3)), rng.normal(size=(2, 5, 3))
     v = rng.uniform(1e-3, 2.0, size=(2, 5, 3))
     ref = np.mean([0.5 * math.log(2 * math.pi * vi) + (yi - mi) ** 2 / (2 * vi)
-                   for yi, mi, vi in zip(y.ravel(), mu.ravel(), v.ravel())])
+                   for yi, mi, vi in zip(y.ravel(), mu.ravel(), v.ravel(), strict=True)])
     with enable_x64():
         y64, mu64, v64 = (jnp.asarray(a, jnp.float64) for a in (y, mu, v))
         got = losses.gaussian_nll(y64, mu64, v64)

@@ -26,7 +26,7 @@ def test_roundtrip_is_bitwise_and_one_buffer_per_dtype():
     assert [b.size for b in bufs] == list(spec.buffer_sizes) == [1, 12 + 1, 5, 2, 12]
     back = packing.unpack(bufs, spec)
     assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(tree)
-    for x, y in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back)):
+    for x, y in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back), strict=True):
         assert x.dtype == y.dtype and x.shape == y.shape
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
@@ -43,7 +43,7 @@ def test_packed_step_under_jit_equals_the_plain_step():
     packed = jax.jit(lambda b: packing.pack(step(packing.unpack(b, spec)), spec))(
         packing.pack(tree, spec))
     for x, y in zip(jax.tree_util.tree_leaves(plain),
-                    jax.tree_util.tree_leaves(packing.unpack(packed, spec))):
+                    jax.tree_util.tree_leaves(packing.unpack(packed, spec)), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 

@@ -32,8 +32,9 @@ def test_members_train_as_their_single_runs():
     for g, seed in enumerate(seeds):
         st, h = train_lib.train(xs[g], cfg, dataclasses.replace(tcfg, seed=seed),
                                 progress=False)
-        for a, b in zip(jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda t: t[g], params)),
-                        jax.tree_util.tree_leaves(st.params)):
+        mine = jax.tree_util.tree_leaves(params)
+        for a, b in zip(mine, jax.tree_util.tree_leaves(st.params), strict=True):
+            a = a[g]
             np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
         np.testing.assert_allclose([r["loss"][g] for r in hist], [r["loss"] for r in h],
                                    rtol=1e-4)

@@ -65,7 +65,7 @@ def _rows(model, values, grasped=1.0):
              "door_type": door, "episodes": 4, "success": v, "grasped": grasped,
              "success_given_grasp": v / grasped if grasped else None, "final_opening": 0.0}
             for d, per_set in enumerate(values) for s, vals in enumerate(per_set)
-            for door, v in zip(("push", "pull", "slide"), vals)]
+            for door, v in zip(("push", "pull", "slide"), vals, strict=True)]
 
 
 def test_member_values_pool_door_types_by_episodes():

@@ -148,5 +148,5 @@ def test_four_devices_equal_one():
     for name in ("train_srnn_6", "train_fsrnn_8"):
         one, four = out[name]["1"], out[name]["4"]
         np.testing.assert_allclose(four["loss"], one["loss"], rtol=1e-5, err_msg=name)
-        for a, b in zip(four["params"], one["params"]):
+        for a, b in zip(four["params"], one["params"], strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=name)

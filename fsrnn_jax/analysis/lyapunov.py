@@ -71,7 +71,8 @@ Jacobian of step t is taken at ``(states[t], inputs[t])``.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple, Optional
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -113,7 +114,7 @@ def _leading_len(tree) -> int:
     return lens.pop()
 
 
-def _check_k(d: int, k: Optional[int]) -> int:
+def _check_k(d: int, k: int | None) -> int:
     k = d if k is None else int(k)
     if not 1 <= k <= d:
         raise ValueError(f"k must be in [1, D={d}], got {k}")
@@ -128,7 +129,7 @@ def _qr_step(q: jax.Array, z: jax.Array):
     return q_new, jnp.log(jnp.maximum(d, tiny))
 
 
-def _finish(logs: jax.Array, dt: Optional[float], burn_in: int) -> LyapunovResult:
+def _finish(logs: jax.Array, dt: float | None, burn_in: int) -> LyapunovResult:
     per_step = logs if dt is None else logs / dt
     if not 0 <= burn_in < per_step.shape[0]:
         raise ValueError(f"burn_in must be in [0, T={per_step.shape[0]}), got {burn_in}")
@@ -152,12 +153,12 @@ def lyapunov_spectrum(
     step_fn: StepFn,
     h0: Any,
     inputs: Any = None,
-    T: Optional[int] = None,
-    k: Optional[int] = None,
+    T: int | None = None,
+    k: int | None = None,
     *,
-    dt: Optional[float] = None,
+    dt: float | None = None,
     burn_in: int = 0,
-    q0: Optional[jax.Array] = None,
+    q0: jax.Array | None = None,
 ) -> LyapunovResult:
     """Lyapunov exponents along the orbit of ``step_fn`` started at ``h0``.
 
@@ -210,11 +211,11 @@ def lyapunov_along(
     step_fn: StepFn,
     states: Any,
     inputs: Any = None,
-    k: Optional[int] = None,
+    k: int | None = None,
     *,
-    dt: Optional[float] = None,
+    dt: float | None = None,
     burn_in: int = 0,
-    q0: Optional[jax.Array] = None,
+    q0: jax.Array | None = None,
 ) -> LyapunovResult:
     """Lyapunov exponents along a *given* trajectory (e.g. hidden states recorded online).
 

@@ -27,7 +27,6 @@ record is a frozen dataclass registered as a pytree, so it can be passed through
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -69,7 +68,7 @@ def _flip_signs(components: jax.Array) -> jax.Array:
 def fit_pca(
     states: jax.Array,
     n_components: int = 2,
-    mask: Optional[jax.Array] = None,
+    mask: jax.Array | None = None,
 ) -> PCA:
     """Fit a PCA to ``states``.
 
