@@ -8,7 +8,6 @@ the user's backend, and the helpers are safe in scripts, tests and headless mach
 - ``plot_pca_trajectories``: hidden-state PCA trajectories per door type (Fig. 3).
 - ``plot_lyapunov``: per-time-step (largest) Lyapunov exponent per model, events marked
   (Fig. 4).
-- ``plot_success_vs_epoch``: success rate over training, mean over seeds with a CI band.
 - ``plot_success_bars``: success per model per door type with CIs.
 - ``plot_success_vs_epoch_pooled``: success over training pooled over demonstration sets and
   seeds, with the two-level (hierarchical) bootstrap band; per-set means as thin lines.
@@ -40,7 +39,6 @@ from fsrnn_jax.stats import (  # noqa: F401  (mean_ci, t_quantile, wilson_interv
 __all__ = [
     "plot_pca_trajectories",
     "plot_lyapunov",
-    "plot_success_vs_epoch",
     "plot_success_bars",
     "plot_success_vs_epoch_pooled",
     "plot_effects",
@@ -217,47 +215,6 @@ def plot_lyapunov(
     axes[-1].set_xlabel("time [s]" if dt is not None else "time step")
     if title:
         _set_title(axes[0], title)
-    return _save(fig, path)
-
-
-def plot_success_vs_epoch(
-    epochs: ArrayLike,
-    success: Mapping[str, ArrayLike],
-    path: PathLike,
-    *,
-    level: float = 0.95,
-    ylabel: str = "success rate",
-    title: str | None = None,
-    colors: Mapping[str, str] | None = None,
-) -> str:
-    """Success rate over training epochs: mean over seeds with a ``level`` t-interval band.
-
-    Args:
-      epochs: ``[E]`` epoch (checkpoint) numbers.
-      success: ``model -> [n_seeds, E]`` (or ``[E]`` for one seed, no band) rates in [0, 1].
-    """
-    epochs = np.asarray(epochs, dtype=float)
-    cmap = _color_map(list(success), colors)
-    fig = _new_figure((6.0, 4.0))
-    ax = fig.add_subplot(1, 1, 1)
-    for name, s in success.items():
-        s = np.asarray(s, dtype=float)
-        if s.ndim == 1:
-            s = s[None]
-        if s.shape[1] != epochs.shape[0]:
-            raise ValueError(f"{name}: {s.shape[1]} epochs of success, {len(epochs)} epochs")
-        m, lo, hi = mean_ci(s, axis=0, level=level)
-        ax.plot(epochs, m, color=cmap[name], lw=1.8, marker="o", ms=3,
-                label=f"{name} (n={s.shape[0]})")
-        if s.shape[0] > 1:
-            ax.fill_between(epochs, np.clip(lo, 0, 1), np.clip(hi, 0, 1), color=cmap[name],
-                            alpha=0.2, lw=0)
-    ax.set_xlabel("epoch")
-    ax.set_ylabel(ylabel)
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
-    _set_title(ax, title or f"mean over seeds, {int(round(100 * level))}% CI")
     return _save(fig, path)
 
 

@@ -275,9 +275,6 @@ def test_plots_write_pngs(tmp_path):
     ok(plots.plot_lyapunov(lyap, {"grasp": 30, "door moves": [50, 55]}, tmp_path / "l1.png"))
     ok(plots.plot_lyapunov(lyap, {m: {"grasp": 30} for m in lyap}, tmp_path / "l2.png",
                            dt=0.05, stacked=False))
-    epochs = np.arange(0, 1000, 100)
-    succ = {"RNN": rng.uniform(size=(3, 10)), "foresight": rng.uniform(size=(3, 10))}
-    ok(plots.plot_success_vs_epoch(epochs, succ, tmp_path / "sve.png"))
     bars = {"RNN": {t: rng.uniform(size=3) for t in types},
             "foresight": {t: 0.8 for t in types}}
     ok(plots.plot_success_bars(bars, tmp_path / "sub" / "bars.png", n_trials=20))
