@@ -31,7 +31,6 @@ import os
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from functools import partial
 from typing import Any
 
 import jax
@@ -386,25 +385,3 @@ def success_rows(label: str, dist: str, epoch: int, rec: dict, types: np.ndarray
                          "success_given_grasp": float(succ[g, m & grasp[g]].mean()) if ng
                          else None, "final_opening": float(opening[g, m].mean())})
     return rows
-
-
-@partial(jax.jit, static_argnames=("cfg",))
-def search_on_demos(params, cfg: models.ModelConfig, x, key):
-    """The foresight search at every step of the demos read open loop (``x [N, T, D]``,
-    params of one member): ``foresight.search``'s noise_std, mean, var, stat and chosen with
-    leading ``[N, T]`` (mean/var ``[N, T, n, horizon, D]``). The carry follows the model's
-    own step (``models.model_step``, same key, so the same candidates)."""
-    fcfg = cfg.foresight
-
-    def one(xs, k):
-        def step(carry, inp):
-            x_t, kt = inp
-            cell_fn = lambda p, s, i: models.cell(p, cfg, s, i)  # noqa: E731
-            s = foresight_lib.search(cell_fn, params, carry["rnn"], x_t, carry["var"], kt,
-                                     fcfg)
-            carry, _, _, _ = models.model_step(params, cfg, carry, x_t, kt)
-            return carry, {k_: s[k_] for k_ in ("noise_std", "mean", "var", "stat", "chosen")}
-        return jax.lax.scan(step, models.init_carry(cfg), (xs, jax.random.split(k, len(xs))))[1]
-
-    keys = jax.random.split(key, x.shape[0])
-    return jax.vmap(one)(x, keys)

@@ -30,6 +30,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from fsrnn_jax import diagnostics, models, multiseed, plots, results, study, verdicts, video
+from fsrnn_jax import foresight as foresight_lib
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.analysis import attractors, events
 from fsrnn_jax.analysis import lyapunov as lyapunov_lib
@@ -54,6 +55,28 @@ def demo_events(demo: dict) -> tuple[np.ndarray, np.ndarray]:
 def _open_loop(params, cfg, x):
     """(mean, var, hidden) of the demos read open loop (``train.predict``, jitted per cfg)."""
     return train_lib.predict(params, cfg, x, "open")
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def search_on_demos(params, cfg: models.ModelConfig, x, key):
+    """The foresight search at every step of the demos read open loop (``x [N, T, D]``,
+    params of one member): ``foresight.search``'s noise_std, mean, var, stat and chosen with
+    leading ``[N, T]`` (mean/var ``[N, T, n, horizon, D]``). The carry follows the model's
+    own step (``models.model_step``, same key, so the same candidates)."""
+    fcfg = cfg.foresight
+
+    def one(xs, k):
+        def step(carry, inp):
+            x_t, kt = inp
+            cell_fn = lambda p, s, i: models.cell(p, cfg, s, i)  # noqa: E731
+            s = foresight_lib.search(cell_fn, params, carry["rnn"], x_t, carry["var"], kt,
+                                     fcfg)
+            carry, _, _, _ = models.model_step(params, cfg, carry, x_t, kt)
+            return carry, {k_: s[k_] for k_ in ("noise_std", "mean", "var", "stat", "chosen")}
+        return jax.lax.scan(step, models.init_carry(cfg), (xs, jax.random.split(k, len(xs))))[1]
+
+    keys = jax.random.split(key, x.shape[0])
+    return jax.vmap(one)(x, keys)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -165,7 +188,7 @@ def mechanism(cfg, feats, demos, trained, fit, records) -> list[dict]:
         final = trained[params_of][max(trained[params_of])]
         div, share = [], []
         for g, d in enumerate(set_index):
-            s = study.search_on_demos(_member(final, g), mcfg, feats[d].x,
+            s = search_on_demos(_member(final, g), mcfg, feats[d].x,
                                       jax.random.PRNGKey(g))
             s = {k: np.moveaxis(np.asarray(a), (2, 3), (0, 1)) if a.ndim >= 5
                  else np.moveaxis(np.asarray(a), 2, 0) if k == "stat" else np.asarray(a)
