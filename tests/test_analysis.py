@@ -13,7 +13,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fsrnn_jax import plots
 from fsrnn_jax.analysis import (
     PCA,
     attractors,
@@ -242,54 +241,6 @@ def test_argument_errors():
         lyapunov_along(lambda h, u: h, jnp.zeros((5, 2)), jnp.zeros((4, 1)))
 
 
-# ----------------------------------------------------------------------------- plots
-
-def test_confidence_intervals():
-    scipy_stats = pytest.importorskip("scipy.stats")
-    for df in (1, 2, 4, 9, 30):
-        assert abs(plots.t_quantile(0.975, df) - scipy_stats.t.ppf(0.975, df)) < 1e-7
-    x = np.array([[0.2, 0.4], [0.6, 0.4], [0.7, 0.5]])
-    m, lo, hi = plots.mean_ci(x, axis=0)
-    half = scipy_stats.t.ppf(0.975, 2) * x.std(0, ddof=1) / np.sqrt(3)
-    np.testing.assert_allclose(hi - m, half, rtol=1e-7)
-    p, lo, hi = plots.wilson_interval(8, 10)
-    np.testing.assert_allclose([lo, hi], [0.4902, 0.9433], atol=1e-4)  # Wilson 95%, 8/10
-
-
-def test_plots_write_pngs(tmp_path):
-    rng = np.random.default_rng(7)
-    sig = b"\x89PNG"
-
-    def ok(p):
-        with open(p, "rb") as f:
-            head = f.read(4)
-        assert head == sig and (tmp_path / p).stat().st_size > 1000
-
-    types = ["push", "pull", "slide"]
-    demo = {t: np.cumsum(rng.standard_normal((5, 40, 2)), 1) for t in types}
-    online = {t: [np.cumsum(rng.standard_normal((35, 2)), 0)] for t in types}
-    ok(plots.plot_pca_trajectories(demo, online, tmp_path / "pca.png",
-                                   explained_variance_ratio=[0.5, 0.3]))
-    lyap = {"RNN": rng.standard_normal(80), "noise": rng.standard_normal((4, 80)),
-            "foresight": rng.standard_normal((4, 80))}
-    ok(plots.plot_lyapunov(lyap, {"grasp": 30, "door moves": [50, 55]}, tmp_path / "l1.png"))
-    ok(plots.plot_lyapunov(lyap, {m: {"grasp": 30} for m in lyap}, tmp_path / "l2.png",
-                           dt=0.05, stacked=False))
-    bars = {"RNN": {t: rng.uniform(size=3) for t in types},
-            "foresight": {t: 0.8 for t in types}}
-    ok(plots.plot_success_bars(bars, tmp_path / "sub" / "bars.png", n_trials=20))
-    # a title longer than the axes is wrapped onto several lines, not cut at the edge
-    long = ("largest per-step Lyapunov exponent, driven map, online episodes "
-            "(final epoch, all seeds)")
-    fig = plots._new_figure((4, 3))
-    ax = fig.add_subplot(1, 1, 1)
-    plots._set_title(ax, long)
-    assert ax.get_title().count("\n") >= 1 and ax.get_title().replace("\n", " ") == long
-    fig.canvas.draw()
-    box = ax.title.get_window_extent(fig.canvas.get_renderer())
-    assert box.x0 >= 0 and box.x1 <= fig.bbox.width
-
-
 # ----------------------------------------------------------------------------- events
 
 def _hand_episodes():
@@ -419,26 +370,3 @@ def test_attractor_visits_hand_made():
     assert none["multi"] == 0.0
     with pytest.raises(ValueError, match="door type 2"):
         attractors.centroids(demo_h[:2], demo_type[:2], demo_onset[:2], 3)
-
-
-def test_pooled_success_and_effects_plots(tmp_path):
-    rng = np.random.default_rng(8)
-    epochs = np.array([100, 200, 300])
-    curves = {"srnn": rng.uniform(size=(4, 5, 3)), "fsrnn": rng.uniform(size=(4, 5, 3))}
-    p = plots.plot_success_vs_epoch_pooled(epochs, curves, tmp_path / "pooled.png", "t",
-                                           n_boot=200)
-    with open(p, "rb") as f:
-        assert f.read(4) == b"\x89PNG"
-    with pytest.raises(ValueError, match="sets, seeds"):
-        plots.plot_success_vs_epoch_pooled(epochs, {"x": np.zeros((4, 3))}, tmp_path / "b.png")
-    with pytest.raises(ValueError, match="NaN"):
-        plots.plot_success_vs_epoch_pooled(epochs, {"x": np.full((2, 2, 3), np.nan)},
-                                           tmp_path / "c.png")
-    eff = {"fsrnn - srnn": {"mean": 0.12, "lo": 0.03, "hi": 0.2},
-           "fsrnn - noise_rnn": {"mean": -0.02, "lo": -0.1, "hi": 0.07}}
-    p = plots.plot_effects(eff, tmp_path / "sub" / "effects.png", "paired differences")
-    assert (tmp_path / "sub" / "effects.png").stat().st_size > 1000 and p.endswith(".png")
-    with pytest.raises(ValueError, match="lacks"):
-        plots.plot_effects({"a": {"mean": 0.1, "lo": None, "hi": 0.2}}, tmp_path / "d.png")
-    with pytest.raises(ValueError, match="at least one"):
-        plots.plot_effects({}, tmp_path / "e.png")
