@@ -9,6 +9,14 @@ A thin layer over the library, sized so that a 2-core CPU runs everything in min
     res = quickstart.fit_model(feats, "fsrnn", cfg)    # train.train on the CAE features
     out, summary = quickstart.evaluate(env, feats, res, cfg)  # pipeline.evaluate, all types
 
+Several models on the same episodes in one compiled program, with a table and a GIF of a
+success and a failure (what ``experiments.first_run`` prints and writes)::
+
+    evals = quickstart.evaluate_models(env, feats, {"rnn": res_rnn, "fsrnn": res}, cfg)
+    print(quickstart.success_table({m: s for m, (_, s) in evals.items()}))
+    picks = quickstart.pick_success_and_failure({m: o for m, (o, _) in evals.items()})
+    frames = quickstart.render_episodes(env, {m: o for m, (o, _) in evals.items()}, picks)
+
 The CAE is pre-trained once and frozen; every RNN reads the same features. The foresight is
 opened up with ``foresight_search`` (``foresight.search`` at one step of a trained model).
 Nothing is written to disk here; the notebooks choose where figures go (``output_dir``).
@@ -22,6 +30,7 @@ from functools import partial
 
 import jax
 import numpy as np
+from tqdm.auto import tqdm
 
 from envs import expert as expert_lib
 from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
@@ -45,7 +54,8 @@ class QuickConfig:
     foresight); ``fit_model`` sets the model and the input sizes. train: RNN training.
     episodes_per_type, eval_steps: the closed-loop evaluation, episodes per door type and
     control steps an episode (the expert has opened the door by step ~50 of its 64, so 100
-    leaves time for a late start).
+    leaves time for a late start). eval_seed: the evaluation episodes'
+    ``closed_loop.episode_keys`` seed (door placements, start poses, model noise).
     """
 
     door: DoorConfig = field(default_factory=lambda: DoorConfig(image_size=32))
@@ -61,6 +71,7 @@ class QuickConfig:
         default_factory=lambda: train_lib.TrainConfig(epochs=300))
     episodes_per_type: int = 4
     eval_steps: int = 100
+    eval_seed: int = 0
 
     def __post_init__(self):
         # the image size has one home, the door's camera
@@ -146,18 +157,129 @@ def policy(feats: pipeline.Features, res: train_lib.TrainResult):
 
 
 def evaluate(env: DoorEnv, feats: pipeline.Features, res: train_lib.TrainResult,
-             cfg: QuickConfig, record_frames: bool = True, seed: int = 0):
+             cfg: QuickConfig, record_frames: bool = True, seed: int | None = None):
     """Closed-loop episodes on all door types in one jitted program (``pipeline.evaluate``;
-    ``closed_loop.episode_keys(seed, ...)``: every model meets the same episodes).
+    ``closed_loop.episode_keys(seed, ...)``, ``seed`` by default ``cfg.eval_seed``: every
+    model meets the same episodes).
 
     Returns ``(out, summary)``: the evaluator's numpy arrays ``[B, ...]`` (frames included if
     ``record_frames``) and ``closed_loop.summarize`` of them.
     """
     spec, params = policy(feats, res)
+    seed = cfg.eval_seed if seed is None else seed
     keys, types = closed_loop.episode_keys(seed, cfg.episodes_per_type, len(DOOR_TYPES))
     out = pipeline.evaluate(env, spec, params, keys, types, cfg.eval_steps,
                             record_frames=record_frames)
     return out, closed_loop.summarize(out, DOOR_TYPES)
+
+
+def evaluate_models(env: DoorEnv, feats: pipeline.Features,
+                    results: dict[str, train_lib.TrainResult], cfg: QuickConfig,
+                    progress: bool = False) -> dict[str, tuple[dict, dict]]:
+    """Every model of ``results`` (one state structure: same cell and sizes) on the episodes
+    ``evaluate`` runs, in ONE compiled program (``pipeline.make_evaluator``: camera, CAE and
+    physics compiled once, the model picked by a runtime index), one door type per call so
+    that a progress bar advances.
+
+    Returns ``{model: (out, summary)}``: ``out`` the evaluator's numpy record ``[B, ...]``
+    (B = 3 * ``cfg.episodes_per_type``, type-major) with ``qpos [B, T, nq]`` and
+    ``mocap_pos [B, nmocap, 3]`` for ``render_episodes``; ``summary`` its
+    ``closed_loop.summarize``.
+    """
+    names = list(results)
+    cfgs = [results[m].cfg for m in names]
+    spec = closed_loop.PolicySpec(cfgs[0], feats.cae_cfg, feats.normalizer)
+    ev = pipeline.make_evaluator(env, spec, cfgs, cfg.eval_steps, record_state=True)
+    template = {}
+    for m in names:  # the union of every model's parameter structure (rnn has no var head)
+        template = pipeline.union_params(template, results[m].params)
+
+    def member(tree):  # the evaluator's leading member axis, G = 1
+        return jax.tree_util.tree_map(lambda a: np.asarray(a)[None], tree)
+
+    cae = member(feats.cae_params)
+    keys, types = pipeline.random_episode_keys([cfg.eval_seed], cfg.episodes_per_type, [0],
+                                               len(DOOR_TYPES))
+    chunks = [np.flatnonzero(types == d) for d in range(len(DOOR_TYPES))]
+    bar = tqdm(total=len(names) * len(chunks), desc="evaluate", disable=not progress)
+    bar.set_postfix_str("compiling the closed loop")
+    first = pipeline.eval_params(0, member(pipeline.union_params(results[names[0]].params,
+                                                                 template)), cae)
+    ev.compile(first, keys[chunks[0]], types[chunks[0]])
+    evals = {}
+    for which, m in enumerate(names):
+        params = pipeline.eval_params(
+            which, member(pipeline.union_params(results[m].params, template)), cae)
+        parts = []
+        for idx in chunks:
+            bar.set_postfix_str(f"{m} {DOOR_TYPES[int(types[idx[0]])]}")
+            got = jax.device_get(ev(params, keys[idx], types[idx]))
+            parts.append({k: np.asarray(v)[0] for k, v in got.items()})
+            bar.update()
+        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        evals[m] = (out, closed_loop.summarize(out, DOOR_TYPES))
+    bar.close()
+    return evals
+
+
+def success_table(summaries: dict[str, dict]) -> str:
+    """Rows of ``closed_loop.summarize`` results, one per model, one column per door type and
+    'all'; each cell 'rate (successes/episodes) [lo, hi]', [lo, hi] the Wilson 95% interval."""
+    cols = list(DOOR_TYPES) + ["all"]
+    cells = {}
+    for m, s in summaries.items():
+        for c in cols:
+            n = s["episodes"][c]
+            k = round(s["success"][c] * n)
+            lo, hi = s["ci95"][c]
+            cells[m, c] = f"{k / n:.2f} ({k}/{n}) [{lo:.2f}, {hi:.2f}]"
+    width = max(len(v) for v in cells.values())
+    mw = max([len("model")] + [len(m) for m in summaries])
+    lines = ["closed-loop success per door type: rate (successes/episodes) "
+             "[Wilson 95% interval]",
+             f"{'model':<{mw}}  " + "  ".join(f"{c:<{width}}" for c in cols)]
+    for m in summaries:
+        lines.append(f"{m:<{mw}}  " + "  ".join(f"{cells[m, c]:<{width}}" for c in cols))
+    return "\n".join(line.rstrip() for line in lines)
+
+
+def pick_success_and_failure(outs: dict[str, dict]) -> list[tuple[str, int]]:
+    """Two episodes to show, as (model, episode index) of evaluator records ``outs`` (each
+    with ``final_success [B]`` and ``door_type [B]``): the first successful episode of the
+    first model (in ``outs``' order) that has one, and a failure of the same model, on the
+    same door type if it has one there, else on any. Without a success anywhere: the first
+    episode of each of the first two models; a model without a failure is paired with
+    another model's first failure."""
+    ok = {m: np.asarray(o["final_success"]) > 0.5 for m, o in outs.items()}
+    types = {m: np.asarray(o["door_type"]) for m, o in outs.items()}
+    with_success = [m for m in outs if ok[m].any()]
+    if not with_success:
+        return [(m, 0) for m in list(outs)[:2]]
+    m = with_success[0]
+    i = int(np.flatnonzero(ok[m])[0])
+    same_type = np.flatnonzero(~ok[m] & (types[m] == types[m][i]))
+    if len(same_type):
+        return [(m, i), (m, int(same_type[0]))]
+    failures = [(m, int(j)) for j in np.flatnonzero(~ok[m])]
+    failures += [(other, int(j)) for other in outs if other != m
+                 for j in np.flatnonzero(~ok[other])]
+    return [(m, i)] + failures[:1]
+
+
+def render_episodes(env: DoorEnv, outs: dict[str, dict],
+                    picks: list[tuple[str, int]]) -> np.ndarray:
+    """Camera frames uint8 ``[len(picks), T, H, W, 3]`` of episodes ``picks`` = [(model,
+    episode index)] of ``evaluate_models`` records ``outs`` (``{model: out}``), re-rendered in
+    one program from the recorded physics positions (frame t: after control step t, aligned
+    with ``out['opening'][i]``)."""
+    qpos = np.stack([outs[m]["qpos"][i] for m, i in picks])  # [E, T, nq]
+    E, T = qpos.shape[:2]
+    mocap = np.repeat(np.stack([outs[m]["mocap_pos"][i] for m, i in picks]), T, axis=0)
+    # one frame per iteration, as the closed loop renders: vmapped over all E * T frames, XLA
+    # spends seconds constant-folding the scene's static hit tests at that batch size
+    frames = jax.jit(lambda q, mp: jax.lax.map(lambda a: env.render_qpos(*a), (q, mp)))(
+        qpos.reshape((E * T,) + qpos.shape[2:]), mocap)
+    return np.asarray(frames).reshape((E, T) + frames.shape[1:])
 
 
 def branch_step(demos: dict, n: int | None = None) -> int:
