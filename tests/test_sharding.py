@@ -93,22 +93,23 @@ SCRIPT = textwrap.dedent(r'''
                           "params": [np.asarray(a).ravel().tolist()
                                      for a in jax.tree_util.tree_leaves(st.params)]}
             out[f"train_{model}_{N}"] = res
-    # reproduce's multi-model evaluator: [seed, episode] outputs, episodes split over devices
-    from experiments import reproduce as RP
+    # the study's multi-model evaluator: [member, episode] outputs, episodes split over devices
+    from fsrnn_jax import pipeline
     cfgs = [models.ModelConfig(model=m, input_dim=9, joint_dim=5, hidden=8)
             for m in ("fsrnn", "srnn")]
     spec = closed_loop.PolicySpec(cfgs[0], cae_cfg, norm)
     rnn = jax.vmap(lambda k: models.init_params(k, cfgs[0]))(jax.random.split(
         jax.random.PRNGKey(3), 2))
-    cae = cae_lib.init_params(jax.random.PRNGKey(4), cae_cfg)
-    keys, types = closed_loop.episode_keys(1, 2)
+    cae = jax.vmap(lambda k: cae_lib.init_params(k, cae_cfg))(jax.random.split(
+        jax.random.PRNGKey(4), 2))
+    keys, types = pipeline.random_episode_keys([1], 2, [0, 0])  # [6, 2, 2, 2]: padded to 8
     res = {}
     for n in (1, 4):
-        ev = RP.make_multi_evaluator(env, spec, cfgs, 4, devices=n)
+        ev = pipeline.make_evaluator(env, spec, cfgs, 4, devices=n)
         assert ev.num_devices == n
-        ev = ev.compile(RP.multi_params(0, rnn, cae), keys, types)
+        ev = ev.compile(pipeline.eval_params(0, rnn, cae), keys, types)
         for which in (0, 1):
-            r = jax.device_get(ev(RP.multi_params(which, rnn, cae), keys, types))
+            r = jax.device_get(ev(pipeline.eval_params(which, rnn, cae), keys, types))
             assert np.asarray(r["mean"]).shape[:2] == (2, 6), np.asarray(r["mean"]).shape
             res[f"{n}_{which}"] = {k: np.asarray(r[k]).tolist() for k in ("mean", "opening")}
     out["multi"] = res
