@@ -128,14 +128,8 @@ def main(argv=None):
         for path in args.table:
             with open(path) as f:
                 results += json.load(f)
-        table = markdown_table(results)
-        print(table)
-        if args.out:
-            report.write_block(args.out, "latency-probe", "\n".join([
-                "## Batch-1 build variants", "",
-                f"`python -m benchmarks.latency_probe --table {' '.join(args.table)}`", "",
-                *[f"- {n}" for n in args.note], *([""] if args.note else []),
-                table]))
+        report.write_saved_table(args, "latency-probe", "Batch-1 build variants",
+                                 "benchmarks.latency_probe", markdown_table(results))
         return
     names = args.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]

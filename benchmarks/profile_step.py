@@ -201,14 +201,8 @@ def main(argv=None):
         for path in args.table:
             with open(path) as f:
                 results += [json.loads(line) for line in f if line.strip()]
-        table = markdown_table(results)
-        print(table)
-        if args.out:
-            report.write_block(args.out, "profile", "\n".join([
-                "## Profile of one control step", "",
-                f"`python -m benchmarks.profile_step --table {' '.join(args.table)}`", "",
-                *[f"- {n}" for n in args.note], *([""] if args.note else []),
-                table]))
+        report.write_saved_table(args, "profile", "Profile of one control step",
+                                 "benchmarks.profile_step", markdown_table(results))
         return
     if min(args.batch, args.steps, args.calls) < 1:
         p.error("--batch, --steps and --calls must be >= 1")

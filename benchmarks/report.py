@@ -175,6 +175,16 @@ def write_block(path: str, key: str, body: str) -> None:
     os.replace(path + ".tmp", path)
 
 
+def write_saved_table(args, key: str, heading: str, module: str, table: str) -> None:
+    """Print ``table`` (made from the files of ``--table``) and, with ``--out``, write it as
+    block ``key`` under ``heading`` with the command and each ``--note`` line."""
+    print(table)
+    if args.out:
+        write_block(args.out, key, "\n".join([
+            f"## {heading}", "", f"`python -m {module} --table {' '.join(args.table)}`", "",
+            *[f"- {n}" for n in args.note], *([""] if args.note else []), table]))
+
+
 def slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
