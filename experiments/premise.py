@@ -28,11 +28,13 @@ import sys
 import jax
 
 from experiments import reproduce
-from fsrnn_jax import premise
+from fsrnn_jax import premise, replication
 
 FULL = premise.grid_base(reproduce.FULL)
 QUICK = premise.grid_base(reproduce.QUICK)
 PRESETS = {"full": (FULL, None), "quick": (QUICK, premise.QUICK_CONDITIONS)}
+# the decisive study of each mode, which the grid's default condition runs again
+REFERENCES = {"full": "results/results.json", "quick": "results/quick/results.json"}
 # fields that fix a study's demonstrations and CAE (its "demos" and "cae" stages)
 DATA_FIELDS = ("door", "expert", "demo_sets", "per_type", "data_seed", "cae", "cae_train")
 
@@ -71,10 +73,28 @@ def share_data(work: str, out: str, name: str, cfg, finished: dict) -> str | Non
     return None
 
 
+def replication_section(default: dict | None, reference: str | None) -> list[str]:
+    """Report lines comparing the default condition with the study at ``reference`` (a
+    results.json of the same design); none if either is missing or the designs differ."""
+    if not isinstance(default, dict) or not reference or not os.path.exists(reference):
+        return []
+    with open(reference) as f:
+        ref = json.load(f)
+    if replication.same_design(ref, default):
+        return []
+    cmp = replication.compare(ref, default, premise.GRID_LABELS,
+                              [(a, b) for _, _, a, b in premise.EFFECTS])
+    return ["## The default condition against the decisive study", "",
+            f"The default condition runs the design of `{reference}` again (same demonstration "
+            f"sets, seeds, configs and episodes; fewer variants, one checkpoint).", "",
+            *replication.markdown(cmp, "study", "default"), ""]
+
+
 def run(base, names, out: str, work: str, mode: str, command: str = "", progress: bool = True,
-        report_only: bool = False, grid_names=None) -> dict:
+        report_only: bool = False, grid_names=None, reference: str | None = None) -> dict:
     """Run (or read back) the conditions ``names`` of the grid ``grid_names`` (None: all),
-    then write the report of the whole grid. Returns the summary (premise.json)."""
+    then write the report of the whole grid (with the default condition against the study
+    ``reference``, a results.json path, where both exist). Returns the summary."""
     grid = premise.select(premise.conditions(base), grid_names)
     todo = premise.select(grid, names)
     outcomes, finished = {}, {}
@@ -95,7 +115,8 @@ def run(base, names, out: str, work: str, mode: str, command: str = "", progress
         if res is not None:
             outcomes[c.name] = res
     summary = premise.summarise(mode, grid, outcomes)
-    return premise.write_report(out, summary, command)
+    return premise.write_report(out, summary, command,
+                                replication_section(outcomes.get("default"), reference))
 
 
 def main(argv=None) -> int:
@@ -112,6 +133,9 @@ def main(argv=None) -> int:
                    "conditions' saved results")
     p.add_argument("--cache", default=".jax_cache", help="persistent compilation cache "
                    "directory ('' disables)")
+    p.add_argument("--reference", default=None, help="the decisive study's results.json, "
+                   "compared with the default condition (default: results/results.json, with "
+                   "--quick results/quick/results.json; skipped if absent or of another design)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
     mode = "quick" if a.quick else "full"
@@ -127,7 +151,7 @@ def main(argv=None) -> int:
         if names is not None:
             premise.select(premise.select(premise.conditions(base), grid_names), names)
         summary = run(base, names, out, work, mode, cmd.strip(), not a.no_progress,
-                      a.report_only, grid_names)
+                      a.report_only, grid_names, a.reference or REFERENCES[mode])
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

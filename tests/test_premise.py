@@ -172,3 +172,20 @@ def test_cli_reads_back_finished_conditions_and_shares_data(tmp_path, monkeypatc
     assert (work / "floor" / "cae" / "set0").is_dir()
     with pytest.raises(ValueError, match="another config"):
         cli.load_finished(str(out / "default"), floor)
+
+
+def test_report_compares_the_default_condition_with_the_study(tmp_path):
+    cfg = premise.apply(cli.QUICK, premise.conditions(cli.QUICK)[0])
+    default = fake_results(cfg, 1.0, 1.0, 0.0, {"srnn": [[0.2, 0.4], [0.6, 0.8]],
+                                                "fsrnn": [[0.4, 0.4], [0.8, 0.8]]})
+    study = json.loads(json.dumps({**default, "config": {**default["config"],
+                                                         "ckpt_every": 1, "variants": []}}))
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps(study))
+    lines = cli.replication_section(default, str(path))
+    md = "\n".join(lines)
+    assert "| srnn | 0.50 | 0.50 | 1.00 | 0.00 | 4 |" in md and "| fsrnn - srnn |" in md
+    assert cli.replication_section(default, str(tmp_path / "absent.json")) == []
+    assert cli.replication_section(None, str(path)) == []
+    path.write_text(json.dumps({**study, "config": {**study["config"], "seeds": [9, 9]}}))
+    assert cli.replication_section(default, str(path)) == []
