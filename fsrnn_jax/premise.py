@@ -323,16 +323,17 @@ def _table(summary: Mapping) -> str:
 
 def figure(summary: Mapping, path: str) -> tuple[str, list[str]]:
     """Selection effect (random placements, 95% interval) against the two premise measures,
-    one labelled point per condition. Returns (path, conditions left out for lack of data)."""
-    fig = Figure(figsize=(11.0, 4.4))
+    one marker per condition (legend below). Returns (path, conditions left out: no data)."""
+    fig = Figure(figsize=(11.0, 5.0))
     FigureCanvasAgg(fig)
-    left_out = []
+    left_out, style = [], {r["name"]: (f"C{j % 10}", "osD^v<>ph*"[j % 10])
+                           for j, r in enumerate(summary["conditions"])}
     for i, (key, thr, xlabel) in enumerate((
             ("arm_ratio", ARM_RATIO_MIN, "fsrnn arm variance, branch / approach"),
             ("f_ratio", F_RATIO_MIN, "fsrnn f, blocked / moving steps"))):
         ax = fig.add_subplot(1, 2, i + 1)
         ax.axhline(0.0, color="0.4", lw=1.0, ls="--")
-        ax.axvline(thr, color="tab:red", lw=1.0, ls=":", label=f"premise threshold {thr:g}")
+        ax.axvline(thr, color="tab:red", lw=1.0, ls=":", label="premise threshold")
         for r in summary["conditions"]:
             x = _get(r, "measurements", key)
             e = _get(r, "measurements", "effects", HELPS_DIST, "selection")
@@ -340,17 +341,17 @@ def figure(summary: Mapping, path: str) -> tuple[str, list[str]]:
                 if r["name"] not in left_out:
                     left_out.append(r["name"])
                 continue
+            c, mk = style[r["name"]]
             ax.errorbar([x], [e["mean"]], yerr=[[e["mean"] - e["lo"]], [e["hi"] - e["mean"]]],
-                        fmt="o", color="k", capsize=3, ms=5)
-            ax.annotate(r["name"], (x, e["mean"]), textcoords="offset points", xytext=(5, 4),
-                        fontsize=8)
-        ax.set_xlabel(xlabel)
+                        fmt=mk, color=c, capsize=3, ms=6, label=r["name"])
+        ax.set_xlabel(f"{xlabel} (premise: >= {thr:g})")
         ax.set_ylabel(f"selection effect fsrnn - fsrnn n=1 ({HELPS_DIST})")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
+    handles, labels = fig.axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=8)
     fig.suptitle("selection effect (pooled, 95% interval) vs the premise measurements, one "
                  "point per condition", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=110)
     return path, left_out
