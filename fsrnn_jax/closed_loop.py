@@ -221,6 +221,13 @@ class Evaluator:
         self._jit = self.lower(params, keys, door_types).compile()
         return self
 
+    def memory_analysis(self):
+        """The compiled program's buffer sizes (``jax.stages.Compiled.memory_analysis``: bytes
+        of arguments, outputs, temporaries); only after ``compile``."""
+        if not isinstance(self._jit, jax.stages.Compiled):
+            raise RuntimeError("memory_analysis needs a compiled Evaluator: call compile first")
+        return self._jit.memory_analysis()
+
     def _cache_size(self) -> int:
         return self._jit._cache_size()
 
