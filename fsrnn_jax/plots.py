@@ -12,6 +12,7 @@ the user's backend, and the helpers are safe in scripts, tests and headless mach
 - ``plot_success_vs_epoch_pooled``: success over training pooled over demonstration sets and
   seeds, with the two-level (hierarchical) bootstrap band; per-set means as thin lines.
 - ``plot_effects``: forest plot of paired differences with their intervals (0 marked).
+- ``plot_loglog``: log-log panels side by side, one line per name (benchmark scaling).
 
 Grids of frames (camera images, episodes) are ``fsrnn_jax.video.contact_sheet``.
 
@@ -42,6 +43,7 @@ __all__ = [
     "plot_success_bars",
     "plot_success_vs_epoch_pooled",
     "plot_effects",
+    "plot_loglog",
     "mean_ci",
     "wilson_interval",
     "t_quantile",
@@ -361,4 +363,37 @@ def plot_effects(
     ax.grid(alpha=0.3, axis="x")
     if title:
         _set_title(ax, title)
+    return _save(fig, path)
+
+
+def plot_loglog(
+    panels: Mapping[str, Mapping[str, tuple[ArrayLike, ArrayLike]]],
+    path: PathLike,
+    title: str | None = None,
+    *,
+    xlabel: str = "batch",
+    colors: Mapping[str, str] | None = None,
+) -> str:
+    """Log-log panels side by side, one line per name, e.g. throughput and memory against batch.
+
+    Args:
+      panels: ``y label -> {name -> (x [N], y [N])}``; points that are not positive and finite
+        are left out (log axes).
+    """
+    cmap = _color_map(list(dict.fromkeys(n for lines in panels.values() for n in lines)), colors)
+    fig = _new_figure((4.6 * max(1, len(panels)), 3.8))
+    for i, (ylabel, lines) in enumerate(panels.items()):
+        ax, ticks = fig.add_subplot(1, len(panels), i + 1), set()
+        for name, (x, y) in lines.items():
+            x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+            keep = np.isfinite(x) & np.isfinite(y) & (x > 0) & (y > 0)
+            ax.plot(x[keep], y[keep], color=cmap[name], marker="o", ms=3, lw=1.5, label=name)
+            ticks |= set(x[keep].tolist())
+        ax.set(xscale="log", yscale="log", xlabel=xlabel, ylabel=ylabel)
+        ax.set_xticks(sorted(ticks), [f"{t:g}" for t in sorted(ticks)], rotation=45, fontsize=7)
+        ax.set_xticks([], minor=True)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title, fontsize=10)
     return _save(fig, path)

@@ -40,6 +40,10 @@ def test_plots_write_pngs(tmp_path):
     bars = {"RNN": {t: rng.uniform(size=3) for t in types},
             "foresight": {t: 0.8 for t in types}}
     ok(plots.plot_success_bars(bars, tmp_path / "sub" / "bars.png", n_trials=20))
+    batch = [1, 16, 256]
+    loglog = {"steps/s": {"a": (batch, [1.0, 10.0, 50.0]), "b": (batch[:2], [2.0, 0.0])},
+              "KiB": {"a": (batch, [9.0, 2.0, np.nan])}}  # 0 and NaN are left off the log axes
+    ok(plots.plot_loglog(loglog, tmp_path / "loglog.png", "t"))
     # a title longer than the axes is wrapped onto several lines, not cut at the edge
     long = ("largest per-step Lyapunov exponent, driven map, online episodes "
             "(final epoch, all seeds)")
