@@ -6,5 +6,5 @@ control step's kernels; `benchmarks.latency_probe` compares batch-1 build varian
 its own process; `benchmarks/gpu.sh` runs any of them on a GPU host without internet.
 
 Modules: config (BenchConfig, passed to every section), timing, workloads, one module per
-section (physics, camera, mjc, fused, latency, train, reference, breakdown), report.
+section (physics, camera, mjc, fused, scale, latency, train, reference, breakdown), report.
 """

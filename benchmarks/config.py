@@ -2,7 +2,8 @@
 
 `BenchConfig.door` is the door world every section builds on (physics knobs, image size); a
 section changes what it must (e.g. `render=False`) with `door_config(cfg, ...)`. Sizes:
-`batches` are the batch sizes of the batched sections, `steps` the control steps of a physics
+`batches` are the batch sizes of the batched sections, `scale_batches` those the `scale`
+section climbs until one does not fit the device, `steps` the control steps of a physics
 rollout, `eval_steps` the fused closed loop's episode length, `reps` the timed runs per
 program (their median is reported), `latency_steps` the calls per latency row, `train_reps`
 the timed epochs per training row.
@@ -13,13 +14,17 @@ import dataclasses
 
 from envs.door import DoorConfig
 
-SECTIONS = ("physics", "camera", "mjc", "fused", "latency", "train", "ref", "breakdown")
+SECTIONS = ("physics", "camera", "mjc", "fused", "scale", "latency", "train", "ref", "breakdown")
+# `scale` climbs until the device runs out of memory: asked for by name only.
+DEFAULT_SECTIONS = tuple(s for s in SECTIONS if s != "scale")
+GPU_SCALE_BATCHES = (1, 16, 256, 1024, 4096, 8192, 16384, 32768, 65536)
 
 
 @dataclasses.dataclass(frozen=True)
 class BenchConfig:
     door: DoorConfig = DoorConfig()
     batches: tuple[int, ...] = (1, 64, 1024)
+    scale_batches: tuple[int, ...] = GPU_SCALE_BATCHES
     steps: int = 100
     reps: int = 3
     eval_steps: int = 160
@@ -36,19 +41,23 @@ class BenchConfig:
         for name, v in sizes.items():
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"BenchConfig.{name} must be an int >= 1, got {v!r}")
-        if not self.batches or any(not isinstance(b, int) or b < 1 for b in self.batches):
-            raise ValueError(f"BenchConfig.batches must be ints >= 1, got {self.batches!r}")
+        for name in ("batches", "scale_batches"):
+            bs = getattr(self, name)
+            if not bs or any(not isinstance(b, int) or b < 1 for b in bs):
+                raise ValueError(f"BenchConfig.{name} must be ints >= 1, got {bs!r}")
 
 
 def preset(quick: bool, gpu: bool, door: DoorConfig | None = None, **changes) -> BenchConfig:
-    """The default sizes: `quick` for a 2-core CPU (batches 1, 16; 20-step rollouts and
-    episodes), else the full run (batches up to 4096 on a GPU, 1024 on a CPU)."""
+    """The default sizes: `quick` for a 2-core CPU (batches 1, 16, scale 1, 4; 20-step rollouts
+    and episodes), else the full run (batches up to 4096 on a GPU, 1024 on a CPU; scale up to
+    65536 on a GPU, 1024 on a CPU)."""
     door = DoorConfig() if door is None else door
     if quick:
-        base = BenchConfig(door=door, batches=(1, 16), steps=20, reps=2, eval_steps=20,
-                           latency_steps=30, train_reps=1, quick=True)
+        base = BenchConfig(door=door, batches=(1, 16), scale_batches=(1, 4), steps=20, reps=2,
+                           eval_steps=20, latency_steps=30, train_reps=1, quick=True)
     else:
         base = BenchConfig(door=door, batches=(1, 64, 1024, 4096) if gpu else (1, 64, 1024),
+                           scale_batches=GPU_SCALE_BATCHES if gpu else (1, 16, 256, 1024),
                            eval_steps=door.eval_steps)
     return dataclasses.replace(base, **changes)
 

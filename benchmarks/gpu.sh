@@ -8,8 +8,8 @@
 # Installs .whl/*.whl (if present) into /tmp/site, puts it and the repository on PYTHONPATH,
 # turns off JAX's GPU memory preallocation and runs the module from the repository root. Output
 # goes to $OUT (default: the current directory): the benchmark's table (BENCHMARKS.md), its rows
-# (bench.json, rewritten after every row) and the log; profile_step appends to profile.jsonl,
-# latency_probe writes probe.json.
+# (bench.json, rewritten after every row), the scale section's plot (bench_scale.png) and the
+# log; profile_step appends to profile.jsonl, latency_probe writes probe.json.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT="${OUT:-.}"

@@ -1,15 +1,19 @@
 """Tables of benchmark rows: derived rows, merging saved runs, Markdown blocks.
 
 A row is a dict: section, batch, rate, unit, extra, compile_s (plus ms_per_control_step,
-episodes_per_s, model where they apply). A run saved as JSON is {"meta", "rows"}; meta holds
-device, platform, date, command, versions and notes. Breakdown and ratio rows are derived from
-the measured rows, never saved as measurements: rendering a saved run derives them again.
+episodes_per_s, model where they apply; the `scale` section's rows add memory fields, and
+rate None where the batch did not fit the device). A run saved as JSON is {"meta", "rows"};
+meta holds device, platform, date, command, versions and notes. Breakdown and ratio rows are
+derived from the measured rows, never saved as measurements: rendering a saved run derives
+them again.
 
     python -m benchmarks.report RUN.json [RUN2.json ...] [--note TEXT] [--label TEXT]
         [--out BENCHMARKS.md]
 
 renders the runs (merged, later rows replacing earlier ones of the same section and batch)
 into --out under a heading for their device (and label), replacing that block if present.
+Scale rows get their own table in the block, below the plot `figure_for` writes next to the
+last JSON (`<run>_scale.png`).
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ import sys
 import jax
 import mujoco
 
-from benchmarks import breakdown, fused, latency, physics
+from benchmarks import breakdown, fused, latency, physics, scale
 
 DERIVED = ("breakdown:", "ratio:")
 
@@ -117,6 +121,8 @@ def run_meta(command: str, notes: list[str]) -> dict:
 
 def _rate(r: dict) -> str:
     u, x = r["unit"], r["rate"]
+    if x is None:
+        return "does not fit"
     if u.startswith("ms") or u == "s/epoch":
         return f"{x:,.3f}"
     if u in ("x", "%"):
@@ -189,16 +195,33 @@ def slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
 
-def write_markdown(path: str, rows: list[dict], meta: dict, label: str = "") -> None:
-    """This device's (and label's) table with its date, command, versions and notes."""
+def figure_for(rows: list[dict], anchor: str) -> str | None:
+    """The scale plot of `rows` written as `<anchor without extension>_scale.png` (anchor: the
+    run's JSON, else the Markdown file); None without scale rows."""
+    return scale.plot(rows, os.path.splitext(anchor)[0] + "_scale.png")
+
+
+def write_markdown(path: str, rows: list[dict], meta: dict, label: str = "",
+                   figure: str | None = None) -> None:
+    """This device's (and label's) table with its date, command, versions and notes; the scale
+    rows as a second table under their plot `figure` (linked relative to `path`)."""
     title = f"{meta['platform'].upper()}: {meta['device']}" + (f", {label}" if label else "")
-    body = "\n".join([
-        f"## {title}", "",
-        f"- date: {meta['date']}",
-        f"- command: `{meta['command']}`",
-        f"- {meta['versions']}",
-        *[f"- {n}" for n in meta["notes"]], "",
-        format_table(rows)])
+    main = [r for r in rows if not scale.is_scale_row(r)]
+    scaled = [r for r in rows if scale.is_scale_row(r)]
+    lines = [f"## {title}", "",
+             f"- date: {meta['date']}",
+             f"- command: `{meta['command']}`",
+             f"- {meta['versions']}",
+             *[f"- {n}" for n in meta["notes"]]]
+    if main:
+        lines += ["", format_table(main)]
+    if scaled:
+        lines += ["", "### Scale: control steps/s and device memory per episode against batch"]
+        if figure:
+            rel = os.path.relpath(figure, os.path.dirname(os.path.abspath(path)))
+            lines += ["", f"![control steps/s and memory per episode against batch]({rel})"]
+        lines += ["", format_table(scaled)]
+    body = "\n".join(lines)
     key = f"{meta['platform']}:{slug(meta['device'])}" + (f":{slug(label)}" if label else "")
     write_block(path, key, body)
 
@@ -211,7 +234,7 @@ def render(paths: list[str], out: str, notes: list[str] = (), label: str = "") -
             saved.append(json.load(f))
     rows, meta = merge_runs(saved)
     meta["notes"] = list(meta["notes"]) + list(notes)
-    write_markdown(out, rows, meta, label)
+    write_markdown(out, rows, meta, label, figure_for(rows, paths[-1]))
     return rows
 
 

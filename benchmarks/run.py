@@ -1,14 +1,18 @@
 """Benchmarks: physics, camera, the fused closed loop, latency, training, MuJoCo C references.
 
     python -m benchmarks [--quick] [--sections physics,camera,mjc,fused,latency,train,ref,
-                          breakdown] [--batches 1,64,1024,4096] [--data DIR]
-                         [--out BENCHMARKS.md] [--json FILE] [--from-json FILE ...]
+                          breakdown,scale] [--batches 1,64,1024,4096] [--data DIR]
+                         [--scale-batches 1,16,...,65536] [--out BENCHMARKS.md]
+                         [--json FILE] [--from-json FILE ...]
 
 Sections (one module each in this package):
   physics    MJX physics only (no camera), batched control steps
   camera     the ray-cast camera alone
   mjc        MuJoCo C mj_step, one thread, the same scene and controls
   fused      the fused closed loop (the evaluation's program) for rnn, srnn, fsrnn
+  scale      the same program at growing batches (--scale-batches) until one does not fit the
+             device: control steps/s and device memory per episode, and a plot of both
+             against batch (not in the default --sections: it runs the device out of memory)
   latency    one control step at batch 1, median and p95: the simulated step (policy + camera +
              physics; as it is, and with the state packed into one buffer per dtype) and the
              policy alone (observation -> action)
@@ -24,7 +28,8 @@ the measured rows.
 
 Prints each row as it finishes (and rewrites --json after every row, so a run cut short keeps
 what it measured), then writes the table (with card, date, versions and the command) into the
---out Markdown file under a heading for this device, replacing that device's earlier table.
+--out Markdown file under a heading for this device, replacing that device's earlier table;
+with scale rows also their plot, next to --json (else --out) as `<name>_scale.png`.
 `--from-json` measures nothing: it renders saved runs (merged, later rows first) instead.
 """
 from __future__ import annotations
@@ -38,7 +43,18 @@ import time
 
 import jax
 
-from benchmarks import breakdown, camera, config, fused, latency, mjc, physics, reference, report
+from benchmarks import (
+    breakdown,
+    camera,
+    config,
+    fused,
+    latency,
+    mjc,
+    physics,
+    reference,
+    report,
+    scale,
+)
 from benchmarks import train as train_section
 from envs.door import DoorConfig
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg
@@ -47,8 +63,11 @@ from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--quick", action="store_true", help="small batches and short rollouts (CPU)")
-    p.add_argument("--sections", default=",".join(config.SECTIONS))
+    p.add_argument("--sections", default=",".join(config.DEFAULT_SECTIONS),
+                   help=f"comma-separated, of {','.join(config.SECTIONS)}")
     p.add_argument("--batches", default=None, help="comma-separated batch sizes")
+    p.add_argument("--scale-batches", default=None, help="comma-separated batch sizes of the "
+                   "scale section, climbed smallest first")
     p.add_argument("--image-size", type=int, default=DoorConfig.image_size)
     p.add_argument("--data", default=None, help="dataset dir for the train section (default: "
                    "15 demos generated in-process)")
@@ -90,8 +109,9 @@ def build_config(p, args) -> config.BenchConfig:
             substeps=args.substeps, substep_unroll=args.substep_unroll,
             solver_loop=args.solver_loop, linalg=args.linalg))
         changes = dict(compile_threads=args.compile_threads, data_dir=args.data)
-        if args.batches:
-            changes["batches"] = tuple(int(b) for b in args.batches.split(","))
+        for name in ("batches", "scale_batches"):
+            if getattr(args, name):
+                changes[name] = tuple(int(b) for b in getattr(args, name).split(","))
         return config.preset(args.quick, jax.devices()[0].platform != "cpu", door, **changes)
     except ValueError as e:
         p.error(str(e))
@@ -133,6 +153,8 @@ def measure(cfg: config.BenchConfig, sections: list[str], emit) -> None:
         mjc.bench(cfg, keep)
     if "fused" in sections:
         fused.bench(cfg, keep)
+    if "scale" in sections:
+        scale.bench(cfg, keep)
     if "latency" in sections:
         latency.bench(cfg, keep)
     if "ref" in sections:
@@ -181,7 +203,10 @@ def main(argv=None):
     save()
     table = report.with_derived_rows(rows)
     print(report.format_table(table))
-    report.write_markdown(args.out, table, meta, args.label)
+    figure = report.figure_for(table, args.json or args.out)
+    if figure:
+        print(f"scale plot: {figure}")
+    report.write_markdown(args.out, table, meta, args.label, figure)
 
 
 if __name__ == "__main__":

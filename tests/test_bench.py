@@ -136,6 +136,9 @@ def test_bench_config_validates_and_presets():
     from benchmarks import run as bench_run
     assert config.preset(quick=True, gpu=False).batches == (1, 16)
     assert config.preset(quick=False, gpu=True).batches[-1] == 4096
+    assert config.preset(quick=True, gpu=False).scale_batches == (1, 4)
+    assert config.preset(quick=False, gpu=True).scale_batches[-1] == 65536
+    assert "scale" in config.SECTIONS and "scale" not in config.DEFAULT_SECTIONS  # by name only
     cfg = config.preset(quick=False, gpu=False, batches=(2,))
     assert cfg.batches == (2,) and cfg.eval_steps == cfg.door.eval_steps
     assert config.door_config(cfg, render=False).render is False and cfg.door.render
@@ -143,7 +146,8 @@ def test_bench_config_validates_and_presets():
         config.BenchConfig(reps=0)
     with pytest.raises(ValueError, match="batches must be ints >= 1"):
         config.BenchConfig(batches=())
-    for bad in (["--sections", "physics,gpu"], ["--substeps", "0"], ["--batches", "0"]):
+    for bad in (["--sections", "physics,gpu"], ["--substeps", "0"], ["--batches", "0"],
+                ["--scale-batches", "0"]):
         with pytest.raises(SystemExit):
             p, args, _ = bench_run.parse_args(bad)
             bench_run.build_config(p, args)
@@ -236,3 +240,112 @@ def test_profile_step_replay_steps_the_policys_own_episode():
     qpos = ps.replay_rollout(blind)(keys, types, fused["action"])
     np.testing.assert_allclose(np.asarray(qpos), np.asarray(fused["qpos"][:, -1]), atol=1e-5)
     assert np.abs(np.asarray(fused["qpos"][:, -1] - fused["qpos"][:, 0])).max() > 1e-4  # moved
+
+
+class _FakeProgram:
+    """Stands in for a compiled evaluator: returns at once, reports fixed buffer sizes."""
+
+    num_devices = 1
+
+    def __init__(self, batch):
+        self.batch = batch
+
+    def __call__(self, *args):
+        return jnp.zeros(self.batch)
+
+    def memory_analysis(self):
+        from types import SimpleNamespace
+        return SimpleNamespace(argument_size_in_bytes=1000, output_size_in_bytes=10 * self.batch,
+                               temp_size_in_bytes=100 * self.batch, alias_size_in_bytes=0,
+                               generated_code_size_in_bytes=0)
+
+
+def test_scale_rows_memory_and_plot_on_cpu(tmp_path):
+    """The scale section on the real fused program (16x16 images, 2-step episodes, batch 1
+    and 2): two rows per batch with the fields, memory per episode positive and finite, no
+    allocator statistics on the CPU; the plot and the table block with its link are written."""
+    import math
+
+    from benchmarks import config, report, scale
+    cfg = config.BenchConfig(door=small_env().config, scale_batches=(2, 1), eval_steps=2,
+                             reps=1)
+    emitted = []
+    rows = scale.bench(cfg, emitted.extend, models=("rnn",))
+    assert rows == emitted and [r["batch"] for r in rows] == [1, 1, 2, 2]  # smallest first
+    assert [r["section"] for r in rows[:2]] == ["scale: fused closed loop (rnn)",
+                                                "scale: device memory per episode (rnn)"]
+    for r in rows:
+        assert set(scale.FIELDS) <= set(r)
+        assert r["fits"] and r["model"] == "rnn" and r["compile_s"] > 0
+        assert r["peak_bytes_in_use"] is None and r["peak_bytes_per_episode"] is None  # CPU
+        mem = r["program_bytes"]
+        assert mem["total"] == mem["argument"] + mem["output"] + mem["temp"] - mem["alias"]
+        assert math.isfinite(r["bytes_per_episode"]) and r["bytes_per_episode"] > 0
+        assert r["devices"] == 1 and r["bytes_per_episode"] == mem["total"] / r["batch"]
+    for speed, memory in (rows[:2], rows[2:]):  # the pair of one batch shares its fields
+        assert memory["control_steps_per_s"] == speed["control_steps_per_s"] == speed["rate"]
+    speed, memory = rows[2], rows[3]
+    assert speed["unit"] == "control steps/s" and speed["rate"] > 0
+    assert speed["rate"] == pytest.approx(2 * 1e3 / speed["ms_per_control_step"])
+    assert memory["unit"] == "KiB/episode" and memory["rate"] == memory["bytes_per_episode"] / 1024
+    assert rows[3]["program_bytes"]["temp"] > rows[1]["program_bytes"]["temp"]  # grows with B
+    png = scale.plot(rows, str(tmp_path / "run_scale.png"))
+    assert open(png, "rb").read(4) == b"\x89PNG" and (tmp_path / "run_scale.png").stat().st_size
+    out = tmp_path / "B.md"
+    meta = {"platform": "cpu", "device": "test", "date": "d", "command": "c", "versions": "v",
+            "notes": []}
+    report.write_markdown(str(out), rows, meta, figure=png)
+    text = out.read_text()
+    assert "](run_scale.png)" in text and "| scale: fused closed loop (rnn) | control" in text
+
+
+def test_scale_records_out_of_memory_as_does_not_fit(monkeypatch, tmp_path):
+    """A batch whose compile raises XLA's RESOURCE_EXHAUSTED gets 'does not fit' rows, ends that
+    model's climb (larger batches are not tried) and the next model goes on; other errors are
+    raised. The saved run renders the cell as 'does not fit' and the plot beside the JSON."""
+    from benchmarks import config, fused, report, scale
+    tried = []
+
+    def compile_job(env, spec, params, batch, steps):
+        def job():
+            tried.append((spec.model.model, batch))
+            if spec.model.model == "srnn" and batch >= 2:
+                raise jax.errors.JaxRuntimeError(
+                    "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 123 bytes.")
+            return _FakeProgram(batch)
+        return job, ()
+
+    monkeypatch.setattr(fused, "compile_job", compile_job)
+    cfg = config.BenchConfig(door=small_env().config, scale_batches=(1, 2, 4), eval_steps=2,
+                             reps=1)
+    rows = scale.bench(cfg, lambda _: None, models=("srnn", "fsrnn"))
+    assert tried == [("srnn", 1), ("srnn", 2), ("fsrnn", 1), ("fsrnn", 2), ("fsrnn", 4)]
+    missing = [r for r in rows if not r["fits"]]
+    assert [(r["model"], r["batch"]) for r in missing] == [("srnn", 2)] * 2
+    assert all(r["rate"] is None and r["extra"].startswith("does not fit: RESOURCE_EXHAUSTED")
+               and r["bytes_per_episode"] is None and set(scale.FIELDS) <= set(r)
+               for r in missing)
+    fits = {(r["section"], r["batch"]): r for r in rows if r["fits"]}
+    assert fits[("scale: device memory per episode (fsrnn)", 4)]["bytes_per_episode"] == \
+        (1000 + 110 * 4) / 4
+    assert scale.out_of_memory(RuntimeError("RESOURCE_EXHAUSTED: Out of memory"))
+    assert not scale.out_of_memory(ValueError("RESOURCE_EXHAUSTED"))
+    assert not scale.out_of_memory(RuntimeError("INVALID_ARGUMENT: bad shape"))
+
+    def broken(env, spec, params, batch, steps):
+        def job():
+            raise jax.errors.JaxRuntimeError("INTERNAL: something else")
+        return job, ()
+    monkeypatch.setattr(fused, "compile_job", broken)
+    with pytest.raises(RuntimeError, match="INTERNAL"):
+        scale.bench(cfg, lambda _: None, models=("rnn",))
+
+    saved = tmp_path / "run.json"
+    meta = dict(device="card", platform="gpu", date="d", command="c", versions="v", notes=[])
+    saved.write_text(json.dumps(dict(meta=meta, rows=rows)))
+    out = tmp_path / "B.md"
+    report.render([str(saved)], str(out))
+    text = out.read_text()
+    assert "| scale: fused closed loop (srnn) | control steps/s | " in text
+    assert "| does not fit |  |" in text and "](run_scale.png)" in text
+    assert (tmp_path / "run_scale.png").read_bytes()[:4] == b"\x89PNG"
