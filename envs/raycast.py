@@ -1,0 +1,222 @@
+"""Rays from one origin against a scene's primitive geoms, as dense [geoms x rays] arithmetic.
+
+The answer of `mjx.ray` for every ray of a pinhole camera: per ray the distance along the ray
+(in units of |d|) to the nearest visible geom and that geom's id, -1 and -1 on a miss. Same
+geom filter (a geom without a material and rgba alpha 0, or with a material of alpha 0, is not
+seen), same tie-break (types in mjx's order plane, sphere, capsule, box; ids ascending within a
+type; the first of equal distances wins). Only these four types are cast; `primitives` refuses a
+cast set holding any other visible type (mjx.ray skips cylinders and casts ellipsoids and meshes).
+
+Notation: origin o [3], directions d [N, 3]; geom g has position x_g [3], rotation R_g [3, 3]
+(columns: its local axes in world coordinates) and sizes s_g [3]. Every ray shares o, so the
+local origin p_g = R_g^T (o - x_g) is one vector per geom and only the local direction
+v = R_g^T d is per ray (three products per local axis used). Quadratics a t^2 + 2 b t + c = 0
+have roots t = (-b -+ sqrt(det)) / a, kept when det >= mjMINVAL and t >= 0; every division is
+mjx's safe_div n / (den + mjMINVAL [den == 0]). For spheres and capsules det = b^2 - a c is
+computed by Lagrange's identity as a r^2 - |p x v|^2: no large terms cancel, so grazing rays
+keep their digits (mjx.ray's float32 b^2 - a c is off by up to ~1e-4 m there, this form by
+~3e-6 against MuJoCo C's float64).
+
+* plane: t = -p_z / v_z, a hit if v_z <= -mjMINVAL (the front face), t >= 0 and, where the size
+  is finite, |p_xy + t v_xy| <= s_xy.
+* sphere (radius r, world frame, q = o - x): a = d.d, b = d.q, det = a r^2 - |q x d|^2; the
+  nearest root.
+* capsule (radius r, half-length h): side a = v_x^2 + v_y^2, b = v_x p_x + v_y p_y,
+  det = a r^2 - (p_x v_y - p_y v_x)^2, kept if |p_z + t v_z| <= h; caps: spheres at z = +-h with
+  a = v.v, b = v.p -+ h v_z, det = a r^2 - |(p -+ h e_z) x v|^2, a root kept on its own half
+  (p_z + t v_z >= h, or <= -h) when nearer than the best so far.
+* box (half-sizes s): one face per axis k, sign sigma_k = sign(p_k) where |p_k| >= s_k (a ray
+  from o can only enter there; the opposite face is its exit, farther) and sign(v_k) otherwise
+  (o between the two planes: only the face ahead can be crossed);
+  t_k = (sigma_k s_k - p_k) / v_k, a hit if t_k >= 0 and |p_j + t_k v_j| <= s_j for j != k; the
+  box's distance is the least hit t_k. mjx tests all six faces; the three left out only ever add
+  a farther hit, so the least is the same, from the same formula.
+
+The nearest geom is a running minimum over the geoms in tie-break order with a strict <, so
+each type's [geoms, rays] block (rays minor: a per-geom row is one contiguous vector) is
+consumed row by row, with no reduction over geoms.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+_T = mujoco.mjtGeom
+TYPES: tuple[int, ...] = (int(_T.mjGEOM_PLANE), int(_T.mjGEOM_SPHERE), int(_T.mjGEOM_CAPSULE),
+                          int(_T.mjGEOM_BOX))  # mjx.ray's order, which decides its ties
+_MINVAL = mujoco.mjMINVAL
+
+
+@dataclasses.dataclass(frozen=True)
+class Primitives:
+    """The geoms a cast tests, grouped by type in `TYPES` order (static, numpy).
+
+    ids: per type int32 [n_type], ascending geom ids. sizes: per type float32 [n_type, 3].
+    finite_planes: whether any plane has a finite size (then its extent is tested).
+    """
+
+    ids: tuple[np.ndarray, ...]
+    sizes: tuple[np.ndarray, ...]
+    finite_planes: bool
+
+    @property
+    def count(self) -> int:
+        """Geoms tested."""
+        return sum(int(i.size) for i in self.ids)
+
+
+def visible_geoms(m) -> np.ndarray:
+    """bool [ngeom]: the geoms mjx.ray can report (material alpha, else rgba alpha, nonzero).
+    m: an mjx.Model with concrete fields, or a mujoco.MjModel."""
+    matid = np.asarray(m.geom_matid)
+    rgba_alpha = np.asarray(m.geom_rgba)[:, 3]
+    mat_alpha = np.asarray(m.mat_rgba)[:, 3] if m.nmat else np.ones(1)
+    own = (matid != -1) | (rgba_alpha != 0)
+    return own & ((matid == -1) | (mat_alpha[np.maximum(matid, 0)] != 0))
+
+
+def primitives(m, bodies: np.ndarray | None = None) -> Primitives:
+    """The visible geoms of `bodies` (all bodies when None), grouped for `cast`.
+
+    Raises ValueError naming the geoms whose type is not a plane, sphere, capsule or box.
+    """
+    gtype = np.asarray(m.geom_type)
+    chosen = visible_geoms(m)
+    if bodies is not None:
+        chosen &= np.isin(np.asarray(m.geom_bodyid), np.asarray(bodies))
+    bad = np.nonzero(chosen & ~np.isin(gtype, TYPES))[0]
+    if bad.size:
+        names = ", ".join(f"geom {g} ({_T(int(gtype[g])).name})" for g in bad)
+        raise ValueError(f"raycast casts plane, sphere, capsule and box geoms only; got {names}")
+    size = np.asarray(m.geom_size, np.float32)
+    ids = tuple(np.nonzero(chosen & (gtype == t))[0].astype(np.int32) for t in TYPES)
+    planes = ids[0]
+    return Primitives(ids=ids, sizes=tuple(size[i] for i in ids),
+                      finite_planes=bool((size[planes, :2] > 0).any()))
+
+
+def _safe_div(num: jax.Array, den: jax.Array) -> jax.Array:
+    return num / (den + _MINVAL * (den == 0))
+
+
+def _roots(a: jax.Array, b: jax.Array, det: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Both roots of a t^2 + 2 b t + c = 0 given det = b^2 - a c, inf where missing or behind
+    the origin."""
+    root = jnp.sqrt(jnp.maximum(det, 0))
+    t0, t1 = _safe_div(-b - root, a), _safe_div(-b + root, a)
+    no = det < _MINVAL
+    return jnp.where(no | (t0 < 0), jnp.inf, t0), jnp.where(no | (t1 < 0), jnp.inf, t1)
+
+
+def _local_dir(xmat: jax.Array, dT: jax.Array, axis: int) -> jax.Array:
+    """v_axis = R[:, axis] . d per geom and ray: xmat [G, 3, 3], dT [3, N] -> [G, N]."""
+    col = xmat[:, :, axis, None]  # [G, 3, 1]
+    return col[:, 0] * dT[0] + col[:, 1] * dT[1] + col[:, 2] * dT[2]
+
+
+def _plane(size, p, xmat, dT, finite: bool):
+    vz = _local_dir(xmat, dT, 2)
+    pz = p[:, 2, None]
+    t = -_safe_div(pz, vz)
+    hit = (vz <= -_MINVAL) & (t >= 0)
+    if finite:
+        for k in (0, 1):
+            s = size[:, k, None]
+            hit &= (s <= 0) | (jnp.abs(p[:, k, None] + t * _local_dir(xmat, dT, k)) <= s)
+    return jnp.where(hit, t, jnp.inf)
+
+
+def _sphere(size, q, dT):
+    a = jnp.sum(dT * dT, axis=0)  # [N]
+    qx, qy, qz = (q[:, k, None] for k in range(3))
+    b = qx * dT[0] + qy * dT[1] + qz * dT[2]
+    r = size[:, 0, None]
+    cross2 = (jnp.square(qy * dT[2] - qz * dT[1]) + jnp.square(qz * dT[0] - qx * dT[2])
+              + jnp.square(qx * dT[1] - qy * dT[0]))
+    t0, t1 = _roots(a, b, a * (r * r) - cross2)
+    return jnp.where(jnp.isinf(t0), t1, t0)
+
+
+def _capsule(size, p, xmat, dT):
+    vx, vy, vz = (_local_dir(xmat, dT, k) for k in range(3))
+    px, py, pz = (p[:, k, None] for k in range(3))
+    r2, h = jnp.square(size[:, 0, None]), size[:, 1, None]
+    a = vx * vx + vy * vy
+    b = vx * px + vy * py
+    cross_z = px * vy - py * vx
+    t0, t1 = _roots(a, b, a * r2 - jnp.square(cross_z))
+    t = jnp.where(jnp.isinf(t0), t1, t0)
+    t = jnp.where(jnp.abs(pz + t * vz) <= h, t, jnp.inf)
+    vv = a + vz * vz
+    for side in (1.0, -1.0):
+        dz = pz - side * h  # the cap centre's offset, p - side h e_z
+        cross2 = (jnp.square(py * vz - dz * vy) + jnp.square(dz * vx - px * vz)
+                  + jnp.square(cross_z))
+        t0, t1 = _roots(vv, b + vz * dz, vv * r2 - cross2)
+        for root in (t0, t1):
+            z = pz + root * vz
+            on_half = z >= h if side > 0 else z <= -h
+            t = jnp.where(on_half & (root < t), root, t)
+    return t
+
+
+def _box(size, p, xmat, dT):
+    v = [_local_dir(xmat, dT, k) for k in range(3)]
+    best = None
+    for k in range(3):
+        pk, sk = p[:, k, None], size[:, k, None]
+        toward = jnp.where(pk >= 0, sk - pk, -sk - pk)  # numerator of the face facing o
+        ahead = jnp.where(v[k] >= 0, sk - pk, -sk - pk)  # ... of the face ahead of the ray
+        t = _safe_div(jnp.where(jnp.abs(pk) >= sk, toward, ahead), v[k])
+        hit = t >= 0
+        for j in (0, 1, 2):
+            if j != k:
+                hit &= jnp.abs(p[:, j, None] + t * v[j]) <= size[:, j, None]
+        t = jnp.where(hit, t, jnp.inf)
+        best = t if best is None else jnp.minimum(best, t)
+    return best
+
+
+def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: jax.Array,
+         dirs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Nearest hit of every ray o + t d (t >= 0) among `prims`' geoms (module docstring).
+
+    Args:
+      prims: the geoms to test (`primitives`; static).
+      geom_xpos: float [ngeom, 3] and geom_xmat: float [ngeom, 3, 3], the geoms' world poses
+        (mjx.Data fields after kinematics).
+      origin: float [3], the rays' common origin.
+      dirs: float [N, 3], the ray directions (unit, for distances in metres).
+    Returns:
+      dist float32 [N], -1 on a miss; geomid int32 [N], -1 on a miss.
+    """
+    dT = jnp.asarray(dirs, jnp.float32).T  # [3, N]
+    origin = jnp.asarray(origin, jnp.float32)
+    n = dT.shape[1]
+    best_t = jnp.full(n, jnp.inf, jnp.float32)
+    best_id = jnp.full(n, -1, jnp.int32)
+    for gtype, ids, size in zip(TYPES, prims.ids, prims.sizes, strict=True):
+        if ids.size == 0:
+            continue
+        xmat = jnp.asarray(geom_xmat, jnp.float32)[ids]
+        q = origin - jnp.asarray(geom_xpos, jnp.float32)[ids]  # [G, 3]
+        p = jnp.einsum("gij,gi->gj", xmat, q)  # R^T q, the local origin
+        size = jnp.asarray(size)
+        if gtype == TYPES[0]:
+            t = _plane(size, p, xmat, dT, prims.finite_planes)
+        elif gtype == TYPES[1]:
+            t = _sphere(size, q, dT)
+        elif gtype == TYPES[2]:
+            t = _capsule(size, p, xmat, dT)
+        else:
+            t = _box(size, p, xmat, dT)
+        for row, gid in enumerate(ids):  # strict <: the earlier geom keeps a tie
+            nearer = t[row] < best_t
+            best_t = jnp.where(nearer, t[row], best_t)
+            best_id = jnp.where(nearer, int(gid), best_id)
+    miss = jnp.isinf(best_t)
+    return jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, best_id)
