@@ -20,6 +20,11 @@ and keeps the nearer hit (`merge_hits`); the image is the same as one cast again
 `cast_mujoco` casts the same rays with MuJoCo C's `mj_multiRay`, so a MuJoCo C simulation gets
 the same image through the same `shade` (used by the benchmark's reference loop; equality
 tested in tests/test_bench.py).
+
+`CameraConfig.caster` picks how `cast` finds the hits: "mjx" (one `mjx.ray` per pixel) or
+"primitives" (envs/raycast.py: all pixels against the scene's plane, sphere, capsule and box
+geoms as dense arithmetic; the same geoms and distances, within float32 rounding, and faster;
+tests/test_raycast.py).
 """
 from __future__ import annotations
 
@@ -31,6 +36,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+
+from envs import raycast
+
+CASTERS: tuple[str, ...] = ("mjx", "primitives")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +62,12 @@ class CameraConfig:
     fog_far: float = 3.5
     checker_size: float = 0.1  # floor checker period / 2; 0 disables
     checker_contrast: float = 0.12
+    caster: str = "mjx"  # how `cast` finds the hits, one of CASTERS (module docstring)
+
+    def __post_init__(self):
+        if self.caster not in CASTERS:
+            raise ValueError(f"CameraConfig.caster must be one of {CASTERS}, got "
+                             f"{self.caster!r}")
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -130,7 +145,8 @@ def moving_bodies(m) -> np.ndarray:
 
 def cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig(),
          bodies: np.ndarray | None = None) -> tuple[jax.Array, jax.Array]:
-    """The ray-cast half of `render`: one `mjx.ray` per pixel (vmapped).
+    """The ray-cast half of `render`: every pixel's ray by `cfg.caster`, one `mjx.ray` per
+    pixel (vmapped) or `raycast.cast` over all pixels at once.
 
     bodies: optional static int array; only geoms of these bodies are tested (the ray cost is
     per geom tested, so casting the episode-static bodies once per episode saves their share).
@@ -139,6 +155,10 @@ def cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig(),
     """
     dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
     origin = jnp.asarray(cfg.pos, jnp.float32)
+    if cfg.caster == "primitives":
+        dist, gid = raycast.cast(raycast.primitives(m, bodies), d.geom_xpos, d.geom_xmat,
+                                 origin, dirs.reshape(-1, 3))
+        return dist.reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)
     exclude = [-1] if bodies is None else [int(b) for b in np.setdiff1d(
         np.arange(m.nbody), np.asarray(bodies))]
     dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, bodyexclude=exclude))(

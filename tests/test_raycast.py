@@ -1,0 +1,163 @@
+"""The primitives caster (envs/raycast.py, `CameraConfig.caster="primitives"`) against mjx.ray
+(`caster="mjx"`) and MuJoCo C's float64 `mj_multiRay` on the door scene at the env's 64x64
+camera: demo states of every door type (reset and stepped) and random arm poses, cast against
+the moving geoms, the episode-static geoms and all geoms, and shaded."""
+import copy
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from conftest_env import expert_demos
+from mujoco import mjx
+
+from envs import camera as camera_lib
+from envs import raycast
+from envs.door import DoorConfig, DoorEnv
+
+DEMO_STEPS = (0, 16, 32, 48, 63)  # reset, approach, reach/grasp, opening, opened
+N_RANDOM = 12
+
+
+@functools.cache
+def _env() -> DoorEnv:
+    return DoorEnv(DoorConfig())
+
+
+@functools.cache
+def _frames() -> tuple[mjx.Data, np.ndarray, np.ndarray]:
+    """Posed worlds [F] (kinematics done), with their qpos [F, nq] and mocap_pos [F, 1, 3]:
+    every demo at DEMO_STEPS (door joint from the recorded opening), then random arm poses
+    with random door openings."""
+    env, demos = _env(), expert_demos()
+    init = jax.jit(jax.vmap(env.initial_data))
+    data0 = init(jnp.asarray(demos["reset_keys"]), jnp.asarray(demos["door_type"]))
+    qpos, mocap = [], []
+    for n, k in enumerate(demos["door_type"]):
+        for t in DEMO_STEPS:
+            q = np.asarray(data0.qpos[n]).copy()
+            q[env.arm_qadr] = demos["joints"][n, t]
+            q[env.door_qadr[k]] = demos["opening"][n, t] * env.door_travel[k]
+            qpos.append(q)
+            mocap.append(np.asarray(data0.mocap_pos[n]))
+    rng = np.random.default_rng(0)
+    for i in range(N_RANDOM):
+        q = np.asarray(data0.qpos[i % len(demos["door_type"])]).copy()
+        q[env.arm_qadr] += rng.uniform(-0.8, 0.8, len(env.arm_qadr))
+        k = i % 3
+        q[env.door_qadr[k]] = rng.uniform(0, env.door_travel[k])
+        qpos.append(q)
+        mocap.append(np.asarray(data0.mocap_pos[i % len(demos["door_type"])]))
+    qpos, mocap = np.asarray(qpos, np.float32), np.asarray(mocap, np.float32)
+
+    def pose(q, mp):
+        d = env._data0.replace(qpos=q, mocap_pos=mp)
+        return mjx.kinematics(env.world_model(d), d)
+
+    return jax.jit(jax.vmap(pose))(qpos, mocap), qpos, mocap
+
+
+def _bodies(which: str):
+    m = _env().mj_model
+    return {"moving": camera_lib.moving_bodies(m), "static": camera_lib.static_bodies(m),
+            "all": None}[which]
+
+
+@functools.cache
+def _jax_casts(caster: str, which: str) -> tuple[np.ndarray, np.ndarray]:
+    """`camera.cast` of every frame against the `which` geoms: (dist [F, H, W], geomid)."""
+    env, bodies = _env(), _bodies(which)
+    cfg = dataclasses.replace(env.config.camera_config, caster=caster)
+    cast = jax.jit(jax.vmap(lambda d: camera_lib.cast(env.mjx_model, d, cfg, bodies)))
+    dist, gid = cast(_frames()[0])
+    return np.asarray(dist), np.asarray(gid)
+
+
+@functools.cache
+def _c_casts(which: str) -> tuple[np.ndarray, np.ndarray]:
+    """mj_multiRay on every frame, the geoms of the other bodies made invisible."""
+    env, bodies = _env(), _bodies(which)
+    m = copy.copy(env.mj_model)
+    if bodies is not None:
+        hidden = ~np.isin(m.geom_bodyid, bodies)
+        m.geom_rgba[hidden, 3] = 0
+        m.geom_matid[hidden] = -1
+    d = mujoco.MjData(m)
+    out = []
+    for q, mp in zip(*_frames()[1:], strict=True):
+        d.qpos[:], d.mocap_pos[:] = q, mp
+        mujoco.mj_kinematics(m, d)
+        out.append(camera_lib.cast_mujoco(m, d, env.config.camera_config))
+    return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+
+
+@pytest.mark.parametrize("which", ["moving", "static", "all"])
+def test_primitives_cast_equals_mjx_ray_and_mujoco_c(which):
+    """Same geom wherever two casters both hit, hit masks equal but for grazing rays, the
+    distance within 1e-5 of C's float64 one everywhere and of mjx.ray's wherever mjx.ray is
+    itself within 1e-5 of C (its float32 b^2 - ac loses digits on rays grazing a sphere or
+    capsule, up to ~1e-4 m)."""
+    pd, pg = _jax_casts("primitives", which)
+    md, mg = _jax_casts("mjx", which)
+    cd, cg = _c_casts(which)
+    assert pg.shape == (len(_frames()[1]), 64, 64) and pd.dtype == np.float32
+    for name, og in (("mjx", mg), ("C", cg)):
+        both = (pg >= 0) & (og >= 0)
+        assert both.mean() > 0.05, name  # the frames do show these geoms
+        np.testing.assert_array_equal(pg[both], og[both], err_msg=name)
+        one = (pg >= 0) != (og >= 0)
+        assert one.mean() < 1e-4, (name, one.sum())
+    both = (pg >= 0) & (cg >= 0)
+    np.testing.assert_allclose(pd[both], cd[both], atol=1e-5, rtol=0)
+    both &= mg >= 0
+    mjx_err = np.abs(md - cd)[both]
+    assert np.abs(pd - md)[both][mjx_err < 1e-5].max() <= 2e-5
+    assert (np.abs(pd - md)[both] <= 1e-5 + mjx_err).all()
+
+
+def test_primitives_images_equal_mjx_and_mujoco_c_images():
+    """The env's per-step image (static hits from reset, moving geoms per frame) through
+    `shade`: within 1 pixel value of mjx.ray's and of MuJoCo C's on every frame; the env's
+    own observation path with `caster="primitives"` gives that image (within 1: another
+    program, other float32 rounding)."""
+    env = _env()
+    cfg = env.config.camera_config
+    m = env.mj_model
+    shade = jax.jit(jax.vmap(lambda dist, gid: camera_lib.shade(
+        dist, gid, camera_lib.geom_colors(m), camera_lib.plane_geoms(m), cfg)))
+    split = {}
+    for caster in ("primitives", "mjx"):
+        hits = camera_lib.merge_hits(_jax_casts(caster, "static"),
+                                     _jax_casts(caster, "moving"))
+        split[caster] = np.asarray(shade(*hits)).astype(int)
+    cd, cg = _c_casts("all")
+    ref_c = np.asarray(shade(cd.astype(np.float32), cg)).astype(int)
+    for name, ref in (("mjx", split["mjx"]), ("C", ref_c)):
+        diff = np.abs(split["primitives"] - ref).reshape(len(ref), -1).max(axis=1)
+        assert diff.max() <= 1, (name, diff)
+
+    env_p = DoorEnv(DoorConfig(camera=dataclasses.replace(env.config.camera,
+                                                          caster="primitives")))
+    observe = jax.jit(jax.vmap(lambda d: env_p.observe(d, env_p.static_hits(d))["image"]))
+    data = _frames()[0]
+    assert np.abs(np.asarray(observe(data)).astype(int) - split["primitives"]).max() <= 1
+
+
+def test_primitives_refuses_other_geom_types():
+    xml = """<mujoco><worldbody>
+      <geom type="plane" size="1 1 0.1"/>
+      <body name="a"><geom type="cylinder" size="0.1 0.2"/></body>
+      <body name="b"><geom type="ellipsoid" size="0.1 0.2 0.3" rgba="1 1 1 0"/>
+                     <geom type="box" size="0.1 0.1 0.1"/></body>
+    </worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    with pytest.raises(ValueError, match=r"geom 1 \(mjGEOM_CYLINDER\)"):
+        raycast.primitives(m)
+    # the invisible ellipsoid is never reported, so it is left out rather than refused
+    prims = raycast.primitives(m, np.array([0, 2]))
+    assert [i.tolist() for i in prims.ids] == [[0], [], [], [3]] and prims.finite_planes
+    with pytest.raises(ValueError, match="caster must be one of"):
+        camera_lib.CameraConfig(caster="warp")
