@@ -1,12 +1,14 @@
 """Section `camera`: the ray-cast camera alone, frames/s.
 
 `steps` frames per call in a scan (the geometry moves a little each frame so nothing is
-hoisted), amortising dispatch like the fused loop. Two rows per batch: one cast against every
-geom (`camera.render`), and the env's per-step path (`camera.render_split`: the
-episode-static geoms' hits come from reset).
+hoisted), amortising dispatch like the fused loop. Rows per batch: one cast against every
+geom (`camera.render`, the configured caster), and the env's per-step path
+(`camera.render_split`: the episode-static geoms' hits come from reset) once per caster in
+`camera.CASTERS` (labelled by the caster unless it is mjx.ray).
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import jax
@@ -18,8 +20,8 @@ from envs import camera as camera_lib
 from envs.door import DoorEnv
 
 
-def _program(env: DoorEnv, split: bool, steps: int):
-    cam = env.config.camera_config
+def _program(env: DoorEnv, split: bool, steps: int, caster: str):
+    cam = dataclasses.replace(env.config.camera_config, caster=caster)
 
     @jax.jit
     def render(data, hits):
@@ -41,9 +43,14 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None], steps: int = 10)
     env = DoorEnv(cfg.door)
     size = cfg.door.image_size
     states = [workloads.reset_batch(env, b) for b in cfg.batches]
-    variants = [(f"camera {size}x{size}", _program(env, False, steps)),
-                (f"camera {size}x{size}, moving geoms (static cast at reset)",
-                 _program(env, True, steps))]
+
+    def named(caster):
+        return "" if caster == "mjx" else f", {caster} caster"
+
+    own = cfg.door.camera.caster
+    variants = [(f"camera {size}x{size}{named(own)}", _program(env, False, steps, own))]
+    variants += [(f"camera {size}x{size}, moving geoms (static cast at reset){named(c)}",
+                  _program(env, True, steps, c)) for c in camera_lib.CASTERS]
     args = [(st.data, st.info["static_hits"]) for st in states]
     jobs = [lambda fn=fn, a=a: fn.lower(*a).compile() for _, fn in variants for a in args]
     compiled = iter(timing.compile_all(jobs, cfg.compile_threads))

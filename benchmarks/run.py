@@ -40,6 +40,7 @@ import jax
 
 from benchmarks import breakdown, camera, config, fused, latency, mjc, physics, reference, report
 from benchmarks import train as train_section
+from envs.camera import CASTERS, CameraConfig
 from envs.door import DoorConfig
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg
 
@@ -75,6 +76,8 @@ def parse_args(argv):
                    help="'fixed': the solver's convergence loop as a fixed-trip loop")
     p.add_argument("--linalg", default=phys.linalg, choices=LINALG,
                    help="'unrolled': the physics' small factorisations written out")
+    p.add_argument("--caster", default=CameraConfig.caster, choices=CASTERS,
+                   help="the camera's ray caster outside the camera section (which times each)")
     args = p.parse_args(argv)
     sections = args.sections.split(",")
     unknown = set(sections) - set(config.SECTIONS)
@@ -88,7 +91,8 @@ def build_config(p, args) -> config.BenchConfig:
     try:
         door = DoorConfig(image_size=args.image_size, physics=PhysicsConfig(
             substeps=args.substeps, substep_unroll=args.substep_unroll,
-            solver_loop=args.solver_loop, linalg=args.linalg))
+            solver_loop=args.solver_loop, linalg=args.linalg),
+            camera=CameraConfig(caster=args.caster))
         changes = dict(compile_threads=args.compile_threads, data_dir=args.data)
         if args.batches:
             changes["batches"] = tuple(int(b) for b in args.batches.split(","))
@@ -105,6 +109,7 @@ def notes_for(cfg: config.BenchConfig) -> list[str]:
              f"substep unroll {phys.substep_unroll}, solver loop {phys.solver_loop}, linalg "
              f"{resolve_linalg(phys.linalg)}); median of {cfg.reps} runs after an AOT compile "
              "and a warm-up run",
+             f"camera ray caster {cfg.door.camera.caster} (the camera section times each)",
              f"fused closed loop and reference: {cfg.eval_steps}-step episodes; latency: "
              f"{cfg.latency_steps} calls"]
     if jax.devices()[0].platform == "cpu":

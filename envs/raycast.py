@@ -32,9 +32,9 @@ keep their digits (mjx.ray's float32 b^2 - a c is off by up to ~1e-4 m there, th
   box's distance is the least hit t_k. mjx tests all six faces; the three left out only ever add
   a farther hit, so the least is the same, from the same formula.
 
-The nearest geom is a running minimum over the geoms in tie-break order with a strict <, so
-each type's [geoms, rays] block (rays minor: a per-geom row is one contiguous vector) is
-consumed row by row, with no reduction over geoms.
+The nearest geom takes two reductions over the [geoms, rays] distances (rays minor: a per-geom
+row is one contiguous vector), in tie-break order: the least distance, then the least rank among
+the geoms at that distance.
 """
 from __future__ import annotations
 
@@ -197,8 +197,7 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
     dT = jnp.asarray(dirs, jnp.float32).T  # [3, N]
     origin = jnp.asarray(origin, jnp.float32)
     n = dT.shape[1]
-    best_t = jnp.full(n, jnp.inf, jnp.float32)
-    best_id = jnp.full(n, -1, jnp.int32)
+    rows = []
     for gtype, ids, size in zip(TYPES, prims.ids, prims.sizes, strict=True):
         if ids.size == 0:
             continue
@@ -207,16 +206,21 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
         p = jnp.einsum("gij,gi->gj", xmat, q)  # R^T q, the local origin
         size = jnp.asarray(size)
         if gtype == TYPES[0]:
-            t = _plane(size, p, xmat, dT, prims.finite_planes)
+            rows.append(_plane(size, p, xmat, dT, prims.finite_planes))
         elif gtype == TYPES[1]:
-            t = _sphere(size, q, dT)
+            rows.append(_sphere(size, q, dT))
         elif gtype == TYPES[2]:
-            t = _capsule(size, p, xmat, dT)
+            rows.append(_capsule(size, p, xmat, dT))
         else:
-            t = _box(size, p, xmat, dT)
-        for row, gid in enumerate(ids):  # strict <: the earlier geom keeps a tie
-            nearer = t[row] < best_t
-            best_t = jnp.where(nearer, t[row], best_t)
-            best_id = jnp.where(nearer, int(gid), best_id)
+            rows.append(_box(size, p, xmat, dT))
+    if not rows:
+        return jnp.full(n, -1.0, jnp.float32), jnp.full(n, -1, jnp.int32)
+    t = jnp.concatenate(rows)  # [G, N], geoms in tie-break order
+    # Both outputs end in a reduction over geoms: XLA would fuse (recompute) an elementwise
+    # tail into every consumer of the hits, e.g. each shifted copy in `camera.shade`.
+    best_t = jnp.min(t, axis=0)
+    rank = jnp.arange(t.shape[0], dtype=jnp.int32)[:, None]
+    first = jnp.min(jnp.where(t == best_t, rank, t.shape[0] - 1), axis=0)  # the first nearest
     miss = jnp.isinf(best_t)
-    return jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, best_id)
+    ids = jnp.asarray(np.concatenate(prims.ids))
+    return jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, ids[first])

@@ -143,7 +143,8 @@ def test_bench_config_validates_and_presets():
         config.BenchConfig(reps=0)
     with pytest.raises(ValueError, match="batches must be ints >= 1"):
         config.BenchConfig(batches=())
-    for bad in (["--sections", "physics,gpu"], ["--substeps", "0"], ["--batches", "0"]):
+    for bad in (["--sections", "physics,gpu"], ["--substeps", "0"], ["--batches", "0"],
+                ["--caster", "warp"]):
         with pytest.raises(SystemExit):
             p, args, _ = bench_run.parse_args(bad)
             bench_run.build_config(p, args)
