@@ -63,11 +63,6 @@ class Primitives:
     sizes: tuple[np.ndarray, ...]
     finite_planes: bool
 
-    @property
-    def count(self) -> int:
-        """Geoms tested."""
-        return sum(int(i.size) for i in self.ids)
-
 
 def visible_geoms(m) -> np.ndarray:
     """bool [ngeom]: the geoms mjx.ray can report (material alpha, else rgba alpha, nonzero).

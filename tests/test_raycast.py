@@ -53,8 +53,10 @@ def _frames() -> tuple[mjx.Data, np.ndarray, np.ndarray]:
         mocap.append(np.asarray(data0.mocap_pos[i % len(demos["door_type"])]))
     qpos, mocap = np.asarray(qpos, np.float32), np.asarray(mocap, np.float32)
 
+    blank = mjx.make_data(env.mjx_model)
+
     def pose(q, mp):
-        d = env._data0.replace(qpos=q, mocap_pos=mp)
+        d = blank.replace(qpos=q, mocap_pos=mp)
         return mjx.kinematics(env.world_model(d), d)
 
     return jax.jit(jax.vmap(pose))(qpos, mocap), qpos, mocap
