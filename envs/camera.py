@@ -128,6 +128,24 @@ def moving_bodies(m) -> np.ndarray:
     return np.setdiff1d(np.arange(m.nbody), static_bodies(m)).astype(np.int32)
 
 
+def _hide_plane_sizes(m: mjx.Model, bodies: np.ndarray | None) -> mjx.Model:
+    """The model with its tested plane geoms' sizes behind an optimization barrier.
+
+    An infinite plane (size 0 0) makes mjx's in-rectangle test, ``all((size <= 0) | ...)``, a
+    compile-time constant; broadcast to the batch ([..., H*W, n_planes, 2]) its reduction is
+    constant-folded by XLA at compile time (tens of seconds at evaluation batch sizes). The
+    barrier is an identity, so the test's value (true) and the image are unchanged; casts that
+    test no plane keep their constant sizes.
+    """
+    planes = plane_geoms(m)
+    if bodies is not None:
+        planes = planes[np.isin(np.asarray(m.geom_bodyid)[planes], np.asarray(bodies))]
+    if not planes.size:
+        return m
+    size = m.geom_size.at[planes].set(jax.lax.optimization_barrier(m.geom_size[planes]))
+    return m.replace(geom_size=size)
+
+
 def cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig(),
          bodies: np.ndarray | None = None) -> tuple[jax.Array, jax.Array]:
     """The ray-cast half of `render`: one `mjx.ray` per pixel (vmapped).
@@ -141,6 +159,7 @@ def cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig(),
     origin = jnp.asarray(cfg.pos, jnp.float32)
     exclude = [-1] if bodies is None else [int(b) for b in np.setdiff1d(
         np.arange(m.nbody), np.asarray(bodies))]
+    m = _hide_plane_sizes(m, bodies)
     dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, bodyexclude=exclude))(
         dirs.reshape(-1, 3))
     return dist.reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)

@@ -212,3 +212,47 @@ def test_render_qpos_gives_the_recorded_frames(env):
     assert np.abs(demos["images"][demo][-1].astype(int) - demos["images"][demo][0]).max() > 50
     with pytest.raises(ValueError, match="render_qpos needs qpos"):
         env.render_qpos(jnp.zeros(3), mocap)
+
+
+def test_episode_frames_are_the_one_pass_camera_bitwise(env):
+    """Batched reset + steps: each frame (episode-static geoms cast at reset, moving ones per
+    step) equals `camera.render` of the same data, which casts every geom."""
+    from envs import camera
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    types = jnp.arange(3, dtype=jnp.int32)
+    reach = jnp.asarray([0.3, -0.4, 0.5, 0.3, -0.04])
+    actions = jnp.asarray(env.config.start_pose) + jnp.asarray([[0.5], [1.0]]) * reach  # [2, J]
+
+    def episode(key, door_type):
+        state = env.reset(key, door_type)
+
+        def body(s, a):
+            s = env.step(s, a)
+            return s, (s.obs["image"], s.data)
+
+        _, (images, datas) = jax.lax.scan(body, state, actions)
+        first = jax.tree_util.tree_map(lambda x: x[None], (state.obs["image"], state.data))
+        return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), first,
+                                      (images, datas))
+
+    images, datas = jax.jit(jax.vmap(episode))(keys, types)      # [3, 3, H, W, 3], data
+    render = jax.jit(jax.vmap(jax.vmap(
+        lambda d: camera.render(env.mjx_model, d, env.config.camera_config))))
+    np.testing.assert_array_equal(np.asarray(images), np.asarray(render(datas)))
+    assert np.abs(np.asarray(images[:, -1], int) - np.asarray(images[:, 0], int)).max() > 50
+
+
+def test_static_cast_keeps_the_planes_test_out_of_constant_folding(env):
+    """The floor is an infinite plane: its in-rectangle test is all-true at compile time, and
+    XLA folded its reduction over the whole batch (tens of seconds at evaluation batches).
+    With the plane's size behind a barrier the compiled batched cast still holds that
+    reduction (a pred-valued reduce); the per-step cast, which tests no plane, has no
+    barrier."""
+    import re
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    data = jax.jit(jax.vmap(env.initial_data))(keys, jnp.zeros(2, jnp.int32))
+    hlo = jax.jit(jax.vmap(env.static_hits)).lower(data).compile().as_text()
+    assert re.search(r"= pred\[[0-9,]+\]\S* reduce\(", hlo)
+    state = jax.eval_shape(jax.vmap(env.reset), keys, jnp.zeros(2, jnp.int32))
+    step = jax.jit(jax.vmap(env.step)).lower(state, jax.ShapeDtypeStruct((2, 5), jnp.float32))
+    assert "optimization_barrier" not in step.as_text()
