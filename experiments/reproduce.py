@@ -68,7 +68,7 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
     with work.phase("analysis"):
         report = study_report.analyse(work, env, demos, feats, trained, fit, records, out)
     with work.phase("write"):
-        res = study_report.results_dict(cfg, rows, report, work.wall, command)
+        res = study_report.results_dict(cfg, rows, report, work.wall, command, work.compile)
         res = results.finalize(res)
         res["figures"].update(study_report.success_figures(res, out))
         results.write_outputs(out, res)

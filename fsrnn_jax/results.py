@@ -255,6 +255,25 @@ POOLING_TEXT = (
     "only the pooling over sets and seeds is new relative to a single-set reproduction.")
 
 
+COMPILE_TEXT = (
+    "Compiling: seconds of the phase spent in XLA's compile of its programs (or reading them "
+    "from the persistent compilation cache; tracing and lowering not included, results.json "
+    "has the lowering seconds); programs: how many programs reached XLA, in brackets those "
+    "read from the cache (`fsrnn_jax.compile_time`).")
+
+
+def wall_md(res: Mapping) -> str:
+    """The phase table: wall seconds and, where recorded, the compile share and programs."""
+    comp = res.get("compile", {})
+    body = []
+    for k, v in res["wall_s"].items():
+        c = comp.get(k)
+        cells = [f"{c['seconds']:.1f}", f"{c['programs']} ({c['cache_hits']})"] if c else ["", ""]
+        body.append([k, f"{v:.1f}"] + cells)
+    return md_table(["phase", "seconds", "of which compiling", "programs compiled (cache hits)"],
+                    body)
+
+
 def write_results_md(path: str, res: Mapping) -> str:
     """RESULTS.md from the results dict (as written to results.json)."""
     doors, t = res["door_types"], res["tables"]
@@ -292,8 +311,8 @@ def write_results_md(path: str, res: Mapping) -> str:
     L += ["", "## Diagnostics", "", "Measured by the same run (no tuning of evaluation, seeds "
           "or thresholds):", ""]
     L += [f"- **{d['name']}**: {d['text']}" for d in res["diagnostics"]]
-    L += ["", "## Wall times", "", md_table(["phase", "seconds"],
-                                            [[k, f"{v:.1f}"] for k, v in res["wall_s"].items()])]
+    L += ["", "## Wall times", "", wall_md(res)] + (["", COMPILE_TEXT] if res.get("compile")
+                                                     else [])
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path + ".tmp", "w") as f:
         f.write("\n".join(L) + "\n")

@@ -38,7 +38,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from fsrnn_jax import cae as cae_lib
-from fsrnn_jax import checkpoint, closed_loop, dataset, models, multiseed, pipeline
+from fsrnn_jax import checkpoint, closed_loop, compile_time, dataset, models, multiseed, pipeline
 from fsrnn_jax import foresight as foresight_lib
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.normalize import JointNormalizer
@@ -194,6 +194,7 @@ class Work:
                           indent=1)
             os.replace(meta + ".tmp", meta)
         self.wall: dict[str, float] = {}
+        self.compile: dict[str, compile_time.CompileStats] = {}
         self.bar = tqdm(total=len(phases), desc="study", unit="phase", disable=not progress)
 
     def path(self, *parts: str) -> str:
@@ -201,10 +202,14 @@ class Work:
 
     @contextmanager
     def phase(self, name: str):
+        """Times the block as phase ``name``: wall seconds, and its compiles (XLA seconds,
+        programs, persistent-cache hits; `compile_time.measure`)."""
         self.bar.set_postfix_str(name)
         t0 = time.perf_counter()
-        yield
+        with compile_time.measure() as c:
+            yield
         self.wall[name] = time.perf_counter() - t0
+        self.compile[name] = c
         self.bar.update()
 
     def cached_arrays(self, name: str, make) -> dict:

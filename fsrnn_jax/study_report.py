@@ -261,7 +261,9 @@ def analyse(work, env, demos, feats, trained, fit, records, out: str) -> dict:
             "figures": figures, "missing": missing}
 
 
-def results_dict(cfg, rows, report, wall, command) -> dict:
+def results_dict(cfg, rows, report, wall, command, compiles=None) -> dict:
+    """The results dict before ``results.finalize``. wall: {phase: seconds}; compiles:
+    {phase: compile_time.CompileStats} of the same phases (absent: no compile columns)."""
     dev = jax.devices()[0]
     G = cfg.demo_sets * len(cfg.seeds)
     e = cfg.evaluation
@@ -290,6 +292,10 @@ def results_dict(cfg, rows, report, wall, command) -> dict:
            "missing_figures": report["missing"], "wall_s": dict(wall),
            "diagnostics": report["diagnostics"], "analysis": report["analysis"], "rows": rows}
     res["wall_s"]["total"] = float(sum(wall.values()))
+    if compiles is not None:
+        res["compile"] = {k: compiles[k].to_dict() for k in wall if k in compiles}
+        fields = next(iter(res["compile"].values()), {})
+        res["compile"]["total"] = {f: sum(c[f] for c in res["compile"].values()) for f in fields}
     return results.jsonable(res)
 
 

@@ -95,3 +95,17 @@ def test_effects_are_paired_per_member():
 def test_early_epoch():
     assert results.early_epoch([0, 10, 20, 30], 100) == 20
     assert results.early_epoch([0, 10], 100) is None
+
+
+def test_wall_table_has_compile_columns_and_reads_results_without_them():
+    c = {"seconds": 12.34, "programs": 3, "cache_hits": 1, "cache_writes": 2,
+         "lowering_seconds": 1.0}
+    res = {"wall_s": {"demos": 20.0, "eval": 5.0, "total": 25.0},
+           "compile": {"demos": c, "total": c}}
+    lines = results.wall_md(res).splitlines()
+    assert lines[0] == ("| phase | seconds | of which compiling | programs compiled "
+                        "(cache hits) |")
+    assert lines[2] == "| demos | 20.0 | 12.3 | 3 (1) |"
+    assert lines[3] == "| eval | 5.0 |  |  |"     # a phase without a record
+    old = results.wall_md({"wall_s": {"total": 25.0}})   # results.json from before
+    assert old.splitlines()[-1] == "| total | 25.0 |  |  |"

@@ -38,6 +38,13 @@ def test_tiny_study_outputs(tiny):
         assert 0.0 <= r["success"] <= 1.0 and 0.0 <= r["grasped"] <= 1.0
     md = open(os.path.join(out, "RESULTS.md")).read()
     assert "## Design" in md and md.index("two-level bootstrap") < md.index("## Verdicts")
+    # compile time per phase (XLA seconds, programs, persistent-cache hits), total included
+    assert set(res["compile"]) == set(res["wall_s"])
+    assert res["compile"]["eval"]["programs"] >= 1
+    assert 0 < res["compile"]["total"]["seconds"] <= res["wall_s"]["total"]
+    assert res["compile"]["total"]["programs"] == sum(
+        c["programs"] for k, c in res["compile"].items() if k != "total")
+    assert "| phase | seconds | of which compiling | programs compiled (cache hits) |" in md
     for k in ("claim1", "claim2", "claim3", "claim4", "ablation", "selection",
               "ablation (demo)", "selection (demo)"):
         assert res["verdicts"][k]["verdict"] in (verdicts.HOLDS, verdicts.PARTLY, verdicts.NOT,
