@@ -263,8 +263,11 @@ COMPILE_TEXT = (
 
 
 def wall_md(res: Mapping) -> str:
-    """The phase table: wall seconds and, where recorded, the compile share and programs."""
+    """The phase table: wall seconds and, where recorded, the compile share and programs
+    (results made before compile times were recorded: seconds only)."""
     comp = res.get("compile", {})
+    if not comp:
+        return md_table(["phase", "seconds"], [[k, f"{v:.1f}"] for k, v in res["wall_s"].items()])
     body = []
     for k, v in res["wall_s"].items():
         c = comp.get(k)

@@ -108,4 +108,5 @@ def test_wall_table_has_compile_columns_and_reads_results_without_them():
     assert lines[2] == "| demos | 20.0 | 12.3 | 3 (1) |"
     assert lines[3] == "| eval | 5.0 |  |  |"     # a phase without a record
     old = results.wall_md({"wall_s": {"total": 25.0}})   # results.json from before
-    assert old.splitlines()[-1] == "| total | 25.0 |  |  |"
+    assert old.splitlines()[0] == "| phase | seconds |"
+    assert old.splitlines()[-1] == "| total | 25.0 |"
