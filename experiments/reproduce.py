@@ -101,7 +101,9 @@ def main(argv=None) -> int:
         else:
             if a.cache:
                 jax.config.update("jax_compilation_cache_dir", a.cache)
-                jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+                # Every program, small ones too: the study has ~170 programs under 1 s
+                # (CAE, analysis) that would otherwise be recompiled on every run.
+                jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
             cmd = "python -m experiments.reproduce " + " ".join(
                 argv if argv is not None else sys.argv[1:])
             res = run(PRESETS[name], out, a.work or f"runs/study_work{suffix}", cmd.strip(),
