@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     names = None if a.conditions is None else [n for n in a.conditions.split(",") if n]
     if a.cache and not a.report_only:
         jax.config.update("jax_compilation_cache_dir", a.cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     cmd = "python -m experiments.premise " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
         if names is not None:
