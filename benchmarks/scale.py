@@ -11,9 +11,9 @@ Memory per episode is the compiled program's argument + output + temporary bytes
 ones (`memory_analysis`, per device) times the devices the batch is split over, over the
 batch: it includes the parameters, so batch 1 pays them alone. Where the backend reports
 allocator statistics (GPU; None on the CPU) the row also has the first device's
-`peak_bytes_in_use` after the timed runs (per episode: times the devices, over the batch): the
-process's peak so far, which is this program's, since batches only grow and each program is
-freed before the next.
+`peak_bytes_in_use` after the timed runs (per episode: times the devices, over the batch) when
+this program raised it; the allocator keeps one peak per process (an earlier model's larger
+batch, another section), so a peak not above the one read before the compile is None.
 
 Two rows per (model, batch), throughput and memory, with the same fields; `plot` draws both
 against batch.
@@ -71,20 +71,24 @@ def measure(name: str, batch: int, steps: int, reps: int, job: Callable, args: t
     """The two rows of one (model, batch): compile with `job`, time, read the memory; 'does
     not fit' rows (rate and the measured fields None, fits False) if the compile or a run runs
     out of device memory."""
-    t0 = time.perf_counter()
+    peak0, tc, t0 = peak_bytes_in_use(), None, time.perf_counter()
     try:
         ((program, tc),) = timing.compile_all([job])
         seconds = timing.time_compiled(program, args, reps)
     except RuntimeError as e:
         if not out_of_memory(e):
             raise
-        common = dict(batch=batch, compile_s=time.perf_counter() - t0, model=name, fits=False,
+        # compile_s: the compile's seconds, or those of the compile that failed
+        common = dict(batch=batch, compile_s=time.perf_counter() - t0 if tc is None else tc,
+                      model=name, fits=False,
                       **dict.fromkeys(FIELDS), rate=None,
                       extra=f"does not fit: {str(e).strip().splitlines()[0][:120]}")
         return [dict(section=label(k, name), unit=u, **common)
                 for k, u in zip(KINDS, UNITS, strict=True)]
     mem = program_bytes(program.memory_analysis())  # per device
     n, peak = program.num_devices, peak_bytes_in_use()
+    if peak is not None and peak0 is not None and peak <= peak0:
+        peak = None  # an earlier program's peak, not this one's
     speed = fused.rate_fields(batch, steps, seconds)
     common = dict(batch=batch, compile_s=tc, model=name, fits=True, devices=n,
                   control_steps_per_s=speed["rate"], program_bytes=mem,

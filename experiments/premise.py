@@ -28,7 +28,7 @@ import sys
 import jax
 
 from experiments import reproduce
-from fsrnn_jax import premise, replication
+from fsrnn_jax import config_compat, premise, replication
 
 FULL = premise.grid_base(reproduce.FULL)
 QUICK = premise.grid_base(reproduce.QUICK)
@@ -46,7 +46,7 @@ def load_finished(out: str, cfg) -> dict | None:
         return None
     with open(path) as f:
         res = json.load(f)
-    if res.get("config") != cfg.to_json():
+    if not config_compat.matches(cfg, res.get("config") or {}):
         raise ValueError(f"{path} holds a study with another config; use another --out or "
                          f"delete it")
     return res
@@ -73,15 +73,20 @@ def share_data(work: str, out: str, name: str, cfg, finished: dict) -> str | Non
     return None
 
 
-def replication_section(default: dict | None, reference: str | None) -> list[str]:
-    """Report lines comparing the default condition with the study at ``reference`` (a
-    results.json of the same design); none if either is missing or the designs differ."""
+def replication_section(default: dict | None, reference: str | None, cfg) -> list[str]:
+    """Report lines comparing the default condition (config ``cfg``) with the study at
+    ``reference`` (a results.json of the same design); none if either is missing, one line
+    naming the differing fields if the designs differ."""
     if not isinstance(default, dict) or not reference or not os.path.exists(reference):
         return []
     with open(reference) as f:
         ref = json.load(f)
-    if replication.same_design(ref, default):
-        return []
+    ref, default = ({**r, "config": config_compat.complete(cfg, r["config"])}
+                    for r in (ref, default))
+    diff = replication.same_design(ref, default)
+    if diff:
+        return [f"The default condition is not compared with `{reference}`: the designs "
+                f"differ in {', '.join(diff)}.", ""]
     cmp = replication.compare(ref, default, premise.GRID_LABELS,
                               [(a, b) for _, _, a, b in premise.EFFECTS])
     return ["## The default condition against the decisive study", "",
@@ -115,8 +120,9 @@ def run(base, names, out: str, work: str, mode: str, command: str = "", progress
         if res is not None:
             outcomes[c.name] = res
     summary = premise.summarise(mode, grid, outcomes)
-    return premise.write_report(out, summary, command,
-                                replication_section(outcomes.get("default"), reference))
+    default_cfg = premise.apply(base, premise.conditions(base)[0])
+    return premise.write_report(out, summary, command, replication_section(
+        outcomes.get("default"), reference, default_cfg))
 
 
 def main(argv=None) -> int:

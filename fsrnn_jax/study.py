@@ -38,7 +38,16 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from fsrnn_jax import cae as cae_lib
-from fsrnn_jax import checkpoint, closed_loop, compile_time, dataset, models, multiseed, pipeline
+from fsrnn_jax import (
+    checkpoint,
+    closed_loop,
+    compile_time,
+    config_compat,
+    dataset,
+    models,
+    multiseed,
+    pipeline,
+)
 from fsrnn_jax import foresight as foresight_lib
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.normalize import JointNormalizer
@@ -185,7 +194,9 @@ class Work:
         if os.path.exists(meta):
             with open(meta) as f:
                 old = json.load(f)
-            if old.get("fingerprint") != cfg.fingerprint():
+            same = (config_compat.matches(cfg, old["config"]) if "config" in old
+                    else old.get("fingerprint") == cfg.fingerprint())
+            if not same:
                 raise ValueError(f"work directory {root} holds a study with another config; "
                                  f"use another --work directory or delete it")
         else:

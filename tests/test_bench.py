@@ -2,6 +2,7 @@
 camera, and the plumbing of the benchmarks package: config, derived rows, merged runs, tables
 (no timing here)."""
 import json
+import types
 
 import jax
 import jax.numpy as jnp
@@ -328,6 +329,15 @@ def test_scale_records_out_of_memory_as_does_not_fit(monkeypatch, tmp_path):
     fits = {(r["section"], r["batch"]): r for r in rows if r["fits"]}
     assert fits[("scale: device memory per episode (fsrnn)", 4)]["bytes_per_episode"] == \
         (1000 + 110 * 4) / 4
+    # the allocator's peak is per process: reported only where this program raised it
+    peaks = iter([None, None, 500, 800, 800, 800])       # (before, after) per measurement
+
+    monkeypatch.setattr(scale, "peak_bytes_in_use", lambda: next(peaks))
+    spec = types.SimpleNamespace(model=types.SimpleNamespace(model="fsrnn"))
+    got = [scale.measure("fsrnn", 2, 2, 1, compile_job(None, spec, None, 2, 2)[0], ())[1][
+        "peak_bytes_in_use"] for _ in range(3)]
+    assert got == [None, 800, None]
+    monkeypatch.setattr(scale, "peak_bytes_in_use", lambda: None)
     assert scale.out_of_memory(RuntimeError("RESOURCE_EXHAUSTED: Out of memory"))
     assert not scale.out_of_memory(ValueError("RESOURCE_EXHAUSTED"))
     assert not scale.out_of_memory(RuntimeError("INVALID_ARGUMENT: bad shape"))

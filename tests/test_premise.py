@@ -182,10 +182,10 @@ def test_report_compares_the_default_condition_with_the_study(tmp_path):
                                                          "ckpt_every": 1, "variants": []}}))
     path = tmp_path / "results.json"
     path.write_text(json.dumps(study))
-    lines = cli.replication_section(default, str(path))
+    lines = cli.replication_section(default, str(path), cfg)
     md = "\n".join(lines)
     assert "| srnn | 0.50 | 0.50 | 1.00 | 0.00 | 4 |" in md and "| fsrnn - srnn |" in md
-    assert cli.replication_section(default, str(tmp_path / "absent.json")) == []
-    assert cli.replication_section(None, str(path)) == []
+    assert cli.replication_section(default, str(tmp_path / "absent.json"), cfg) == []
+    assert cli.replication_section(None, str(path), cfg) == []
     path.write_text(json.dumps({**study, "config": {**study["config"], "seeds": [9, 9]}}))
-    assert cli.replication_section(default, str(path)) == []
+    assert "differ in seeds" in cli.replication_section(default, str(path), cfg)[0]
