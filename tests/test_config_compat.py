@@ -1,8 +1,11 @@
 """Configs saved before a field existed read as having that field's default."""
 import dataclasses
+import json
+
+import pytest
 
 from experiments import premise as cli
-from fsrnn_jax import config_compat
+from fsrnn_jax import config_compat, study
 
 
 def drop(d, path):
@@ -31,3 +34,16 @@ def test_changed_removed_and_unknown_fields_differ():
     assert not config_compat.matches(cfg, {**saved, "seeds": [9]})
     assert not config_compat.matches(cfg, {**saved, "gone": 1})        # a field since removed
     assert not config_compat.matches(cfg, drop(saved, "door"))         # no default: missing
+
+
+def test_work_directory_of_an_older_config_resumes(tmp_path):
+    cfg = cli.QUICK
+    study.Work(str(tmp_path), cfg, ["a"], progress=False)
+    meta = tmp_path / "study.json"
+    m = json.loads(meta.read_text())
+    m["config"] = drop(m["config"], "door.camera.caster")
+    m["fingerprint"] = "of the older config"
+    meta.write_text(json.dumps(m))
+    study.Work(str(tmp_path), cfg, ["a"], progress=False)               # accepted
+    with pytest.raises(ValueError, match="another config"):
+        study.Work(str(tmp_path), dataclasses.replace(cfg, seeds=(5,)), ["a"], progress=False)
