@@ -194,9 +194,7 @@ class Work:
         if os.path.exists(meta):
             with open(meta) as f:
                 old = json.load(f)
-            same = (config_compat.matches(cfg, old["config"]) if "config" in old
-                    else old.get("fingerprint") == cfg.fingerprint())
-            if not same:
+            if not config_compat.matches(cfg, old.get("config", {})):
                 raise ValueError(f"work directory {root} holds a study with another config; "
                                  f"use another --work directory or delete it")
         else:
@@ -213,8 +211,7 @@ class Work:
 
     @contextmanager
     def phase(self, name: str):
-        """Times the block as phase ``name``: wall seconds, and its compiles (XLA seconds,
-        programs, persistent-cache hits; `compile_time.measure`)."""
+        """Times the block as phase ``name``: wall seconds and compiles (`compile_time`)."""
         self.bar.set_postfix_str(name)
         t0 = time.perf_counter()
         with compile_time.measure() as c:
