@@ -185,12 +185,7 @@ def effect(res: Mapping, a: str, b: str, dist: str) -> dict | None:
     for v in (res.get("effects", {}).get(dist) or {}).values():
         if v.get("a") == a and v.get("b") == b:
             return _cell(v)
-    final = res.get("tables", {}).get("final_epoch", {})
-    if a not in final or b not in final:
-        return None
-    sets, seeds = list(range(res["config"]["demo_sets"])), list(res["config"]["seeds"])
-    va, vb = (results.member_values(res["rows"], m, dist, final[m], "all", sets, seeds)
-              for m in (a, b))
+    va, vb = (results.final_members(res, m, dist) for m in (a, b))
     if va is None or vb is None:
         return None
     return _cell(stats.paired_difference(va, vb, results.N_BOOT, results.BOOT_SEED))

@@ -31,16 +31,6 @@ def same_design(a: Mapping, b: Mapping) -> list[str]:
     return sorted(k for k in set(ca) | set(cb) if k not in FREE_FIELDS and ca.get(k) != cb.get(k))
 
 
-def _members(res: Mapping, model: str, dist: str) -> np.ndarray | None:
-    """``[D, S]`` final-epoch success of ``model`` (all door types), or None."""
-    final = res.get("tables", {}).get("final_epoch", {})
-    if model not in final:
-        return None
-    cfg = res["config"]
-    return results.member_values(res["rows"], model, dist, final[model], "all",
-                                 list(range(cfg["demo_sets"])), list(cfg["seeds"]))
-
-
 def compare(a: Mapping, b: Mapping, models: Sequence[str],
             effects: Sequence[tuple[str, str]], dist: str = "random") -> dict:
     """Agreement of runs ``a`` and ``b`` (module docstring) over ``models`` and the paired
@@ -51,7 +41,7 @@ def compare(a: Mapping, b: Mapping, models: Sequence[str],
         raise ValueError(f"the two runs differ in {', '.join(diff)}: not the same design")
     rows = []
     for m in models:
-        xa, xb = _members(a, m, dist), _members(b, m, dist)
+        xa, xb = results.final_members(a, m, dist), results.final_members(b, m, dist)
         if xa is None or xb is None:
             continue
         xa, xb = xa.ravel(), xb.ravel()
@@ -63,7 +53,7 @@ def compare(a: Mapping, b: Mapping, models: Sequence[str],
     for p, q in effects:
         cells = []
         for res in (a, b):
-            vp, vq = _members(res, p, dist), _members(res, q, dist)
+            vp, vq = results.final_members(res, p, dist), results.final_members(res, q, dist)
             cells.append(None if vp is None or vq is None else
                          stats.paired_difference(vp, vq, results.N_BOOT, results.BOOT_SEED))
         if all(c is not None for c in cells):

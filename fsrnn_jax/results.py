@@ -74,6 +74,16 @@ def member_values(rows: Sequence[Mapping], model: str, dist: str, epoch: int, do
         return None
 
 
+def final_members(res: Mapping, model: str, dist: str) -> np.ndarray | None:
+    """``[D, S]`` final-epoch success (all door types) of ``model`` in a results dict (its
+    ``tables.final_epoch``), or None if the model or a member is missing."""
+    final = res.get("tables", {}).get("final_epoch", {})
+    if model not in final:
+        return None
+    sets, seeds = list(range(res["config"]["demo_sets"])), list(res["config"]["seeds"])
+    return member_values(res["rows"], model, dist, final[model], "all", sets, seeds)
+
+
 def pooled(values: np.ndarray | None) -> dict | None:
     """Pooled mean of ``[D, S]`` with its two-level bootstrap interval and per-set means."""
     if values is None:
