@@ -51,7 +51,7 @@ def _stages(spec, steps: int) -> dict[str, Callable]:
 def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None], steps: int = 10) -> list[dict]:
     """The stage rows at batch 1 and the largest batch."""
     env = DoorEnv(cfg.door)
-    spec, params = workloads.random_policy(env, "fsrnn")
+    spec, params = workloads.random_policy(env, "fsrnn", encoder_dtype=cfg.encoder_dtype)
     mcfg = spec.model
     stages = _stages(spec, steps)
     jobs, meta = [], []

@@ -6,13 +6,15 @@ section changes what it must (e.g. `render=False`) with `door_config(cfg, ...)`.
 section climbs until one does not fit the device, `steps` the control steps of a physics
 rollout, `eval_steps` the fused closed loop's episode length, `reps` the timed runs per
 program (their median is reported), `latency_steps` the calls per latency row, `train_reps`
-the timed epochs per training row.
+the timed epochs per training row, `encoder_dtype` the compute dtype of the random policies'
+CAE encoder (`cae.CAEConfig.dtype`).
 """
 from __future__ import annotations
 
 import dataclasses
 
 from envs.door import DoorConfig
+from fsrnn_jax import cae
 
 SECTIONS = ("physics", "camera", "mjc", "fused", "scale", "latency", "train", "ref", "breakdown")
 # `scale` climbs until the device runs out of memory: asked for by name only.
@@ -33,6 +35,7 @@ class BenchConfig:
     compile_threads: int = 1  # programs compiled at a time (XLA compiles outside the GIL)
     data_dir: str | None = None  # dataset of the train section (None: demos made in-process)
     quick: bool = False  # fewer fused programs (rnn and srnn at the largest batch only)
+    encoder_dtype: str = "float32"
 
     def __post_init__(self):
         sizes = dict(steps=self.steps, reps=self.reps, eval_steps=self.eval_steps,
@@ -45,6 +48,9 @@ class BenchConfig:
             bs = getattr(self, name)
             if not bs or any(not isinstance(b, int) or b < 1 for b in bs):
                 raise ValueError(f"BenchConfig.{name} must be ints >= 1, got {bs!r}")
+        if self.encoder_dtype not in cae.DTYPES:
+            raise ValueError(f"BenchConfig.encoder_dtype must be one of {cae.DTYPES}, got "
+                             f"{self.encoder_dtype!r}")
 
 
 def preset(quick: bool, gpu: bool, door: DoorConfig | None = None, **changes) -> BenchConfig:

@@ -3,7 +3,8 @@
     python -m benchmarks [--quick] [--sections physics,camera,mjc,fused,latency,train,ref,
                           breakdown,scale] [--batches 1,64,1024,4096] [--data DIR]
                          [--scale-batches 1,16,...,65536] [--out BENCHMARKS.md]
-                         [--json FILE] [--from-json FILE ...]
+                         [--json FILE] [--from-json FILE ...] [--caster mjx|primitives]
+                         [--encoder-dtype float32|bfloat16]
 
 Sections (one module each in this package):
   physics    MJX physics only (no camera), batched control steps
@@ -59,6 +60,7 @@ from benchmarks import train as train_section
 from envs.camera import CASTERS, CameraConfig
 from envs.door import DoorConfig
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg
+from fsrnn_jax import cae
 
 
 def parse_args(argv):
@@ -97,6 +99,8 @@ def parse_args(argv):
                    help="'unrolled': the physics' small factorisations written out")
     p.add_argument("--caster", default=CameraConfig.caster, choices=CASTERS,
                    help="the camera's ray caster outside the camera section (which times each)")
+    p.add_argument("--encoder-dtype", default=config.BenchConfig.encoder_dtype,
+                   choices=cae.DTYPES, help="compute dtype of the policies' CAE encoder")
     args = p.parse_args(argv)
     sections = args.sections.split(",")
     unknown = set(sections) - set(config.SECTIONS)
@@ -112,7 +116,8 @@ def build_config(p, args) -> config.BenchConfig:
             substeps=args.substeps, substep_unroll=args.substep_unroll,
             solver_loop=args.solver_loop, linalg=args.linalg),
             camera=CameraConfig(caster=args.caster))
-        changes = dict(compile_threads=args.compile_threads, data_dir=args.data)
+        changes = dict(compile_threads=args.compile_threads, data_dir=args.data,
+                       encoder_dtype=args.encoder_dtype)
         for name in ("batches", "scale_batches"):
             if getattr(args, name):
                 changes[name] = tuple(int(b) for b in getattr(args, name).split(","))
@@ -129,7 +134,8 @@ def notes_for(cfg: config.BenchConfig) -> list[str]:
              f"substep unroll {phys.substep_unroll}, solver loop {phys.solver_loop}, linalg "
              f"{resolve_linalg(phys.linalg)}); median of {cfg.reps} runs after an AOT compile "
              "and a warm-up run",
-             f"camera ray caster {cfg.door.camera.caster} (the camera section times each)",
+             f"camera ray caster {cfg.door.camera.caster} (the camera section times each); "
+             f"CAE encoder in {cfg.encoder_dtype}",
              f"fused closed loop and reference: {cfg.eval_steps}-step episodes; latency: "
              f"{cfg.latency_steps} calls"]
     if jax.devices()[0].platform == "cpu":

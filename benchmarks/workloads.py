@@ -49,11 +49,11 @@ def physics_rollout(env: DoorEnv, steps: int):
     return rollout
 
 
-def random_policy(env: DoorEnv, model: str, seed: int = 0):
+def random_policy(env: DoorEnv, model: str, seed: int = 0, encoder_dtype: str = "float32"):
     """(PolicySpec, params) of a randomly initialised policy of the default sizes: it costs the
-    same as a trained one."""
+    same as a trained one. ``encoder_dtype``: the CAE's compute dtype."""
     key = jax.random.PRNGKey(seed)
-    cae_cfg = cae.CAEConfig(image_size=env.config.image_size)
+    cae_cfg = cae.CAEConfig(image_size=env.config.image_size, dtype=encoder_dtype)
     norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
     mcfg = models.ModelConfig(model=model, input_dim=norm.dim + cae_cfg.feature_dim,
                               joint_dim=norm.dim)

@@ -13,13 +13,15 @@ copies of them. The report (OUT/REPORT.md, premise.json, figures/) always covers
 grid; conditions not run yet are listed as such.
 
 Modes: full (one GPU): ``reproduce.FULL`` (4 demo sets x 5 seeds) with the grid's variants,
-all nine conditions. --quick (2-core CPU): ``reproduce.QUICK`` (2 x 2, 32 px, 240 epochs) with
-the grid's variants, the three conditions ``premise.QUICK_CONDITIONS`` (default, sharp_onset,
+all nine conditions. --quick (2-core CPU, under 30 minutes): ``reproduce.QUICK`` (2 x 2, 32 px,
+240 epochs) with the grid's variants and half its evaluation episodes (3 random placements per
+door type, the demo placements once), the two conditions ``premise.QUICK_CONDITIONS`` (default,
 combined).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -31,7 +33,9 @@ from experiments import reproduce
 from fsrnn_jax import config_compat, premise, replication
 
 FULL = premise.grid_base(reproduce.FULL)
-QUICK = premise.grid_base(reproduce.QUICK)
+# half the evaluation: on a 2-core CPU it is most of a quick condition's time
+QUICK = premise.grid_base(dataclasses.replace(reproduce.QUICK, evaluation=dataclasses.replace(
+    reproduce.QUICK.evaluation, episodes_per_type=3, demo_repeats=1)))
 PRESETS = {"full": (FULL, None), "quick": (QUICK, premise.QUICK_CONDITIONS)}
 # the decisive study of each mode, which the grid's default condition runs again
 REFERENCES = {"full": "results/results.json", "quick": "results/quick/results.json"}

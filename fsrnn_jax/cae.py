@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import optax
 from tqdm.auto import tqdm
 
+DTYPES = ("float32", "bfloat16")
+
 
 @dataclass(frozen=True)
 class CAEConfig:
@@ -32,8 +34,14 @@ class CAEConfig:
     image_size: int = 64
     feature_dim: int = 12
     channels: tuple[int, ...] = (16, 32, 64)
+    # the encoder's compute dtype ("float32" | "bfloat16"); its parameters and features stay
+    # float32. bfloat16 halves the convolutions' memory traffic in the closed loop, at a
+    # feature error of the order of bfloat16's 8-bit mantissa (tests/test_cae.py).
+    dtype: str = "float32"
 
     def __post_init__(self):
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype {self.dtype!r} must be one of {DTYPES}")
         k = 2 ** len(self.channels)
         if self.image_size % k or self.image_size < k:
             raise ValueError(f"image_size {self.image_size} must be a multiple of {k}")
@@ -60,10 +68,12 @@ class _Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, x):
+        dt = jnp.dtype(self.cfg.dtype)
         for c in self.cfg.channels:
-            x = nn.relu(nn.Conv(c, (4, 4), strides=(2, 2), padding="SAME")(x))
+            x = nn.relu(nn.Conv(c, (4, 4), strides=(2, 2), padding="SAME", dtype=dt)(x))
         x = x.reshape(x.shape[:-3] + (-1,))
-        return jnp.tanh(nn.Dense(self.cfg.feature_dim)(x))
+        # the dense layer sums 4096 products: in float32, or its rounding reaches the features
+        return jnp.tanh(nn.Dense(self.cfg.feature_dim)(x.astype(jnp.float32)))
 
 
 class _Decoder(nn.Module):

@@ -59,9 +59,8 @@ GRID_LABELS = ("srnn", "fsrnn", "fsrnn n=1", EVAL_ONLY)
 VARIANTS = tuple(v for v in study.VARIANTS if v.label in GRID_LABELS)
 CALIBRATE_PCT = (5.0, 95.0)
 COMBINED = ("sharp_onset", "var_floor_1e-6", "input_noise_0.005", "stat_arm", "f_map_calibrated")
-# the 2-core CPU grid: the task link alone and everything at once (combined reuses
-# sharp_onset's demos and CAEs, so demos and CAEs are made for two conditions, not three)
-QUICK_CONDITIONS = ("default", "sharp_onset", "combined")
+# the 2-core CPU grid: the default and everything at once (sharp onset included)
+QUICK_CONDITIONS = ("default", "combined")
 
 # Thresholds of the rules (fixed before any run; do not tune them to the data).
 ARM_RATIO_MIN = 2.0      # premise: arm variance at the branch >= 2x that of the approach

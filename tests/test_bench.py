@@ -147,8 +147,12 @@ def test_bench_config_validates_and_presets():
         config.BenchConfig(reps=0)
     with pytest.raises(ValueError, match="batches must be ints >= 1"):
         config.BenchConfig(batches=())
+    with pytest.raises(ValueError, match="encoder_dtype must be one of"):
+        config.BenchConfig(encoder_dtype="float16")
+    p, args, _ = bench_run.parse_args(["--encoder-dtype", "bfloat16"])
+    assert bench_run.build_config(p, args).encoder_dtype == "bfloat16"
     for bad in (["--sections", "physics,gpu"], ["--substeps", "0"], ["--batches", "0"],
-                ["--scale-batches", "0"], ["--caster", "warp"]):
+                ["--scale-batches", "0"], ["--caster", "warp"], ["--encoder-dtype", "int8"]):
         with pytest.raises(SystemExit):
             p, args, _ = bench_run.parse_args(bad)
             bench_run.build_config(p, args)
@@ -359,3 +363,23 @@ def test_scale_records_out_of_memory_as_does_not_fit(monkeypatch, tmp_path):
     assert "| scale: fused closed loop (srnn) | control steps/s | " in text
     assert "| does not fit |  |" in text and "](run_scale.png)" in text
     assert (tmp_path / "run_scale.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_bfloat16_encoder_features_equal_float32_within_the_input_noise_on_demos():
+    """The encoder the benchmark can time in bfloat16 (``cae.CAEConfig.dtype``): on every demo
+    frame, with a CAE trained on them, its features are those of float32 within 0.02, the std
+    of the training input noise the RNNs are trained to ignore; and bfloat16 is in effect."""
+    import dataclasses
+
+    from fsrnn_jax import cae
+    images = expert_demos()["images"]
+    images = images.reshape((-1,) + images.shape[-3:])
+    cfg = cae.CAEConfig(image_size=images.shape[1])
+    params, _ = cae.train_cae(images, cfg, cae.CAETrainConfig(epochs=5), progress=False)
+    f32 = np.asarray(cae.encode(params, cfg, images))
+    bf16 = cae.encode(params, dataclasses.replace(cfg, dtype="bfloat16"), images)
+    assert bf16.dtype == jnp.float32 and bf16.shape == f32.shape
+    err = np.abs(np.asarray(bf16) - f32)
+    assert 0 < err.max() <= 0.02, err.max()
+    with pytest.raises(ValueError, match="dtype 'float16' must be one of"):
+        cae.CAEConfig(dtype="float16")
