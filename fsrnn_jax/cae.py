@@ -34,9 +34,10 @@ class CAEConfig:
     image_size: int = 64
     feature_dim: int = 12
     channels: tuple[int, ...] = (16, 32, 64)
-    # the encoder's compute dtype ("float32" | "bfloat16"); its parameters and features stay
-    # float32. bfloat16 halves the convolutions' memory traffic in the closed loop, at a
-    # feature error of the order of bfloat16's 8-bit mantissa (tests/test_cae.py).
+    # the encoder convolutions' compute dtype ("float32" | "bfloat16"); parameters, the dense
+    # layer and the features stay float32. bfloat16 moves half the bytes through the closed
+    # loop's convolutions; its features are within 0.02 of float32's on the demos
+    # (tests/test_bench.py).
     dtype: str = "float32"
 
     def __post_init__(self):
