@@ -35,7 +35,7 @@ class BenchConfig:
     compile_threads: int = 1  # programs compiled at a time (XLA compiles outside the GIL)
     data_dir: str | None = None  # dataset of the train section (None: demos made in-process)
     quick: bool = False  # fewer fused programs (rnn and srnn at the largest batch only)
-    encoder_dtype: str = "float32"
+    encoder_dtype: str = cae.CAEConfig.dtype
 
     def __post_init__(self):
         sizes = dict(steps=self.steps, reps=self.reps, eval_steps=self.eval_steps,

@@ -49,7 +49,8 @@ def physics_rollout(env: DoorEnv, steps: int):
     return rollout
 
 
-def random_policy(env: DoorEnv, model: str, seed: int = 0, encoder_dtype: str = "float32"):
+def random_policy(env: DoorEnv, model: str, seed: int = 0,
+                  encoder_dtype: str = cae.CAEConfig.dtype):
     """(PolicySpec, params) of a randomly initialised policy of the default sizes: it costs the
     same as a trained one. ``encoder_dtype``: the CAE's compute dtype."""
     key = jax.random.PRNGKey(seed)

@@ -25,7 +25,6 @@ continues where it stopped; a work directory made with another config is refused
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -136,10 +135,7 @@ class StudyConfig:
             raise ValueError(f"seeds repeat: {self.seeds}")
 
     def to_json(self) -> dict:
-        return json.loads(json.dumps(dataclasses.asdict(self), default=str))
-
-    def fingerprint(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()
+        return config_compat.to_json(self)
 
 
 def members(cfg: StudyConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -199,8 +195,7 @@ class Work:
                                  f"use another --work directory or delete it")
         else:
             with open(meta + ".tmp", "w") as f:
-                json.dump({"fingerprint": cfg.fingerprint(), "config": cfg.to_json()}, f,
-                          indent=1)
+                json.dump({"config": cfg.to_json()}, f, indent=1)
             os.replace(meta + ".tmp", meta)
         self.wall: dict[str, float] = {}
         self.compile: dict[str, compile_time.CompileStats] = {}
