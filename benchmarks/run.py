@@ -60,7 +60,7 @@ from benchmarks import train as train_section
 from envs.camera import CASTERS, CameraConfig
 from envs.door import DoorConfig
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg
-from fsrnn_jax import cae
+from fsrnn_jax import cae, cli
 
 
 def parse_args(argv):
@@ -190,7 +190,7 @@ def main(argv=None):
     if args.cache:
         jax.config.update("jax_compilation_cache_dir", os.path.abspath(args.cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    meta = report.run_meta(("python -m benchmarks " + " ".join(argv)).strip(),
+    meta = report.run_meta(cli.command_line("benchmarks", argv),
                            notes_for(cfg) + args.note)
     rows: list[dict] = []
     t_start = time.perf_counter()

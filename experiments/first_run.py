@@ -180,11 +180,10 @@ def build_parser():
 
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
-    command = "python -m experiments.first_run " + " ".join(
-        sys.argv[1:] if argv is None else argv)
+    command = cli.command_line("experiments.first_run", argv)
 
     def body():
-        run(FIRST_RUN, a.out, a.seed, not a.no_progress, a.force, command.strip())
+        run(FIRST_RUN, a.out, a.seed, not a.no_progress, a.force, command)
 
     return cli.run(body)
 

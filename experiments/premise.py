@@ -30,7 +30,7 @@ import sys
 import jax
 
 from experiments import reproduce
-from fsrnn_jax import config_compat, premise, replication
+from fsrnn_jax import cli, config_compat, premise, replication
 
 FULL = premise.grid_base(reproduce.FULL)
 # half the evaluation: on a 2-core CPU it is most of a quick condition's time
@@ -156,11 +156,11 @@ def main(argv=None) -> int:
     if a.cache and not a.report_only:
         jax.config.update("jax_compilation_cache_dir", a.cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    cmd = "python -m experiments.premise " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = cli.command_line("experiments.premise", argv)
     try:
         if names is not None:
             premise.select(premise.select(premise.conditions(base), grid_names), names)
-        summary = run(base, names, out, work, mode, cmd.strip(), not a.no_progress,
+        summary = run(base, names, out, work, mode, cmd, not a.no_progress,
                       a.report_only, grid_names, a.reference or REFERENCES[mode])
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -104,9 +104,8 @@ def main(argv=None) -> int:
                 # Every program, small ones too: the study has ~170 programs under 1 s
                 # (CAE, analysis) that would otherwise be recompiled on every run.
                 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-            cmd = "python -m experiments.reproduce " + " ".join(
-                argv if argv is not None else sys.argv[1:])
-            res = run(PRESETS[name], out, a.work or f"runs/study_work{suffix}", cmd.strip(),
+            cmd = cli.command_line("experiments.reproduce", argv)
+            res = run(PRESETS[name], out, a.work or f"runs/study_work{suffix}", cmd,
                       not a.no_progress)
         for k, v in res["verdicts"].items():
             print(f"{k}: {v['verdict']}")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import shlex
 import sys
 from collections.abc import Callable, Sequence
 
@@ -66,6 +67,13 @@ def check(cond: bool, message: str) -> None:
     """Raise ``UsageError(message)`` unless ``cond``."""
     if not cond:
         raise UsageError(message)
+
+
+def command_line(module: str, argv: Sequence[str] | None = None) -> str:
+    """The command as a shell would take it back, for the records a run writes:
+    ``python -m <module> <argv, each quoted where needed>`` (``argv``: default sys.argv[1:])."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    return shlex.join(["python", "-m", module, *args])
 
 
 def one_line(message: object) -> str:

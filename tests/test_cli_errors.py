@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from experiments import make_demos, train
-from fsrnn_jax import checkpoint
+from fsrnn_jax import checkpoint, cli
 from fsrnn_jax import dataset as dataset_lib
 
 N, TT, H, J = 3, 10, 16, 2
@@ -231,3 +231,14 @@ def test_make_demos_replaces_only_a_complete_dataset(tmp_path, monkeypatch):
     umask = os.umask(0)
     os.umask(umask)
     assert oct(os.stat(out).st_mode & 0o777) == oct(0o777 & ~umask)  # as os.mkdir makes it
+
+
+def test_recorded_command_is_the_command_a_shell_takes_back():
+    """Run records (RESULTS.md, BENCHMARKS.md) name the command: an argument with a space is
+    quoted, so pasting the line runs the same thing."""
+    import shlex
+    argv = ["--label", "camera casters", "--batches", "1,16", "--out", "B.md"]
+    line = cli.command_line("benchmarks", argv)
+    assert line == "python -m benchmarks --label 'camera casters' --batches 1,16 --out B.md"
+    assert shlex.split(line) == ["python", "-m", "benchmarks", *argv]
+    assert cli.command_line("experiments.reproduce", []) == "python -m experiments.reproduce"
