@@ -1,4 +1,5 @@
-"""Shared test setup: CPU JAX, a persistent compilation cache, and shared fixtures."""
+"""Shared test setup: CPU JAX with fast-compiling XLA flags, a persistent compilation cache, and
+shared fixtures."""
 import os
 import subprocess
 import sys
