@@ -6,11 +6,13 @@ import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-# XLA's CPU fusion emitters compile the door world's programs (mjx.step above all) much more
-# slowly than the classic emitters, for the same run time, and compiling is most of the suite's
-# time (docs/performance_log.md). An XLA that does not know the flag aborts the process, so it
-# is probed in a child first; subprocesses of the tests inherit it.
-_FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
+# Compiling the door world's programs (mjx.step above all) is most of the suite's time: XLA:CPU's
+# classic emitters and backend optimization level 0 without LLVM's expensive passes halve it,
+# for tiny test programs that run slightly slower (docs/performance_log.md, entries 16-17). An
+# XLA that does not know a flag aborts the process, so they are probed in a child first;
+# subprocesses of the tests inherit them.
+_FAST_COMPILE = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0 "
+                 "--xla_llvm_disable_expensive_passes=true")
 if os.environ["JAX_PLATFORMS"] == "cpu" and _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
     _flags = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
     if subprocess.run([sys.executable, "-c", "import jax; jax.devices()"],
