@@ -10,11 +10,12 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # classic emitters and backend optimization level 0 without LLVM's expensive passes halve it,
 # for tiny test programs that run slightly slower (docs/performance_log.md, entries 16-17). An
 # XLA that does not know a flag aborts the process, so they are probed in a child first;
-# subprocesses of the tests inherit them.
-_FAST_COMPILE = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0 "
+# subprocesses of the tests inherit them. A flag already in XLA_FLAGS keeps the value set there.
+_FAST_COMPILE = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0",
                  "--xla_llvm_disable_expensive_passes=true")
-if os.environ["JAX_PLATFORMS"] == "cpu" and _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
-    _flags = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
+_missing = [f for f in _FAST_COMPILE if f.split("=")[0] not in os.environ.get("XLA_FLAGS", "")]
+if os.environ["JAX_PLATFORMS"] == "cpu" and _missing:
+    _flags = " ".join([os.environ.get("XLA_FLAGS", ""), *_missing]).strip()
     if subprocess.run([sys.executable, "-c", "import jax; jax.devices()"],
                       env=dict(os.environ, XLA_FLAGS=_flags), capture_output=True).returncode == 0:
         os.environ["XLA_FLAGS"] = _flags
