@@ -130,46 +130,67 @@ def control_step(env, spec: PolicySpec, params, state, carry, key,
     return nxt, carry, rec
 
 
-def run_episode(env, spec: PolicySpec, params, key, door_type, num_steps: int,
-                record_frames: bool = False, record_state: bool = False,
-                model_step: Callable | None = None):
-    """One closed-loop episode (pure; vmap it over episodes).
+def episode_step(env, spec: PolicySpec, params, state, carry, k_model, t,
+                 record_frames: bool = False, record_state: bool = False,
+                 model_step: Callable | None = None):
+    """Step ``t`` of one episode (pure; vmap it over episodes): ``control_step`` deciding with
+    ``fold_in(k_model, t)``, its record extended as ``run_episodes`` documents.
+    Returns (next env State, carry, record of the step)."""
+    nxt, carry, rec = control_step(env, spec, params, state, carry,
+                                   jax.random.fold_in(k_model, t), model_step)
+    if record_frames:
+        rec["frame"] = nxt.obs["image"]
+    if record_state:
+        rec["state"] = models.state_vector(spec.model, carry["rnn"])
+        rec["qpos"] = nxt.data.qpos
+    else:
+        del rec["cell_state"]
+    return nxt, carry, rec
+
+
+def run_episodes(start, step: Callable, door_types, num_steps: int,
+                 record_frames: bool = False, record_state: bool = False):
+    """A batch of closed-loop episodes: one ``lax.scan`` over control steps of a batched step.
+
+    The scan sits outside the vmaps (``scan(vmap(step))``, not ``vmap(scan(step))``): the same
+    program, traced in about half the time, since vmap of a scan batches its body once more to
+    find which of the carry's leaves are batched.
 
     Args:
-      key: the episode's PRNG key. door_type: int32 [] index (hidden from the model).
+      start: ``(State, carry, model key)`` of every episode, leading batch axes ``[*batch]``
+        (``episode_start`` vmapped over the batch).
+      step: ``step(State, carry, model key, t) -> (State, carry, record)`` on the batch
+        (``episode_step`` vmapped over it, ``t`` shared); its ``record_frames`` and
+        ``record_state`` must be this call's.
+      door_types: int32 broadcastable to ``[*batch]`` (recorded, hidden from the model).
     Returns:
-      dict of per-step arrays ``[num_steps, ...]``: opening, success, grasped, joints
+      dict of per-step arrays ``[*batch, num_steps, ...]``: opening, success, grasped, joints
       (observed at step t, before acting), action, x, mean, var (the prediction of ``x_{t+1}``),
       hidden (the model's ``h`` after step t), chosen / noise_std (foresight diagnostics), and
-      ``frames`` uint8 [num_steps + 1, H, W, 3] if ``record_frames``; if ``record_state``
-      also ``state`` (the whole recurrent state after step t, ``models.state_vector``: h and
-      c), ``cell_state`` (the state the cell read at step t, H~_t: the driven map's input
-      for Lyapunov exponents) and ``qpos`` (physics positions after step t, to re-render
-      frames of chosen episodes later) plus the scalar-per-episode ``mocap_pos`` [nmocap, 3];
-      plus scalars ``door_type`` and ``final_success``.
+      ``frames`` uint8 [*batch, num_steps + 1, H, W, 3] if ``record_frames``; if
+      ``record_state`` also ``state`` (the whole recurrent state after step t,
+      ``models.state_vector``: h and c), ``cell_state`` (the state the cell read at step t,
+      H~_t: the driven map's input for Lyapunov exponents) and ``qpos`` (physics positions
+      after step t, to re-render frames of chosen episodes later) plus ``mocap_pos``
+      [*batch, nmocap, 3]; plus ``door_type`` and ``final_success`` [*batch].
     """
-    state, carry, k_model = episode_start(env, spec, key, door_type)
+    state, carry, k_model = start
+    batch_shape = k_model.shape[:-1]  # a key is uint32 [2]
+    nb = len(batch_shape)
 
     def body(c, t):
-        state, carry = c
-        nxt, carry, rec = control_step(env, spec, params, state, carry,
-                                       jax.random.fold_in(k_model, t), model_step)
-        if record_frames:
-            rec["frame"] = nxt.obs["image"]
-        if record_state:
-            rec["state"] = models.state_vector(spec.model, carry["rnn"])
-            rec["qpos"] = nxt.data.qpos
-        else:
-            del rec["cell_state"]
+        nxt, carry, rec = step(*c, k_model, t)
         return (nxt, carry), rec
 
     _, recs = jax.lax.scan(body, (state, carry), jnp.arange(num_steps))
+    recs = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, 0, nb), recs)  # time after batch
     if record_frames:
-        recs["frames"] = jnp.concatenate([state.obs["image"][None], recs.pop("frame")], 0)
+        first = jnp.expand_dims(state.obs["image"], nb)
+        recs["frames"] = jnp.concatenate([first, recs.pop("frame")], nb)
     if record_state:
         recs["mocap_pos"] = state.data.mocap_pos
-    recs["door_type"] = jnp.asarray(door_type, jnp.int32)
-    recs["final_success"] = recs["success"][-1]
+    recs["door_type"] = jnp.broadcast_to(jnp.asarray(door_types, jnp.int32), batch_shape)
+    recs["final_success"] = recs["success"][..., -1]
     return recs
 
 
@@ -236,7 +257,7 @@ def make_evaluator(env, spec: PolicySpec, num_steps: int, record_frames: bool = 
                    record_state: bool = False, devices=None,
                    model_step: Callable | None = None) -> Evaluator:
     """The fused batch program: ``fn(params, keys [B, 2] uint32, door_types [B] int32) -> dict``
-    of ``[B, ...]`` arrays (see ``run_episode``). Compiled once per batch shape; parameters
+    of ``[B, ...]`` arrays (see ``run_episodes``). Compiled once per batch shape; parameters
     are traced arguments, so any checkpoint with the same structure reuses the executable.
 
     model_step: optional replacement of ``models.model_step`` (see ``policy_step``).
@@ -248,9 +269,11 @@ def make_evaluator(env, spec: PolicySpec, num_steps: int, record_frames: bool = 
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
 
     def batch(params, keys, door_types):
-        ep = lambda k, d: run_episode(env, spec, params, k, d, num_steps,  # noqa: E731
-                                      record_frames, record_state, model_step)
-        return jax.vmap(ep)(keys, door_types)
+        start = jax.vmap(lambda k, d: episode_start(env, spec, k, d))(keys, door_types)
+        step = jax.vmap(lambda s, c, km, t: episode_step(
+            env, spec, params, s, c, km, t, record_frames, record_state, model_step),
+            in_axes=(0, 0, 0, None))
+        return run_episodes(start, step, door_types, num_steps, record_frames, record_state)
 
     return Evaluator(batch, sharding_lib.batch_mesh(devices))
 
@@ -262,10 +285,10 @@ class Stepper:
         stepper = make_stepper(env, spec)
         x = stepper.reset(key, door_type)      # the packed episode: a tuple of 1-D buffers
         for _ in range(T):
-            x, rec = stepper.step(params, x)   # rec: run_episode's record of this step
+            x, rec = stepper.step(params, x)   # rec: control_step's record of this step
         state, carry = stepper.unpack(x)       # env State and model carry after the last step
 
-    It starts from ``episode_start`` as ``run_episode`` does, and step t decides with
+    It starts from ``episode_start`` as ``make_evaluator``'s program does, and step t decides with
     ``fold_in(model_key, t)``, so a key, door type and parameters give the episode the fused
     program gives (tested).
     The episode state (env State, model carry, model key, step count; ~100 arrays) travels
@@ -308,7 +331,7 @@ class Stepper:
         return self._reset(key, jnp.asarray(door_type, jnp.int32))
 
     def step(self, params, x) -> tuple[tuple[jax.Array, ...], dict[str, jax.Array]]:
-        """One control step: (packed episode, record of the step as in ``run_episode``)."""
+        """One control step: (packed episode, ``control_step``'s record of the step)."""
         return self._step(params, x)
 
     def step_state(self, params, x) -> tuple[jax.Array, ...]:
@@ -326,7 +349,7 @@ class Stepper:
 
 
 def make_stepper(env, spec: PolicySpec, model_step: Callable | None = None) -> Stepper:
-    """A ``Stepper``: ``run_episode``'s control step, one jitted call per step."""
+    """A ``Stepper``: ``episode_step``'s control step, one jitted call per step."""
     return Stepper(env, spec, model_step)
 
 

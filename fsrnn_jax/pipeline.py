@@ -153,9 +153,9 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
     foresight variants), vmapped over members and episodes::
 
         fn(eval_params(which, rnn [G, ...], cae [G, ...]), keys [B, G, 2, 2], door_types [B])
-            -> dict of [G, B, ...]   (closed_loop.run_episode's record)
+            -> dict of [G, B, ...]   (closed_loop.run_episodes' record)
 
-    ``closed_loop.run_episode`` (camera, CAE, model, physics in one scan) with its model step
+    ``closed_loop.run_episodes`` (camera, CAE, model, physics in one scan) with its model step
     replaced by ``lax.switch(which, [models.model_step(., cfg_i, .) ...])``; ``which`` is not
     batched, so only the selected model runs, and the physics is compiled once for all models.
     The episode axis is split over ``devices`` (default every visible device; see
@@ -164,7 +164,7 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
 
-    def step(rp, carry, x, key):
+    def model_step(rp, carry, x, key):
         def branch(cfg):
             def f(p, c, xx, k):
                 c, mean, var, aux = models.model_step(p, cfg, c, xx, k)
@@ -172,14 +172,20 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
             return f
         return jax.lax.switch(rp["which"], [branch(c) for c in cfgs], rp["rnn"], carry, x, key)
 
-    def one_member(which, p, cae, keys, types):
+    def one_episode(which, p, cae, state, carry, k_model, t):
         params = {"rnn": {"which": which, "rnn": p}, "cae": cae}
-        return jax.vmap(lambda k, d: closed_loop.run_episode(
-            env, spec, params, k, d, num_steps, False, record_state, step))(keys, types)
+        return closed_loop.episode_step(env, spec, params, state, carry, k_model, t, False,
+                                        record_state, model_step)
 
     def batch(params, keys, types):
-        return jax.vmap(one_member, in_axes=(None, 0, 0, 1, None))(
-            params["which"], params["rnn"], params["cae"], keys, types)
+        keys = jnp.swapaxes(keys, 0, 1)  # [G, B, 2, 2]
+        start = jax.vmap(jax.vmap(lambda k, d: closed_loop.episode_start(env, spec, k, d)),
+                         in_axes=(0, None))(keys, types)
+        over_episodes = jax.vmap(one_episode, in_axes=(None, None, None, 0, 0, 0, None))
+        over_members = jax.vmap(over_episodes, in_axes=(None, 0, 0, 0, 0, 0, None))
+        return closed_loop.run_episodes(
+            start, lambda *c: over_members(params["which"], params["rnn"], params["cae"], *c),
+            types, num_steps, False, record_state)
 
     return closed_loop.Evaluator(batch, sharding_lib.batch_mesh(devices), out_axis=1)
 
