@@ -1,6 +1,7 @@
-"""Closed-loop evaluation fused with the simulation: one jitted program, vmapped over episodes.
+"""Closed-loop evaluation fused with the simulation: one jitted program for a batch of episodes.
 
-Each control step of an episode, inside a single ``lax.scan``:
+Each control step of an episode (``episode_step``; one ``lax.scan`` over steps of it vmapped
+over the batch, ``run_episodes``):
 
     obs = state.obs                               image uint8 [H,W,3] (ray-cast in jit), joints [J]
     x_t = (normalise(joints), encode(image))      [D] = [J + F]

@@ -31,7 +31,7 @@ SCRIPT = textwrap.dedent(r'''
     assert jax.device_count() == 4, jax.devices()
 
     @struct.dataclass
-    class D:  # the mjx.Data fields run_episode's record_state reads
+    class D:  # the mjx.Data fields episode_step's and run_episodes' record_state read
         qpos: jax.Array
         mocap_pos: jax.Array
 
