@@ -7,10 +7,9 @@ A thin layer over the library, sized so that a 2-core CPU runs everything in min
     demos = quickstart.make_demo_data(env, cfg)     # envs.expert.make_demos (numpy dict)
     feats = quickstart.fit_features(env, demos, cfg)   # pipeline.make_features: one CAE
     res = quickstart.fit_model(feats, "fsrnn", cfg)    # train.train on the CAE features
-    out, summary = quickstart.evaluate(env, feats, res, cfg)  # pipeline.evaluate, all types
 
-Several models on the same episodes in one compiled program, with a table and a GIF of a
-success and a failure (what ``experiments.first_run`` prints and writes)::
+The models on the same episodes of every door type in one compiled program, with a table and
+a GIF of a success and a failure (what ``experiments.first_run`` prints and writes)::
 
     evals = quickstart.evaluate_models(env, feats, {"rnn": res_rnn, "fsrnn": res}, cfg)
     print(quickstart.success_table({m: s for m, (_, s) in evals.items()}))
@@ -150,36 +149,13 @@ def fit_model(feats: pipeline.Features, model: str, cfg: QuickConfig, progress: 
     return train_lib.TrainResult(state.params, model_cfg, cfg.train, history)
 
 
-def policy(feats: pipeline.Features, res: train_lib.TrainResult):
-    """(PolicySpec, params) of a trained model for the closed-loop evaluator."""
-    spec = closed_loop.PolicySpec(res.cfg, feats.cae_cfg, feats.normalizer)
-    return spec, {"rnn": res.params, "cae": feats.cae_params}
-
-
-def evaluate(env: DoorEnv, feats: pipeline.Features, res: train_lib.TrainResult,
-             cfg: QuickConfig, record_frames: bool = True, seed: int | None = None):
-    """Closed-loop episodes on all door types in one jitted program (``pipeline.evaluate``;
-    ``closed_loop.episode_keys(seed, ...)``, ``seed`` by default ``cfg.eval_seed``: every
-    model meets the same episodes).
-
-    Returns ``(out, summary)``: the evaluator's numpy arrays ``[B, ...]`` (frames included if
-    ``record_frames``) and ``closed_loop.summarize`` of them.
-    """
-    spec, params = policy(feats, res)
-    seed = cfg.eval_seed if seed is None else seed
-    keys, types = closed_loop.episode_keys(seed, cfg.episodes_per_type, len(DOOR_TYPES))
-    out = pipeline.evaluate(env, spec, params, keys, types, cfg.eval_steps,
-                            record_frames=record_frames)
-    return out, closed_loop.summarize(out, DOOR_TYPES)
-
-
 def evaluate_models(env: DoorEnv, feats: pipeline.Features,
                     results: dict[str, train_lib.TrainResult], cfg: QuickConfig,
                     progress: bool = False) -> dict[str, tuple[dict, dict]]:
-    """Every model of ``results`` (one state structure: same cell and sizes) on the episodes
-    ``evaluate`` runs, in ONE compiled program (``pipeline.make_evaluator``: camera, CAE and
-    physics compiled once, the model picked by a runtime index), one door type per call so
-    that a progress bar advances.
+    """Every model of ``results`` (one state structure: same cell and sizes) on the same
+    episodes (``cfg.episodes_per_type`` per door type, seed ``cfg.eval_seed``), in ONE
+    compiled program (``pipeline.make_evaluator``: camera, CAE and physics compiled once, the
+    model picked by a runtime index), one door type per call so that a progress bar advances.
 
     Returns ``{model: (out, summary)}``: ``out`` the evaluator's numpy record ``[B, ...]``
     (B = 3 * ``cfg.episodes_per_type``, type-major) with ``qpos [B, T, nq]`` and

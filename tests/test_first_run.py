@@ -17,7 +17,7 @@ from envs.door import DOOR_TYPES
 from experiments import first_run
 from fsrnn_jax import cli, closed_loop, quickstart
 
-TINY = dataclasses.replace(quickstart.TINY, episodes_per_type=2)
+TINY = quickstart.TINY  # the quickstart notebook's config: its programs are shared
 
 
 def _record(success, door_type):
@@ -95,7 +95,7 @@ def test_tiny_run_prints_and_writes_the_table_results_and_gif(tmp_path, capsys):
     assert "CAE: 4 image features, 2 epochs, reconstruction MSE" in printed
     assert "rnn: LSTM 16 units, 20 epochs, final training loss" in printed
     assert "fsrnn: LSTM 16 units, foresight n=4 T=3, 20 epochs" in printed
-    assert "6 episodes per model (2 per door type, 40 control steps each" in printed
+    assert "3 episodes per model (1 per door type, 40 control steps each" in printed
 
     # the table: printed as written, one row per model, counts agree with results.json
     with open(os.path.join(out, "success.txt")) as f:
@@ -108,11 +108,11 @@ def test_tiny_run_prints_and_writes_the_table_results_and_gif(tmp_path, capsys):
     assert [r.split()[0] for r in rows] == ["rnn", "fsrnn"]
     for row, m in zip(rows, ["rnn", "fsrnn"], strict=True):
         s = saved["success"][m]
-        assert s["episodes"] == {"push": 2, "pull": 2, "slide": 2, "all": 6}
-        ks = [round(s["success"][d] * 2) for d in DOOR_TYPES]
-        assert round(s["success"]["all"] * 6) == sum(ks)
+        assert s["episodes"] == {"push": 1, "pull": 1, "slide": 1, "all": 3}
+        ks = [round(s["success"][d]) for d in DOOR_TYPES]
+        assert round(s["success"]["all"] * 3) == sum(ks)
         counts = [c.strip("()") for c in row.split() if c.startswith("(")]
-        assert counts == [f"{k}/2" for k in ks] + [f"{sum(ks)}/6"]
+        assert counts == [f"{k}/1" for k in ks] + [f"{sum(ks)}/3"]
     assert saved["config"]["train"]["epochs"] == 20 and saved["seed"] == 0
 
     # the GIF: two episodes side by side, a control step (0.1 s) a frame (the writer merges
