@@ -154,8 +154,8 @@ def run_episodes(start, step: Callable, door_types, num_steps: int,
     """A batch of closed-loop episodes: one ``lax.scan`` over control steps of a batched step.
 
     The scan sits outside the vmaps (``scan(vmap(step))``, not ``vmap(scan(step))``): the same
-    program, traced in about half the time, since vmap of a scan batches its body once more to
-    find which of the carry's leaves are batched.
+    program, traced faster, since vmap of a scan batches its body once more to find which of
+    the carry's leaves are batched (docs/performance_log.md, entry 18).
 
     Args:
       start: ``(State, carry, model key)`` of every episode, leading batch axes ``[*batch]``
