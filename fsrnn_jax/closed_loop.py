@@ -149,8 +149,7 @@ def episode_step(env, spec: PolicySpec, params, state, carry, k_model, t,
     return nxt, carry, rec
 
 
-def run_episodes(start, step: Callable, door_types, num_steps: int,
-                 record_frames: bool = False, record_state: bool = False):
+def run_episodes(start, step: Callable, door_types, num_steps: int):
     """A batch of closed-loop episodes: one ``lax.scan`` over control steps of a batched step.
 
     The scan sits outside the vmaps (``scan(vmap(step))``, not ``vmap(scan(step))``): the same
@@ -161,15 +160,15 @@ def run_episodes(start, step: Callable, door_types, num_steps: int,
       start: ``(State, carry, model key)`` of every episode, leading batch axes ``[*batch]``
         (``episode_start`` vmapped over the batch).
       step: ``step(State, carry, model key, t) -> (State, carry, record)`` on the batch
-        (``episode_step`` vmapped over it, ``t`` shared); its ``record_frames`` and
-        ``record_state`` must be this call's.
+        (``episode_step`` vmapped over it, ``t`` shared); what it records (frames, state)
+        decides what is added here.
       door_types: int32 broadcastable to ``[*batch]`` (recorded, hidden from the model).
     Returns:
       dict of per-step arrays ``[*batch, num_steps, ...]``: opening, success, grasped, joints
       (observed at step t, before acting), action, x, mean, var (the prediction of ``x_{t+1}``),
       hidden (the model's ``h`` after step t), chosen / noise_std (foresight diagnostics), and
-      ``frames`` uint8 [*batch, num_steps + 1, H, W, 3] if ``record_frames``; if
-      ``record_state`` also ``state`` (the whole recurrent state after step t,
+      ``frames`` uint8 [*batch, num_steps + 1, H, W, 3] if the step's ``record_frames``; if
+      its ``record_state`` also ``state`` (the whole recurrent state after step t,
       ``models.state_vector``: h and c), ``cell_state`` (the state the cell read at step t,
       H~_t: the driven map's input for Lyapunov exponents) and ``qpos`` (physics positions
       after step t, to re-render frames of chosen episodes later) plus ``mocap_pos``
@@ -185,10 +184,10 @@ def run_episodes(start, step: Callable, door_types, num_steps: int,
 
     _, recs = jax.lax.scan(body, (state, carry), jnp.arange(num_steps))
     recs = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, 0, nb), recs)  # time after batch
-    if record_frames:
+    if "frame" in recs:  # episode_step's record_frames
         first = jnp.expand_dims(state.obs["image"], nb)
         recs["frames"] = jnp.concatenate([first, recs.pop("frame")], nb)
-    if record_state:
+    if "qpos" in recs:  # episode_step's record_state
         recs["mocap_pos"] = state.data.mocap_pos
     recs["door_type"] = jnp.broadcast_to(jnp.asarray(door_types, jnp.int32), batch_shape)
     recs["final_success"] = recs["success"][..., -1]
@@ -274,7 +273,7 @@ def make_evaluator(env, spec: PolicySpec, num_steps: int, record_frames: bool = 
         step = jax.vmap(lambda s, c, km, t: episode_step(
             env, spec, params, s, c, km, t, record_frames, record_state, model_step),
             in_axes=(0, 0, 0, None))
-        return run_episodes(start, step, door_types, num_steps, record_frames, record_state)
+        return run_episodes(start, step, door_types, num_steps)
 
     return Evaluator(batch, sharding_lib.batch_mesh(devices))
 

@@ -185,7 +185,7 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
         over_members = jax.vmap(over_episodes, in_axes=(None, 0, 0, 0, 0, 0, None))
         return closed_loop.run_episodes(
             start, lambda *c: over_members(params["which"], params["rnn"], params["cae"], *c),
-            types, num_steps, False, record_state)
+            types, num_steps)
 
     return closed_loop.Evaluator(batch, sharding_lib.batch_mesh(devices), out_axis=1)
 
