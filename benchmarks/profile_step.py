@@ -44,7 +44,7 @@ import jax
 import numpy as np
 
 from benchmarks import report, workloads
-from envs.door import DoorConfig, DoorEnv, rollout_actions
+from envs.door import DoorConfig, DoorEnv, batched_rollout_actions
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig
 from fsrnn_jax import closed_loop
 
@@ -114,9 +114,10 @@ def policy_actions(env: DoorEnv, spec, params, keys, types, steps: int) -> jax.A
 def replay_rollout(env: DoorEnv):
     """jitted ``rollout(keys [B, 2], types [B], actions [B, T, J]) -> qpos [B, nq]``: each
     episode's start state (``episode_start``'s env half) stepped through its actions by
-    ``rollout_actions`` (its unused per-step records are dead code under jit)."""
-    return jax.jit(jax.vmap(lambda k, d, a: rollout_actions(
-        env, closed_loop.split_episode_key(k)[0], d, a)["final_qpos"]))
+    ``batched_rollout_actions`` (its unused per-step records are dead code under jit)."""
+    replay = batched_rollout_actions(env)
+    return jax.jit(lambda keys, d, a: replay(
+        jax.vmap(lambda k: closed_loop.split_episode_key(k)[0])(keys), d, a)["final_qpos"])
 
 
 def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):

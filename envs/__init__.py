@@ -5,10 +5,11 @@ from envs.door import (
     DoorConfig,
     DoorEnv,
     State,
+    batched_rollout_actions,
     door_type_index,
     rollout_actions,
 )
 from envs.physics import PhysicsConfig
 
 __all__ = ["CameraConfig", "render", "DOOR_TYPES", "DoorConfig", "DoorEnv", "PhysicsConfig",
-           "State", "door_type_index", "rollout_actions"]
+           "State", "batched_rollout_actions", "door_type_index", "rollout_actions"]

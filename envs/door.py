@@ -42,7 +42,8 @@ from envs import camera as camera_lib
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg, substep_fn
 
 __all__ = ["DOOR_TYPES", "LINALG", "SOLVER_LOOPS", "DoorConfig", "DoorEnv", "PhysicsConfig",
-           "State", "door_type_index", "load_mj_model", "resolve_linalg", "rollout_actions"]
+           "State", "batched_rollout_actions", "door_type_index", "load_mj_model", "resolve_linalg",
+           "rollout_actions"]
 
 DOOR_TYPES: tuple[str, ...] = ("push", "pull", "slide")
 ASSET_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "door.xml")
@@ -371,9 +372,16 @@ class DoorEnv:
         )
 
 
+def _replay_record(state: State) -> dict[str, jax.Array]:
+    return {"images": state.obs["image"], "joints": state.obs["joints"],
+            "qpos": state.data.qpos, "opening": state.metrics["opening"],
+            "grasped": state.info["grasped"]}
+
+
 def rollout_actions(env: DoorEnv, key: jax.Array, door_type: Any, actions: jax.Array
                     ) -> dict[str, jax.Array]:
-    """Open-loop replay (jit/vmap-able): `env.reset(key, door_type)`, then step `actions` [T, J].
+    """Open-loop replay (jit-able; for a batch use `batched_rollout_actions`):
+    `env.reset(key, door_type)`, then step `actions` [T, J].
 
     Returns, for each step t (observed before actions[t] is sent, as in the dataset):
       images uint8 [T,H,W,3], joints [T,J], qpos [T,nq], opening [T], grasped bool [T];
@@ -382,12 +390,32 @@ def rollout_actions(env: DoorEnv, key: jax.Array, door_type: Any, actions: jax.A
     state = env.reset(key, door_type)
 
     def body(state, action):
-        out = {"images": state.obs["image"], "joints": state.obs["joints"],
-               "qpos": state.data.qpos, "opening": state.metrics["opening"],
-               "grasped": state.info["grasped"]}
-        return env.step(state, action), out
+        return env.step(state, action), _replay_record(state)
 
     final, out = jax.lax.scan(body, state, actions)
     out["final_qpos"] = final.data.qpos
     out["success"] = final.metrics["success"]
     return out
+
+
+def batched_rollout_actions(env: DoorEnv):
+    """`rollout_actions` over a batch: f(keys [B, ...], door types [B], actions [B,T,J]) -> its
+    outputs with a leading [B]; jit it.
+
+    One scan over the vmapped step, not a vmap of `rollout_actions`' scan: the same program,
+    traced in about half the time (vmap of a scan batches its body once more to find which of
+    the carry's leaves are batched; docs/performance_log.md, entries 18-19).
+    """
+    def run(keys, door_types, actions):
+        state = jax.vmap(env.reset)(keys, door_types)
+
+        def body(state, action):
+            return jax.vmap(env.step)(state, action), _replay_record(state)
+
+        final, out = jax.lax.scan(body, state, jnp.moveaxis(actions, 1, 0))
+        out = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, 1), out)  # [B, T, ...]
+        out["final_qpos"] = final.data.qpos
+        out["success"] = final.metrics["success"]
+        return out
+
+    return run

@@ -1,4 +1,5 @@
-"""Scripted expert for the door world, as one JAX program (scan over time, vmap over demos).
+"""Scripted expert for the door world, as one JAX program (a scan over time of the step vmapped
+over demos).
 
 The expert is open-loop in time and privileged: it knows the door type and the door frame's
 placement and plans joint targets by analytic inverse kinematics along a Cartesian path of the
@@ -21,6 +22,7 @@ until the handle is held.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -201,30 +203,43 @@ def expert_action(arm: ArmGeometry, door: DoorGeometry, cfg: ExpertConfig,
     return jnp.concatenate([q_arm, finger[None]])
 
 
+def demo_start(env: DoorEnv, key: jax.Array, door_type: jax.Array,
+               cfg: ExpertConfig = ExpertConfig()) -> tuple[Any, dict[str, Any]]:
+    """(reset env State, what `demo_step` reads of the episode) of one demonstration key: the
+    sampled plan, start joints, door-frame position and the reset key's data."""
+    k_reset, k_plan = jax.random.split(key)
+    state = env.reset(k_reset, door_type)
+    plan = {"plan": sample_plan(k_plan, cfg), "start": state.obs["joints"],
+            "frame": state.data.mocap_pos[0], "reset_key": _key_data(k_reset)}
+    return state, plan
+
+
+def demo_step(env: DoorEnv, cfg: ExpertConfig, plan: dict[str, Any], state: Any, t: jax.Array
+              ) -> tuple[Any, dict[str, jax.Array]]:
+    """Control step t of one demonstration: (next State, what the dataset records at t)."""
+    # the geometry is the model's, static numpy: constants in the program, never batched
+    action = expert_action(arm_geometry(env), door_geometry(env), cfg, plan["plan"],
+                           plan["start"], plan["frame"], state.info["door_type"], t)
+    out = {"images": state.obs["image"], "joints": state.obs["joints"], "actions": action,
+           "opening": state.metrics["opening"], "grasped": state.info["grasped"]}
+    return env.step(state, action), out
+
+
 def rollout_demo(env: DoorEnv, key: jax.Array, door_type: jax.Array,
                  cfg: ExpertConfig = ExpertConfig(), steps: int | None = None
                  ) -> dict[str, jax.Array]:
-    """One demonstration (jit/vmap-able). T = steps or env.config.demo_steps.
+    """One demonstration (jit-able; for a batch use `batched_rollout`). T = steps or
+    env.config.demo_steps.
 
     Returns images uint8 [T,H,W,3], joints [T,J], actions [T,J], opening [T], grasped [T]
     (all observed/sent at step t), success [] (latched at the end), reset_key (raw key data).
     """
     steps = env.config.demo_steps if steps is None else steps
-    k_reset, k_plan = jax.random.split(key)
-    state = env.reset(k_reset, door_type)
-    plan = sample_plan(k_plan, cfg)
-    arm, door = arm_geometry(env), door_geometry(env)
-    start, frame = state.obs["joints"], state.data.mocap_pos[0]
-
-    def body(state, t):
-        action = expert_action(arm, door, cfg, plan, start, frame, state.info["door_type"], t)
-        out = {"images": state.obs["image"], "joints": state.obs["joints"], "actions": action,
-               "opening": state.metrics["opening"], "grasped": state.info["grasped"]}
-        return env.step(state, action), out
-
-    final, out = jax.lax.scan(body, state, jnp.arange(steps))
+    state, plan = demo_start(env, key, door_type, cfg)
+    final, out = jax.lax.scan(lambda s, t: demo_step(env, cfg, plan, s, t), state,
+                              jnp.arange(steps))
     out["success"] = final.metrics["success"]
-    out["reset_key"] = _key_data(k_reset)
+    out["reset_key"] = plan["reset_key"]
     return out
 
 
@@ -247,8 +262,25 @@ def demo_inputs(key: jax.Array, per_type: int) -> tuple[jax.Array, jax.Array]:
 
 
 def batched_rollout(env: DoorEnv, cfg: ExpertConfig = ExpertConfig(), steps: int | None = None):
-    """`rollout_demo` vmapped over (keys [N, ...], door types [N]); jit it."""
-    return jax.vmap(lambda k, d: rollout_demo(env, k, d, cfg, steps))
+    """`rollout_demo` over a batch: f(keys [N, ...], door types [N]) -> its outputs with a
+    leading [N]; jit it.
+
+    One scan over the vmapped step, not a vmap of `rollout_demo`'s scan: the same program,
+    traced in about half the time (vmap of a scan batches its body once more to find which of
+    the carry's leaves are batched; docs/performance_log.md, entries 18-19).
+    """
+    steps = env.config.demo_steps if steps is None else steps
+
+    def run(keys, types):
+        state, plan = jax.vmap(lambda k, d: demo_start(env, k, d, cfg))(keys, types)
+        step = jax.vmap(lambda p, s, t: demo_step(env, cfg, p, s, t), (0, 0, None))
+        final, out = jax.lax.scan(lambda s, t: step(plan, s, t), state, jnp.arange(steps))
+        out = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, 1), out)  # [N, T, ...]
+        out["success"] = final.metrics["success"]
+        out["reset_key"] = plan["reset_key"]
+        return out
+
+    return run
 
 
 def to_numpy(out: dict[str, jax.Array], types: jax.Array) -> dict[str, np.ndarray]:
@@ -269,7 +301,14 @@ def make_demos(env: DoorEnv, key: jax.Array, per_type: int, cfg: ExpertConfig = 
       reset_keys uint32 [N,2].
     """
     keys, types = demo_inputs(key, per_type)
-    return to_numpy(jax.jit(batched_rollout(env, cfg, steps))(keys, types), types)
+    return to_numpy(_jitted_rollout(env, cfg, steps)(keys, types), types)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_rollout(env: DoorEnv, cfg: ExpertConfig, steps: int | None):
+    # one jitted program per (env, cfg, steps): further demo sets of the same env (other keys,
+    # same shapes) neither retrace nor recompile
+    return jax.jit(batched_rollout(env, cfg, steps))
 
 
 def summarize(demos: dict[str, Any]) -> dict[str, float]:

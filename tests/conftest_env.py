@@ -14,7 +14,7 @@ import numpy as np
 
 from envs import expert as expert_lib
 from envs import mjc_reference
-from envs.door import DoorConfig, DoorEnv, rollout_actions
+from envs.door import DoorConfig, DoorEnv, batched_rollout_actions
 
 IMAGE_SIZE = 16
 PER_TYPE = 2
@@ -41,9 +41,9 @@ def sharp_demos() -> dict[str, np.ndarray]:
 
 @functools.cache
 def batched_replay():
-    """jit(vmap(rollout_actions)) over (reset_keys [B,2], door_type [B], actions [B,T,J])."""
+    """jit(batched_rollout_actions) over (reset_keys [B,2], door_type [B], actions [B,T,J])."""
     env = small_env()
-    return jax.jit(jax.vmap(lambda k, d, a: rollout_actions(env, k, d, a)))
+    return jax.jit(batched_rollout_actions(env))
 
 
 def c_rollout(env: DoorEnv, reset_key: np.ndarray, door_type: int, actions: np.ndarray,

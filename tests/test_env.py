@@ -223,11 +223,11 @@ def test_episode_frames_are_the_one_pass_camera_bitwise(env):
     reach = jnp.asarray([0.3, -0.4, 0.5, 0.3, -0.04])
     actions = jnp.asarray(env.config.start_pose) + jnp.asarray([[0.5], [1.0]]) * reach  # [2, J]
 
-    def episode(key, door_type):
-        state = env.reset(key, door_type)
+    def episodes(keys, types):  # scan over the batched step: frames and data [T + 1, B, ...]
+        state = jax.vmap(env.reset)(keys, types)
 
         def body(s, a):
-            s = env.step(s, a)
+            s = jax.vmap(env.step, (0, None))(s, a)
             return s, (s.obs["image"], s.data)
 
         _, (images, datas) = jax.lax.scan(body, state, actions)
@@ -235,11 +235,11 @@ def test_episode_frames_are_the_one_pass_camera_bitwise(env):
         return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), first,
                                       (images, datas))
 
-    images, datas = jax.jit(jax.vmap(episode))(keys, types)      # [3, 3, H, W, 3], data
+    images, datas = jax.jit(episodes)(keys, types)               # [T + 1, 3, H, W, 3], data
     render = jax.jit(jax.vmap(jax.vmap(
         lambda d: camera.render(env.mjx_model, d, env.config.camera_config))))
     np.testing.assert_array_equal(np.asarray(images), np.asarray(render(datas)))
-    assert np.abs(np.asarray(images[:, -1], int) - np.asarray(images[:, 0], int)).max() > 50
+    assert np.abs(np.asarray(images[-1], int) - np.asarray(images[0], int)).max() > 50
 
 
 def test_static_cast_keeps_the_planes_test_out_of_constant_folding(env):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest_env import expert_demos
 
-from envs.door import DoorConfig, DoorEnv, rollout_actions
+from envs.door import DoorConfig, DoorEnv, batched_rollout_actions
 from envs.physics import PhysicsConfig, resolve_linalg
 from envs.step_rewrites import count_primitives, count_while_loops, fixed_trip_loops, rewrite
 
@@ -128,7 +128,7 @@ def test_door_physics_with_both_rewrites_matches_mjx_as_it_is():
     for loop, linalg in (("while", "library"), ("fixed", "unrolled")):
         phys = PhysicsConfig(solver_loop=loop, linalg=linalg)
         env = DoorEnv(DoorConfig(image_size=16, render=False, physics=phys))
-        replay = jax.jit(jax.vmap(lambda k, d, a, env=env: rollout_actions(env, k, d, a)))
+        replay = jax.jit(batched_rollout_actions(env))
         out[loop] = jax.device_get(replay(keys, types, actions))
     counts = count_primitives(env.step, env.reset(jax.random.PRNGKey(0), 0),
                               jnp.zeros(env.action_size))
