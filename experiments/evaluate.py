@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
+import functools
 import json
 import os
 import sys
@@ -98,14 +99,13 @@ def resolve_steps(run_dir: str, step: int | None, all_steps: bool) -> list[int]:
     return [step]
 
 
-def _evaluator(cache: dict, env: DoorEnv, spec: closed_loop.PolicySpec, num_steps: int,
+@functools.lru_cache(maxsize=16)
+def _evaluator(env_config: DoorConfig, spec: closed_loop.PolicySpec, num_steps: int,
                record_frames: bool = False):
-    """One compiled program per (env, policy structure, length), shared across runs."""
-    key = (env.config, spec, num_steps, record_frames)
-    if key not in cache:
-        cache[key] = closed_loop.make_evaluator(env, spec, num_steps,
-                                                record_frames=record_frames)
-    return cache[key]
+    """One compiled program per (env config, policy structure, length), shared across runs
+    and calls in this process (the door world is a pure function of its config)."""
+    return closed_loop.make_evaluator(DoorEnv(env_config), spec, num_steps,
+                                      record_frames=record_frames)
 
 
 def _member_params(run: api.Run, params, i: int):
@@ -114,8 +114,7 @@ def _member_params(run: api.Run, params, i: int):
 
 def evaluate_run(run_dir: str, steps: list[int] | None = None, episodes_per_type: int = 50,
                  seed: int = 0, num_steps: int | None = None, progress: bool = True,
-                 keep: tuple[str, ...] = (), label: str | None = None,
-                 cache: dict | None = None):
+                 keep: tuple[str, ...] = (), label: str | None = None):
     """Evaluate checkpoints ``steps`` (default: all) of a run, every member of a stacked run.
 
     Returns (records, raw): one summary dict per (checkpoint, member), plus a pooled one per
@@ -127,7 +126,7 @@ def evaluate_run(run_dir: str, steps: list[int] | None = None, episodes_per_type
     env = env_for_run(run)
     num_steps = num_steps or env.config.eval_steps
     keys, types = closed_loop.episode_keys(seed, episodes_per_type, len(DOOR_TYPES))
-    fn = _evaluator({} if cache is None else cache, env, run.policy_spec, num_steps)
+    fn = _evaluator(env.config, run.policy_spec, num_steps)
     base = {"run": label or run_dir, "model": run.model_cfg.model, "seed": seed,
             "episodes_per_type": episodes_per_type, "control_steps": num_steps}
     records, raw = [], {}
@@ -177,8 +176,8 @@ def format_table(records) -> str:
 
 
 def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int,
-                 num_steps: int | None = None, member: int = 0, progress: bool = True,
-                 cache: dict | None = None) -> list[str]:
+                 num_steps: int | None = None, member: int = 0, progress: bool = True
+                 ) -> list[str]:
     """GIFs of the first ``per_type`` evaluation episodes of each door type (the same episodes
     the table counts), of member ``member`` of a stacked run, captioned with door type and
     outcome."""
@@ -188,7 +187,7 @@ def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int
     env = env_for_run(run)
     num_steps = num_steps or env.config.eval_steps
     keys, types = closed_loop.episode_keys(seed, per_type, len(DOOR_TYPES))
-    fn = _evaluator({} if cache is None else cache, env, run.policy_spec, num_steps, True)
+    fn = _evaluator(env.config, run.policy_spec, num_steps, True)
     if progress:
         print(f"videos: running {len(types)} recorded episodes of {run_dir} (compiling the "
               f"recording program first)", flush=True)
@@ -271,11 +270,10 @@ def main(argv=None) -> int:
     def body():
         runs, steps = _validate(a)
         t0 = time.perf_counter()
-        cache, records = {}, []
+        records = []
         for r in runs:
             recs, _ = evaluate_run(r, steps[r], a.episodes_per_type, a.seed, a.steps,
-                                   progress=not a.no_progress, label=run_label(a.run, r),
-                                   cache=cache)
+                                   progress=not a.no_progress, label=run_label(a.run, r))
             records += recs
         print(format_table(records))
         n_members = sum(1 for r in records if r["member"] != POOLED)
@@ -292,7 +290,7 @@ def main(argv=None) -> int:
             for r in runs:
                 out_dir = a.video if len(runs) == 1 else os.path.join(a.video, run_label(a.run, r))
                 paths = write_videos(r, steps[r][-1], out_dir, a.videos_per_type, a.seed,
-                                     a.steps, a.video_member, not a.no_progress, cache)
+                                     a.steps, a.video_member, not a.no_progress)
                 print(f"wrote {len(paths)} GIFs to {out_dir}")
 
     return cli.run(body)

@@ -113,11 +113,10 @@ def test_stacked_run_rows_per_member_and_pooled(work_dir, tmp_path, capsys):
     assert [(r["member"], r["train_seed"]) for r in srnn] == [(0, 0), (1, 3), ("pooled", None)]
     assert [(r["member"], r["train_seed"]) for r in single] == [(0, 3)]
     # member 1 of the stack is the very model of the single run: same episodes, same actions
-    cache = {}
     _, raw = evaluate.evaluate_run(os.path.join(work_dir, "models", "set0", "srnn"), None, 1,
-                                   0, 3, False, keep=("action",), cache=cache)
+                                   0, 3, False, keep=("action",))
     _, raw1 = evaluate.evaluate_run(os.path.join(work_dir, "models", "set0", "single"), None,
-                                    1, 0, 3, False, keep=("action",), cache=cache)
+                                    1, 0, 3, False, keep=("action",))
     assert sorted(raw) == [(1, 0), (1, 1)] and sorted(raw1) == [(1, 0)]
     np.testing.assert_array_equal(raw[(1, 1)]["action"], raw1[(1, 0)]["action"])
     assert np.abs(raw[(1, 0)]["action"] - raw[(1, 1)]["action"]).max() > 1e-4
