@@ -373,6 +373,7 @@ class DoorEnv:
 
 
 def _replay_record(state: State) -> dict[str, jax.Array]:
+    """The replay's record of a step, observed before its action is sent."""
     return {"images": state.obs["image"], "joints": state.obs["joints"],
             "qpos": state.data.qpos, "opening": state.metrics["opening"],
             "grasped": state.info["grasped"]}
@@ -402,9 +403,10 @@ def batched_rollout_actions(env: DoorEnv):
     """`rollout_actions` over a batch: f(keys [B, ...], door types [B], actions [B,T,J]) -> its
     outputs with a leading [B]; jit it.
 
-    One scan over the vmapped step, not a vmap of `rollout_actions`' scan: the same program,
-    traced in about half the time (vmap of a scan batches its body once more to find which of
-    the carry's leaves are batched; docs/performance_log.md, entries 18-19).
+    One scan over the vmapped step, not a vmap of `rollout_actions`' scan: the same outputs
+    (bitwise on the CPU), traced in about two thirds of the time, since vmap of a scan batches
+    its body once more to find which of the carry's leaves are batched
+    (docs/performance_log.md, entry 19).
     """
     def run(keys, door_types, actions):
         state = jax.vmap(env.reset)(keys, door_types)

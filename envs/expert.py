@@ -205,21 +205,24 @@ def expert_action(arm: ArmGeometry, door: DoorGeometry, cfg: ExpertConfig,
 
 def demo_start(env: DoorEnv, key: jax.Array, door_type: jax.Array,
                cfg: ExpertConfig = ExpertConfig()) -> tuple[Any, dict[str, Any]]:
-    """(reset env State, what `demo_step` reads of the episode) of one demonstration key: the
-    sampled plan, start joints, door-frame position and the reset key's data."""
+    """(reset env State, episode) of one demonstration key. The episode dict holds what
+    `demo_step` reads: 'plan' (`sample_plan`'s phase ends), 'start' joints [J] and 'frame',
+    the door frame's position [3]; plus 'reset_key' (the reset key's raw data, uint32 [2]),
+    which the dataset stores."""
     k_reset, k_plan = jax.random.split(key)
     state = env.reset(k_reset, door_type)
-    plan = {"plan": sample_plan(k_plan, cfg), "start": state.obs["joints"],
-            "frame": state.data.mocap_pos[0], "reset_key": _key_data(k_reset)}
-    return state, plan
+    episode = {"plan": sample_plan(k_plan, cfg), "start": state.obs["joints"],
+               "frame": state.data.mocap_pos[0], "reset_key": _key_data(k_reset)}
+    return state, episode
 
 
-def demo_step(env: DoorEnv, cfg: ExpertConfig, plan: dict[str, Any], state: Any, t: jax.Array
-              ) -> tuple[Any, dict[str, jax.Array]]:
-    """Control step t of one demonstration: (next State, what the dataset records at t)."""
+def demo_step(env: DoorEnv, cfg: ExpertConfig, episode: dict[str, Any], state: Any,
+              t: jax.Array) -> tuple[Any, dict[str, jax.Array]]:
+    """Control step t (int32 []) of one demonstration: (next State, the dataset's record of
+    step t: images, joints, actions, opening, grasped, as `rollout_demo` returns them)."""
     # the geometry is the model's, static numpy: constants in the program, never batched
-    action = expert_action(arm_geometry(env), door_geometry(env), cfg, plan["plan"],
-                           plan["start"], plan["frame"], state.info["door_type"], t)
+    action = expert_action(arm_geometry(env), door_geometry(env), cfg, episode["plan"],
+                           episode["start"], episode["frame"], state.info["door_type"], t)
     out = {"images": state.obs["image"], "joints": state.obs["joints"], "actions": action,
            "opening": state.metrics["opening"], "grasped": state.info["grasped"]}
     return env.step(state, action), out
@@ -235,11 +238,11 @@ def rollout_demo(env: DoorEnv, key: jax.Array, door_type: jax.Array,
     (all observed/sent at step t), success [] (latched at the end), reset_key (raw key data).
     """
     steps = env.config.demo_steps if steps is None else steps
-    state, plan = demo_start(env, key, door_type, cfg)
-    final, out = jax.lax.scan(lambda s, t: demo_step(env, cfg, plan, s, t), state,
+    state, episode = demo_start(env, key, door_type, cfg)
+    final, out = jax.lax.scan(lambda s, t: demo_step(env, cfg, episode, s, t), state,
                               jnp.arange(steps))
     out["success"] = final.metrics["success"]
-    out["reset_key"] = plan["reset_key"]
+    out["reset_key"] = episode["reset_key"]
     return out
 
 
@@ -265,19 +268,20 @@ def batched_rollout(env: DoorEnv, cfg: ExpertConfig = ExpertConfig(), steps: int
     """`rollout_demo` over a batch: f(keys [N, ...], door types [N]) -> its outputs with a
     leading [N]; jit it.
 
-    One scan over the vmapped step, not a vmap of `rollout_demo`'s scan: the same program,
-    traced in about half the time (vmap of a scan batches its body once more to find which of
-    the carry's leaves are batched; docs/performance_log.md, entries 18-19).
+    One scan over the vmapped step, not a vmap of `rollout_demo`'s scan: the same outputs (up
+    to float32 rounding, from XLA fusing the two programs differently), traced in about 60% of
+    the time, since vmap of a scan batches its body once more to find which of the carry's
+    leaves are batched (docs/performance_log.md, entry 19).
     """
     steps = env.config.demo_steps if steps is None else steps
 
     def run(keys, types):
-        state, plan = jax.vmap(lambda k, d: demo_start(env, k, d, cfg))(keys, types)
-        step = jax.vmap(lambda p, s, t: demo_step(env, cfg, p, s, t), (0, 0, None))
-        final, out = jax.lax.scan(lambda s, t: step(plan, s, t), state, jnp.arange(steps))
+        state, episode = jax.vmap(lambda k, d: demo_start(env, k, d, cfg))(keys, types)
+        step = jax.vmap(lambda e, s, t: demo_step(env, cfg, e, s, t), (0, 0, None))
+        final, out = jax.lax.scan(lambda s, t: step(episode, s, t), state, jnp.arange(steps))
         out = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, 1), out)  # [N, T, ...]
         out["success"] = final.metrics["success"]
-        out["reset_key"] = plan["reset_key"]
+        out["reset_key"] = episode["reset_key"]
         return out
 
     return run
@@ -293,7 +297,8 @@ def to_numpy(out: dict[str, jax.Array], types: jax.Array) -> dict[str, np.ndarra
 
 def make_demos(env: DoorEnv, key: jax.Array, per_type: int, cfg: ExpertConfig = ExpertConfig(),
                steps: int | None = None) -> dict[str, np.ndarray]:
-    """`per_type` demonstrations of every door type, all in one jit (see `demo_inputs`).
+    """`per_type` demonstrations of every door type, all in one jit (see `demo_inputs`), kept
+    compiled per env instance, expert config and length for the process's further calls.
 
     Returns numpy arrays, N = 3 * per_type ordered type-major (all push, all pull, all slide):
       images uint8 [N,T,H,W,3], joints float32 [N,T,J], actions float32 [N,T,J],
@@ -301,13 +306,14 @@ def make_demos(env: DoorEnv, key: jax.Array, per_type: int, cfg: ExpertConfig = 
       reset_keys uint32 [N,2].
     """
     keys, types = demo_inputs(key, per_type)
+    steps = env.config.demo_steps if steps is None else steps
     return to_numpy(_jitted_rollout(env, cfg, steps)(keys, types), types)
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_rollout(env: DoorEnv, cfg: ExpertConfig, steps: int | None):
-    # one jitted program per (env, cfg, steps): further demo sets of the same env (other keys,
-    # same shapes) neither retrace nor recompile
+def _jitted_rollout(env: DoorEnv, cfg: ExpertConfig, steps: int):
+    # one jitted program per (env instance, cfg, steps), kept with its env for the process:
+    # further demo sets of the same env (other keys, same shapes) neither retrace nor recompile
     return jax.jit(batched_rollout(env, cfg, steps))
 
 

@@ -42,15 +42,15 @@ from fsrnn_jax import api, checkpoint, closed_loop
 POOLED = "pooled"
 
 
-def env_for_run(run: api.Run) -> DoorEnv:
-    """The door world the run's demonstrations came from (same config, hence same camera)."""
+def config_for_run(run: api.Run) -> DoorConfig:
+    """The config of the door world the run's demonstrations came from (hence same camera)."""
     env_cfg = run.config.data.get("env_config")
     cfg = DoorConfig.from_dict(env_cfg) if env_cfg else DoorConfig(
         image_size=run.cae_cfg.image_size)
     if cfg.image_size != run.cae_cfg.image_size:
         raise ValueError(f"run {run.run_dir}: its CAE expects {run.cae_cfg.image_size}px "
                          f"images, its env renders {cfg.image_size}px")
-    return DoorEnv(cfg)
+    return cfg
 
 
 def find_runs(root: str, select: list[str] | None = None) -> list[str]:
@@ -101,9 +101,10 @@ def resolve_steps(run_dir: str, step: int | None, all_steps: bool) -> list[int]:
 
 @functools.lru_cache(maxsize=16)
 def _evaluator(env_config: DoorConfig, spec: closed_loop.PolicySpec, num_steps: int,
-               record_frames: bool = False):
-    """One compiled program per (env config, policy structure, length), shared across runs
-    and calls in this process (the door world is a pure function of its config)."""
+               record_frames: bool):
+    """One evaluator per (env config, policy structure, length, frames), shared across runs
+    and calls in this process (the door world is a pure function of its config). Shared, so
+    never AOT-compiled here: `Evaluator.compile` would fix its batch shape for every caller."""
     return closed_loop.make_evaluator(DoorEnv(env_config), spec, num_steps,
                                       record_frames=record_frames)
 
@@ -123,10 +124,10 @@ def evaluate_run(run_dir: str, steps: list[int] | None = None, episodes_per_type
     """
     run = api.load_run(run_dir)
     steps = api.list_steps(run_dir) if steps is None else steps
-    env = env_for_run(run)
-    num_steps = num_steps or env.config.eval_steps
+    env_cfg = config_for_run(run)
+    num_steps = num_steps or env_cfg.eval_steps
     keys, types = closed_loop.episode_keys(seed, episodes_per_type, len(DOOR_TYPES))
-    fn = _evaluator(env.config, run.policy_spec, num_steps)
+    fn = _evaluator(env_cfg, run.policy_spec, num_steps, False)
     base = {"run": label or run_dir, "model": run.model_cfg.model, "seed": seed,
             "episodes_per_type": episodes_per_type, "control_steps": num_steps}
     records, raw = [], {}
@@ -184,13 +185,13 @@ def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int
     from fsrnn_jax import video
 
     run = api.load_run(run_dir)
-    env = env_for_run(run)
-    num_steps = num_steps or env.config.eval_steps
+    env_cfg = config_for_run(run)
+    num_steps = num_steps or env_cfg.eval_steps
     keys, types = closed_loop.episode_keys(seed, per_type, len(DOOR_TYPES))
-    fn = _evaluator(env.config, run.policy_spec, num_steps, True)
+    fn = _evaluator(env_cfg, run.policy_spec, num_steps, True)
     if progress:
-        print(f"videos: running {len(types)} recorded episodes of {run_dir} (compiling the "
-              f"recording program first)", flush=True)
+        print(f"videos: running {len(types)} recorded episodes of {run_dir} (the recording "
+              f"program compiles on its first use)", flush=True)
     t0 = time.perf_counter()
     params = _member_params(run, api.restore(run_dir, step), member)
     out = jax.device_get(fn({"rnn": params, "cae": run.cae_params}, keys, types))
@@ -208,7 +209,7 @@ def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int
         video.write_gif(path, out["frames"][i], out["opening"][i],
                         f"{run.model_cfg.model} | {name} door | "
                         f"{'opened' if ok else 'failed'}",
-                        fps=round(1 / env.config.control_dt))
+                        fps=round(1 / env_cfg.control_dt))
         paths.append(path)
     return paths
 

@@ -74,7 +74,8 @@ def cross_replay() -> dict[str, np.ndarray]:
     """Every expert demo's actions replayed (open loop, from its reset key) on every door type.
 
     Rows are (demo n, replay type k) for n in demos, k in 0..2 (row = 3 n + k). Adds 'source'
-    (the demo's own type) and 'replay_type' [B], 'actions' [B,T,J] to rollout_actions' output.
+    (the demo's own type) and 'replay_type' [B], 'actions' [B,T,J] to batched_rollout_actions'
+    output.
     """
     demos = expert_demos()
     n = demos["door_type"].shape[0]
