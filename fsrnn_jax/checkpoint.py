@@ -47,7 +47,11 @@ def _build(cls, d: dict, what: str):
     unknown = set(d) - names
     if unknown:
         raise ValueError(f"{what} config has unknown fields {sorted(unknown)}")
-    return cls(**_tuples(d))
+    # a field added since the file was written reads as its behaviour from before
+    # (``config_compat``: ``metadata['absent']``, else the default)
+    old = {f.name: f.metadata["absent"] for f in dataclasses.fields(cls)
+           if "absent" in f.metadata and f.name not in d}
+    return cls(**_tuples({**old, **d}))
 
 
 def model_config_from_dict(d: dict) -> models.ModelConfig:

@@ -5,20 +5,33 @@ current input ``x_t``) and ``o_t^var``, the variance it predicted for time ``t``
 previous step. ``search`` runs the whole search and returns every intermediate; ``refine``
 is ``search`` followed by ``apply_choice`` and returns ``H^_t``:
 
-1. **Noise scale** ``f(o_t^var)``. Statistic ``s`` = mean over output dims of ``o_t^var``
-   (``statistic='max'`` takes the max; ``dims=(a, b)`` restricts to dims ``a:b``: for the door
-   world's inputs ``(0, 4)`` are the four arm joints, ``(4, 5)`` the gripper, ``(5, D)`` the
-   image features). The map is fixed, identical in training and evaluation and independent
-   of batch composition: ``u = clip((log s - log var_lo) / (log var_hi - log var_lo), 0, 1)``
-   and ``f = noise_min + u * (noise_max - noise_min)``, i.e. into ``[0.05, 0.15]``. Log scale
-   because predicted variances span orders of magnitude. The default bounds ``var_lo=1e-3``,
-   ``var_hi=0.1`` (std 0.03 .. 0.3 in units where joints span [-0.9, 0.9]) are one map for
-   every model; ``calibrate`` instead derives them from a model's own range of the statistic
-   (percentiles of its predictions on the demonstrations), to be frozen after training.
-   ``f`` is used as the noise **std** (``as_std=True``): the state ``h`` is tanh-bounded, so
-   std 0.05..0.15 is a visible but not destructive push; ``as_std=False`` treats it as the
-   variance (std = sqrt f) as in a literal ``N(0, f)``.
-2. **Candidates** ``H_t^k = H_t + f * eps_k``, ``eps_k ~ N(0, I)``, ``k = 0..n-1``. Which
+1. **Noise scale** ``f(o_t^var)``, which "normalises the input values to [0.05, 0.15]".
+   Statistic ``s`` = mean over output dims of ``o_t^var`` (``statistic='max'`` takes the
+   max; ``dims=(a, b)`` restricts to dims ``a:b``: for the door world's inputs ``(0, 4)`` are
+   the four arm joints, ``(4, 5)`` the gripper, ``(5, D)`` the image features). On a log
+   scale (predicted variances span orders of magnitude),
+   ``u = clip((log s - l_lo) / (l_hi - l_lo), 0, 1)`` and
+   ``f = noise_min + u * (noise_max - noise_min)``.
+   The bounds ``l_lo, l_hi`` (``f_map``):
+
+   - ``'running'`` (default): the model's own range. ``l_lo`` and ``l_hi`` are running
+     averages of the ``lo_pct``-th and ``hi_pct``-th percentiles of ``log s`` over the
+     variances the model predicts on each training batch, kept with the parameters (as
+     batch-norm keeps its statistics: ``params['fmap']``, see ``init_map`` and
+     ``update_map``), saved with every checkpoint and frozen for evaluation. So ``f`` spans
+     ``[noise_min, noise_max]`` over the model's own predictions, whatever the scale of its
+     variance: about 5% of training steps get ``noise_min``, 5% ``noise_max``. The first
+     batch sets the bounds; later ones move them by ``map_momentum``:
+     ``l <- (1 - m) l + m * l_batch``. Before any batch they are ``log var_lo, log var_hi``.
+   - ``'fixed'``: ``l_lo = log var_lo``, ``l_hi = log var_hi`` (1e-3 .. 0.1), one map for
+     every model. A model whose statistic lies below ``var_lo`` gets ``noise_min`` on every
+     step: a constant-noise foresight.
+
+   Reading of ``N(0, f)``: by default (``as_std=False``) ``f`` is the noise **variance**, as
+   in the paper's notation ``N(0, f(o_t^var))`` (the second argument of ``N`` is a variance),
+   so the noise std is ``sqrt(f)`` in ``[0.22, 0.39]``; ``as_std=True`` reads ``f`` as the
+   std (0.05 .. 0.15). ``noise_std`` returns the std either way.
+2. **Candidates** ``H_t^k = H_t + std * eps_k``, ``eps_k ~ N(0, I)``, ``k = 0..n-1``. Which
    leaves of the state are perturbed is ``parts``: ``'hc'`` (default: ``H_t`` is the whole
    recurrent state, LSTM output ``h`` and cell ``c``), ``'h'`` or ``'c'``.
    ``include_unperturbed`` makes candidate 0 noise-free (off by default: the paper perturbs
@@ -29,14 +42,15 @@ is ``search`` followed by ``apply_choice`` and returns ``H^_t``:
    over ``T``. The rollout sees ``stop_gradient`` params, state and input: the choice is
    discrete.
 4. **Selection**: ``k* = argmin_k stat(o_{t+T}^{k,var})`` (same statistic as step 1) and
-   ``H^_t = H_t + f * eps_{k*}``. ``k*`` is piecewise constant, so the gradient through
+   ``H^_t = H_t + std * eps_{k*}``. ``k*`` is piecewise constant, so the gradient through
    ``H^_t`` is the gradient through ``H_t`` (the noise and ``f`` are constants), which is what
    training uses.
 
 Shapes: ``state`` is any pytree whose leaves are ``[..., H]``; ``x`` ``[..., D]``;
 ``var`` ``[..., D]``; the leading ``...`` (batch) dims are shared and handled by broadcasting.
-The cell is passed in (``cell_fn(params, state, x) -> (state, (mean, var))``), so this file
-does not depend on which RNN is used.
+``fmap`` is ``{'log_lo': [], 'log_hi': [], 'batches': []}`` (one map per model, i.e. per
+member of a vmapped study). The cell is passed in (``cell_fn(params, state, x) -> (state,
+(mean, var))``), so this file does not depend on which RNN is used.
 """
 from __future__ import annotations
 
@@ -50,6 +64,7 @@ import numpy as np
 
 STATISTICS = ("mean", "max")
 PARTS = ("hc", "h", "c")
+F_MAPS = ("running", "fixed")
 
 
 @dataclass(frozen=True)
@@ -60,18 +75,25 @@ class ForesightConfig:
     branch at the ambiguous moments while keeping training cost ~n*T = 40 extra cell calls a
     step (cheap for a 64-unit LSTM); 5 steps (~0.5 s at 10 Hz control) is long enough for a
     perturbation to show up in the predicted variance and short enough that closed-loop drift
-    does not dominate. The paper gives only the [0.05, 0.15] range. ``var_lo``, ``var_hi``:
-    the noise map's bounds (the fixed defaults, or a model's own from ``calibrated``).
-    ``dims``: ``(a, b)`` restricts the statistic to output dims ``a:b`` (``None``: all).
+    does not dominate. The paper gives only the [0.05, 0.15] range. ``f_map``: ``'running'``
+    (the model's own ``lo_pct``-``hi_pct`` percentile range, tracked in training with rate
+    ``map_momentum``) or ``'fixed'`` (``var_lo`` .. ``var_hi``, which also start the running
+    map). ``as_std``: read ``f`` as the noise std instead of its variance. ``dims``: ``(a, b)``
+    restricts the statistic to output dims ``a:b`` (``None``: all).
     """
 
     n: int = 8
     horizon: int = 5
     noise_min: float = 0.05
     noise_max: float = 0.15
+    # configs saved before the field existed ran the fixed map (fsrnn_jax.config_compat)
+    f_map: str = dataclasses.field(default="running", metadata={"absent": "fixed"})
+    lo_pct: float = 5.0
+    hi_pct: float = 95.0
+    map_momentum: float = 0.1
     var_lo: float = 1e-3
     var_hi: float = 1e-1
-    as_std: bool = True
+    as_std: bool = False
     statistic: str = "mean"
     dims: tuple[int, int] | None = None
     parts: str = "hc"
@@ -86,8 +108,15 @@ class ForesightConfig:
                              f"use one of {STATISTICS}")
         if self.parts not in PARTS:
             raise ValueError(f"unknown foresight parts {self.parts!r}; use one of {PARTS}")
+        if self.f_map not in F_MAPS:
+            raise ValueError(f"unknown foresight f_map {self.f_map!r}; use one of {F_MAPS}")
         if not (0 < self.var_lo < self.var_hi):
             raise ValueError("foresight needs 0 < var_lo < var_hi")
+        if not (0 <= self.lo_pct < self.hi_pct <= 100):
+            raise ValueError(f"foresight needs 0 <= lo_pct < hi_pct <= 100, got "
+                             f"{self.lo_pct}, {self.hi_pct}")
+        if not (0 < self.map_momentum <= 1):
+            raise ValueError(f"foresight needs 0 < map_momentum <= 1, got {self.map_momentum}")
         if not (0 <= self.noise_min <= self.noise_max):
             raise ValueError("foresight needs 0 <= noise_min <= noise_max")
         if self.dims is not None and not (len(self.dims) == 2 and 0 <= self.dims[0] < self.dims[1]):
@@ -104,36 +133,61 @@ def variance_statistic(var, cfg: ForesightConfig):
     return jnp.max(var, axis=-1) if cfg.statistic == "max" else jnp.mean(var, axis=-1)
 
 
-def calibrate(stat_values, lo_pct: float = 5.0, hi_pct: float = 95.0) -> tuple[float, float]:
-    """``(var_lo, var_hi)`` = the ``lo_pct`` and ``hi_pct`` percentiles (numpy's linear
-    interpolation) of ``stat_values`` (any shape, e.g. ``variance_statistic`` of a trained
-    model's predicted ``o^var`` on its demonstrations ``[N, T]``): the noise map then spans
-    the model's own range of the statistic. Use ``calibrated`` to put them in a config."""
-    s = np.asarray(stat_values, np.float64).ravel()
-    if s.size == 0 or not np.all(np.isfinite(s)) or s.min() <= 0:
-        raise ValueError("calibrate needs a non-empty set of finite, positive statistics")
-    if not (0 <= lo_pct < hi_pct <= 100):
-        raise ValueError(f"calibrate needs 0 <= lo_pct < hi_pct <= 100, got {lo_pct}, {hi_pct}")
-    lo, hi = (float(v) for v in np.percentile(s, [lo_pct, hi_pct]))
-    if not lo < hi:
-        raise ValueError(f"calibrate: the {lo_pct}th and {hi_pct}th percentiles coincide ({lo})")
+# ----------------------------------------------------------------------------- noise map
+
+def init_map(cfg: ForesightConfig) -> dict:
+    """The running map before any training batch: the fixed map's bounds, no batch seen.
+    ``{'log_lo': [], 'log_hi': [], 'batches': []}`` float32."""
+    return {"log_lo": jnp.float32(np.log(cfg.var_lo)), "log_hi": jnp.float32(np.log(cfg.var_hi)),
+            "batches": jnp.float32(0.0)}
+
+
+def batch_bounds(stat, cfg: ForesightConfig, valid=None):
+    """``(l_lo, l_hi)``: the ``lo_pct`` and ``hi_pct`` percentiles (linear interpolation) of
+    ``log stat`` over the entries of ``stat [...]`` where ``valid [...]`` (bool; all if None)."""
+    logs = jnp.log(stat)
+    if valid is not None:
+        logs = jnp.where(valid, logs, jnp.nan)
+    lo, hi = jnp.nanpercentile(logs.reshape(-1), jnp.array([cfg.lo_pct, cfg.hi_pct]))
     return lo, hi
 
 
-def calibrated(cfg: ForesightConfig, stat_values, lo_pct: float = 5.0,
-               hi_pct: float = 95.0) -> ForesightConfig:
-    """``cfg`` with ``var_lo, var_hi = calibrate(stat_values, lo_pct, hi_pct)``."""
-    var_lo, var_hi = calibrate(stat_values, lo_pct, hi_pct)
-    return dataclasses.replace(cfg, var_lo=var_lo, var_hi=var_hi)
+def update_map(fmap: dict, lo, hi, cfg: ForesightConfig) -> dict:
+    """``fmap`` after one training batch with ``batch_bounds`` ``(lo, hi)``: the first batch
+    sets the bounds, later ones move them by ``map_momentum``. Gradient-free."""
+    lo, hi = jax.lax.stop_gradient(lo), jax.lax.stop_gradient(hi)
+    m = jnp.where(fmap["batches"] > 0, cfg.map_momentum, 1.0)
+    return {"log_lo": (1 - m) * fmap["log_lo"] + m * lo,
+            "log_hi": (1 - m) * fmap["log_hi"] + m * hi, "batches": fmap["batches"] + 1.0}
 
 
-def noise_std(var, cfg: ForesightConfig):
-    """``f(o_t^var)`` as a standard deviation: ``[..., D] -> [...]``, in [noise_min, noise_max]
-    (or its square root when ``as_std=False``)."""
-    s = variance_statistic(var, cfg)
-    u = (jnp.log(s) - jnp.log(cfg.var_lo)) / (jnp.log(cfg.var_hi) - jnp.log(cfg.var_lo))
-    f = cfg.noise_min + jnp.clip(u, 0.0, 1.0) * (cfg.noise_max - cfg.noise_min)
+def map_bounds(cfg: ForesightConfig, fmap: dict | None = None):
+    """``(l_lo, l_hi)`` the map uses: ``fmap``'s for ``f_map='running'``, ``log var_lo``,
+    ``log var_hi`` for ``'fixed'``."""
+    if cfg.f_map == "fixed":
+        return jnp.log(cfg.var_lo), jnp.log(cfg.var_hi)
+    if fmap is None:
+        raise ValueError("the running noise map needs the model's map state (params['fmap'])")
+    return fmap["log_lo"], fmap["log_hi"]
+
+
+def noise_scale(var, cfg: ForesightConfig, fmap: dict | None = None):
+    """``f(o_t^var)``: ``[..., D] -> [...]`` in ``[noise_min, noise_max]``."""
+    lo, hi = map_bounds(cfg, fmap)
+    u = (jnp.log(variance_statistic(var, cfg)) - lo) / jnp.maximum(hi - lo, 1e-6)
+    return cfg.noise_min + jnp.clip(u, 0.0, 1.0) * (cfg.noise_max - cfg.noise_min)
+
+
+def noise_std(var, cfg: ForesightConfig, fmap: dict | None = None):
+    """The noise std ``f(o_t^var)`` implies: ``[..., D] -> [...]``; ``sqrt(f)`` (default:
+    ``f`` is the variance) or ``f`` itself with ``as_std=True``."""
+    f = noise_scale(var, cfg, fmap)
     return f if cfg.as_std else jnp.sqrt(f)
+
+
+def scale_of_std(std, cfg: ForesightConfig):
+    """``f`` back from the std it implies (``noise_std``'s inverse; numpy or jax arrays)."""
+    return std if cfg.as_std else std ** 2
 
 
 def _leaf_name(path) -> str:
@@ -191,7 +245,8 @@ def imagine(cell_fn: Callable, params, state, x, horizon: int):
     return means, variances, states
 
 
-def search(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig) -> dict:
+def search(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig,
+           fmap: dict | None = None) -> dict:
     """The whole foresight search at one step, every intermediate kept.
 
     Args:
@@ -199,9 +254,11 @@ def search(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig) 
       state: ``H_t``, pytree of ``[..., H]`` leaves.
       x: current input ``x_t`` ``[..., D]``; var: ``o_t^var`` ``[..., D]``.
       key: PRNG key; the only source of randomness.
+      fmap: the model's noise-map state (``init_map``/``update_map``; needed for
+        ``f_map='running'``).
     Returns a dict (``n`` candidates, ``T = horizon``):
-      ``noise_std [...]``: ``f(o_t^var)``; ``noise``: unit ``eps_k``, leaves ``[n, ..., H]``;
-      ``candidates``: ``H_t + f * eps_k``, leaves ``[n, ..., H]``;
+      ``noise_std [...]``: the std ``f(o_t^var)`` implies; ``noise``: unit ``eps_k``, leaves
+      ``[n, ..., H]``; ``candidates``: ``H_t + std * eps_k``, leaves ``[n, ..., H]``;
       ``mean``, ``var`` ``[n, T, ..., D]``: each candidate's imagined ``o_{t+1} .. o_{t+T}``
       (index ``k`` is ``o_{t+k+1}``; ``var[:, -1]`` is the final variance per dim);
       ``states``: the imagined states after each step, leaves ``[n, T, ..., H]``;
@@ -211,7 +268,7 @@ def search(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig) 
     the gradient of ``H_t``.
     """
     sg = jax.lax.stop_gradient
-    std = sg(noise_std(var, cfg))
+    std = sg(noise_std(var, cfg, fmap))
     z = candidate_noise(key, state, cfg)
     cands = add_noise(state, z, std)  # leaves [n, ..., H]
     means, variances, states = jax.vmap(
@@ -222,7 +279,8 @@ def search(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig) 
             "var": variances, "states": states, "stat": stat, "chosen": chosen}
 
 
-def refine(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig):
+def refine(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig,
+           fmap: dict | None = None):
     """Foresight refinement ``H_t -> H^_t`` = ``search`` + ``apply_choice`` (same arguments as
     ``search``).
 
@@ -230,7 +288,7 @@ def refine(cell_fn: Callable, params, state, x, var, key, cfg: ForesightConfig):
     last), ``chosen [...]`` int32, ``noise_std [...]``. ``H^_t`` keeps the gradient through
     ``H_t``; the search itself is gradient-free.
     """
-    found = search(cell_fn, params, state, x, var, key, cfg)
+    found = search(cell_fn, params, state, x, var, key, cfg, fmap)
     refined = apply_choice(state, found["noise"], found["chosen"], found["noise_std"])
     aux = {"cand_var": jnp.moveaxis(found["stat"], 0, -1), "chosen": found["chosen"],
            "noise_std": found["noise_std"]}

@@ -34,9 +34,15 @@ Order of one step (``model_step``), with ``H_t`` the state before reading ``x_t`
 ``H~_t`` is ``H_t`` for rnn/srnn; the step records it as ``aux['cell_state']``.
 
 The carry passed between steps is ``{'rnn': H_t, 'var': o_t^var}``; ``o_t^var`` is what the
-foresight's noise scale needs. Before the first step ``var`` is ``const_var`` (1.0), i.e. the
-first step is treated as maximally uncertain (noise scale ``noise_max`` for any ``var_hi``
-<= 1, the default 0.1 included).
+foresight's noise scale needs. Before the first step no variance has been predicted; the
+carry then holds the variance the heads give at the zero state ``H_0`` (``initial_var``: the
+model's prior, before it has read anything), or ``const_var`` when ``init_carry`` is given no
+parameters (rnn/noise_rnn, whose ``var`` is that constant anyway).
+
+Stochastic models (srnn, fsrnn) carry ``params['fmap']``, the foresight's running noise map
+(``foresight.init_map``): not trained by gradient (nothing in the loss depends on it) but
+updated from each training batch's predicted variances by ``fsrnn_jax.train``, so that it is
+saved and restored with the parameters, per member.
 
 Shapes: ``x``, ``mean``, ``var`` ``[..., D]``; state leaves ``[..., H]`` (``{'h', 'c'}`` for
 ``lstm``, ``{'joint', 'image', 'union'}`` of ``{'h', 'c'}`` for ``hier``); the leading ``...``
@@ -129,18 +135,23 @@ def _head_params(key, h: int, d_out: int, stochastic: bool, var_init: float):
 
 
 def init_params(key, cfg: ModelConfig):
-    """Random parameters (pytree of float32 arrays) for ``cfg``; deterministic given ``key``."""
+    """Random parameters (pytree of float32 arrays) for ``cfg``; deterministic given ``key``.
+    Stochastic models also get the foresight's noise-map state ``'fmap'``."""
     D, J = cfg.input_dim, cfg.joint_dim
     ks = jax.random.split(key, 5)
     if cfg.cell == "lstm":
-        return {"lstm": _lstm_params(ks[0], D, cfg.hidden),
-                "head": _head_params(ks[1], cfg.hidden, D, cfg.stochastic, cfg.var_init)}
-    hj, hi, hu = cfg.hier_sizes
-    return {"joint": _lstm_params(ks[0], J + hu, hj),
-            "image": _lstm_params(ks[1], D - J + hu, hi),
-            "union": _lstm_params(ks[2], hj + hi, hu),
-            "joint_head": _head_params(ks[3], hj, J, cfg.stochastic, cfg.var_init),
-            "image_head": _head_params(ks[4], hi, D - J, cfg.stochastic, cfg.var_init)}
+        p = {"lstm": _lstm_params(ks[0], D, cfg.hidden),
+             "head": _head_params(ks[1], cfg.hidden, D, cfg.stochastic, cfg.var_init)}
+    else:
+        hj, hi, hu = cfg.hier_sizes
+        p = {"joint": _lstm_params(ks[0], J + hu, hj),
+             "image": _lstm_params(ks[1], D - J + hu, hi),
+             "union": _lstm_params(ks[2], hj + hi, hu),
+             "joint_head": _head_params(ks[3], hj, J, cfg.stochastic, cfg.var_init),
+             "image_head": _head_params(ks[4], hi, D - J, cfg.stochastic, cfg.var_init)}
+    if cfg.stochastic:
+        p["fmap"] = foresight.init_map(cfg.foresight)
+    return p
 
 
 def init_state(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
@@ -155,10 +166,22 @@ def init_state(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
     return {"joint": z(hj), "image": z(hi), "union": z(hu)}
 
 
-def init_carry(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
-    """Carry for ``model_step``: ``{'rnn': H_0, 'var': [*batch_shape, D] = const_var}``."""
-    return {"rnn": init_state(cfg, batch_shape),
-            "var": jnp.full(batch_shape + (cfg.input_dim,), cfg.const_var, jnp.float32)}
+def initial_var(params, cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
+    """The variance the heads predict at the zero state ``H_0`` ``[*batch_shape, D]`` (the
+    model's prior before any input; ``const_var`` for rnn/noise_rnn)."""
+    state = init_state(cfg, batch_shape)
+    if cfg.cell == "lstm":
+        return _head(params["head"], state["h"], cfg)[1]
+    return jnp.concatenate([_head(params["joint_head"], state["joint"]["h"], cfg)[1],
+                            _head(params["image_head"], state["image"]["h"], cfg)[1]], -1)
+
+
+def init_carry(cfg: ModelConfig, batch_shape: tuple[int, ...] = (), params=None):
+    """Carry for ``model_step``: ``{'rnn': H_0, 'var': o_0^var [*batch_shape, D]}`` with
+    ``o_0^var = initial_var(params)`` (``const_var`` if ``params`` is None)."""
+    var = (jnp.full(batch_shape + (cfg.input_dim,), cfg.const_var, jnp.float32)
+           if params is None else initial_var(params, cfg, batch_shape))
+    return {"rnn": init_state(cfg, batch_shape), "var": var}
 
 
 # ----------------------------------------------------------------------------- cells
@@ -251,7 +274,7 @@ def model_step(params, cfg: ModelConfig, carry, x, key):
     elif cfg.model == "fsrnn":
         cell_fn = lambda p, s, inp: cell(p, cfg, s, inp)  # noqa: E731
         state, fs_aux = foresight.refine(cell_fn, params, state, x, carry["var"], key,
-                                         cfg.foresight)
+                                         cfg.foresight, params.get("fmap"))
         aux.update(fs_aux)
     aux["cell_state"] = state
     state, (mean, var) = cell(params, cfg, state, x)

@@ -10,7 +10,15 @@ Input at step t (eipl's scheme): ``x~_t = r * (x_t + eps) + (1 - r) * mean_t`` w
 detached, as in eipl) and ``r = teacher_forcing``; at t = 0, ``x~_0 = x_0 + eps``.
 Defaults: r = 0.9 (mostly teacher forcing; the 10% own-prediction share trains robustness to
 closed-loop drift), input noise std 0.02 (eipl's joint ``stdev``), Adam lr 1e-3, global-norm
-gradient clip 1.0 (the NLL's 1/v can spike early), all sequences in one batch.
+gradient clip 1.0 (the NLL's 1/v can spike early), all sequences in one batch, ``nll_beta``
+0.5 (the stochastic models' beta-NLL, ``losses``: with the plain NLL the srnn met the
+likelihood with a wide gripper variance and predicted the gripper ~2x worse than the rnn).
+
+The foresight's running noise map (stochastic models, ``params['fmap']``) is updated after
+every optimiser step from the batch's predicted variances (``foresight.batch_bounds`` of
+``foresight.variance_statistic(var)`` over every sequence and step of the batch, then
+``foresight.update_map``); nothing in the loss depends on it, so its gradient is zero and
+Adam leaves it where the update puts it.
 
 Randomness: params from ``split(PRNGKey(seed))[0]``; epoch ``e`` (0-based) uses
 ``fold_in(split(PRNGKey(seed))[1], e)``. So a run resumed from the checkpoint after epoch k
@@ -21,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 
 import jax
@@ -29,7 +37,7 @@ import jax.numpy as jnp
 import optax
 from tqdm.auto import tqdm
 
-from fsrnn_jax import losses
+from fsrnn_jax import foresight, losses
 from fsrnn_jax import models as M
 from fsrnn_jax import sharding as sharding_lib
 
@@ -47,12 +55,18 @@ class TrainConfig:
     input_noise_std: float = 0.02
     grad_clip: float = 1.0
     seed: int = 0
+    # beta 0.5: chosen by one-step fit on held-out demos (results/fit/FIT.md: the smallest beta
+    # whose srnn predicts every output group at least as well as the rnn); configs saved
+    # before the field existed trained with the plain NLL
+    nll_beta: float = field(default=0.5, metadata={"absent": 0.0})
 
     def __post_init__(self):
         if not (0.0 <= self.teacher_forcing <= 1.0):
             raise ValueError(f"teacher_forcing must be in [0, 1], got {self.teacher_forcing}")
         if self.epochs < 0 or self.batch_size < 0 or self.lr <= 0:
             raise ValueError("need epochs >= 0, batch_size >= 0, lr > 0")
+        if not (0.0 <= self.nll_beta <= 1.0):
+            raise ValueError(f"nll_beta must be in [0, 1], got {self.nll_beta}")
 
 
 @dataclass(frozen=True)
@@ -118,7 +132,7 @@ def unroll(params, cfg: M.ModelConfig, x, key, teacher_forcing: float = 1.0,
         carry, mean, var, aux = M.model_step(params, cfg, carry, x_in, k)
         return (carry, mean), (mean, var, carry["rnn"], aux)
 
-    init = (M.init_carry(cfg, (B,)), noisy[:, 0])
+    init = (M.init_carry(cfg, (B,), params), noisy[:, 0])
     _, (mean, var, states, aux) = jax.lax.scan(step, init, xs)
     sw = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
     return sw(mean), sw(var), jax.tree_util.tree_map(sw, states), jax.tree_util.tree_map(sw, aux)
@@ -135,28 +149,38 @@ def sequence_loss(params, cfg: M.ModelConfig, tcfg: TrainConfig, x, key, weights
     """Training loss on ``x [B, T, D]`` -> ``(loss, metrics)`` (metrics: dict of scalars).
 
     ``weights [B]`` (0/1, optional) drops padding sequences from every mean (used when the
-    batch is padded to a multiple of the device count, see ``fsrnn_jax.sharding``)."""
-    mean, var, _, _ = unroll(params, cfg, x[:, :-1], key, tcfg.teacher_forcing,
-                             tcfg.input_noise_std)
+    batch is padded to a multiple of the device count, see ``fsrnn_jax.sharding``).
+    Stochastic models: ``nll`` is the plain NLL (the loss is its ``nll_beta``-weighted form),
+    ``map_lo``/``map_hi`` the batch's ``foresight.batch_bounds`` (the running map's update)
+    and, for fsrnn, ``noise_std`` / ``f`` the mean noise std and scale the foresight used."""
+    mean, var, _, aux = unroll(params, cfg, x[:, :-1], key, tcfg.teacher_forcing,
+                               tcfg.input_noise_std)
     y = x[:, 1:]
     J = cfg.joint_dim
     if weights is None:
-        mse, nll, avg = losses.mse, losses.gaussian_nll, jnp.mean
+        avg = jnp.mean
     else:
         avg = lambda a: _masked_mean(a, weights)  # noqa: E731
-        mse = lambda y_, m_: avg((y_ - m_) ** 2)  # noqa: E731
-        nll = lambda y_, m_, v_: avg(losses.gaussian_nll_elementwise(y_, m_, v_))  # noqa: E731
-    m = {"mse": mse(y, mean)}
+    m = {"mse": avg((y - mean) ** 2)}
     if 0 < J:
-        m["mse_joints"] = mse(y[..., :J], mean[..., :J])
+        m["mse_joints"] = avg((y[..., :J] - mean[..., :J]) ** 2)
     if J < cfg.input_dim:
-        m["mse_features"] = mse(y[..., J:], mean[..., J:])
+        m["mse_features"] = avg((y[..., J:] - mean[..., J:]) ** 2)
     if cfg.stochastic:
-        m["nll"] = nll(y, mean, var)
+        m["nll"] = avg(losses.gaussian_nll_elementwise(y, mean, var))
         m["var_mean"] = avg(var)
-        loss = m["nll"]
+        loss = (m["nll"] if tcfg.nll_beta == 0.0 else
+                avg(losses.gaussian_nll_elementwise(y, mean, var, tcfg.nll_beta)))
+        valid = None if weights is None else jnp.broadcast_to(weights[:, None] > 0,
+                                                              var.shape[:2])
+        m["map_lo"], m["map_hi"] = foresight.batch_bounds(
+            foresight.variance_statistic(jax.lax.stop_gradient(var), cfg.foresight),
+            cfg.foresight, valid)
     else:
         loss = m["mse"]
+    if cfg.model == "fsrnn":
+        m["noise_std"] = avg(aux["noise_std"])
+        m["f"] = avg(foresight.scale_of_std(aux["noise_std"], cfg.foresight))
     m["loss"] = loss
     return loss, m
 
@@ -194,7 +218,11 @@ def train_epoch(params, opt_state, x, key, cfg: M.ModelConfig, tcfg: TrainConfig
                                                                     weights)
         m["grad_norm"] = optax.tree.norm(g)
         upd, o = opt.update(g, o, p)
-        return (optax.apply_updates(p, upd), o), m
+        p = optax.apply_updates(p, upd)
+        if cfg.stochastic:
+            p = {**p, "fmap": foresight.update_map(p["fmap"], m["map_lo"], m["map_hi"],
+                                                   cfg.foresight)}
+        return (p, o), m
 
     (params, opt_state), ms = jax.lax.scan(body, (params, opt_state),
                                            (idx, jax.random.split(k_steps, nb)))
@@ -273,7 +301,7 @@ def _predict(params, cfg, x, key, mode, context):
         return (carry, mean), (mean, var, M.hidden_vector(cfg, carry["rnn"]))
 
     xs = (jnp.arange(T), jnp.swapaxes(x, 0, 1), jax.random.split(key, T))
-    _, out = jax.lax.scan(step, (M.init_carry(cfg, (B,)), x[:, 0]), xs)
+    _, out = jax.lax.scan(step, (M.init_carry(cfg, (B,), params), x[:, 0]), xs)
     return tuple(jnp.swapaxes(a, 0, 1) for a in out)
 
 

@@ -53,7 +53,7 @@ def python_loop_episode(env, spec, params, key, door_type):
     policy = jax.jit(lambda p, c, o, k: closed_loop.policy_step(spec, p, c, o, k))
     k_env, k_model = jax.random.split(key)
     state = reset(k_env, door_type)
-    carry = models.init_carry(spec.model)
+    carry = models.init_carry(spec.model, (), params["rnn"])
     rows = []
     for t in range(STEPS):
         carry, action, rec = policy(params, carry, state.obs, jax.random.fold_in(k_model, t))
@@ -90,7 +90,7 @@ def test_stepper_matches_fused_episode(env, fsrnn, episodes, batch_out):
     idx, out = batch_out
     b = 1  # a pull episode
     stepper = closed_loop.make_stepper(env, spec)
-    x = stepper.reset(keys[idx[b]], types[idx[b]])
+    x = stepper.reset(keys[idx[b]], types[idx[b]], params)
     assert len(x) < 8  # a handful of buffers, not the ~100 leaves of (State, carry)
     recs = []
     for _ in range(STEPS - 1):

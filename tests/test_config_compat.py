@@ -28,6 +28,19 @@ def test_an_older_config_without_a_new_field_matches():
     assert not config_compat.matches(other, old)
 
 
+def test_a_new_field_with_a_new_behaviour_reads_as_the_old_one():
+    # the running noise map is the default; a config saved before f_map existed ran the fixed
+    cfg = cli.FULL
+    saved = cfg.to_json()
+    assert saved["model"]["foresight"]["f_map"] == "running"
+    old = drop(saved, "model.foresight.f_map")
+    assert config_compat.complete(cfg, old)["model"]["foresight"]["f_map"] == "fixed"
+    assert not config_compat.matches(cfg, old)
+    fixed = dataclasses.replace(cfg, model=dataclasses.replace(
+        cfg.model, foresight=dataclasses.replace(cfg.model.foresight, f_map="fixed")))
+    assert config_compat.matches(fixed, old)
+
+
 def test_changed_removed_and_unknown_fields_differ():
     cfg = cli.FULL
     saved = cfg.to_json()

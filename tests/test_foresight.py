@@ -1,4 +1,5 @@
-"""Foresight vs a slow Python-loop reference; noise-scale map; calibration; dims; gradient path."""
+"""Foresight vs a slow Python-loop reference; the noise-scale map (fixed and running); dims;
+gradient path."""
 import dataclasses
 import math
 
@@ -13,12 +14,16 @@ from fsrnn_jax import foresight, models
 D, J = 9, 5
 
 
+# a running map's state unlike the fixed map's bounds (log 1e-3, log 0.1)
+FMAP = {"log_lo": jnp.float32(-6.0), "log_hi": jnp.float32(-1.5), "batches": jnp.float32(3.0)}
+
+
 def _setup(cell, B=3, seed=0, fcfg=None):
     cfg = models.ModelConfig(model="fsrnn", input_dim=D, joint_dim=J, cell=cell, hidden=8,
                              hier_sizes=(6, 5, 4),
                              foresight=fcfg or foresight.ForesightConfig(n=6, horizon=4))
     k = jax.random.split(jax.random.PRNGKey(seed), 5)
-    params = models.init_params(k[0], cfg)
+    params = {**models.init_params(k[0], cfg), "fmap": FMAP}
     state = jax.tree_util.tree_map(
         lambda a: jax.random.normal(jax.random.fold_in(k[1], a.size), a.shape) * 0.5,
         models.init_state(cfg, (B,)))
@@ -40,15 +45,22 @@ def _perturb(state_b, noise, k, b, std):
     return jax.tree_util.tree_map(lambda a, z: a + std * np.asarray(z[k, b]), state_b, noise)
 
 
+def _f_by_hand(v, fc, fmap):
+    """The noise std of one variance vector [D] by the documented formula."""
+    lo, hi = ((math.log(fc.var_lo), math.log(fc.var_hi)) if fc.f_map == "fixed" else
+              (float(fmap["log_lo"]), float(fmap["log_hi"])))
+    u = (math.log(_stat(v, fc)) - lo) / (hi - lo)
+    f = fc.noise_min + min(max(u, 0.0), 1.0) * (fc.noise_max - fc.noise_min)
+    return f if fc.as_std else math.sqrt(f)
+
+
 def _reference(cfg, params, state, x, var, key):
     """Enumerate batch elements, candidates and foresight steps one by one."""
     fc = cfg.foresight
     z_all = foresight.unit_noise(key, state, fc.n, fc.parts)  # the documented draw
     out = {"std": [], "mean": [], "var": [], "stat": [], "chosen": [], "refined": []}
     for b in range(x.shape[0]):
-        u = ((math.log(_stat(var[b], fc)) - math.log(fc.var_lo))
-             / (math.log(fc.var_hi) - math.log(fc.var_lo)))
-        std = fc.noise_min + min(max(u, 0.0), 1.0) * (fc.noise_max - fc.noise_min)
+        std = _f_by_hand(var[b], fc, params["fmap"])
         state_b = jax.tree_util.tree_map(lambda a, b=b: np.asarray(a[b]), state)
         means, variances, finals = [], [], []
         for k in range(fc.n):
@@ -85,7 +97,7 @@ def _cell_fn(cfg):
 def test_search_matches_python_loop_reference(cell):
     cfg, params, state, x, var, key = _setup(cell)
     search = jax.jit(lambda p, s, x, v, k: foresight.search(_cell_fn(cfg), p, s, x, v, k,
-                                                            cfg.foresight))
+                                                            cfg.foresight, p["fmap"]))
     got = search(params, state, x, var, key)
     ref = _reference(cfg, params, state, x, var, key)
     fc, B = cfg.foresight, x.shape[0]
@@ -107,7 +119,7 @@ def test_search_matches_python_loop_reference(cell):
 def test_refine_is_search_plus_choice(cell):
     cfg, params, state, x, var, key = _setup(cell)
     refine = jax.jit(lambda p, s, x, v, k: foresight.refine(_cell_fn(cfg), p, s, x, v, k,
-                                                            cfg.foresight))
+                                                            cfg.foresight, p["fmap"]))
     got, aux = refine(params, state, x, var, key)
     ref = _reference(cfg, params, state, x, var, key)
     np.testing.assert_array_equal(aux["chosen"], ref["chosen"])
@@ -127,7 +139,7 @@ def test_dims_restrict_the_statistic(dims, statistic):
     v = np.asarray(var)
     np.testing.assert_allclose(foresight.variance_statistic(var, fc),
                                [_stat(v[b], fc) for b in range(v.shape[0])], rtol=1e-6)
-    got = foresight.search(_cell_fn(cfg), params, state, x, var, key, fc)
+    got = foresight.search(_cell_fn(cfg), params, state, x, var, key, fc, FMAP)
     ref = _reference(cfg, params, state, x, var, key)
     np.testing.assert_allclose(got["stat"], ref["stat"], rtol=1e-5)
     np.testing.assert_array_equal(got["chosen"], ref["chosen"])
@@ -143,34 +155,61 @@ def test_dims_errors():
         foresight.variance_statistic(jnp.ones((2, D)), foresight.ForesightConfig(dims=(5, D + 1)))
 
 
-def test_noise_std_map():
-    fc = foresight.ForesightConfig()
+@pytest.mark.parametrize("as_std", [False, True])
+def test_noise_std_map(as_std):
+    fc = foresight.ForesightConfig(f_map="fixed", as_std=as_std)
     v = jnp.array([[1e-5] * 3, [fc.var_lo] * 3, [math.sqrt(fc.var_lo * fc.var_hi)] * 3,
                    [fc.var_hi] * 3, [10.0] * 3])
-    np.testing.assert_allclose(foresight.noise_std(v, fc), [0.05, 0.05, 0.10, 0.15, 0.15],
+    f = [0.05, 0.05, 0.10, 0.15, 0.15]
+    np.testing.assert_allclose(foresight.noise_scale(v, fc), f, rtol=1e-5)
+    np.testing.assert_allclose(foresight.noise_std(v, fc), f if as_std else np.sqrt(f),
                                rtol=1e-5)
-    fv = foresight.ForesightConfig(as_std=False)
-    np.testing.assert_allclose(foresight.noise_std(v, fv),
-                               np.sqrt([0.05, 0.05, 0.10, 0.15, 0.15]), rtol=1e-5)
+    np.testing.assert_allclose(foresight.scale_of_std(foresight.noise_std(v, fc), fc), f,
+                               rtol=1e-5)
+    # the running map reads its bounds from the model's map state, not from var_lo/var_hi
+    run = dataclasses.replace(fc, f_map="running")
+    v = jnp.exp(jnp.array([[-7.0] * 3, [-6.0] * 3, [-3.75] * 3, [-1.5] * 3, [0.0] * 3]))
+    np.testing.assert_allclose(foresight.noise_scale(v, run, FMAP), f, rtol=1e-5)
+    with pytest.raises(ValueError, match="map state"):
+        foresight.noise_scale(v, run)
+    assert foresight.ForesightConfig().as_std is False      # the paper's N(0, f): f variance
 
 
-def test_calibrate_hand_computed():
-    # 1..100: linear percentile p sits at rank (p/100) * 99 -> 5th = 5 + 0.95, 95th = 95 + 0.05
-    values = np.arange(1.0, 101.0).reshape(4, 25)
-    lo, hi = foresight.calibrate(values)
-    assert lo == pytest.approx(5.95) and hi == pytest.approx(95.05)
-    assert foresight.calibrate([2.0, 4.0, 8.0], 0, 100) == (2.0, 8.0)
-    assert foresight.calibrate([2.0, 4.0], 25, 50) == pytest.approx((2.5, 3.0))
-    fc = foresight.calibrated(foresight.ForesightConfig(n=3), [1e-4, 1e-2], 0, 100)
-    assert (fc.var_lo, fc.var_hi, fc.n) == (1e-4, 1e-2, 3)
-    # the map itself is unchanged: the geometric middle of the bounds gets the middle noise
-    np.testing.assert_allclose(foresight.noise_std(jnp.full((1, 2), 1e-3), fc), [0.10],
-                               rtol=1e-5)
-    for bad in ([], [1.0, 0.0], [1.0, np.nan], [3.0, 3.0]):
-        with pytest.raises(ValueError, match="calibrate"):
-            foresight.calibrate(bad)
+def test_running_map_follows_the_training_batches():
+    """The first batch sets the bounds to its 5th/95th percentiles of log s (linear
+    interpolation, as numpy's); each later batch moves them by map_momentum; padding
+    entries (valid False) are not counted."""
+    fc = foresight.ForesightConfig(map_momentum=0.25)
+    m0 = foresight.init_map(fc)
+    assert (float(m0["log_lo"]), float(m0["log_hi"])) == pytest.approx(
+        (math.log(fc.var_lo), math.log(fc.var_hi)))
+    s1 = np.exp(np.linspace(-8.0, -2.0, 101)).reshape(1, 101)        # log s = -8 .. -2
+    lo, hi = foresight.batch_bounds(jnp.asarray(s1), fc)
+    assert (float(lo), float(hi)) == pytest.approx((-7.7, -2.3), abs=1e-5)
+    np.testing.assert_allclose([lo, hi], np.percentile(np.log(s1), [5, 95]), rtol=1e-6)
+    m1 = foresight.update_map(m0, lo, hi, fc)
+    assert (float(m1["log_lo"]), float(m1["log_hi"]), float(m1["batches"])) == pytest.approx(
+        (-7.7, -2.3, 1.0), abs=1e-5)
+    padded = np.concatenate([s1, np.full((1, 101), 1e3)])            # a padding row
+    valid = np.array([[True] * 101, [False] * 101])
+    lo2, hi2 = foresight.batch_bounds(jnp.asarray(padded), fc, jnp.asarray(valid))
+    assert (float(lo2), float(hi2)) == pytest.approx((-7.7, -2.3), abs=1e-5)
+    m2 = foresight.update_map(m1, jnp.float32(-5.7), jnp.float32(-0.3), fc)
+    assert (float(m2["log_lo"]), float(m2["log_hi"])) == pytest.approx(
+        (0.75 * -7.7 + 0.25 * -5.7, 0.75 * -2.3 + 0.25 * -0.3), abs=1e-5)
+    # f over the batch that set the bounds spans the range: 5% at noise_min, 5% at noise_max
+    f = np.asarray(foresight.noise_scale(jnp.asarray(s1)[..., None], fc, m1))
+    assert np.mean(f <= fc.noise_min + 1e-6) == pytest.approx(0.05, abs=0.011)
+    assert np.mean(f >= fc.noise_max - 1e-6) == pytest.approx(0.05, abs=0.011)
+
+
+def test_f_map_config_errors():
+    with pytest.raises(ValueError, match="f_map"):
+        foresight.ForesightConfig(f_map="calibrated")
     with pytest.raises(ValueError, match="lo_pct"):
-        foresight.calibrate([1.0, 2.0], 90, 10)
+        foresight.ForesightConfig(lo_pct=95.0, hi_pct=5.0)
+    with pytest.raises(ValueError, match="momentum"):
+        foresight.ForesightConfig(map_momentum=0.0)
 
 
 def test_unperturbed_candidate_and_parts():
@@ -181,7 +220,7 @@ def test_unperturbed_candidate_and_parts():
     assert float(jnp.abs(z["h"][0]).max()) == 0.0 and float(jnp.abs(z["h"][1:]).min()) > 0.0
     # with a single candidate that is the unperturbed one, refine is the identity
     out, aux = foresight.refine(_cell_fn(cfg), params, state, x, var, key,
-                                foresight.ForesightConfig(n=1, include_unperturbed=True))
+                                foresight.ForesightConfig(n=1, include_unperturbed=True), FMAP)
     jax.tree_util.tree_map(np.testing.assert_array_equal, out, state)
     assert aux["cand_var"].shape == (3, 1)
 
@@ -197,7 +236,7 @@ def test_gradient_flows_through_chosen_candidate():
 
     g, chosen = jax.grad(loss, has_aux=True)(params)
     z = foresight.unit_noise(key, state, fc.n, fc.parts)
-    std = foresight.noise_std(var, fc)
+    std = foresight.noise_std(var, fc, params["fmap"])
     fixed = jax.tree_util.tree_map(
         lambda s, a: s + std[:, None] * a[chosen, jnp.arange(2)], state, z)
 

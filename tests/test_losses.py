@@ -4,6 +4,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from jax import enable_x64
 
 from fsrnn_jax import losses
@@ -37,6 +38,30 @@ def test_gaussian_nll_matches_formula_and_gradient():
                     return losses.gaussian_nll(y64, *args)
                 fd = (f(arr + d) - f(arr - d)) / (2 * eps)
                 np.testing.assert_allclose(float(fd), float(g[idx]), rtol=1e-6, atol=1e-12)
+
+
+def test_beta_nll_weights_each_element_by_its_variance():
+    """beta-NLL: loss = mean(stop_gradient(v)^beta * nll). The mean's gradient is
+    v^beta (mu - y) / v / n (beta = 1: the MSE's (mu - y) / n, whatever v); the variance's
+    gradient still vanishes at v = (y - mu)^2, so the optimum is the plain NLL's."""
+    rng = np.random.default_rng(3)
+    y, mu = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))
+    v = rng.uniform(1e-2, 2.0, size=(4, 3))
+    n = y.size
+    with enable_x64():
+        y64, mu64, v64 = (jnp.asarray(a, jnp.float64) for a in (y, mu, v))
+        for beta in (0.0, 0.5, 1.0):
+            g_mu, g_v = jax.grad(losses.gaussian_nll, argnums=(1, 2))(y64, mu64, v64, beta)
+            np.testing.assert_allclose(g_mu, v ** beta * (mu - y) / v / n, rtol=1e-10)
+            at_opt = jax.grad(losses.gaussian_nll, argnums=2)(y64, mu64, (y64 - mu64) ** 2,
+                                                             beta)
+            np.testing.assert_allclose(at_opt, 0.0, atol=1e-10)
+        np.testing.assert_allclose(jax.grad(losses.gaussian_nll, argnums=1)(y64, mu64, v64, 1.0),
+                                   (mu - y) / n, rtol=1e-10)
+        # the value is the NLL weighted by v^beta
+        w = float(losses.gaussian_nll(y64, mu64, v64, 0.5))
+        ref = np.mean(np.sqrt(v) * (0.5 * np.log(2 * np.pi * v) + (y - mu) ** 2 / (2 * v)))
+        assert w == pytest.approx(ref, rel=1e-12)
 
 
 def test_srnn_learns_time_varying_variance():

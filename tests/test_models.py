@@ -21,7 +21,7 @@ def _cfg(model, cell="lstm"):
 def test_step_shapes_dtypes_purity(model, cell):
     cfg = _cfg(model, cell)
     params = models.init_params(jax.random.PRNGKey(0), cfg)
-    carry = models.init_carry(cfg, (4,))
+    carry = models.init_carry(cfg, (4,), params)
     x = jnp.linspace(-0.5, 0.5, 20, dtype=jnp.float32).reshape(4, 5)
     step = jax.jit(models.model_step, static_argnames="cfg")
     key = jax.random.PRNGKey(1)
@@ -42,7 +42,7 @@ def test_step_shapes_dtypes_purity(model, cell):
     else:
         np.testing.assert_array_equal(m_other, mean)
     # unbatched call works too
-    c0, m0, _, _ = models.model_step(params, cfg, models.init_carry(cfg), x[0], key)
+    c0, m0, _, _ = models.model_step(params, cfg, models.init_carry(cfg, (), params), x[0], key)
     assert m0.shape == (5,)
 
 
@@ -75,7 +75,8 @@ def test_aux_records_the_state_fed_to_the_cell(model, cell):
     assert moved > 0.0
     if model == "fsrnn":
         cell_fn = lambda p, s, inp: models.cell(p, cfg, s, inp)  # noqa: E731
-        found = foresight.search(cell_fn, params, state, x, var, key, cfg.foresight)
+        found = foresight.search(cell_fn, params, state, x, var, key, cfg.foresight,
+                                 params["fmap"])
         chosen = foresight.apply_choice(state, found["noise"], found["chosen"],
                                         found["noise_std"])
         np.testing.assert_array_equal(aux["chosen"], found["chosen"])
@@ -128,3 +129,22 @@ def test_cae_shapes_and_learning(size):
     assert f.shape == (4, 16, 4) and f.dtype == jnp.float32 and float(jnp.abs(f).max()) <= 1.0
     rec = cae.decode(params, cfg, f)
     assert rec.shape == (4, 16, size, size, 3)
+
+
+@pytest.mark.parametrize("cell", models.CELLS)
+def test_the_first_step_reads_the_prior_variance(cell):
+    """Before any prediction the carry holds the variance the heads give at the zero state:
+    softplus(b_v) + var_floor per output (W_v h = 0 at h = 0), not the rnn's constant 1
+    (which put the first step's noise scale at its maximum)."""
+    cfg = _cfg("fsrnn", cell)
+    params = models.init_params(jax.random.PRNGKey(3), cfg)
+    heads = [params["head"]] if cell == "lstm" else [params["joint_head"], params["image_head"]]
+    want = np.concatenate([np.log1p(np.exp(np.asarray(h["bv"], np.float64))) for h in heads])
+    want += cfg.var_floor
+    v0 = models.initial_var(params, cfg, (3,))
+    np.testing.assert_allclose(v0, np.broadcast_to(want, (3, 5)), rtol=1e-6)
+    np.testing.assert_allclose(models.init_carry(cfg, (3,), params)["var"], v0)
+    np.testing.assert_array_equal(models.init_carry(cfg, (3,))["var"], cfg.const_var)
+    rnn = _cfg("rnn", cell)
+    np.testing.assert_array_equal(models.initial_var(models.init_params(
+        jax.random.PRNGKey(3), rnn), rnn), rnn.const_var)

@@ -1,4 +1,5 @@
 """Run directories: resume equals an uninterrupted run, NaN stop, bad-config errors, restore."""
+import dataclasses
 import gc
 import json
 import os
@@ -65,7 +66,7 @@ def test_resume_equals_uninterrupted_run(tmp_path, data):
     images, joints, _ = data
     x = api.make_input(run, images[:, 0], joints[:, 0])
     assert x.shape == (N, J + CAE.feature_dim) and float(abs(x).max()) <= 1.0
-    carry = models.init_carry(run.model_cfg, (N,))
+    carry = models.init_carry(run.model_cfg, (N,), full.params)
     carry, mean, var, aux = models.model_step(full.params, run.model_cfg, carry, x,
                                          jax.random.PRNGKey(0))
     q = api.joint_targets(run, mean)
@@ -149,3 +150,57 @@ def test_cli_end_to_end(tmp_path, data, capsys):
     assert err.startswith("error:") and "\n" not in err and "model.hidden" in err
     with pytest.raises(SystemExit):
         main(["--data", "x", "--model", "lstm9", "--out", str(tmp_path / "r2")])
+
+
+def test_running_noise_map_is_training_state_restored_bit_identical(tmp_path, data):
+    """The foresight's running map is computed from the training batches alone (the EMA of
+    the logged per-batch percentile bounds, one batch an epoch here), saved with the
+    checkpoint and restored bit-identical; evaluating does not move it."""
+    run = _run(tmp_path / "r", data, 5)
+    fc = MODEL.foresight
+    hist = checkpoint.read_jsonl(tmp_path / "r" / "metrics.jsonl")
+    lo, hi = hist[0]["map_lo"], hist[0]["map_hi"]
+    for h in hist[1:]:
+        lo = (1 - fc.map_momentum) * lo + fc.map_momentum * h["map_lo"]
+        hi = (1 - fc.map_momentum) * hi + fc.map_momentum * h["map_hi"]
+    fmap = run.params["fmap"]
+    assert (float(fmap["log_lo"]), float(fmap["log_hi"])) == pytest.approx((lo, hi), abs=1e-5)
+    assert float(fmap["batches"]) == 5 and float(fmap["log_lo"]) < float(fmap["log_hi"])
+    restored = api.restore(str(tmp_path / "r"), 5)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, restored["fmap"], fmap)
+    x = np.zeros((2, TT, J + CAE.feature_dim), np.float32)
+    train_lib.predict(restored, MODEL, x, "closed")
+    jax.tree_util.tree_map(np.testing.assert_array_equal, restored["fmap"], fmap)
+    # the epoch-0 checkpoint holds the map before any batch: the fixed map's bounds
+    jax.tree_util.tree_map(np.testing.assert_allclose, api.restore(str(tmp_path / "r"), 0)[
+        "fmap"], foresight.init_map(fc))
+
+
+def test_f_spans_its_range_where_the_fixed_map_is_pinned():
+    """A stochastic model of data whose noise std moves from 0.03 to 0.23 mid-sequence (as in
+    test_losses, where the srnn learns that std): a fixed map whose bounds lie above the
+    model's variance scale (var_lo 0.1) gives noise_min on every step; the model's own running
+    range covers most of [noise_min, noise_max], high where the data are noisy."""
+    rng = np.random.default_rng(1)
+    N, T = 64, 30
+    t = np.arange(T)
+    sigma = 0.03 + 0.2 * np.exp(-(((t - T / 2) / (T / 8)) ** 2))
+    x = np.zeros((N, T, 2), np.float32)
+    x[..., 0] = -0.8 + 1.6 * t / (T - 1)
+    x[..., 1] = 0.4 * np.sin(2 * np.pi * t / T) + sigma * rng.normal(size=(N, T))
+    res = train_lib.fit(x, model="srnn", epochs=400, seed=0, hidden=24,
+                        tcfg=train_lib.TrainConfig(lr=1e-2, teacher_forcing=1.0,
+                                                   input_noise_std=0.0))
+    _, var, _ = train_lib.predict(res.params, res.cfg, x, mode="open")
+    var = np.asarray(var)[:, :-1]                         # o_t^var of steps 1 .. T-1
+    fc = res.cfg.foresight
+    f = np.asarray(foresight.noise_scale(var, fc, res.params["fmap"]))
+    fixed = np.asarray(foresight.noise_scale(var, dataclasses.replace(
+        fc, f_map="fixed", var_lo=0.1, var_hi=1.0)))
+    assert fixed.max() == pytest.approx(fc.noise_min)
+    p5, p95 = np.percentile(f, [5, 95])
+    assert (p95 - p5) / (fc.noise_max - fc.noise_min) > 0.8, (p5, p95)
+    # high where the data are noisy (steps predicting the middle), low on the quiet flanks
+    step = t[1:]
+    mid, flank = np.abs(step - T / 2) <= 2, (step >= 5) & (np.abs(step - T / 2) >= 9)
+    assert f[:, mid].mean() > f[:, flank].mean() + 0.06
