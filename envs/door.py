@@ -13,7 +13,11 @@ Modelling choices (see also envs/assets/door.xml):
   meets a lock or a limit and the arm is really stopped.
 * Grasp. A connect equality between the gripper's `grip` site and the door's `handle` site,
   switched on per control step by a rule on measured state (no teleporting):
-  grasped' = finger_closed and (grasped or |grip - handle| < grasp_radius).
+  grasped' = closed' and (grasped or (closing and |grip - handle| < grasp_radius)), with
+  closed = finger opening < finger_closed and closing = closed' and not closed (the gripper
+  closed during this control step). A grasp engages only when the gripper closes at the
+  handle: a gripper that arrives closed does not grasp, so a failed try costs a re-opening,
+  as on a real gripper (`grasp_on_close=False`: the older rule, closed and near).
 * Door placement. The door frame is a mocap body, so its position lives in `data.mocap_pos`
   (per-world state, not model): reset draws it from the key, and MuJoCo C reproduces a world by
   copying `mocap_pos`. MJX 3.17's kinematics places a mocap body itself but computes its
@@ -68,6 +72,9 @@ class DoorConfig:
     start_pose: tuple[float, ...] = (0.0, 0.9, -1.9, 1.0, 0.04)  # yaw, sh, el, wr, finger
     grasp_radius: float = 0.03  # grip-to-handle distance that allows a grasp
     finger_closed: float = 0.01  # finger opening below which the gripper counts as closed
+    # the grasp engages only as the gripper closes (module docstring); configs saved before
+    # the field existed grasped with any closed gripper near the handle
+    grasp_on_close: bool = dataclasses.field(default=True, metadata={"absent": False})
     success_opening: float = 0.5  # fraction of the free joint's travel
     render: bool = True  # False skips the camera (obs image is zeros)
     physics: PhysicsConfig = PhysicsConfig()
@@ -99,6 +106,9 @@ class DoorConfig:
         def tup(kv):
             return {k: tuple(v) if isinstance(v, list) else v for k, v in kv.items()}
         d = dict(d)
+        for f in dataclasses.fields(cls):  # fields added since: their behaviour from before
+            if "absent" in f.metadata and f.name not in d:
+                d[f.name] = f.metadata["absent"]
         physics = dict(d.pop("physics", {}))
         for name in (f.name for f in dataclasses.fields(PhysicsConfig)):
             if name in d:
@@ -251,11 +261,17 @@ class DoorEnv:
         q = data.qpos[jnp.asarray(self.door_qadr)[door_type]]
         return jnp.clip(q / jnp.asarray(self.door_travel)[door_type], 0.0, 1.0)
 
-    def grasp_rule(self, data: mjx.Data, grasped: jax.Array) -> jax.Array:
-        """Next grasp flag [] from measured state (data needs current site positions)."""
-        closed = data.qpos[self.arm_qadr[-1]] < self.config.finger_closed
-        gap = jnp.linalg.norm(data.site_xpos[self.grip_site] - data.site_xpos[self.handle_site])
-        return closed & (grasped | (gap < self.config.grasp_radius))
+    def grasp_rule(self, data: mjx.Data, grasped: jax.Array, was_closed: jax.Array
+                   ) -> jax.Array:
+        """Next grasp flag [] from measured state (data needs current site positions);
+        ``was_closed`` []: the gripper was closed before this control step."""
+        cfg = self.config
+        closed = data.qpos[self.arm_qadr[-1]] < cfg.finger_closed
+        near = jnp.linalg.norm(data.site_xpos[self.grip_site]
+                               - data.site_xpos[self.handle_site]) < cfg.grasp_radius
+        if cfg.grasp_on_close:
+            near = near & ~was_closed
+        return closed & (grasped | near)
 
     def static_hits(self, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
         """Camera hits on the geoms that stay put within an episode (world and door frame),
@@ -347,6 +363,7 @@ class DoorEnv:
             raise ValueError(f"action must have shape ({self.action_size},) "
                              f"[{', '.join(ARM_JOINTS)}], got {action.shape}")
         m = self.world_model(state.data)
+        was_closed = state.data.qpos[self.arm_qadr[-1]] < self.config.finger_closed
         ctrl = jnp.clip(action.astype(jnp.float32), self._low, self._high)
         data = state.data.replace(ctrl=ctrl)
         phys = self.config.physics
@@ -354,7 +371,7 @@ class DoorEnv:
                                  unroll=phys.substep_unroll)
         # mjx.step leaves kinematics at the pre-integration state; refresh for obs and grasp.
         data = mjx.kinematics(m, data)
-        grasped = self.grasp_rule(data, state.info["grasped"])
+        grasped = self.grasp_rule(data, state.info["grasped"], was_closed)
         data = data.replace(eq_active=data.eq_active.at[self.grasp_id].set(grasped))
 
         idx = state.info["door_type"]

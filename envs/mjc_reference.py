@@ -39,13 +39,16 @@ def step_physics(env: DoorEnv, d: mujoco.MjData, ctrl: np.ndarray) -> None:
 def step_mujoco(env: DoorEnv, d: mujoco.MjData, action: np.ndarray, grasped: bool) -> bool:
     """One control step (in place on ``d``): targets clipped to the control range,
     ``physics.substeps`` x ``mj_step``, then the grasp rule on measured state:
-    grasped' = finger_closed and (grasped or |grip - handle| < grasp_radius).
+    grasped' = closed' and (grasped or (near and not closed before the step)) (with
+    ``grasp_on_close``; otherwise closed' and (grasped or near)).
     Returns the new grasp flag, already applied to ``d.eq_active``."""
     cfg = env.config
+    was_closed = d.qpos[env.arm_qadr[-1]] < cfg.finger_closed
     step_physics(env, d, np.clip(action, env.joint_low, env.joint_high))
     mujoco.mj_kinematics(env.mj_model, d)
     closed = d.qpos[env.arm_qadr[-1]] < cfg.finger_closed
     gap = np.linalg.norm(d.site_xpos[env.grip_site] - d.site_xpos[env.handle_site])
-    grasped = bool(closed and (grasped or gap < cfg.grasp_radius))
+    near = gap < cfg.grasp_radius and not (cfg.grasp_on_close and was_closed)
+    grasped = bool(closed and (grasped or near))
     d.eq_active[env.grasp_id] = grasped
     return grasped

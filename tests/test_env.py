@@ -8,7 +8,7 @@ import pytest
 from conftest_env import c_rollout, cross_replay, expert_demos, small_env
 
 from envs import mjc_reference
-from envs.door import DoorConfig, DoorEnv, door_type_index
+from envs.door import DoorConfig, DoorEnv, door_type_index, rollout_actions
 from envs.physics import PhysicsConfig
 
 
@@ -133,6 +133,30 @@ def test_blocked_door_is_stable_and_stops_the_arm(env):
     assert np.all(err[own] < 0.05), err[own]  # free motion and own door: close to target
     assert np.all(err[~own] > 0.1), err[~own]  # blocked: the arm really is stopped
     assert np.all(rep["grasped"][~own].any(axis=1))  # it was holding the handle
+
+
+@pytest.mark.parametrize("on_close", [True, False])
+def test_a_closed_gripper_that_arrives_does_not_grasp(env, on_close):
+    """A push demo with the gripper closed from the start: it reaches the handle closed. The
+    grasp engages only when the gripper closes within the radius (``grasp_on_close``), so it
+    never grasps; the older rule grasps on arrival. MuJoCo C's rule agrees step by step."""
+    demos = expert_demos()
+    cfg = dataclasses.replace(env.config, grasp_on_close=on_close)
+    world = env if on_close else DoorEnv(cfg)
+    actions = demos["actions"][0].copy()
+    actions[:, -1] = 0.0                                     # finger target: closed throughout
+    key = jnp.asarray(demos["reset_keys"][0])
+    rep = jax.jit(lambda a: rollout_actions(world, key, 0, a))(jnp.asarray(actions))
+    state = world.reset(key, 0)
+    ref = c_rollout(world, demos["reset_keys"][0], 0, actions,
+                    np.asarray(state.data.mocap_pos), np.asarray(state.data.qpos))
+    np.testing.assert_array_equal(np.asarray(rep["grasped"]), ref["grasped"])
+    if on_close:
+        assert not np.asarray(rep["grasped"]).any() and float(rep["success"]) == 0.0
+    else:
+        assert np.asarray(rep["grasped"]).any()
+    # the demo itself (gripper open on arrival, closing at the handle) grasps and opens
+    assert demos["grasped"][0].any() and demos["success"][0] == 1.0
 
 
 def test_replay_is_deterministic(env):
