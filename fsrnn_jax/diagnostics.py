@@ -10,15 +10,25 @@ Index alignment: ``var[t]`` is predicted at step t for observation step ``t + 1`
 *variance of observation step s* is ``var[s - 1]`` (s >= 1; step 0 has no prediction).
 
 - ``variance_split(var [N, T, D], grasp [N], onset [N])``: per group, mean predicted
-  variance of observation steps in three windows (inclusive): approach ``1 .. g-3``, branch
-  ``g-2 .. o+3``, after ``o+5 .. T-1`` (``var[T-1]`` predicts a step past the data and is
-  not used); each demo's window mean, then the mean over demos (demos whose window is empty
-  left out). Also ``branch / approach`` and the mean observation step of the peak.
+  variance of observation steps in three windows (inclusive): approach ``1 + TRANSIENT ..
+  g-3`` (after the start-up transient: the first ``TRANSIENT`` predictions, from the zero
+  state, are the largest of every sequence and not part of the approach), branch ``g-2 ..
+  o+3``, after ``o+5 .. T-1`` (``var[T-1]`` predicts a step past the data and is not used);
+  each demo's window mean, then the mean over demos (demos whose window is empty left out).
+  Also ``branch / approach``, ``branch / after`` and the mean observation step of the peak
+  (after the transient). ``window_means(values [N, T], grasp, onset)`` is the same split of
+  any per-observation-step quantity (e.g. the noise scale ``f``, which at step t reads
+  ``o_t^var``).
 - ``trigger(record)``: closed loop, world state after step t (t in 1 .. T-2) classed
-  blocked / moving by ``fsrnn_jax.analysis.events`` (``blocked_mask``, ``moving_mask``); at
-  that state the model's variance for it is ``var[t]`` and the noise scale it causes is
-  ``noise_std[t + 1]`` (f reads the variance predicted for its own step). Pooled means over
-  all members, episodes and steps of each class, and blocked / moving ratios.
+  stalled / moving / holding by ``fsrnn_jax.analysis.events.step_classes``; at that state the
+  model's variance for it is ``var[t]`` and the noise scale it causes is ``f[t + 1]`` (f reads
+  the variance predicted for its own step). Pooled means over all members, episodes and steps
+  of each class, stalled / moving ratios, and ``stall_rise``: the share of episodes with a
+  stall whose ``f`` rises >= ``RISE`` x within ``RISE_WINDOW`` steps of its onset ``s``
+  (``max f[s+1 .. s+RISE_WINDOW] >= RISE * f[s]``: the f caused by the first stalled states
+  against the one caused by the last state before the stall).
+- ``f_distribution(f, noise_min, noise_max)``: percentiles of the noise scale and the share
+  of its range that its 5th-95th percentiles cover.
 - ``candidate_diversity(search, branch)``: imagined arm displacement of candidate k over the
   horizon ``d_k = mean[k, -1, arm] - x[arm]``; spread at a step = mean over candidates of
   ``|d_k - mean_k d_k|`` (Euclidean, "centroid" spread) and ``max_{k,l} |d_k - d_l|``
@@ -46,9 +56,14 @@ from fsrnn_jax.analysis import events
 
 GROUPS = {"arm": (0, 4), "gripper": (4, 5), "features": (5, None)}
 WINDOWS = ("approach", "branch", "after")
+TRANSIENT = 5       # observation steps 1..5 (0.5 s) are the start-up transient: left out of
+                    # the approach window and of the peak search
+CLASSES = ("stalled", "moving", "holding")
+RISE, RISE_WINDOW = 1.3, 5  # trigger: f rises >= 1.3x within 5 steps of a stall's onset
 
-__all__ = ["GROUPS", "WINDOWS", "group_slice", "variance_split", "trigger",
-           "candidate_diversity", "argmin_share", "closed_loop_behaviour", "describe"]
+__all__ = ["GROUPS", "WINDOWS", "TRANSIENT", "CLASSES", "group_slice", "windows",
+           "window_means", "variance_split", "trigger", "f_distribution",
+           "candidate_diversity", "argmin_share", "closed_loop_behaviour", "describe", "fmt"]
 
 
 def group_slice(name: str, groups: Mapping = GROUPS) -> slice:
@@ -76,63 +91,121 @@ def _need(record: Mapping, keys: Sequence[str]) -> list:
 
 # ----------------------------------------------------------------------------- variance
 
+def windows(T: int, grasp, onset) -> dict[str, np.ndarray]:
+    """The approach / branch / after masks over observation steps: bool ``[N, T]`` each, for
+    ``grasp [N]``, ``onset [N]`` (module docstring)."""
+    s = np.arange(T)[None]
+    gg, oo = np.asarray(grasp)[:, None], np.asarray(onset)[:, None]
+    return {"approach": (s >= 1 + TRANSIENT) & (s <= gg - 3),
+            "branch": (s >= 1) & (s >= gg - 2) & (s <= oo + 3),
+            "after": (s >= oo + 5) & (s <= T - 1)}
+
+
+def _check_events(N: int, grasp, onset):
+    g, o = np.asarray(grasp), np.asarray(onset)
+    if g.shape != (N,) or o.shape != (N,):
+        raise ValueError(f"need grasp [N={N}] and onset [N={N}], got {g.shape}, {o.shape}")
+    if (g < 0).any() or (o < 0).any():
+        raise ValueError("every demo needs a grasp and an onset step (>= 0)")
+    return g, o
+
+
+def window_means(values, grasp, onset) -> dict:
+    """``values [N, T]`` indexed by observation step (NaN: no value) -> each window's mean
+    (mean over demos of the demo's window mean; None if every demo's window is empty), the
+    ratios ``branch_over_approach``, ``branch_over_after`` and ``peak_step_mean`` (the mean
+    over demos of the step of the largest value after the transient)."""
+    v = np.asarray(values, dtype=float)
+    g, o = _check_events(v.shape[0], grasp, onset)
+    d = {}
+    for w, m in windows(v.shape[1], g, o).items():
+        m = m & ~np.isnan(v)
+        cnt = m.sum(1)
+        per = np.where(cnt > 0, np.where(m, v, 0.0).sum(1) / np.maximum(cnt, 1), np.nan)
+        d[w] = _num(np.nanmean(per)) if (cnt > 0).any() else None
+    d["branch_over_approach"] = _ratio(d["branch"], d["approach"])
+    d["branch_over_after"] = _ratio(d["branch"], d["after"])
+    d["peak_step_mean"] = float(np.mean(1 + TRANSIENT + np.nanargmax(v[:, 1 + TRANSIENT:],
+                                                                     axis=1)))
+    return d
+
+
 def variance_split(var, grasp, onset, groups: Mapping = GROUPS) -> dict:
     """Predicted variance per group at approach / branch / after (see the module docstring).
 
     ``var [N, T, D]`` (open loop on demos), ``grasp [N]``, ``onset [N]`` int steps (>= 0).
-    Returns ``{group: {approach, branch, after, branch_over_approach, peak_step_mean}}`` plus
-    ``grasp_mean``, ``onset_mean`` and ``n_demos``.
+    Returns ``{group: {approach, branch, after, branch_over_approach, branch_over_after,
+    peak_step_mean}}`` plus ``grasp_mean``, ``onset_mean`` and ``n_demos``.
     """
     v = np.asarray(var, dtype=float)
-    g, o = np.asarray(grasp), np.asarray(onset)
-    if v.ndim != 3 or g.shape != (v.shape[0],) or o.shape != (v.shape[0],):
-        raise ValueError(f"need var [N, T, D], grasp [N], onset [N]; got {v.shape}, "
-                         f"{g.shape}, {o.shape}")
-    if (g < 0).any() or (o < 0).any():
-        raise ValueError("every demo needs a grasp and an onset step (>= 0)")
-    N, T, _ = v.shape
-    s = np.arange(T)[None]
-    gg, oo = g[:, None], o[:, None]
-    win = {"approach": (s >= 1) & (s <= gg - 3), "branch": (s >= 1) & (s >= gg - 2) &
-           (s <= oo + 3), "after": (s >= oo + 5) & (s <= T - 1)}
+    if v.ndim != 3:
+        raise ValueError(f"need var [N, T, D], got {v.shape}")
+    g, o = _check_events(v.shape[0], grasp, onset)
+    N = v.shape[0]
     out = {}
     for name in groups:
         gv = v[..., group_slice(name, groups)].mean(-1)                   # [N, T] by var index
         obs = np.concatenate([np.full((N, 1), np.nan), gv[:, :-1]], 1)   # [N, T] by obs step
-        d = {}
-        for w, m in win.items():
-            cnt = m.sum(1)
-            per = np.where(cnt > 0, np.where(m, obs, 0.0).sum(1) / np.maximum(cnt, 1), np.nan)
-            d[w] = _num(np.nanmean(per)) if (cnt > 0).any() else None
-        d["branch_over_approach"] = _ratio(d["branch"], d["approach"])
-        d["peak_step_mean"] = float(np.mean(1 + np.argmax(obs[:, 1:], axis=1)))
-        out[name] = d
+        out[name] = window_means(obs, g, o)
     out.update(grasp_mean=float(g.mean()), onset_mean=float(o.mean()), n_demos=int(N))
     return out
 
 
-def trigger(record: Mapping, groups: Mapping = GROUPS) -> dict:
-    """The noise scale f and the predicted variance on blocked vs moving steps, closed loop.
+def _rises(f, onset) -> np.ndarray:
+    """Per episode with a stall (``onset >= 1``): whether ``max f[s+1..s+RISE_WINDOW] >= RISE *
+    f[s]`` (``f [..., T]``, ``onset [...]``). Returns bool ``[M]`` over those episodes."""
+    f = np.asarray(f, dtype=float).reshape(-1, f.shape[-1])
+    s = np.asarray(onset).reshape(-1)
+    T = f.shape[-1]
+    out = []
+    for i in np.flatnonzero((s >= 1) & (s + 1 < T)):
+        after = f[i, s[i] + 1:min(s[i] + 1 + RISE_WINDOW, T)]
+        out.append(bool(after.max() >= RISE * f[i, s[i]]))
+    return np.array(out, bool)
 
-    ``record``: grasped, opening, noise_std ``[G, B, T]``, var ``[G, B, T, D]``. Returns
-    ``{"f": {blocked, moving, blocked_over_moving}, "var": {group: {...same}}, "n_blocked",
-    "n_moving"}``; a mean over no steps is None.
+
+def trigger(record: Mapping, groups: Mapping = GROUPS) -> dict:
+    """The noise scale f and the predicted variance on stalled / moving / holding steps,
+    closed loop.
+
+    ``record``: grasped, opening, success (per step, latched), f ``[G, B, T]`` (the noise
+    scale the foresight used), var ``[G, B, T, D]``. Returns ``{"f": {stalled, moving,
+    holding, stalled_over_moving}, "var": {group: {...same}}, "n_stalled", "n_moving",
+    "n_holding", "stall_rise", "stalled_episodes"}``; a mean over no steps is None.
     """
-    grasped, opening, f, var = _need(record, ("grasped", "opening", "noise_std", "var"))
+    grasped, opening, success, f, var = _need(record, ("grasped", "opening", "success", "f",
+                                                       "var"))
     T = grasped.shape[-1]
     keep = (np.arange(T) >= 1) & (np.arange(T) <= T - 2)
-    blocked = events.blocked_mask(grasped, opening) & keep
-    moving = events.moving_mask(opening) & keep
+    cls = {k: m & keep for k, m in events.step_classes(grasped, opening, success).items()}
     f_next = np.concatenate([f[..., 1:], np.full(f.shape[:-1] + (1,), np.nan)], -1)
 
     def split(x):
-        b = _num(x[blocked].mean()) if blocked.any() else None
-        m = _num(x[moving].mean()) if moving.any() else None
-        return {"blocked": b, "moving": m, "blocked_over_moving": _ratio(b, m)}
+        d = {k: (_num(x[m].mean()) if m.any() else None) for k, m in cls.items()}
+        d["stalled_over_moving"] = _ratio(d["stalled"], d["moving"])
+        return d
 
+    rises = _rises(f, events.stall_onsets(grasped, opening, success))
     return {"f": split(f_next.astype(float)),
             "var": {n: split(var[..., group_slice(n, groups)].mean(-1)) for n in groups},
-            "n_blocked": int(blocked.sum()), "n_moving": int(moving.sum())}
+            **{f"n_{k}": int(m.sum()) for k, m in cls.items()},
+            "stall_rise": float(rises.mean()) if rises.size else None,
+            "stalled_episodes": int(rises.size)}
+
+
+def f_distribution(f, noise_min: float, noise_max: float, mask=None) -> dict:
+    """Percentiles (5, 25, 50, 75, 95) of the noise scale ``f [...]`` (over ``mask`` if
+    given) and ``coverage`` = (p95 - p5) / (noise_max - noise_min): the share of the map's
+    range that the middle 90% of steps span."""
+    x = np.asarray(f, dtype=float)
+    x = x[np.asarray(mask, bool)] if mask is not None else x.reshape(-1)
+    x = x[~np.isnan(x)]
+    if x.size == 0:
+        return {"percentiles": None, "coverage": None, "steps": 0}
+    p = np.percentile(x, [5, 25, 50, 75, 95])
+    return {"percentiles": {str(q): float(v) for q, v in zip((5, 25, 50, 75, 95), p,
+                                                            strict=True)},
+            "coverage": _ratio(p[4] - p[0], noise_max - noise_min), "steps": int(x.size)}
 
 
 # ----------------------------------------------------------------------------- foresight
@@ -254,57 +327,79 @@ def closed_loop_behaviour(record: Mapping, door_names: Sequence[str]) -> dict:
 
 # ----------------------------------------------------------------------------- text
 
-def _p(x, fmt=".2g") -> str:
-    return "n/a" if x is None else format(x, fmt)
+def fmt(x, spec=".2g") -> str:
+    """``x`` formatted with ``spec``, or ``n/a`` for an undefined number (None)."""
+    return "n/a" if x is None else format(x, spec)
 
 
 def _variance_split_text(d: Mapping) -> str:
     return "; ".join(
-        f"{n} variance {_p(d[n]['approach'])} approach, {_p(d[n]['branch'])} branch, "
-        f"{_p(d[n]['after'])} after (branch/approach {_p(d[n]['branch_over_approach'], '.3g')}, "
-        f"peak at step {d[n]['peak_step_mean']:.1f})" for n in d if isinstance(d[n], Mapping)
+        f"{n} variance {fmt(d[n]['approach'])} approach, {fmt(d[n]['branch'])} branch, "
+        f"{fmt(d[n]['after'])} after (branch/approach {fmt(d[n]['branch_over_approach'], '.3g')}, "
+        f"branch/after {fmt(d[n]['branch_over_after'], '.3g')}, peak at step "
+        f"{d[n]['peak_step_mean']:.1f})" for n in d if isinstance(d[n], Mapping)
     ) + f"; grasp at {d['grasp_mean']:.1f}, onset at {d['onset_mean']:.1f} (mean of " \
-        f"{d['n_demos']} demos)"
+        f"{d['n_demos']} demos; approach after a {TRANSIENT}-step start-up transient)"
 
 
 def _trigger_text(d: Mapping) -> str:
     f = d["f"]
-    return (f"f {_p(f['blocked'], '.3f')} blocked vs {_p(f['moving'], '.3f')} moving (ratio "
-            f"{_p(f['blocked_over_moving'], '.3g')}); " + "; ".join(
-                f"{n} variance {_p(v['blocked'])} vs {_p(v['moving'])} (ratio "
-                f"{_p(v['blocked_over_moving'], '.3g')})" for n, v in d["var"].items())
-            + f" over {d['n_blocked']} blocked and {d['n_moving']} moving steps")
+    rise = ("n/a" if d["stall_rise"] is None else f"{d['stall_rise']:.0%}")
+    return (f"f {fmt(f['stalled'], '.3f')} stalled vs {fmt(f['moving'], '.3f')} moving (ratio "
+            f"{fmt(f['stalled_over_moving'], '.3g')}), {fmt(f['holding'], '.3f')} holding; "
+            + "; ".join(f"{n} variance {fmt(v['stalled'])} stalled vs {fmt(v['moving'])} moving "
+                        f"(ratio {fmt(v['stalled_over_moving'], '.3g')})"
+                        for n, v in d["var"].items())
+            + f" over {d['n_stalled']} stalled, {d['n_moving']} moving and {d['n_holding']} "
+              f"holding steps; f rises >= {RISE:g}x within {RISE_WINDOW} steps of the stall in "
+              f"{rise} of {d['stalled_episodes']} stalled episodes")
+
+
+def _f_text(d: Mapping) -> str:
+    def one(k):
+        x = d[k]
+        if x["percentiles"] is None:
+            return f"{k}: no steps"
+        p = x["percentiles"]
+        return (f"{k} 5/50/95th percentiles {p['5']:.3f} / {p['50']:.3f} / {p['95']:.3f} "
+                f"(covers {fmt(x['coverage'], '.0%')} of the range)")
+    wm = d.get("windows")
+    tail = "" if not wm else (
+        f"; on the demos by phase: approach {fmt(wm['approach'], '.3f')}, branch "
+        f"{fmt(wm['branch'], '.3f')}, after {fmt(wm['after'], '.3f')}")
+    return "; ".join(one(k) for k in ("demos", "closed_loop") if k in d) + tail
 
 
 def _diversity_text(d: Mapping) -> str:
     def one(k):
         c = d[k]
         tail = "" if "branch" not in c else (
-            f", branch {_p(c['branch'])} vs other {_p(c['other'])} "
-            f"(x{_p(c['branch_over_other'], '.3g')})")
-        return f"{k} spread {_p(c['all'])}{tail}"
+            f", branch {fmt(c['branch'])} vs other {fmt(c['other'])} "
+            f"(x{fmt(c['branch_over_other'], '.3g')})")
+        return f"{k} spread {fmt(c['all'])}{tail}"
     return (f"{d['n_candidates']} candidates, horizon {d['horizon']}: {one('centroid')}; "
             f"{one('max_pairwise')}")
 
 
 def _share_text(d: Mapping) -> str:
     return ("share of the candidates' statistic variance: " + ", ".join(
-        f"{n} {_p(v, '.0%')}" for n, v in d["variance"].items()) + "; of its range: " +
-        ", ".join(f"{n} {_p(v, '.0%')}" for n, v in d["range"].items())
+        f"{n} {fmt(v, '.0%')}" for n, v in d["variance"].items()) + "; of its range: " +
+        ", ".join(f"{n} {fmt(v, '.0%')}" for n, v in d["range"].items())
         + f" ({d['steps_with_spread']} of {d['steps']} steps with a spread)")
 
 
 def _behaviour_text(d: Mapping) -> str:
     per = ", ".join(f"{n} {v['success']:.0%} (grasp {v['grasped']:.0%}, given grasp "
-                    f"{_p(v['success_given_grasp'], '.0%')})" for n, v in d["per_type"].items())
+                    f"{fmt(v['success_given_grasp'], '.0%')})" for n, v in d["per_type"].items())
     return (f"success {d['success']:.0%}, grasped {d['grasped']:.0%}, success given a grasp "
-            f"{_p(d['success_given_grasp'], '.0%')}, door moved {d['door_moved']:.0%} ({per});"
-            f" of the failures {_p(d['failures_never_grasped'], '.0%')} never grasped, "
-            f"{_p(d['failures_grasped_not_opened'], '.0%')} grasped but not opened; "
+            f"{fmt(d['success_given_grasp'], '.0%')}, door moved {d['door_moved']:.0%} ({per});"
+            f" of the failures {fmt(d['failures_never_grasped'], '.0%')} never grasped, "
+            f"{fmt(d['failures_grasped_not_opened'], '.0%')} grasped but not opened; "
             f"{d['recoveries']} recoveries")
 
 
 _TEXT = {"variance_split": _variance_split_text, "trigger": _trigger_text,
+         "f_distribution": _f_text,
          "candidate_diversity": _diversity_text, "argmin_share": _share_text,
          "closed_loop_behaviour": _behaviour_text}
 

@@ -13,6 +13,8 @@ the user's backend, and the helpers are safe in scripts, tests and headless mach
   seeds, with the two-level (hierarchical) bootstrap band; per-set means as thin lines.
 - ``plot_effects``: forest plot of paired differences with their intervals (0 marked).
 - ``plot_loglog``: log-log panels side by side, one line per name (benchmark scaling).
+- ``plot_noise_scale``: the foresight's noise scale f along episodes aligned at an event,
+  mean and 5th-95th percentile band per group, and the distribution of its values.
 
 Grids of frames (camera images, episodes) are ``fsrnn_jax.video.contact_sheet``.
 
@@ -44,6 +46,7 @@ __all__ = [
     "plot_success_vs_epoch_pooled",
     "plot_effects",
     "plot_loglog",
+    "plot_noise_scale",
     "mean_ci",
     "wilson_interval",
     "t_quantile",
@@ -396,4 +399,62 @@ def plot_loglog(
         ax.legend(fontsize=7, loc="best")
     if title:
         fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def plot_noise_scale(panels: Mapping[str, Mapping[str, tuple]], f_range: tuple[float, float],
+                     path: PathLike, title: str | None = None) -> str:
+    """The noise scale f along episodes, one panel per entry of ``panels``, and a histogram.
+
+    ``panels[panel][group] = (f [M, T], align [M])``: f per episode and step, and the step each
+    episode is aligned at (e.g. its grasp; episodes with ``align < 0`` are left out). Each
+    group's line is the mean over episodes at each step relative to ``align``, its band the
+    5th-95th percentiles (steps with fewer than 3 episodes are not drawn). The last panel is
+    the histogram of every group's f values; ``f_range`` = (noise_min, noise_max) is marked.
+    """
+    fig = _new_figure((4.2 * (len(panels) + 1), 3.6))
+    names = [g for groups in panels.values() for g in groups]
+    cmap = _color_map(dict.fromkeys(names))
+    hist = fig.add_subplot(1, len(panels) + 1, len(panels) + 1)
+    bins = np.linspace(f_range[0], f_range[1], 21)
+    for i, (pname, groups) in enumerate(panels.items()):
+        ax = fig.add_subplot(1, len(panels) + 1, i + 1)
+        for g, (f, align) in groups.items():
+            f, align = np.asarray(f, float), np.asarray(align)
+            keep = align >= 0
+            f, align = f[keep], align[keep]
+            if not f.size:
+                continue
+            T = f.shape[1]
+            rel = np.arange(T)[None] - align[:, None]
+            lo_r, hi_r = int(rel.min()), int(rel.max())
+            xs, mean, lo, hi = [], [], [], []
+            for r in range(lo_r, hi_r + 1):
+                vals = f[rel == r]
+                if vals.size >= 3:
+                    xs.append(r)
+                    mean.append(vals.mean())
+                    p5, p95 = np.percentile(vals, [5, 95])
+                    lo.append(p5)
+                    hi.append(p95)
+            ax.plot(xs, mean, color=cmap[g], lw=1.6, label=f"{g} ({f.shape[0]})")
+            ax.fill_between(xs, lo, hi, color=cmap[g], alpha=0.18, lw=0)
+            hist.hist(f.ravel(), bins=bins, color=cmap[g], alpha=0.45, density=True,
+                      label=f"{pname}: {g}")
+        ax.axvline(0, color="k", lw=0.6, ls=":")
+        for v in f_range:
+            ax.axhline(v, color="0.6", lw=0.6, ls="--")
+        ax.set_xlabel("control step relative to the alignment event")
+        ax.set_ylabel("noise scale f")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+        _set_title(ax, pname, 9)
+    hist.set_xlabel("noise scale f")
+    hist.set_ylabel("density")
+    if hist.get_legend_handles_labels()[0]:
+        hist.legend(fontsize=6)
+    _set_title(hist, "distribution of f", 9)
+    if title:
+        fig.suptitle(textwrap.fill(title, 120), fontsize=9)
     return _save(fig, path)

@@ -39,6 +39,9 @@ EFFECTS = (
     ("fsrnn - rnn", "fsrnn", "rnn"),
     ("horizon: fsrnn - fsrnn T=1", "fsrnn", "fsrnn T=1"),
     ("arm-only statistic: fsrnn arm-only - fsrnn", "fsrnn arm-only statistic", "fsrnn"),
+    # the noise scaled by the uncertainty against the same mean noise, unscaled
+    ("uncertainty scaling: fsrnn n=1 - noise_rnn matched", "fsrnn n=1", "noise_rnn matched"),
+    ("noise map: fsrnn - fsrnn fixed map", "fsrnn", "fsrnn fixed map"),
     ("foresight at evaluation only: srnn + foresight - srnn",
      "srnn + foresight at evaluation", "srnn"),
     # the same foresight at evaluation, with and without it in training
@@ -85,10 +88,11 @@ def final_members(res: Mapping, model: str, dist: str) -> np.ndarray | None:
 
 
 def pooled(values: np.ndarray | None) -> dict | None:
-    """Pooled mean of ``[D, S]`` with its two-level bootstrap interval and per-set means."""
+    """Pooled mean of ``[D, S]`` with its primary interval (t over the set means), the
+    two-level bootstrap's beside it and the per-set means."""
     if values is None:
         return None
-    out = stats.hierarchical_bootstrap(values, N_BOOT, BOOT_SEED)
+    out = stats.pooled_interval(values, N_BOOT, BOOT_SEED)
     out["per_set"] = [float(v) for v in values.mean(1)]
     return out
 
@@ -160,10 +164,8 @@ def finalize(res: dict) -> dict:
                                           mean(tr, "noise_rnn"), early.get("fsrnn")),
         "claim2": verdicts.verdict_claim2({m: {d: mean(tr, m, d) for d in doors}
                                            for m in ("rnn", "noise_rnn", "fsrnn") if m in tr}),
-        "claim3": verdicts.verdict_claim3(
-            att.get("fsrnn", {}).get("multi"), att.get("fsrnn", {}).get("correct"),
-            att.get("fsrnn", {}).get("episodes", 0), att.get("fsrnn", {}).get("successes", 0),
-            {m: v.get("multi") for m, v in att.items() if m != "fsrnn"}),
+        "claim3": verdicts.verdict_claim3(att.get("fsrnn"),
+                                          {m: v for m, v in att.items() if m != "fsrnn"}),
         "claim4": verdicts.verdict_claim4({m: ly[m]["curve_peak"] for m in ly},
                                           {m: ly[m]["classes"] for m in ly}),
     }
@@ -242,10 +244,13 @@ def success_md(table: Mapping, doors: Sequence[str], epoch_for: Mapping[str, int
 
 
 def effects_md(eff: Mapping) -> str:
-    body = [[k, fmt_interval(v, signed=True), ", ".join(f"{x:+.2f}" for x in v["per_set"])]
-            for k, v in eff.items()]
-    return md_table(["difference (final epoch, all door types)", "pooled [95% interval]",
-                     "per demo set"], body)
+    def boot(v):
+        return ("n/a" if v.get("boot_lo") is None else
+                f"[{v['boot_lo']:+.2f}, {v['boot_hi']:+.2f}]")
+    body = [[k, fmt_interval(v, signed=True), boot(v),
+             ", ".join(f"{x:+.2f}" for x in v["per_set"])] for k, v in eff.items()]
+    return md_table(["difference (final epoch, all door types)", "pooled [95% t interval]",
+                     "two-level bootstrap 95%", "per demo set"], body)
 
 
 def per_set_md(table: Mapping) -> str:
@@ -255,14 +260,50 @@ def per_set_md(table: Mapping) -> str:
     return md_table(["model"] + [f"set {d}" for d in range(n)], body)
 
 
+# the headline effects compared with a previous version of the study (``previous_summary``)
+HEADLINE_EFFECTS = ("foresight: fsrnn - srnn", "selection: fsrnn - fsrnn n=1",
+                    "fsrnn - noise_rnn")
+
+
+def previous_summary(old: Mapping, changes: str) -> dict:
+    """What RESULTS.md says of a previous version of the study: ``changes`` (one sentence: what
+    changed since), the old design and its headline effects (random placements) as reported
+    then."""
+    eff = (old.get("effects") or {}).get("random") or {}
+    return {"changes": changes, "date": old.get("date"), "device": old.get("device"),
+            "design": "{} sets x {} seeds".format(old["config"]["demo_sets"],
+                                                   len(old["config"]["seeds"])),
+            "effects": {k: _pick(eff.get(k)) for k in HEADLINE_EFFECTS}}
+
+
+def _pick(c: Mapping | None) -> dict | None:
+    return None if not c else {k: c.get(k) for k in ("mean", "lo", "hi", "n_sets", "n_seeds")}
+
+
+def changes_md(res: Mapping) -> list[str]:
+    """The two sentences on the previous version (none without one)."""
+    prev = res.get("previous")
+    if not prev:
+        return []
+    now = res["effects"]["random"]
+    moved = "; ".join(f"{k} {fmt_interval(prev['effects'].get(k), signed=True)} -> "
+                      f"{fmt_interval(now.get(k), signed=True)}" for k in HEADLINE_EFFECTS)
+    return ["## Changes from the previous version", "",
+            f"{prev['changes']} Headline effects (final epoch, all door types, random "
+            f"placements), then ({prev['design']}, {prev['date']}, two-level bootstrap) -> now "
+            f"(t interval over the sets): {moved}.", ""]
+
+
 POOLING_TEXT = (
     "Every number below is pooled over the G = D x S members (demonstration set, training "
     "seed). A success rate is the mean over members of the member's success rate; brackets "
-    "are 95% two-level bootstrap intervals (resample the D sets with replacement, then the S "
-    "seeds within each drawn set; 10,000 replicates, percentile interval). A difference "
-    "between two variants is paired within each member (same demonstrations, seed and "
-    "episodes) and pooled the same way. Verdict rules are the pre-registered ones (below); "
-    "only the pooling over sets and seeds is new relative to a single-set reproduction.")
+    "are 95% Student-t intervals over the D per-set means (df = D - 1: the demonstration sets "
+    "are the independent units; `fsrnn_jax.stats.set_t_interval`). A difference between two "
+    "variants is paired within each member (same demonstrations, seed and episodes) and pooled "
+    "the same way; beside it, the two-level bootstrap interval (resample the D sets with "
+    "replacement, then the S seeds within each drawn set; 10,000 replicates, percentile "
+    "interval), which undercovers with few sets. Verdict rules are the pre-registered ones "
+    "(below) on the t interval.")
 
 
 COMPILE_TEXT = (
@@ -299,6 +340,7 @@ def write_results_md(path: str, res: Mapping) -> str:
     if res["mode"] != "full":
         L += ["> Reduced-scale run: the numbers below test the pipeline, not the paper. Run the "
               "full mode for the real comparison.", ""]
+    L += changes_md(res)
     L += ["## Verdicts", "", "| claim | verdict | numbers |", "| --- | --- | --- |"]
     for k, v in res["verdicts"].items():
         name = res["claims"].get(k.split(" ")[0], k) + k[len(k.split(" ")[0]):]

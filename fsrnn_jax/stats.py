@@ -22,6 +22,16 @@ replacement from set j (all S**S ordered draws, equally likely). ``bootstrap_dis
 builds ``P_j`` by enumeration and the D-fold sum by convolution (atoms equal within
 1e-9 merged).
 NaN values are refused (a missing run must be dealt with by the caller, not averaged away).
+
+Primary interval of a study's pooled means and paired effects: ``set_t_interval``, the
+Student-t interval over the D per-set means (df = D - 1). The sets are the independent
+units (each its own demonstrations, CAE and evaluation episodes); the seeds within a set only
+sharpen its mean. The percentile bootstrap over few sets is too narrow where the sets' spread
+dominates the seeds' (with D = 4 it covers about 85% at nominal 95% in simulation), while the
+t interval over set means is exact for normal set means and close for the study's sizes
+(``coverage`` simulates both; the tests hold the t interval to >= 93% at the study's
+design). ``paired_difference`` returns the t interval as ``lo``/``hi`` and the bootstrap
+beside it as ``boot_lo``/``boot_hi``.
 """
 from __future__ import annotations
 
@@ -211,12 +221,55 @@ def exact_hierarchical_bootstrap(values, level: float = 0.95) -> dict:
     return _interval(v.mean(), lo, hi, v.shape)
 
 
+def set_t_interval(values, level: float = 0.95) -> dict:
+    """Grand mean of ``values [D, S]`` with the Student-t interval over the D set means
+    (df = D - 1; D = 1: the interval collapses to the mean). Returns ``{"mean", "lo", "hi",
+    "n_sets", "n_seeds"}``."""
+    v = _check_two_level(values)
+    if v.ndim != 2:
+        raise ValueError(f"the set-level t interval takes [sets, seeds], got {v.shape}")
+    mean, lo, hi = mean_ci(v.mean(1), level=level)
+    return _interval(float(v.mean()), float(lo), float(hi), v.shape)
+
+
+def pooled_interval(values, n_boot: int = 10000, seed: int = 0, level: float = 0.95) -> dict:
+    """The primary interval (``set_t_interval``) of ``values [D, S]`` with the two-level
+    bootstrap's beside it (``boot_lo``, ``boot_hi``)."""
+    out = set_t_interval(values, level)
+    b = hierarchical_bootstrap(values, n_boot=n_boot, seed=seed, level=level)
+    return {**out, "boot_lo": b["lo"], "boot_hi": b["hi"]}
+
+
 def paired_difference(a, b, n_boot: int = 10000, seed: int = 0, level: float = 0.95,
                       exact: bool = False) -> dict:
-    """Hierarchical bootstrap of the paired difference ``a - b`` (both ``[D, S, ...]``, paired
-    by (set, seed)); same return as ``hierarchical_bootstrap``."""
+    """The paired difference ``a - b`` (both ``[D, S]``, paired by (set, seed)): grand mean,
+    primary t interval over the set means (``lo``, ``hi``) and the two-level bootstrap
+    interval (``boot_lo``, ``boot_hi``; ``exact`` as in ``hierarchical_bootstrap``)."""
     a = _check_two_level(a, "a")
     b = _check_two_level(b, "b")
     if a.shape != b.shape:
         raise ValueError(f"paired difference needs equal shapes, got {a.shape} and {b.shape}")
-    return hierarchical_bootstrap(a - b, n_boot=n_boot, seed=seed, level=level, exact=exact)
+    d = a - b
+    boot = hierarchical_bootstrap(d, n_boot=n_boot, seed=seed, level=level, exact=exact)
+    return {**set_t_interval(d, level), "boot_lo": boot["lo"], "boot_hi": boot["hi"]}
+
+
+def coverage(n_sets: int, n_seeds: int, set_sd: float, seed_sd: float, n_sims: int = 2000,
+             seed: int = 0, level: float = 0.95, n_boot: int = 0) -> dict:
+    """Simulated coverage of the intervals for a design of ``n_sets`` x ``n_seeds`` members:
+    member value = set effect ``N(0, set_sd^2)`` + member noise ``N(0, seed_sd^2)`` (true mean
+    0). Returns ``{"t": share of t intervals over set means that contain 0, "bootstrap":
+    the same for the two-level bootstrap with ``n_boot`` replicates (None if 0), "sims"}``."""
+    rng = np.random.default_rng(seed)
+    v = (rng.normal(0, set_sd, (n_sims, n_sets, 1))
+         + rng.normal(0, seed_sd, (n_sims, n_sets, n_seeds)))
+    m = v.mean(2)                                                   # [sims, D]
+    q = t_quantile(0.5 + level / 2.0, n_sets - 1)
+    half = q * m.std(1, ddof=1) / math.sqrt(n_sets)
+    t_cov = float(np.mean(np.abs(m.mean(1)) <= half))
+    boot = None
+    if n_boot:
+        hits = [(lambda r: r["lo"] <= 0 <= r["hi"])(hierarchical_bootstrap(
+            x, n_boot=n_boot, seed=i, level=level)) for i, x in enumerate(v)]
+        boot = float(np.mean(hits))
+    return {"t": t_cov, "bootstrap": boot, "sims": int(n_sims)}

@@ -31,7 +31,8 @@ ROW_FIELDS = ("model", "seed", "epoch", "door_type", "episodes", "success", "fin
 EARLY_FRACTION = 0.2     # claim 1: "early" = first evaluated checkpoint at >= 20% of training
 EARLY_SUCCESS = 0.8      # claim 1: the paper's "over 80%"
 OPENS = 0.5              # claim 2: a model "opens" a door type if mean success >= 0.5
-MULTI_FRACTION = 0.5     # claim 3: share of episodes that must visit >= 2 attractors
+SWITCH_FRACTION = 0.5    # claim 3: share of wrong first visits that must switch to the right one
+CLAIM3_BASELINES = ("rnn", "noise_rnn", "srnn")
 EVENT_WINDOW = 3         # claim 4: a peak "at" an event lies within +-3 control steps of it
 
 RULES = {
@@ -50,11 +51,15 @@ RULES = {
         f"anything, is no support)."),
     "claim3": (
         "Attractor of door type d = centroid of the demonstrations' hidden states h (open-loop "
-        "prediction on the demos) of type d from the door-motion onset on. Each online fsrnn "
-        "step after the episode's grasp is labelled with the nearest attractor. (a) >= "
-        f"{MULTI_FRACTION:.0%} of the online episodes (final checkpoint) visit >= 2 attractors; "
-        "(b) in >= 2/3 of the successful episodes the last label is the true door type. "
-        "holds: (a) and (b); partly: exactly one; does not hold: neither."),
+        "prediction on the demos) of type d from the door-motion onset on; the shared region = "
+        "centroid of their states from the grasp to the onset. Each online step after the "
+        "episode's grasp is labelled with the nearest of these (the shared region is no type). "
+        "A switch = a wrong type's label followed later by the true type's. (a) in >= "
+        f"{SWITCH_FRACTION:.0%} of fsrnn's online episodes (final checkpoint) whose first type "
+        "label is wrong the hidden state switches to the true type; (b) in >= 2/3 of fsrnn's "
+        "successful episodes the last label is the true door type; (c) fsrnn's switch rate of "
+        "(a) exceeds that of each of rnn, noise_rnn and srnn (those with a wrong first label). "
+        "holds: all three; partly: one or two; does not hold: none."),
     "claim4": (
         "Largest per-step Lyapunov exponent of the driven map h -> cell(h, x_t) along online "
         "episodes (final checkpoint). Per episode, its peak step (after a burn-in) is "
@@ -120,23 +125,23 @@ def verdict_claim2(final: Mapping[str, Mapping[str, float]]) -> dict:
                         "b_conventional_at_most_two": b, "fsrnn_opens_more": more}}
 
 
-def verdict_claim3(multi_fraction: float | None, final_label_correct: float | None,
-                   n_episodes: int = 0, n_success: int = 0,
-                   others: Mapping[str, float] | None = None) -> dict:
-    """Claim 3 from the share of online fsrnn episodes visiting >= 2 attractors and the share
-    of successful ones ending in the true type's attractor (None: no successful episode)."""
-    if multi_fraction is None or n_episodes == 0:
+def verdict_claim3(fsrnn: Mapping | None, others: Mapping[str, Mapping] | None = None) -> dict:
+    """Claim 3 from ``attractors.summarise_visits`` dicts: fsrnn's and the baselines'
+    (``others``: {model: dict}); no data without fsrnn's episodes."""
+    if not fsrnn or not fsrnn.get("grasped_episodes"):
         return {"verdict": NODATA, "rule": RULES["claim3"]}
-    a = multi_fraction >= MULTI_FRACTION
-    b = final_label_correct is not None and final_label_correct >= 2 / 3
-    return {"verdict": _verdict([a, b]), "rule": RULES["claim3"],
-            "numbers": {"episodes": n_episodes, "successful": n_success,
-                        "visit_ge2_attractors": multi_fraction,
-                        "final_label_correct_in_successes": final_label_correct,
-                        "a": a, "b": b,
-                        # same statistic for the other models (reported, not part of the
-                        # rule: shows whether the property is specific to fsrnn)
-                        "other_models_visit_ge2": dict(others or {})}}
+    rate = fsrnn.get("switch_given_wrong")
+    a = rate is not None and rate >= SWITCH_FRACTION
+    b = fsrnn.get("correct") is not None and fsrnn["correct"] >= 2 / 3
+    base = {m: (others or {}).get(m, {}).get("switch_given_wrong") for m in CLAIM3_BASELINES}
+    known = [v for v in base.values() if v is not None]
+    c = rate is not None and bool(known) and all(rate > v for v in known)
+    return {"verdict": _verdict([a, b, c]), "rule": RULES["claim3"],
+            "numbers": {"grasped_episodes": fsrnn["grasped_episodes"],
+                        "first_wrong_episodes": fsrnn.get("first_wrong_episodes"),
+                        "switch_given_wrong": rate,
+                        "final_label_correct_in_successes": fsrnn.get("correct"),
+                        "baselines_switch_given_wrong": base, "a": a, "b": b, "c": c}}
 
 
 def classify_peak(peak: int, grasp: int | None, onset: int | None,

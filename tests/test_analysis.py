@@ -304,69 +304,107 @@ def test_episode_events_batch_matches_scalar():
             assert b["recovery"][i, j] == e["recovery"]
 
 
-def test_blocked_and_moving_masks_hand_made():
+def _classes(grasped, opening, success):
+    return {k: np.flatnonzero(v).tolist()
+            for k, v in events.step_classes(grasped, opening, success).items()}
+
+
+def test_step_classes_hand_made():
     T = 22
     grasped = np.zeros(T, bool)
     grasped[3:] = True
     opening = np.zeros(T)
     opening[13:16] = [0.05, 0.10, 0.15]   # moving at 13, 14, 15 (increments 0.05)
     opening[16:] = 0.15                   # held again from 16
-    opening[17:] += 5e-4                  # increment 5e-4 at 17: below MOVING_EPS, still blocked
-    opening[20:] -= 0.01                  # closing at 20 (-0.01): neither blocked nor moving
-    # blocked: grasped, >= 3 + 6 = 9, |increment| < 1e-3: 9..12, 16..19 and 21
-    np.testing.assert_array_equal(np.flatnonzero(events.blocked_mask(grasped, opening)),
-                                  [9, 10, 11, 12, 16, 17, 18, 19, 21])
-    np.testing.assert_array_equal(np.flatnonzero(events.moving_mask(opening)), [13, 14, 15])
-    assert not events.blocked_mask(np.zeros(T, bool), np.zeros(T)).any()  # never grasped
+    opening[17:] += 5e-4                  # increment 5e-4 at 17: below MOVING_EPS, still stalled
+    opening[20:] -= 0.01                  # closing at 20 (-0.01): in no class
+    never = np.zeros(T)
+    # stalled: grasped, >= 3 + 6 = 9, |increment| < 1e-3, before success: 9..12, 16..19, 21
+    c = _classes(grasped, opening, never)
+    assert c == {"stalled": [9, 10, 11, 12, 16, 17, 18, 19, 21], "moving": [13, 14, 15],
+                 "holding": []}
+    assert _classes(np.zeros(T, bool), np.zeros(T), never)["stalled"] == []  # never grasped
+    np.testing.assert_array_equal(events.stall_onsets(np.stack([grasped, np.zeros(T, bool)]),
+                                                      np.stack([opening, opening]),
+                                                      np.stack([never, never])), [9, -1])
     np.testing.assert_array_equal(events.onset_steps(opening[None]), [13])
     np.testing.assert_array_equal(events.grasp_steps(np.stack([grasped, ~grasped | True])),
                                   [3, 0])
 
 
+def test_step_classes_on_a_synthetic_success_and_a_stuck_door():
+    """A clean success: grasp at 10, the door moves 12..21 (0.1 a step), success latched at 16
+    (opening 0.5), held open to the end: no stalled step, moving 12..15, holding 16..29. The
+    old "blocked" class (grasped, door still, >= 6 after the grasp) took every held step."""
+    T = 30
+    grasped = np.arange(T) >= 10
+    opening = np.clip((np.arange(T) - 11) * 0.1, 0.0, 1.0)
+    success = (opening >= 0.5).astype(float)
+    c = _classes(grasped, opening, success)
+    assert c == {"stalled": [], "moving": [12, 13, 14, 15], "holding": list(range(16, T))}
+    # a stuck door: grasped at 10, never moves, never succeeds: stalled from 16 on
+    c = _classes(grasped, np.zeros(T), np.zeros(T))
+    assert c == {"stalled": list(range(16, T)), "moving": [], "holding": []}
+
+
 # ----------------------------------------------------------------------------- attractors
 
 def _attractor_case():
-    """Centroids by hand: type 0 demo, onset 2: (10, 0), (10, 0) -> (10, 0); type 1, onset 1:
-    (0, 10), (0, 10), (0, 13) -> (0, 11); type 2, onset 3: (-10, 0). Pre-onset states (100,
-    100) are excluded (they would pull every centroid far away)."""
-    demo_h = np.full((3, 4, 2), 100.0)
-    demo_h[0, 2:] = [10, 0]
-    demo_h[1, 1:] = [[0, 10], [0, 10], [0, 13]]
-    demo_h[2, 3] = [-10, 0]
-    demo_type, demo_onset = np.array([0, 1, 2]), np.array([2, 1, 3])
-    # online, 5 steps. ep0 (push, grasp 1, success): (9,0) (0,9) (9,1) (8,0) -> labels 0 1 0 0:
-    # multi, last = 0 = true. ep1 (pull, never grasps, failure). ep2 (slide, grasp 2,
-    # success): (0,12) x3 -> 1 1 1: one attractor, last 1 != 2; its pre-grasp states sit on
-    # the slide attractor and must not count. ep3 (pull, grasp 0, failure): (-9,0) (0,11) ...
-    # -> 2 1 ...: multi.
-    on = np.zeros((4, 5, 2))
-    on[0, 1:] = [[9, 0], [0, 9], [9, 1], [8, 0]]
-    on[2, :2] = [-10, 0]
-    on[2, 2:] = [0, 12]
-    on[3] = [[-9, 0], [0, 11], [0, 11], [0, 11], [0, 11]]
-    door = np.array([0, 1, 2, 1])
-    success = np.array([1, 0, 1, 0])
-    return demo_h, demo_type, demo_onset, on, door, success
+    """Centroids by hand. Demos (T 6): one per type, grasp 1, onset 3; approach states (100,
+    100) at t = 0 (in no centroid), the shared span t = 1, 2 at (0, 0), then type 0 at (10, 0),
+    type 1 at (0, 10), type 2 at (-10, 0) (a type's centroid from the onset on)."""
+    demo_h = np.zeros((3, 6, 2))
+    demo_h[:, 0] = 100.0
+    demo_h[0, 3:], demo_h[1, 3:], demo_h[2, 3:] = [10, 0], [0, 10], [-10, 0]
+    demo_type, demo_grasp, demo_onset = np.array([0, 1, 2]), np.array([1, 1, 1]), \
+        np.array([3, 3, 3])
+    # online, 6 steps:
+    # ep0 (push, grasp 1, success): (1,0) (0,9) (0,8) (9,0) (10,0) -> S 1 1 0 0: first wrong,
+    #   then the right one: a switch; last = true.
+    # ep1 (pull, grasp 2, success): (0,1) (0,2) (0,9) (0,10) -> S S 1 1: straight to the right
+    #   attractor: no wrong visit, no switch (the old rule, labels from the grasp without the
+    #   shared class, counted it as visiting two attractors).
+    # ep2 (slide, grasp 0, failure): (9,0) x6 -> 0 ...: first wrong, never switches.
+    # ep3 (push, never grasps, failure).
+    on = np.zeros((4, 6, 2))
+    on[0, 1:] = [[1, 0], [0, 9], [0, 8], [9, 0], [10, 0]]
+    on[1, 2:] = [[0, 1], [0, 2], [0, 9], [0, 10]]
+    on[1, :2] = [10, 0]                         # pre-grasp states on type 0: never counted
+    on[2] = [9, 0]
+    door = np.array([0, 1, 2, 0])
+    success = np.array([1, 1, 0, 0])
+    return demo_h, demo_type, demo_grasp, demo_onset, on, door, success
 
 
 def test_attractor_visits_hand_made():
-    demo_h, demo_type, demo_onset, on, door, success = _attractor_case()
+    demo_h, demo_type, demo_grasp, demo_onset, on, door, success = _attractor_case()
     np.testing.assert_allclose(attractors.centroids(demo_h, demo_type, demo_onset, 3),
-                               [[10, 0], [0, 11], [-10, 0]])
-    want = {"multi": 0.5, "correct": 0.5, "episodes": 4, "successes": 2,
-            "multi_among_grasped": 2 / 3, "grasped_episodes": 3}
-    for grasp in ([1, None, 2, 0], np.array([1, -1, 2, 0])):
-        r = attractors.attractor_visits(demo_h, demo_type, demo_onset, on, grasp, success, door)
+                               [[10, 0], [0, 10], [-10, 0]])
+    np.testing.assert_allclose(attractors.shared_centroid(demo_h, demo_grasp, demo_onset),
+                               [0, 0])
+    want = {"switch_given_wrong": 0.5, "switch": 1 / 3, "first_wrong": 2 / 3, "correct": 1.0,
+            "multi": 1 / 3, "episodes": 4, "grasped_episodes": 3, "first_wrong_episodes": 2,
+            "successes": 2}
+    args = (demo_h, demo_type, demo_grasp, demo_onset, on)
+    for grasp in ([1, 2, 0, None], np.array([1, 2, 0, -1])):
+        r = attractors.attractor_visits(*args, grasp, success, door)
         assert r == pytest.approx(want)
-    per = attractors.episode_visits(demo_h, demo_type, demo_onset, on, [1, -1, 2, 0],
-                                    success, door)
-    np.testing.assert_array_equal(per["n_visited"], [2, 0, 1, 2])
+    per = attractors.episode_visits(*args, [1, 2, 0, -1], success, door)
+    np.testing.assert_array_equal(per["n_visited"], [2, 1, 1, 0])
+    np.testing.assert_array_equal(per["first"], [1, 1, 0, attractors.SHARED])
+    np.testing.assert_array_equal(per["switch"], [True, False, False, False])
     pooled = attractors.summarise_visits([per, per])
     assert pooled["episodes"] == 8 and pooled["successes"] == 4
-    assert pooled["multi"] == 0.5 and pooled["correct"] == 0.5
-    none = attractors.attractor_visits(demo_h, demo_type, demo_onset, on, [-1] * 4, success,
-                                       door)
-    assert none["correct"] is None and none["multi_among_grasped"] is None
-    assert none["multi"] == 0.0
+    assert pooled["switch_given_wrong"] == 0.5 and pooled["correct"] == 1.0
+    none = attractors.attractor_visits(*args, [-1] * 4, success, door)
+    assert none["correct"] is None and none["switch_given_wrong"] is None
+    # a model that never switches: every episode straight to its own attractor
+    straight = np.zeros((3, 6, 2))
+    straight[0, 3:], straight[1, 3:], straight[2, 3:] = [10, 0], [0, 10], [-10, 0]
+    r = attractors.attractor_visits(demo_h, demo_type, demo_grasp, demo_onset, straight,
+                                    [1, 1, 1], [1, 1, 1], [0, 1, 2])
+    assert r["switch_given_wrong"] is None and r["switch"] == 0.0 and r["correct"] == 1.0
     with pytest.raises(ValueError, match="door type 2"):
         attractors.centroids(demo_h[:2], demo_type[:2], demo_onset[:2], 3)
+    with pytest.raises(ValueError, match="shared region"):
+        attractors.shared_centroid(demo_h, demo_onset, demo_onset)

@@ -17,78 +17,126 @@ def test_groups_split_the_dims():
 
 
 def test_variance_split_hand_made():
-    # demo 0: grasp 8, onset 10, T 20. Observation-step windows: approach 1..5, branch 6..13,
-    # after 15..19 -> var indices 0..4, 5..12, 14..18 (var[19] unused). Arm var[t] = t:
-    # approach mean(0..4) = 2, branch mean(5..12) = 8.5, after mean(14..18) = 16; peak at
-    # var[18] = observation step 19. Gripper 100 on var[5..12], else 1: 1, 100, 1; peak at
-    # step 6. Feature 3 everywhere.
-    # demo 1: grasp 3 (approach 1..0 empty: left out), onset 5, everything 7 (arm, feature)
-    # and 1 (gripper); peaks at step 1 (first maximum).
-    T = 20
+    # TRANSIENT = 5. demo 0: grasp 14, onset 17, T 30. Observation-step windows: approach
+    # 6..11, branch 12..20, after 22..29 -> var indices 5..10, 11..19, 21..28 (var[29]
+    # unused). Arm var[0] = 100 (the start-up transient: observation step 1), var[t] = t
+    # after: approach mean(5..10) = 7.5, branch mean(11..19) = 15, after mean(21..28) = 24.5;
+    # peak after the transient at var[28] = observation step 29. Gripper 100 on var[11..19],
+    # else 1: 1, 100, 1; peak at step 12. Feature 3 everywhere.
+    # demo 1: grasp 8 (approach 6..5 empty: left out), onset 10, everything 7 (arm, feature)
+    # and 1 (gripper); peaks at step 6 (the first maximum after the transient).
+    assert diagnostics.TRANSIENT == 5
+    T = 30
     var = np.zeros((2, T, D))
     var[0, :, :4] = np.arange(T)[:, None]
+    var[0, 0, :4] = 100.0
     var[0, :, 4] = 1.0
-    var[0, 5:13, 4] = 100.0
+    var[0, 11:20, 4] = 100.0
     var[0, :, 5] = 3.0
     var[1, :, :4] = 7.0
     var[1, :, 4] = 1.0
     var[1, :, 5] = 7.0
-    r = diagnostics.variance_split(var, np.array([8, 3]), np.array([10, 5]))
-    assert r["arm"] == pytest.approx({"approach": 2.0, "branch": (8.5 + 7) / 2,
-                                      "after": (16 + 7) / 2,
-                                      "branch_over_approach": 7.75 / 2.0,
-                                      "peak_step_mean": (19 + 1) / 2})
+    r = diagnostics.variance_split(var, np.array([14, 8]), np.array([17, 10]))
+    assert r["arm"] == pytest.approx({"approach": 7.5, "branch": (15 + 7) / 2,
+                                      "after": (24.5 + 7) / 2,
+                                      "branch_over_approach": 11 / 7.5,
+                                      "branch_over_after": 11 / 15.75,
+                                      "peak_step_mean": (29 + 6) / 2})
     assert r["gripper"] == pytest.approx({"approach": 1.0, "branch": 50.5, "after": 1.0,
                                           "branch_over_approach": 50.5,
-                                          "peak_step_mean": (6 + 1) / 2})
+                                          "branch_over_after": 50.5,
+                                          "peak_step_mean": (12 + 6) / 2})
     assert r["features"]["approach"] == 3.0 and r["features"]["branch"] == 5.0
-    assert (r["grasp_mean"], r["onset_mean"], r["n_demos"]) == (5.5, 7.5, 2)
+    assert (r["grasp_mean"], r["onset_mean"], r["n_demos"]) == (11.0, 13.5, 2)
     json.dumps(r)
-    assert "arm variance 2 approach" in diagnostics.describe("variance_split", r)
+    assert "arm variance 7.5 approach" in diagnostics.describe("variance_split", r)
     with pytest.raises(ValueError, match="grasp and an onset"):
         diagnostics.variance_split(var, np.array([8, -1]), np.array([10, 5]))
 
 
+def test_the_approach_window_leaves_out_the_start_up_transient():
+    # A constructed variance curve: the first prediction (observation step 1) is 20x the
+    # approach's, the branch exactly 2x the approach, the after-phase equal to the approach.
+    # Grasp 20, onset 24, T 40: approach 6..17 (12 steps), branch 18..27, after 29..39.
+    # With step 1 in the approach, its mean would be (20 + 12 * 1) / 13 = 2.46 and the
+    # branch/approach ratio 0.81 instead of 2.
+    T, g, o = 40, 20, 24
+    obs = np.ones(T)
+    obs[1] = 20.0
+    obs[g - 2:o + 4] = 2.0
+    var = np.zeros((1, T, D))
+    var[0, :-1] = obs[1:, None]              # var[t] is the variance of observation step t+1
+    r = diagnostics.variance_split(var, np.array([g]), np.array([o]))
+    assert r["arm"]["branch_over_approach"] == pytest.approx(2.0)
+    assert r["arm"]["branch_over_after"] == pytest.approx(2.0)
+    assert 1 + diagnostics.TRANSIENT <= r["arm"]["peak_step_mean"] == g - 2
+    w = diagnostics.windows(T, np.array([g]), np.array([o]))
+    assert np.flatnonzero(w["approach"][0]).tolist() == list(range(6, 18))
+
+
 def _trigger_record():
-    # one episode, T 22: grasp at 3; door moves at 13, 14, 15 (+0.05 each), held from 16
-    # (blocked 9..12 and 16..21 by analysis.events; 21 = T-1 has no next f and is dropped).
-    T = 22
+    # one episode, T 30: grasp at 3; door moves at 13, 14, 15 (+0.05 each), stuck 16..19,
+    # moves again 20..23 (+0.1 each: 0.55 at 23, success latched from 23), held to the end.
+    # Classes (states t in 1..28; 29 = T-1 has no next f and is dropped): stalled (grasped,
+    # >= 3 + 6 = 9, door still, before success) 9..12 and 16..19; moving 13, 14, 15, 20, 21,
+    # 22; holding 23..28.
+    T = 30
     grasped = np.zeros((1, 1, T), bool)
     grasped[..., 3:] = True
     opening = np.zeros((1, 1, T))
     opening[..., 13:16] = [0.05, 0.10, 0.15]
-    opening[..., 16:] = 0.15
-    noise_std = np.arange(T, dtype=float)[None, None] / 100   # f[t] = t / 100
+    opening[..., 16:20] = 0.15
+    opening[..., 20:24] = [0.25, 0.35, 0.45, 0.55]
+    opening[..., 24:] = 0.55
+    success = (opening >= 0.5).astype(float)
+    f = np.arange(T, dtype=float)[None, None] / 100          # f[t] = t / 100
+    f[..., 10] = 0.2                                         # a rise right after the stall onset
     var = np.zeros((1, 1, T, D))
     var[..., :4] = np.arange(T)[:, None] * 1e-3              # arm var[t] = t * 1e-3
     var[..., 4] = 1.0
     var[..., 5] = 2.0
-    return {"grasped": grasped, "opening": opening, "noise_std": noise_std, "var": var}
+    return {"grasped": grasped, "opening": opening, "success": success, "f": f, "var": var}
 
 
 def test_trigger_hand_made():
-    # blocked states t = 9, 10, 11, 12, 16, 17, 18, 19, 20; moving 13, 14, 15.
-    # f at the next step: blocked mean(10..13, 17..21) / 100 = (46 + 95) / 9 / 100;
-    # moving mean(14, 15, 16) / 100 = 0.15. Arm var[t]: blocked mean(9..12, 16..20) e-3 =
-    # 132 / 9 e-3; moving 14e-3.
+    # f at the next step: stalled states 9..12, 16..19 -> f[10..13], f[17..20] = 0.2, 0.11,
+    # 0.12, 0.13, 0.17..0.20: sum 1.30 / 8; moving states 13..15, 20..22 -> f 14..16, 21..23:
+    # 1.11 / 6; holding 23..28 -> f 24..29: 1.59 / 6. Arm var[t]: stalled mean(9..12, 16..19)
+    # = 14 e-3; moving mean(13..15, 20..22) = 17.5 e-3.
+    # Stall onset 9: f[9] = 0.09, max f[10..14] = 0.2 >= 1.3 * 0.09: the episode rises.
     r = diagnostics.trigger(_trigger_record())
-    assert (r["n_blocked"], r["n_moving"]) == (9, 3)
-    assert r["f"]["blocked"] == pytest.approx(141 / 900)
-    assert r["f"]["moving"] == pytest.approx(0.15)
-    assert r["f"]["blocked_over_moving"] == pytest.approx(141 / 135)
-    assert r["var"]["arm"]["blocked"] == pytest.approx(132 / 9 * 1e-3)
-    assert r["var"]["arm"]["moving"] == pytest.approx(14e-3)
-    assert r["var"]["gripper"] == {"blocked": 1.0, "moving": 1.0, "blocked_over_moving": 1.0}
+    assert (r["n_stalled"], r["n_moving"], r["n_holding"]) == (8, 6, 6)
+    assert r["f"]["stalled"] == pytest.approx(1.30 / 8)
+    assert r["f"]["moving"] == pytest.approx(1.11 / 6)
+    assert r["f"]["holding"] == pytest.approx(1.59 / 6)
+    assert r["f"]["stalled_over_moving"] == pytest.approx(1.30 / 8 / (1.11 / 6))
+    assert r["var"]["arm"]["stalled"] == pytest.approx(14e-3)
+    assert r["var"]["arm"]["moving"] == pytest.approx(17.5e-3)
+    assert r["var"]["gripper"] == {"stalled": 1.0, "moving": 1.0, "holding": 1.0,
+                                   "stalled_over_moving": 1.0}
+    assert (r["stall_rise"], r["stalled_episodes"]) == (1.0, 1)
     json.dumps(r)
-    diagnostics.describe("trigger", r)
+    assert "f rises" in diagnostics.describe("trigger", r)
     rec = _trigger_record()
-    rec["noise_std"] = np.zeros_like(rec["noise_std"])        # no foresight: f = 0
-    assert diagnostics.trigger(rec)["f"]["blocked_over_moving"] is None
+    rec["f"] = np.full_like(rec["f"], 0.1)                    # a constant f never rises
+    assert diagnostics.trigger(rec)["stall_rise"] == 0.0
+    rec["f"] = np.zeros_like(rec["f"])                        # no foresight: f = 0
+    assert diagnostics.trigger(rec)["f"]["stalled_over_moving"] is None
     rec["opening"] = np.zeros_like(rec["opening"])            # door never moves
+    rec["success"] = np.zeros_like(rec["success"])
     r = diagnostics.trigger(rec)
-    assert r["n_moving"] == 0 and r["f"]["moving"] is None
+    assert r["n_moving"] == 0 and r["f"]["moving"] is None and r["n_holding"] == 0
     with pytest.raises(ValueError, match="lacks"):
         diagnostics.trigger({"grasped": rec["grasped"]})
+
+
+def test_f_distribution_hand_made():
+    f = np.linspace(0.05, 0.15, 101)
+    r = diagnostics.f_distribution(f, 0.05, 0.15)
+    assert r["percentiles"]["5"] == pytest.approx(0.055)
+    assert r["coverage"] == pytest.approx(0.9)
+    assert diagnostics.f_distribution(np.full(10, 0.05), 0.05, 0.15)["coverage"] == 0.0
+    assert diagnostics.f_distribution(f, 0.05, 0.15, mask=f > 1)["steps"] == 0
 
 
 def test_candidate_diversity_hand_made():

@@ -44,6 +44,11 @@ def test_plots_write_pngs(tmp_path):
     loglog = {"steps/s": {"a": (batch, [1.0, 10.0, 50.0]), "b": (batch[:2], [2.0, 0.0])},
               "KiB": {"a": (batch, [9.0, 2.0, np.nan])}}  # 0 and NaN are left off the log axes
     ok(plots.plot_loglog(loglog, tmp_path / "loglog.png", "t"))
+    f = rng.uniform(0.05, 0.15, (6, 30))
+    ok(plots.plot_noise_scale({"demos": {"fsrnn": (f, np.array([10, 11, 9, 10, 12, -1]))},
+                               "closed loop": {"success": (f[:3], np.array([8, 9, 10])),
+                                               "failure": (f[3:], np.array([-1, -1, -1]))}},
+                              (0.05, 0.15), tmp_path / "f.png", "noise scale"))
     # a title longer than the axes is wrapped onto several lines, not cut at the edge
     long = ("largest per-step Lyapunov exponent, driven map, online episodes "
             "(final epoch, all seeds)")

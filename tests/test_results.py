@@ -28,11 +28,25 @@ def test_claim2_cases():
     assert v({"fsrnn": zero, "rnn": zero, "noise_rnn": zero})["verdict"] == N
 
 
+def _visits(switch, correct, grasped=10):
+    return {"switch_given_wrong": switch, "correct": correct, "grasped_episodes": grasped,
+            "first_wrong_episodes": 0 if switch is None else 6}
+
+
 def test_claim3_and_claim4_cases():
-    assert verdicts.verdict_claim3(0.7, 0.9, 10, 5)["verdict"] == H
-    assert verdicts.verdict_claim3(0.7, None, 10, 0)["verdict"] == P
-    assert verdicts.verdict_claim3(0.2, 0.1, 10, 5)["verdict"] == N
-    assert verdicts.verdict_claim3(None, None, 0, 0)["verdict"] == NO
+    v3 = verdicts.verdict_claim3
+    base = {"rnn": _visits(0.2, 0.9), "noise_rnn": _visits(0.4, 0.9), "srnn": _visits(None, 1)}
+    assert v3(_visits(0.7, 0.9), base)["verdict"] == H
+    assert v3(_visits(0.7, None), base)["verdict"] == P            # (a) and (c)
+    assert v3(_visits(0.3, 0.9), base)["verdict"] == P             # (b) only
+    assert v3(_visits(0.2, 0.1), base)["verdict"] == N
+    # a model that never switches: its wrong first visits never turn right, or it has none
+    assert v3(_visits(0.0, 0.1), base)["verdict"] == N
+    assert v3(_visits(None, 0.1), base)["verdict"] == N
+    # (c) needs a baseline to beat: none with a wrong first label -> (c) fails
+    none = {m: _visits(None, 1.0) for m in ("rnn", "noise_rnn", "srnn")}
+    assert v3(_visits(0.7, 0.9), none)["numbers"]["c"] is False
+    assert v3(None)["verdict"] == NO and v3(_visits(0.5, 1.0, grasped=0))["verdict"] == NO
     assert verdicts.classify_peak(20, 21, 30) == "grasp"
     assert verdicts.classify_peak(29, 21, 30) == "motion"
     assert verdicts.classify_peak(50, 21, 30) == "other"
@@ -88,6 +102,9 @@ def test_effects_are_paired_per_member():
     ref = stats.paired_difference(diff + 0.5, np.full((2, 2), 0.5), results.N_BOOT,
                                   results.BOOT_SEED)
     assert (e["lo"], e["hi"]) == pytest.approx((ref["lo"], ref["hi"]))
+    # primary: t over the 2 set means 1/3, 1/6 (sd 0.11785, t 12.7062): half 1.0589
+    assert (e["lo"], e["hi"]) == pytest.approx((0.25 - 1.0589, 0.25 + 1.0589), abs=1e-3)
+    assert e["boot_lo"] <= e["mean"] <= e["boot_hi"]
     assert e["per_set"] == pytest.approx([1 / 3, 1 / 6])
     assert set(eff) == {"foresight: fsrnn - srnn"}   # only effects whose variants ran
 

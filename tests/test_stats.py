@@ -104,12 +104,33 @@ def test_seed_level_variation_only_within_sets():
 
 
 def test_paired_difference():
+    # differences [[0, 1], [2, 2]]: set means 0.5 and 2, grand mean 1.25; their sd
+    # 1.5 / sqrt(2), t(0.975, df 1) = 12.7062, half width 12.7062 * (1.5 / sqrt(2)) / sqrt(2)
+    # = 12.7062 * 0.75 = 9.52966. The bootstrap beside it is the hand-computed exact one.
     a = [[0.5, 1.5], [2.5, 2.5]]
     b = [[0.5, 0.5], [0.5, 0.5]]
     r = stats.paired_difference(a, b, exact=True)
-    assert (r["mean"], r["lo"], r["hi"]) == (1.25, HAND_LO, HAND_HI)
+    assert (r["mean"], r["boot_lo"], r["boot_hi"]) == (1.25, HAND_LO, HAND_HI)
+    assert r["lo"] == pytest.approx(1.25 - 9.52966, abs=1e-4)
+    assert r["hi"] == pytest.approx(1.25 + 9.52966, abs=1e-4)
+    assert (r["n_sets"], r["n_seeds"]) == (2, 2)
+    one = stats.set_t_interval([[0.2, 0.4]])
+    assert one["lo"] == one["hi"] == one["mean"] == pytest.approx(0.3)
     with pytest.raises(ValueError, match="equal shapes"):
         stats.paired_difference(a, [[0.0, 0.0, 0.0]] * 2)
+
+
+def test_the_primary_interval_covers_at_the_study_design():
+    """The study's design, 8 demonstration sets x 3 seeds, with a set-level spread like the
+    measured one (per-set means of the paired effects moved by sd 0.03-0.05 over 4 sets x 5
+    seeds; members within a set by sd 0.06-0.12): the t interval over set means covers >= 93%
+    at nominal 95%. Over 4 sets whose spread dominates the seeds', the two-level bootstrap
+    covers well under that (about 85%), the t interval does not."""
+    for set_sd, seed_sd in ((0.03, 0.1), (0.05, 0.06), (0.0, 0.12)):
+        r = stats.coverage(8, 3, set_sd, seed_sd, n_sims=4000, seed=1)
+        assert r["t"] >= 0.93, (set_sd, seed_sd, r)
+    few = stats.coverage(4, 5, 0.05, 0.02, n_sims=400, seed=2, n_boot=400)
+    assert few["bootstrap"] < 0.9 and few["t"] >= 0.92, few
 
 
 def test_refusals():

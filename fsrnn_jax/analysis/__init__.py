@@ -6,7 +6,8 @@ any pure ``step_fn(h, u) -> h_next`` (close over the model's params). See
 ``fsrnn_jax.analysis.lyapunov`` for the choice of map (driven vs closed loop).
 
 Plain-numpy companions on recorded episodes: ``fsrnn_jax.analysis.events`` (grasp, door-motion
-onset, re-grasp, recovery, blocked / moving steps) and ``fsrnn_jax.analysis.attractors``
+onset, re-grasp, recovery, stalled / moving / holding steps) and
+``fsrnn_jax.analysis.attractors``
 (nearest door-type attractor of the online hidden state after the grasp).
 """
 from fsrnn_jax.analysis.lyapunov import (

@@ -1,5 +1,5 @@
 """Task events of recorded door episodes: grasp, door-motion onset, re-grasp, recovery, and
-the blocked / moving steps after a grasp. Plain numpy on host arrays.
+the stalled / moving / holding steps. Plain numpy on host arrays.
 
 Conventions (the evaluated-record contract): ``grasped [..., T]`` and ``opening [..., T]`` are
 the state *after* control step t. Per episode:
@@ -11,12 +11,21 @@ the state *after* control step t. Per episode:
   first pushes went the wrong way; demos move the door ~5 steps after the grasp) or it
   re-grasped.
 
-Blocked / moving (the foresight's trigger): step t (t >= 1) with increment
-``opening[t] - opening[t-1]``. *Moving*: increment >= ``MOVING_EPS``. *Blocked*: grasped at
-t, ``|increment| < MOVING_EPS`` and ``t >= g + BLOCKED_AFTER_GRASP`` (past the few steps a
-correct grasp needs before the door starts to move). A closing door (increment <=
--MOVING_EPS) is neither. ``MOVING_EPS`` = 1e-3 of the door's travel per step: a door being
-opened moves ~0.05 a step (0.02 -> 0.5 in about 10 steps), a held door moves < 1e-4.
+Step classes (the foresight's trigger), for step t >= 1 with increment ``opening[t] -
+opening[t-1]`` and ``s`` the first step with ``success[s]`` (the env's latched flag; ``T``
+if never):
+
+- *moving*: ``t < s`` and increment >= ``MOVING_EPS``: the door is being opened;
+- *stalled*: ``t < s``, grasped at t, ``|increment| < MOVING_EPS`` and ``t >= g +
+  STALL_AFTER_GRASP`` (past the few steps a correct grasp needs before the door starts to
+  move): the robot holds the handle and the door does not give;
+- *holding*: ``t >= s``: the door is open and held (whatever it does), kept apart because a
+  finished door that does not move is not a door that does not give.
+
+A closing door before success (increment <= -MOVING_EPS) is in no class. ``MOVING_EPS`` =
+1e-3 of the door's travel per step: a door being opened moves ~0.05 a step (0.02 -> 0.5 in
+about 10 steps), a held door moves < 1e-4. ``stall_onsets``: the first stalled step of each
+episode (-1: none).
 
 Vectorised helpers return -1 for "never" (``first_true_steps``); the scalar ``episode_events``
 keeps ``None`` (JSON ``null``).
@@ -29,11 +38,13 @@ ONSET = 0.02          # door-motion onset: first step with opening > 0.02
 RECOVERY_DELAY = 15   # a success whose door moved > 15 steps after the grasp (demos: ~5) is a
                       # recovery (the first pushes went the wrong way), as is a re-grasp
 MOVING_EPS = 1e-3     # opening increment per step that counts as the door moving
-BLOCKED_AFTER_GRASP = 6  # blocked steps start this many steps after the grasp
+STALL_AFTER_GRASP = 6  # stalled steps start this many steps after the grasp (demos: the door
+                       # moves ~5 steps after it)
 
-__all__ = ["ONSET", "RECOVERY_DELAY", "MOVING_EPS", "BLOCKED_AFTER_GRASP", "first_true",
+__all__ = ["ONSET", "RECOVERY_DELAY", "MOVING_EPS", "STALL_AFTER_GRASP", "first_true",
            "episode_events", "first_true_steps", "grasp_steps", "onset_steps",
-           "episode_events_batch", "opening_increment", "moving_mask", "blocked_mask"]
+           "episode_events_batch", "opening_increment", "before_success", "step_classes",
+           "stall_onsets"]
 
 
 def first_true(a: np.ndarray) -> int | None:
@@ -98,19 +109,27 @@ def opening_increment(opening) -> np.ndarray:
     return np.concatenate([pad, np.diff(op, axis=-1)], axis=-1)
 
 
-def moving_mask(opening) -> np.ndarray:
-    """Steps whose opening increased by >= ``MOVING_EPS`` ``[..., T]`` (t = 0 never)."""
-    with np.errstate(invalid="ignore"):
-        return opening_increment(opening) >= MOVING_EPS
+def before_success(success) -> np.ndarray:
+    """``success [..., T]`` (latched 0/1) -> bool ``[..., T]``: steps before the first success."""
+    succ = np.asarray(success) > 0.5
+    return ~np.logical_or.accumulate(succ, axis=-1)
 
 
-def blocked_mask(grasped, opening) -> np.ndarray:
-    """Grasped steps >= ``BLOCKED_AFTER_GRASP`` after the first grasp whose door did not move
-    (``|increment| < MOVING_EPS``) ``[..., T]``."""
+def step_classes(grasped, opening, success) -> dict[str, np.ndarray]:
+    """The stalled / moving / holding masks (module docstring): bool ``[..., T]`` each, from
+    ``grasped``, ``opening`` and ``success [..., T]`` (t = 0 is in none)."""
     grasped = np.asarray(grasped, dtype=bool)
     g = grasp_steps(grasped)
     t = np.arange(grasped.shape[-1])
-    late = (np.expand_dims(g, -1) >= 0) & (t >= np.expand_dims(g, -1) + BLOCKED_AFTER_GRASP)
+    before = before_success(success)
+    inc = opening_increment(opening)
+    late = (np.expand_dims(g, -1) >= 0) & (t >= np.expand_dims(g, -1) + STALL_AFTER_GRASP)
     with np.errstate(invalid="ignore"):
-        still = np.abs(opening_increment(opening)) < MOVING_EPS
-    return grasped & late & still
+        still, up = np.abs(inc) < MOVING_EPS, inc >= MOVING_EPS
+    return {"stalled": before & grasped & late & still, "moving": before & up,
+            "holding": ~before & (t >= 1)}
+
+
+def stall_onsets(grasped, opening, success) -> np.ndarray:
+    """First stalled step of each episode ``[...]`` (-1: never stalled)."""
+    return first_true_steps(step_classes(grasped, opening, success)["stalled"])
