@@ -1,7 +1,7 @@
 """The premise grid: when does uncertainty-driven foresight help? (``fsrnn_jax.premise``)
 
     python -m experiments.premise [--quick] [--out results/premise] [--work runs/premise_work]
-                                  [--conditions a,b] [--report-only]
+                                  [--conditions a,b] [--report-only] [--round {1,2}]
 
 Each condition of the grid is one pooled study (``experiments.reproduce.run`` on the
 condition's config), written to OUT/<condition>/ (results.json, RESULTS.md, figures) with its
@@ -10,13 +10,15 @@ same config is read back instead of rerun, and a study cut short resumes from it
 directory, so the grid runs in phases (``--conditions``). A condition whose demonstrations and
 CAE are those of a finished one (same door, expert, demo sets and CAE settings) starts from
 copies of them. The report (OUT/REPORT.md, premise.json, figures/) always covers the whole
-grid; conditions not run yet are listed as such.
+grid; conditions not run yet are listed as such. The grid is round 2 (``fsrnn_jax.premise``);
+``--round 1`` prints the first round's conditions and headline, read back from
+OUT/round1/premise.json (the round ran a degenerate variant and is not rerun).
 
-Modes: full (one GPU): ``reproduce.FULL`` (4 demo sets x 5 seeds) with the grid's variants,
-all nine conditions. --quick (2-core CPU, under 30 minutes): ``reproduce.QUICK`` (2 x 2, 32 px,
-240 epochs) with the grid's variants and half its evaluation episodes (3 random placements per
-door type, the demo placements once), the two conditions ``premise.QUICK_CONDITIONS`` (default,
-combined).
+Modes: full (one GPU, one condition per run of about 5 minutes): ``reproduce.FULL`` (8 demo
+sets x 3 seeds) with the grid's variants, all twelve conditions. --quick (2-core CPU):
+``reproduce.QUICK`` (2 x 2, 32 px, 240 epochs) with the grid's variants and half its evaluation
+episodes (3 random placements per door type, the demo placements once), the two conditions
+``premise.QUICK_CONDITIONS`` (default, combined).
 """
 from __future__ import annotations
 
@@ -129,6 +131,24 @@ def run(base, names, out: str, work: str, mode: str, command: str = "", progress
         outcomes.get("default"), reference, default_cfg))
 
 
+def print_round1(folder: str) -> int:
+    """Print round 1's conditions and headline from ``folder``/premise.json."""
+    path = os.path.join(folder, "premise.json")
+    if not os.path.exists(path):
+        print(f"error: {path} not found: no round 1 results there", file=sys.stderr)
+        return 1
+    with open(path) as f:
+        s1 = json.load(f)
+    print(premise.ROUND1_TEXT)
+    for r in s1["conditions"]:
+        v = r.get("verdicts") or {}
+        print(f"{r['name']}: {r['status']}" + (f"; premise {v['premise']}, {v['helps']}"
+                                               if v else ""))
+    print(s1["headline"])
+    print(f"report: {os.path.join(folder, 'REPORT.md')}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -147,12 +167,16 @@ def main(argv=None) -> int:
                    "compared with the default condition (default: results/results.json, with "
                    "--quick results/quick/results.json; skipped if absent or of another design)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--round", type=int, choices=(1, 2), default=2, help="2: run / report the "
+                   "grid; 1: print the first round's results, read back from OUT/round1")
     a = p.parse_args(argv)
     mode = "quick" if a.quick else "full"
     base, grid_names = PRESETS[mode]
     suffix = "" if mode == "full" else f"_{mode}"
     out, work = a.out or f"results/premise{suffix}", a.work or f"runs/premise_work{suffix}"
     names = None if a.conditions is None else [n for n in a.conditions.split(",") if n]
+    if a.round == 1:
+        return print_round1(os.path.join(out, "round1"))
     if a.cache and not a.report_only:
         jax.config.update("jax_compilation_cache_dir", a.cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

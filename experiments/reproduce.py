@@ -9,12 +9,13 @@ one also on the demonstrations' own placements; success pooled over sets and see
 two-level bootstrap intervals; diagnostics of the mechanism. Writes OUT/results.json,
 results.csv, RESULTS.md and figures/. Phases resume from the work directory.
 
-Modes: default full (one GPU: 4 sets x 5 seeds, 64 px, 1000 epochs, 50 episodes per door type
+Modes: default full (one GPU: 8 sets x 3 seeds, 64 px, 1000 epochs, 50 episodes per door type
 and member); --quick (2-core CPU: 2 x 2, 32 px, 240 epochs, 6 episodes per door type).
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 
 from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
@@ -43,9 +44,20 @@ TINY = dataclasses.replace(
 PRESETS = {"full": FULL, "quick": QUICK, "tiny": TINY}
 
 
+# what changed since the previous version of the full study (RESULTS.md's first sentence)
+CHANGES = ("Since the previous version the noise scale f follows each model's own range of "
+           "the statistic (running 5th-95th percentiles, per member) and is read as the noise "
+           "variance, the first step reads the model's prior variance, a grasp engages only as "
+           "the gripper closes, the stochastic models train with the beta-NLL, the design has "
+           "8 demonstration sets x 3 seeds with t intervals over the sets, and the instruments "
+           "split stalled / moving / holding steps, leave out the start-up transient and label "
+           "claim 3 against a shared region.")
+
+
 def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
-        progress: bool = True) -> dict:
-    """The study's stages in order; returns the results dict written to ``out``."""
+        progress: bool = True, previous: dict | None = None) -> dict:
+    """The study's stages in order; returns the results dict written to ``out``.
+    ``previous``: the results dict of the previous version, compared in RESULTS.md."""
     trained_variants = [v for v in cfg.variants if v.params_of is None]
     work = study.Work(work_dir, cfg, ["demos", "cae"] + [f"train:{v.label}" for v in
                                                          trained_variants]
@@ -62,13 +74,15 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
     trained, fit = {}, {}
     for v in trained_variants:
         with work.phase(f"train:{v.label}"):
-            trained[v.label], fit[v.label] = study.train(work, v, feats, demos)
+            trained[v.label], fit[v.label] = study.train(work, v, feats, demos, fit)
     with work.phase("eval"):
-        rows, records = study.evaluate(work, env, feats, trained, demos)
+        rows, records = study.evaluate(work, env, feats, trained, demos, fit)
     with work.phase("analysis"):
         report = study_report.analyse(work, env, demos, feats, trained, fit, records, out)
     with work.phase("write"):
         res = study_report.results_dict(cfg, rows, report, work.wall, command, work.compile)
+        if previous is not None:
+            res["previous"] = results.previous_summary(previous, CHANGES)
         res = results.finalize(res)
         res["figures"].update(study_report.success_figures(res, out))
         results.write_outputs(out, res)
@@ -90,6 +104,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--rewrite", action="store_true", help="only regenerate OUT/RESULTS.md, the "
                    "verdicts and the success figures from OUT/results.json")
+    p.add_argument("--previous", default=None, help="results.json of the previous version of "
+                   "the study, whose headline effects RESULTS.md compares (read before the run)")
     a = p.parse_args(argv)
     name = "quick" if a.quick else "tiny" if a.tiny else "full"
     suffix = "" if name == "full" else f"_{name}"
@@ -105,8 +121,12 @@ def main(argv=None) -> int:
                 # (CAE, analysis) that would otherwise be recompiled on every run.
                 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
             cmd = cli.command_line("experiments.reproduce", argv)
+            previous = None
+            if a.previous:
+                with open(a.previous) as f:
+                    previous = json.load(f)
             res = run(PRESETS[name], out, a.work or f"runs/study_work{suffix}", cmd,
-                      not a.no_progress)
+                      not a.no_progress, previous)
         for k, v in res["verdicts"].items():
             print(f"{k}: {v['verdict']}")
         print(f"wrote {out}/RESULTS.md")

@@ -1,44 +1,60 @@
 """When does uncertainty-driven foresight help? The method's premise measured on a grid.
 
-The premise: at the branch (the door could go three ways) the stochastic RNN's predicted arm
+The premise: at the branch (the door could go three ways) the stochastic RNN's predicted
 variance is high, so the foresight's noise scale ``f`` is large, the candidates imagine
 different motions and keeping the least uncertain one commits the robot to one of them; when
-the door does not give (blocked), the variance and ``f`` rise again and the search explores.
+the door does not give (a stall), the variance and ``f`` rise again and the search explores.
 
-Grid (fixed here before any run; never tuned to an outcome). A ``Condition`` is a name and
-the exact changes it makes to the grid's base config, as (dotted path, value) pairs into the
-frozen ``study.StudyConfig`` (``apply``). ``grid_base(preset)`` is the study preset with the
-grid's variants (``VARIANTS``: srnn, fsrnn, fsrnn n=1, srnn + foresight at evaluation) and
-one checkpoint at the end (no curves; the rules use the final epoch). ``conditions(base)``:
+Round 2 (this module; fixed here before any of its runs, never tuned to an outcome) runs the
+method as the paper describes it: ``f`` normalised to each model's own range of the
+statistic, stalled / moving / holding steps apart, the approach window after the start-up
+transient, the powered design. A ``Condition`` is a name and the exact changes it makes to the
+grid's base config, as (dotted path, value) pairs into the frozen ``study.StudyConfig``
+(``apply``). ``grid_base(preset)`` is the study preset with the grid's variants
+(``VARIANTS``: srnn, fsrnn, fsrnn n=1, noise_rnn matched to fsrnn n=1's noise, srnn +
+foresight at evaluation) and one checkpoint at the end. ``conditions(base)``:
 
 - ``default``: no change;
+- ``fixed_scene``: one door placement and one arm start pose in the demonstrations and in
+  evaluation (``door.placement_noise`` and ``door.start_noise`` 0), as on a robot facing one
+  door: the door type is the only unknown (the demos still differ in their phase timing);
 - ``sharp_onset``: the expert opens at constant speed from the grasp (the three motions part
   within 1-2 steps instead of the min-jerk's slow start);
 - ``var_floor_1e-6`` (``model.var_floor``); ``input_noise_0.005`` (``train.input_noise_std``);
 - ``stat_arm`` / ``stat_features``: the foresight's statistic on the 4 arm joints / on the
-  image features only (``model.foresight.dims``; groups of ``diagnostics.GROUPS``);
-- ``f_map_calibrated``: the fsrnn-type variants' noise map from the model's own 5th-95th
-  percentile of the statistic on the demos (``study.Variant.calibrate``; trained with the
-  fixed map, calibrated after training, frozen for evaluation);
+  image features only (``model.foresight.dims``);
 - ``cell_hier``: the hierarchical cell;
-- ``combined``: sharp onset + var floor 1e-6 + input noise 0.005 + arm-only statistic + the
-  calibrated map. The map is part of it because an arm-only statistic near a 1e-6 floor lies
-  below the fixed map's ``var_lo = 1e-3``, where ``f`` is the constant ``noise_min``.
-
-"Foresight in training and evaluation vs evaluation only" is measured inside every condition
-by the variant srnn + foresight at evaluation (srnn's parameters, foresight on) against fsrnn.
+- ``f_map_fixed``: round 1's fixed map (bounds 1e-3 .. 0.1 for every model), for reference;
+- ``f_reading``: the other reading of ``N(0, f)``: ``f`` as the noise std (0.05 .. 0.15)
+  instead of its variance (std 0.22 .. 0.39);
+- ``noise_matched``: noise_rnn matched to fsrnn's (n = 8) training noise instead of fsrnn
+  n=1's (the base's ``noise_rnn matched``; the uncertainty-scaling effect is measured in
+  every condition against fsrnn n=1);
+- ``combined``, chosen from the descriptions alone: fixed scene + sharp onset + variance floor
+  1e-6 + input noise 0.005 + arm-only statistic (the type the only unknown, the motions
+  parting at once, the arm's variance free to fall where the motion is certain, and the
+  statistic that the gripper cannot dominate).
 
 Measurements (``measure``), from a condition's results.json (``experiments.reproduce.run``):
-fsrnn's arm-variance ratio branch/approach (open loop on demos), blocked/moving ratios of
-``f`` and of the arm variance (closed loop, random placements), the candidates' centroid
-spread at the branch for fsrnn and for srnn + foresight, the argmin's variance share per
-output group (fsrnn), pooled final success of every variant on both evaluation
-distributions, and the paired effects with their 95% two-level bootstrap intervals.
+fsrnn's predicted variance of the statistic and of the arm at the branch against the
+transient-free approach and the after-phase (open loop on demos); stalled / moving ratios of
+the statistic and of the ``f`` used, and the share of stalled episodes whose ``f`` rises >=
+1.3x within 5 steps (closed loop, random placements); the candidates' spread at the branch and
+how many door types' futures they imagine; the argmin's share per output group; pooled final
+success of every variant on both evaluation distributions; the effects foresight (fsrnn -
+srnn), selection (fsrnn - fsrnn n=1), uncertainty scaling (fsrnn n=1 - noise_rnn matched) and
+training (fsrnn - srnn + foresight at evaluation), each with the primary t interval over the
+demonstration sets and the two-level bootstrap beside it.
 
-Rules (``RULES``; thresholds are the named constants below): the premise holds if
-``arm_ratio >= ARM_RATIO_MIN`` and ``f_ratio >= F_RATIO_MIN``; the method helps if the
-selection effect's (fsrnn - fsrnn n=1, random placements) interval lies above 0. Headline:
-is there a condition where the premise holds, and does the method help there?
+Rules (``RULES``; thresholds are the named constants below): the premise holds if the
+statistic's branch / approach ratio >= ``STAT_RATIO_MIN`` and the stalled / moving ratio of the
+``f`` used >= ``F_RATIO_MIN``; the method helps if the selection effect's primary interval
+(random placements) lies above 0. The ratios are reported beside every verdict.
+
+Round 1 (the committed ``results/premise/round1/``) ran a foresight whose ``f`` sat at its
+floor (the fixed map below the model's variance scale), a "blocked" class that included the
+door held open after success and an approach window with the start-up transient; its report
+is kept as it was and shown after round 2's (``round1_section``).
 """
 from __future__ import annotations
 
@@ -52,38 +68,38 @@ from typing import Any
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from fsrnn_jax import diagnostics, results, stats, study
+from fsrnn_jax import diagnostics, mechanism, results, stats, study
 
 EVAL_ONLY = "srnn + foresight at evaluation"
-GRID_LABELS = ("srnn", "fsrnn", "fsrnn n=1", EVAL_ONLY)
+MATCHED = "noise_rnn matched"
+GRID_LABELS = ("srnn", "fsrnn", "fsrnn n=1", MATCHED, EVAL_ONLY)
 VARIANTS = tuple(v for v in study.VARIANTS if v.label in GRID_LABELS)
-CALIBRATE_PCT = (5.0, 95.0)
-COMBINED = ("sharp_onset", "var_floor_1e-6", "input_noise_0.005", "stat_arm", "f_map_calibrated")
-# the 2-core CPU grid: the default and everything at once (sharp onset included)
+COMBINED = ("fixed_scene", "sharp_onset", "var_floor_1e-6", "input_noise_0.005", "stat_arm")
+# the 2-core CPU grid: the default and everything at once
 QUICK_CONDITIONS = ("default", "combined")
 
-# Thresholds of the rules (fixed before any run; do not tune them to the data).
-ARM_RATIO_MIN = 2.0      # premise: arm variance at the branch >= 2x that of the approach
-F_RATIO_MIN = 1.3        # premise: f on blocked steps >= 1.3x f on moving steps
+# Thresholds of the rules (fixed before any run of the round; not tuned to the data).
+STAT_RATIO_MIN = 2.0     # premise: the statistic's variance at the branch >= 2x the approach's
+F_RATIO_MIN = 1.3        # premise: f on stalled steps >= 1.3x f on moving steps
 HELPS_DIST = "random"    # the method helps: selection effect's interval above 0 on this
 RULES = {
-    "premise": (f"fsrnn's arm-variance ratio branch/approach (open loop on demos) >= "
-                f"{ARM_RATIO_MIN:g} and its blocked/moving ratio of f (closed loop, random "
-                f"placements) >= {F_RATIO_MIN:g}. holds: both; does not hold: either below; "
-                f"no data: either missing."),
+    "premise": (f"fsrnn's predicted variance of the foresight's statistic, branch / approach "
+                f"after the start-up transient (open loop on demos) >= {STAT_RATIO_MIN:g} and "
+                f"its stalled / moving ratio of the f used (closed loop, random placements) "
+                f">= {F_RATIO_MIN:g}. holds: both; does not hold: either below; no data: "
+                f"either missing."),
     "helps": (f"selection effect fsrnn - fsrnn n=1 (final-epoch success, all door types, "
-              f"{HELPS_DIST} placements, paired per member, pooled): 95% two-level bootstrap "
-              f"interval above 0. helps: lo > 0; does not help: otherwise; no data: missing."),
+              f"{HELPS_DIST} placements, paired per member, pooled): 95% t interval over the "
+              f"demonstration sets above 0. helps: lo > 0; does not help: otherwise; no data: "
+              f"missing."),
 }
 # (key, label, a, b): paired differences a - b per member, pooled
 EFFECTS = (("foresight", "foresight: fsrnn - srnn", "fsrnn", "srnn"),
            ("selection", "selection: fsrnn - fsrnn n=1", "fsrnn", "fsrnn n=1"),
+           ("scaling", "uncertainty scaling: fsrnn n=1 - noise_rnn matched", "fsrnn n=1",
+            MATCHED),
            ("training", "foresight in training: fsrnn - srnn + foresight at evaluation",
             "fsrnn", EVAL_ONLY))
-DIAG = {"variance": "predicted variance around the branch (open loop on demos): ",
-        "trigger": "trigger (blocked vs moving steps, closed loop): ",
-        "diversity": "candidate diversity (open loop on demos): ",
-        "argmin": "what decides the argmin (open loop on demos): "}
 GROUP_NAMES = tuple(diagnostics.GROUPS)
 
 
@@ -110,10 +126,12 @@ def conditions(base: study.StudyConfig) -> tuple[Condition, ...]:
     """The grid (module docstring) relative to ``base`` (the image-feature dims depend on its
     CAE)."""
     feat_lo = diagnostics.GROUPS["features"][0]
-    calibrated = tuple(dataclasses.replace(v, calibrate=CALIBRATE_PCT) if v.model == "fsrnn"
-                       else v for v in base.variants)
+    matched = tuple(dataclasses.replace(v, noise_of="fsrnn") if v.label == MATCHED else v
+                    for v in base.variants)
     one = (
         Condition("default", (), "none"),
+        Condition("fixed_scene", (("door.placement_noise", 0.0), ("door.start_noise", 0.0)),
+                  "one door placement and one arm start pose"),
         Condition("sharp_onset", (("expert.opening_profile", "sharp"),),
                   "expert opens at constant speed from the grasp"),
         Condition("var_floor_1e-6", (("model.var_floor", 1e-6),), "variance floor 1e-6"),
@@ -124,10 +142,14 @@ def conditions(base: study.StudyConfig) -> tuple[Condition, ...]:
         Condition("stat_features", (("model.foresight.dims",
                                      (feat_lo, feat_lo + base.cae.feature_dim)),),
                   "foresight statistic on the image features only"),
-        Condition("f_map_calibrated", (("variants", calibrated),),
-                  f"noise map from the model's own {CALIBRATE_PCT[0]:g}th-"
-                  f"{CALIBRATE_PCT[1]:g}th percentile on the demos"),
         Condition("cell_hier", (("model.cell", "hier"),), "hierarchical cell"),
+        Condition("f_map_fixed", (("model.foresight.f_map", "fixed"),),
+                  "the fixed noise map (1e-3 .. 0.1) of round 1"),
+        Condition("f_reading", (("model.foresight.as_std", not base.model.foresight.as_std),),
+                  "f read as the noise " + ("variance" if base.model.foresight.as_std
+                                            else "std") + " (the other reading of N(0, f))"),
+        Condition("noise_matched", (("variants", matched),),
+                  "noise_rnn matched to fsrnn's (n=8) training noise, not fsrnn n=1's"),
     )
     by_name = {c.name: c for c in one}
     combined = Condition("combined", sum((by_name[n].changes for n in COMBINED), ()),
@@ -174,8 +196,8 @@ def _get(d, *keys):
 
 
 def _cell(c: Mapping | None) -> dict | None:
-    return None if not c else {k: c[k] for k in ("mean", "lo", "hi", "n_sets", "n_seeds")
-                               if k in c}
+    return None if not c else {k: c[k] for k in ("mean", "lo", "hi", "boot_lo", "boot_hi",
+                                                 "n_sets", "n_seeds") if k in c}
 
 
 def effect(res: Mapping, a: str, b: str, dist: str) -> dict | None:
@@ -193,17 +215,23 @@ def effect(res: Mapping, a: str, b: str, dist: str) -> dict | None:
 def measure(res: Mapping) -> dict:
     """The premise links and the outcomes of one condition's results dict (None: missing)."""
     diag = {d["name"]: d["data"] for d in res.get("diagnostics", [])}
-    var, trig = diag.get(DIAG["variance"] + "fsrnn"), diag.get(DIAG["trigger"] + "fsrnn")
-    share = diag.get(DIAG["argmin"] + "fsrnn")
+    var = diag.get(mechanism.NAMES["variance"] + "fsrnn")
+    trig = diag.get(mechanism.NAMES["trigger"] + "fsrnn")
+    share = diag.get(mechanism.NAMES["argmin"] + "fsrnn")
     final = res.get("tables", {}).get("final", {})
     return {
+        "stat_ratio": _get(var, "statistic", "branch_over_approach"),
+        "stat_after_ratio": _get(var, "statistic", "branch_over_after"),
         "arm_ratio": _get(var, "arm", "branch_over_approach"),
-        "f_ratio": _get(trig, "f", "blocked_over_moving"),
-        "f_blocked": _get(trig, "f", "blocked"), "f_moving": _get(trig, "f", "moving"),
-        "arm_var_ratio": _get(trig, "var", "arm", "blocked_over_moving"),
-        "diversity_fsrnn": _get(diag.get(DIAG["diversity"] + "fsrnn"), "centroid", "branch"),
-        "diversity_eval_only": _get(diag.get(DIAG["diversity"] + EVAL_ONLY), "centroid",
-                                    "branch"),
+        "arm_after_ratio": _get(var, "arm", "branch_over_after"),
+        "f_ratio": _get(trig, "f", "stalled_over_moving"),
+        "f_stalled": _get(trig, "f", "stalled"), "f_moving": _get(trig, "f", "moving"),
+        "stat_stall_ratio": _get(trig, "var", "statistic", "stalled_over_moving"),
+        "stall_rise": _get(trig, "stall_rise"),
+        "diversity_fsrnn": _get(diag.get(mechanism.NAMES["diversity"] + "fsrnn"), "centroid",
+                                "branch"),
+        "futures_distinct": _get(diag.get(mechanism.NAMES["futures"] + "fsrnn"),
+                                 "distinct_mean"),
         "argmin_share": {g: _get(share, "variance", g) for g in GROUP_NAMES},
         "success": {dist: {m: _cell(_get(final, dist, m, "all", "success"))
                            for m in GRID_LABELS} for dist in study.DISTRIBUTIONS},
@@ -218,10 +246,10 @@ HOLDS, NOT, NODATA, HELPS, NO_HELP = "holds", "does not hold", "no data", "helps
 
 
 def premise_verdict(m: Mapping) -> str:
-    a, f = m.get("arm_ratio"), m.get("f_ratio")
+    a, f = m.get("stat_ratio"), m.get("f_ratio")
     if a is None or f is None:
         return NODATA
-    return HOLDS if a >= ARM_RATIO_MIN and f >= F_RATIO_MIN else NOT
+    return HOLDS if a >= STAT_RATIO_MIN and f >= F_RATIO_MIN else NOT
 
 
 def helps_verdict(m: Mapping) -> str:
@@ -242,7 +270,7 @@ def headline(verdicts: Mapping[str, Mapping[str, str]]) -> str:
         return "No condition has been measured yet."
     if not holds:
         s = (f"The premise holds in none of the {len(measured)} measured conditions "
-             f"(arm-variance ratio >= {ARM_RATIO_MIN:g} and blocked/moving f >= "
+             f"(statistic's branch/approach >= {STAT_RATIO_MIN:g} and stalled/moving f >= "
              f"{F_RATIO_MIN:g}), so whether the method helps where it holds is not tested")
     else:
         s = (f"The premise holds in {len(holds)} of the {len(measured)} measured conditions "
@@ -281,19 +309,31 @@ def summarise(mode: str, conds: Sequence[Condition], outcomes: Mapping[str, Any]
         else:
             row.update(status=out if isinstance(out, str) else "not run")
         rows.append(row)
-    return results.jsonable({"mode": mode, "rules": RULES, "conditions": rows,
-                             "thresholds": {"arm_ratio": ARM_RATIO_MIN, "f_ratio": F_RATIO_MIN},
+    return results.jsonable({"round": 2, "mode": mode, "rules": RULES, "conditions": rows,
+                             "thresholds": {"stat_ratio": STAT_RATIO_MIN,
+                                            "f_ratio": F_RATIO_MIN},
                              "headline": headline(verdicts)})
 
+
+# ----------------------------------------------------------------------------- report
 
 def _f(x, fmt=".2f") -> str:
     return "n/a" if x is None else format(x, fmt)
 
 
+def _effect_cell(c: Mapping | None) -> str:
+    if not c:
+        return "n/a"
+    boot = ("" if c.get("boot_lo") is None else
+            f" (bootstrap [{c['boot_lo']:+.2f}, {c['boot_hi']:+.2f}])")
+    return results.fmt_interval(c, signed=True) + boot
+
+
 def _table(summary: Mapping) -> str:
-    header = ["condition", "changes", "arm var branch/approach", "f blocked/moving",
-              "arm var blocked/moving", "spread fsrnn", "spread srnn+f",
-              "argmin share " + "/".join(GROUP_NAMES)]
+    header = ["condition", "changes", "statistic var branch/approach (/after)",
+              "arm var branch/approach (/after)", "f stalled/moving",
+              "statistic var stalled/moving", "f rises at a stall", "spread fsrnn",
+              "types imagined", "argmin share " + "/".join(GROUP_NAMES)]
     header += [f"success {d}: " + " / ".join(GRID_LABELS) for d in study.DISTRIBUTIONS]
     header += [f"{k} ({d})" for d in study.DISTRIBUTIONS for k, *_ in EFFECTS]
     header += ["premise", "helps"]
@@ -304,27 +344,30 @@ def _table(summary: Mapping) -> str:
             continue
         m, v = r["measurements"], r["verdicts"]
         body.append(
-            [r["name"], r["text"], _f(m["arm_ratio"]), _f(m["f_ratio"]), _f(m["arm_var_ratio"]),
-             _f(m["diversity_fsrnn"], ".3g"), _f(m["diversity_eval_only"], ".3g"),
+            [r["name"], r["text"], f"{_f(m['stat_ratio'])} ({_f(m['stat_after_ratio'])})",
+             f"{_f(m['arm_ratio'])} ({_f(m['arm_after_ratio'])})", _f(m["f_ratio"]),
+             _f(m["stat_stall_ratio"]), _f(m["stall_rise"], ".0%"),
+             _f(m["diversity_fsrnn"], ".3g"), _f(m["futures_distinct"]),
              " / ".join(_f(m["argmin_share"][g], ".0%") for g in GROUP_NAMES)]
             + [" / ".join(_f(_get(m, "success", d, lab, "mean")) for lab in GRID_LABELS)
                for d in study.DISTRIBUTIONS]
-            + [results.fmt_interval(m["effects"][d][k], signed=True)
-               for d in study.DISTRIBUTIONS for k, *_ in EFFECTS]
+            + [_effect_cell(m["effects"][d][k]) for d in study.DISTRIBUTIONS
+               for k, *_ in EFFECTS]
             + [f"**{v['premise']}**", f"**{v['helps']}**"])
     return results.md_table(header, body)
 
 
 def figure(summary: Mapping, path: str) -> tuple[str, list[str]]:
-    """Selection effect (random placements, 95% interval) against the two premise measures,
-    one marker per condition (legend below). Returns (path, conditions left out: no data)."""
+    """Selection effect (random placements, 95% t interval) against the two premise
+    measures, one marker per condition (legend below). Returns (path, conditions left out:
+    no data)."""
     fig = Figure(figsize=(11.0, 5.0))
     FigureCanvasAgg(fig)
     left_out, style = [], {r["name"]: (f"C{j % 10}", "osD^v<>ph*"[j % 10])
                            for j, r in enumerate(summary["conditions"])}
     for i, (key, thr, xlabel) in enumerate((
-            ("arm_ratio", ARM_RATIO_MIN, "fsrnn arm variance, branch / approach"),
-            ("f_ratio", F_RATIO_MIN, "fsrnn f, blocked / moving steps"))):
+            ("stat_ratio", STAT_RATIO_MIN, "fsrnn statistic's variance, branch / approach"),
+            ("f_ratio", F_RATIO_MIN, "fsrnn f, stalled / moving steps"))):
         ax = fig.add_subplot(1, 2, i + 1)
         ax.axhline(0.0, color="0.4", lw=1.0, ls="--")
         ax.axvline(thr, color="tab:red", lw=1.0, ls=":", label="premise threshold")
@@ -343,7 +386,7 @@ def figure(summary: Mapping, path: str) -> tuple[str, list[str]]:
         ax.grid(alpha=0.3)
     handles, labels = fig.axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=8)
-    fig.suptitle("selection effect (pooled, 95% interval) vs the premise measurements, one "
+    fig.suptitle("selection effect (pooled, 95% t interval) vs the premise measurements, one "
                  "point per condition", fontsize=10)
     fig.tight_layout(rect=(0, 0.12, 1, 1))
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -351,10 +394,40 @@ def figure(summary: Mapping, path: str) -> tuple[str, list[str]]:
     return path, left_out
 
 
-def write_report(out: str, summary: Mapping, command: str = "", extra: Sequence[str] = ()
-                 ) -> dict:
+ROUND1_TEXT = (
+    "Round 1 ran a foresight whose noise scale f sat at its floor (0.05-0.07 on every step: "
+    "the fixed map's var_lo = 1e-3 lay above the models' variance), with a \"blocked\" class "
+    "that included the door held open after success, an approach window that included the "
+    "start-up transient, and two-level bootstrap intervals over 4 demonstration sets (which "
+    "undercover). Its verdicts say little about the method; they are kept as they were.")
+
+
+def round1_section(round1_dir: str, rel_from: str) -> list[str]:
+    """Markdown lines of round 1, read back from ``round1_dir`` (its premise.json and the
+    table of its REPORT.md, as generated then); none if absent."""
+    path = os.path.join(round1_dir, "premise.json")
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        s1 = json.load(f)
+    with open(os.path.join(round1_dir, "REPORT.md")) as f:
+        lines = f.read().splitlines()
+    start = lines.index("## Conditions x measurements x outcomes")
+    table = [x for x in lines[start + 1:] if x.startswith("|")]
+    rel = os.path.relpath(os.path.join(round1_dir, "REPORT.md"), rel_from)
+    done = [r for r in s1["conditions"] if r["status"] == "done"]
+    return ["## Round 1 (the degenerate variant; as reported then)", "", ROUND1_TEXT, "",
+            f"Headline then ({len(done)} of {len(s1['conditions'])} conditions): "
+            f"{s1['headline']} Its rules: " + " ".join(f"**{k}**: {v}" for k, v in
+                                                       s1["rules"].items()), "",
+            *table, "", f"Round 1's full report: [{rel}]({rel}).", ""]
+
+
+def write_report(out: str, summary: Mapping, command: str = "", extra: Sequence[str] = (),
+                 round1_dir: str | None = None) -> dict:
     """REPORT.md, premise.json and figures/selection_vs_premise.png under ``out``; ``extra``:
-    Markdown lines placed before the runs' table."""
+    Markdown lines placed before the runs' table; round 1's section after round 2's, from
+    ``round1_dir`` (default ``out/round1``)."""
     fig, left_out = figure(summary, os.path.join(out, "figures", "selection_vs_premise.png"))
     rel = os.path.relpath(fig, out)
     summary = {**summary, "figure": rel, "figure_left_out": left_out, "command": command}
@@ -362,18 +435,26 @@ def write_report(out: str, summary: Mapping, command: str = "", extra: Sequence[
     L = ["# When does uncertainty-driven foresight help? The premise on a pre-registered grid",
          "", "<!-- generated by experiments/premise.py from premise.json; do not edit by hand "
          "-->", "", f"Report: `{command or 'experiments.premise.run'}`  ",
-         f"Mode: **{summary['mode']}**; {len(done)} of {len(summary['conditions'])} conditions "
-         f"measured.", ""]
+         f"Round 2, mode **{summary['mode']}**: {len(done)} of {len(summary['conditions'])} "
+         f"conditions measured; the conditions, measurements and rules were fixed in "
+         f"`fsrnn_jax/premise.py` before any of them ran.", ""]
     if summary["mode"] != "full":
         L += ["> Reduced-scale grid: the numbers test the pipeline, not the premise.", ""]
-    L += ["## Headline", "", summary["headline"], "", "## Rules (fixed before any run)", ""]
+    L += ["## Headline (round 2)", "", summary["headline"], "",
+          "## Rules (fixed before any run)", ""]
     L += [f"- **{k}**: {v}" for k, v in RULES.items()]
-    L += ["", "## Conditions x measurements x outcomes", "",
+    L += ["", "## Round 2: conditions x measurements x outcomes", "",
           "Each condition is one pooled study (its own RESULTS.md in the folder of its name). "
-          "Spreads: fsrnn's / srnn + foresight's candidates' imagined arm displacement "
-          "(centroid spread at the branch). Argmin share: fsrnn's share of the candidates' "
-          "statistic variance per output group. Success: pooled final-epoch means of "
-          + ", ".join(GRID_LABELS) + ". Effects: pooled paired differences [95% interval]: "
+          "Variance ratios: fsrnn's predicted variance at the branch over the approach (after "
+          "the start-up transient) and, in brackets, over the after-phase, open loop on the "
+          "demos; the statistic is the foresight's (the variance f reads). Stalled/moving: "
+          "closed loop, random placements, f actually used; f rises at a stall: share of "
+          "stalled episodes whose f rises >= 1.3x within 5 steps. Spread: fsrnn's candidates' "
+          "imagined arm displacement at the branch (centroid spread); types imagined: mean "
+          "number of door types whose future the candidates come nearest to (1..3). Argmin "
+          "share: fsrnn's share of the candidates' statistic variance per output group. "
+          "Success: pooled final-epoch means of " + ", ".join(GRID_LABELS) + ". Effects: "
+          "pooled paired differences [95% t interval over the sets] (two-level bootstrap): "
           + "; ".join(lab for _, lab, *_ in EFFECTS) + ".", "", _table(summary), "",
           f"![selection effect vs premise measurements]({rel})", ""]
     if left_out:
@@ -385,7 +466,8 @@ def write_report(out: str, summary: Mapping, command: str = "", extra: Sequence[
               ["condition", "seconds", "device", "date", "command"],
               [[r["name"], _f(r.get("wall_s"), ".0f"), r.get("device") or "",
                 r.get("date") or "", f"`{r['command']}`" if r.get("command") else ""]
-               for r in done])]
+               for r in done]), ""]
+    L += round1_section(round1_dir or os.path.join(out, "round1"), out)
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "REPORT.md.tmp"), "w") as f:
         f.write("\n".join(L) + "\n")

@@ -6,9 +6,12 @@ Design (fixed in code before any run; ``StudyConfig``):
   expert from ``PRNGKey(data_seed + d)``; each set has its own CAE (pre-trained once on the
   set's frames, frozen) shared by every model variant of that set.
 - Every trained variant (``Variant`` with ``params_of=None``) is trained on all G members as
-  one vmapped program (``pipeline.train_models``), checkpoints every ``ckpt_every`` epochs.
-  An evaluation-only variant evaluates another variant's parameters under its own model
-  config (e.g. srnn's parameters with the foresight switched on).
+  one vmapped program (``pipeline.train_models``), checkpoints every ``ckpt_every`` epochs,
+  in the order of ``variants``. An evaluation-only variant evaluates another variant's
+  parameters under its own model config (e.g. srnn's parameters with the foresight switched
+  on). A noise-matched variant (``noise_of``) is a noise_rnn whose state-noise std is the mean
+  noise std the named foresight variant used in its training (final epoch, mean over
+  members): the same amount of noise, not scaled by the uncertainty.
 - Evaluation: all variants in one fused program (``pipeline.make_evaluator``). Two
   distributions: ``random`` (door placement and start pose drawn from set d's evaluation
   seed ``evaluation.seed + d``) and ``demo`` (set d's own demo placements and start poses,
@@ -47,11 +50,12 @@ from fsrnn_jax import (
     multiseed,
     pipeline,
 )
-from fsrnn_jax import foresight as foresight_lib
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.normalize import JointNormalizer
 
 DISTRIBUTIONS = ("random", "demo")
+DIST_TEXT = {"random": "random door placements and start poses",
+             "demo": "the demonstrations' own placements and start poses"}
 
 
 @dataclass(frozen=True)
@@ -59,16 +63,15 @@ class Variant:
     """One model variant of the study. ``foresight``: ``ForesightConfig`` overrides as
     (name, value) pairs; ``params_of``: label of the variant whose trained parameters this
     one evaluates (None: trained itself); ``curve``: evaluated at every checkpoint;
-    ``calibrate``: percentiles (lo, hi) of the foresight's statistic of the predicted variance
-    on the demonstrations (open loop, final epoch, pooled over the members) that replace the
-    fixed ``var_lo``/``var_hi`` of the noise map at evaluation (``foresight.calibrated``)."""
+    ``noise_of``: label of an earlier trained fsrnn variant whose training-time mean noise std
+    this noise_rnn's state noise takes (``matched_noise``)."""
 
     label: str
     model: str
     foresight: tuple[tuple[str, Any], ...] = ()
     params_of: str | None = None
     curve: bool = False
-    calibrate: tuple[float, float] | None = None
+    noise_of: str | None = None
 
 
 VARIANTS = (
@@ -81,6 +84,10 @@ VARIANTS = (
     Variant("fsrnn T=1", "fsrnn", (("horizon", 1),)),
     # noise scale and selection from the 4 arm joints' variance only (gripper excluded)
     Variant("fsrnn arm-only statistic", "fsrnn", (("dims", (0, 4)),)),
+    # the fixed noise map (bounds 1e-3 .. 0.1 for every model) instead of the model's own range
+    Variant("fsrnn fixed map", "fsrnn", (("f_map", "fixed"),)),
+    # fsrnn n=1's amount of noise, not scaled by the uncertainty: isolates the scaling
+    Variant("noise_rnn matched", "noise_rnn", noise_of="fsrnn n=1"),
     Variant("srnn + foresight at evaluation", "fsrnn", params_of="srnn"),
 )
 
@@ -108,10 +115,10 @@ class StudyConfig:
     door: Any
     expert: Any
     mode: str = "full"
-    demo_sets: int = 4
+    demo_sets: int = 8
     per_type: int = 5
     data_seed: int = 0
-    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    seeds: tuple[int, ...] = (0, 1, 2)
     cae: cae_lib.CAEConfig = field(default_factory=cae_lib.CAEConfig)
     cae_train: cae_lib.CAETrainConfig = field(default_factory=cae_lib.CAETrainConfig)
     model: models.ModelConfig = field(default_factory=models.ModelConfig)
@@ -125,10 +132,17 @@ class StudyConfig:
         if len(set(labels)) != len(labels):
             raise ValueError(f"variant labels repeat: {labels}")
         trained = {v.label for v in self.variants if v.params_of is None}
-        for v in self.variants:
+        for i, v in enumerate(self.variants):
             if v.params_of is not None and v.params_of not in trained:
                 raise ValueError(f"variant {v.label!r} evaluates {v.params_of!r}, which is "
                                  f"not a trained variant")
+            if v.noise_of is not None:
+                before = {u.label: u for u in self.variants[:i] if u.params_of is None}
+                if v.model != "noise_rnn" or v.params_of is not None or \
+                        before.get(v.noise_of, Variant("", "")).model != "fsrnn":
+                    raise ValueError(f"variant {v.label!r}: noise_of needs a trained noise_rnn "
+                                     f"and an fsrnn variant trained before it, got "
+                                     f"{v.noise_of!r}")
         if self.demo_sets < 1 or len(self.seeds) < 1 or self.ckpt_every < 1:
             raise ValueError("need demo_sets >= 1, at least one seed and ckpt_every >= 1")
         if len(set(self.seeds)) != len(self.seeds):
@@ -150,28 +164,24 @@ def demo_key(cfg: StudyConfig, d: int):
     return jax.random.PRNGKey(cfg.data_seed + d)
 
 
-def variant_config(cfg: StudyConfig, v: Variant, feats: pipeline.Features) -> models.ModelConfig:
-    """The model config a variant runs with (input sizes from the features)."""
+def matched_noise(fit: dict, label: str) -> float:
+    """The mean noise std variant ``label`` used in training: its final-epoch ``noise_std``
+    metric, mean over members (``fit``: final-epoch training metrics, ``train``'s second
+    output, per variant)."""
+    if label not in fit or "noise_std" not in fit[label]:
+        raise ValueError(f"no training noise std of {label!r} to match (train it first)")
+    return float(np.mean(fit[label]["noise_std"]))
+
+
+def variant_config(cfg: StudyConfig, v: Variant, feats: pipeline.Features,
+                   fit: dict | None = None) -> models.ModelConfig:
+    """The model config a variant runs with (input sizes from the features; a noise-matched
+    variant's noise std from ``fit``, see ``matched_noise``)."""
     fcfg = dataclasses.replace(cfg.model.foresight, **dict(v.foresight))
-    return pipeline.model_config(feats, dataclasses.replace(cfg.model, model=v.model,
-                                                            foresight=fcfg))
-
-
-def calibrated_config(cfg: StudyConfig, v: Variant, feats: list[pipeline.Features],
-                      trained: dict) -> models.ModelConfig:
-    """``variant_config``, with the noise map calibrated when ``v.calibrate`` is set: the
-    statistic of the variance predicted for observation steps 1.. of every member's demos."""
-    mcfg = variant_config(cfg, v, feats[0])
-    if v.calibrate is None:
-        return mcfg
-    ck = trained[v.params_of or v.label]
-    final = ck[max(ck)]
-    stat = [np.asarray(foresight_lib.variance_statistic(train_lib.predict(
-        multiseed.unstack(final, g), mcfg, feats[d].x, "open")[1][:, :-1],
-        mcfg.foresight)).ravel()
-        for g, d in enumerate(members(cfg)[0])]
-    fcfg = foresight_lib.calibrated(mcfg.foresight, np.concatenate(stat), *v.calibrate)
-    return dataclasses.replace(mcfg, foresight=fcfg)
+    mcfg = dataclasses.replace(cfg.model, model=v.model, foresight=fcfg)
+    if v.noise_of is not None:
+        mcfg = dataclasses.replace(mcfg, hidden_noise_std=matched_noise(fit or {}, v.noise_of))
+    return pipeline.model_config(feats, mcfg)
 
 
 def slug(label: str) -> str:
@@ -268,12 +278,15 @@ def check_demos(demos: list[dict]) -> None:
                              f"door")
 
 
-def train(work: Work, v: Variant, feats: list[pipeline.Features], demos: list[dict]):
-    """Train variant ``v`` on every member (or restore it from ``models/set<d>/<v>/``).
-    Returns ({epoch: params [G, ...]}, final-epoch training metrics {name: [G]})."""
+def train(work: Work, v: Variant, feats: list[pipeline.Features], demos: list[dict],
+          fit: dict | None = None):
+    """Train variant ``v`` on every member (or restore it from ``models/set<d>/<v>/``);
+    ``fit``: the earlier variants' final-epoch metrics (a noise-matched variant reads its
+    noise std there). Returns ({epoch: params [G, ...]}, final-epoch training metrics
+    {name: [G]})."""
     cfg = work.cfg
     set_index, seeds = members(cfg)
-    mcfg = variant_config(cfg, v, feats[0])
+    mcfg = variant_config(cfg, v, feats[0], fit)
     dirs = [work.path("models", f"set{d}", slug(v.label)) for d in range(cfg.demo_sets)]
     want = _checkpoint_epochs(cfg)
     fit_path = work.path("train", slug(v.label) + ".npz")
@@ -307,8 +320,8 @@ def _checkpoint_epochs(cfg: StudyConfig) -> list[int]:
     return e + [cfg.train.epochs]
 
 
-FULL_FIELDS = ("final_success", "opening", "grasped", "noise_std", "chosen", "var", "mean",
-               "joints", "door_type")
+FULL_FIELDS = ("final_success", "success", "opening", "grasped", "noise_std", "chosen", "var",
+               "mean", "joints", "door_type")
 ANALYSIS_FIELDS = ("hidden", "x", "state", "cell_state", "qpos", "mocap_pos")
 
 
@@ -319,14 +332,14 @@ def analysis_subset(types: np.ndarray, per_type: int) -> np.ndarray:
 
 
 def evaluate(work: Work, env, feats: list[pipeline.Features], trained: dict,
-             demos: list[dict]) -> tuple[list[dict], dict]:
+             demos: list[dict], fit: dict) -> tuple[list[dict], dict]:
     """Every variant in closed loop (see the module docstring). Returns (rows, records):
     rows of per-member success per (variant, distribution, epoch, door type); records
     ``{(label, dist): evaluated record}`` at the final epoch (``FULL_FIELDS`` for every
     episode, ``ANALYSIS_FIELDS`` for ``analysis_subset``, members on axis 0)."""
     cfg, ecfg = work.cfg, work.cfg.evaluation
     set_index, seeds = members(cfg)
-    cfgs = [calibrated_config(cfg, v, feats, trained) for v in cfg.variants]
+    cfgs = [variant_config(cfg, v, feats[0], fit) for v in cfg.variants]
     spec = closed_loop.PolicySpec(cfgs[-1], feats[0].cae_cfg, feats[0].normalizer)
     ev = pipeline.make_evaluator(env, spec, cfgs, ecfg.steps, record_state=True)
     cae = jax.tree_util.tree_map(lambda *a: np.stack(a), *[feats[i].cae_params

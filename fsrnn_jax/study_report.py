@@ -9,12 +9,10 @@ Stages after evaluation (``experiments.reproduce``)::
 - attractor visits (claim 3; ``analysis.attractors``) and per-step Lyapunov exponents of the
   driven map ``h -> cell(h, x_t)`` along the recorded cell inputs ``H~_t`` (claim 4;
   ``analysis.lyapunov``) on each record's analysis subset, for the four base models;
-- the diagnostics of ``fsrnn_jax.diagnostics``: predicted variance split into arm / gripper /
-  features around each demo's branch (open loop on the member's own demos), the trigger
-  (blocked vs moving steps in closed loop), candidate diversity and the argmin's share per
-  output group (``foresight.search`` on the demos, for fsrnn and for srnn with the same
-  foresight), closed-loop behaviour per distribution, training fit;
-- figures: PCA of hidden states (member 0), Lyapunov curves, recovery GIFs.
+- the mechanism diagnostics of ``fsrnn_jax.mechanism`` (noise scale, trigger, fit per output
+  group, variance around the branch, what the foresight's candidates imagine);
+- figures: PCA of hidden states (member 0), Lyapunov curves, the noise scale along the
+  episodes, recovery GIFs.
 """
 from __future__ import annotations
 
@@ -29,9 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from fsrnn_jax import diagnostics, models, multiseed, plots, results, study, verdicts, video
-from fsrnn_jax import foresight as foresight_lib
-from fsrnn_jax import train as train_lib
+from fsrnn_jax import mechanism, models, plots, results, study, verdicts, video
 from fsrnn_jax.analysis import attractors, events
 from fsrnn_jax.analysis import lyapunov as lyapunov_lib
 from fsrnn_jax.analysis import pca as pca_lib
@@ -39,44 +35,6 @@ from fsrnn_jax.analysis import pca as pca_lib
 DOORS = ("push", "pull", "slide")
 BASE = ("rnn", "noise_rnn", "srnn", "fsrnn")
 LYAP_BURN_IN = 3  # steps excluded from the Lyapunov peak search (frame alignment)
-DIST_TEXT = {"random": "random door placements and start poses",
-             "demo": "the demonstrations' own placements and start poses"}
-
-
-def _member(tree, g):
-    return multiseed.unstack(tree, g)
-
-
-def demo_events(demo: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(grasp step [N], door-motion onset step [N]) of a demo set."""
-    return events.grasp_steps(demo["grasped"]), events.onset_steps(demo["opening"])
-
-
-def _open_loop(params, cfg, x):
-    """(mean, var, hidden) of the demos read open loop (``train.predict``, jitted per cfg)."""
-    return train_lib.predict(params, cfg, x, "open")
-
-
-@partial(jax.jit, static_argnames=("cfg",))
-def search_on_demos(params, cfg: models.ModelConfig, x, key):
-    """The foresight search at every step of the demos read open loop (``x [N, T, D]``,
-    params of one member): ``foresight.search``'s noise_std, mean, var, stat and chosen with
-    leading ``[N, T]`` (mean/var ``[N, T, n, horizon, D]``). The carry follows the model's
-    own step (``models.model_step``, same key, so the same candidates)."""
-    fcfg = cfg.foresight
-
-    def one(xs, k):
-        def step(carry, inp):
-            x_t, kt = inp
-            cell_fn = lambda p, s, i: models.cell(p, cfg, s, i)  # noqa: E731
-            s = foresight_lib.search(cell_fn, params, carry["rnn"], x_t, carry["var"], kt,
-                                     fcfg)
-            carry, _, _, _ = models.model_step(params, cfg, carry, x_t, kt)
-            return carry, {k_: s[k_] for k_ in ("noise_std", "mean", "var", "stat", "chosen")}
-        return jax.lax.scan(step, models.init_carry(cfg), (xs, jax.random.split(k, len(xs))))[1]
-
-    keys = jax.random.split(key, x.shape[0])
-    return jax.vmap(one)(x, keys)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -93,25 +51,24 @@ def lyapunov_curves(params, cfg, cell_states, xs):
     return jax.vmap(one)(cell_states, xs)
 
 
-def claims_analysis(cfg, feats, demos, trained, records, figdir: str, out: str):
+def claims_analysis(cfg, configs, feats, demos, trained, records, figdir: str, out: str):
     """Attractor visits, Lyapunov exponents and the PCA figure of the base models."""
     set_index, _ = study.members(cfg)
     attractor, lyap, figures = {}, {}, {}
     for label in [m for m in BASE if (m, "random") in records]:
-        v = next(x for x in cfg.variants if x.label == label)
-        mcfg = study.calibrated_config(cfg, v, feats, trained)
+        mcfg = configs[label]
         rec = records[(label, "random")]
         final = trained[label][max(trained[label])]
         sub = rec["analysis_index"]
         visits, curves, classes = [], [], []
         for g, d in enumerate(set_index):
-            p = _member(final, g)
-            _, _, demo_h = _open_loop(p, mcfg, feats[d].x)
-            _, onset = demo_events(demos[d])
+            p = mechanism.member(final, g)
+            _, _, demo_h = mechanism.open_loop(p, mcfg, feats[d].x)
+            grasp, onset = mechanism.demo_events(demos[d])
             ev = events.episode_events_batch(rec["grasped"][g][sub], rec["opening"][g][sub],
                                              rec["final_success"][g][sub])
             visits.append(attractors.episode_visits(
-                np.asarray(demo_h), feats[d].door_type, onset, rec["hidden"][g],
+                np.asarray(demo_h), feats[d].door_type, grasp, onset, rec["hidden"][g],
                 ev["grasp"], rec["final_success"][g][sub], rec["door_type"][sub]))
             ls = np.asarray(lyapunov_curves(p, mcfg, jnp.asarray(rec["cell_state"][g]),
                                             jnp.asarray(rec["x"][g])))
@@ -147,78 +104,6 @@ def claims_analysis(cfg, feats, demos, trained, records, figdir: str, out: str):
     return attractor, lyap, figures
 
 
-def mechanism(cfg, feats, demos, trained, fit, records) -> list[dict]:
-    """The diagnostics list ``[{name, data, text}]`` (see the module docstring)."""
-    set_index, _ = study.members(cfg)
-    out = []
-
-    def add(name, kind, data):
-        out.append({"name": name, "data": data, "text": diagnostics.describe(kind, data)})
-
-    for dist in study.DISTRIBUTIONS:
-        for v in cfg.variants:
-            if (v.label, dist) in records:
-                add(f"closed-loop behaviour: {v.label}, {DIST_TEXT[dist]}", "closed_loop_behaviour",
-                    diagnostics.closed_loop_behaviour(records[(v.label, dist)], DOORS))
-    for v in cfg.variants:
-        if (v.label, "random") in records and v.model in ("srnn", "fsrnn"):
-            add(f"trigger (blocked vs moving steps, closed loop): {v.label}", "trigger",
-                diagnostics.trigger(records[(v.label, "random")]))
-    out.append({"name": "training fit (final epoch, mean over members)",
-                "data": {k: {m: float(np.mean(x)) for m, x in f.items()} for k, f in fit.items()},
-                "text": "; ".join(f"{k}: " + ", ".join(f"{m} {np.mean(x):.3g}" for m, x in
-                                                       sorted(f.items())) for k, f in fit.items())})
-    searched = [("fsrnn", "fsrnn"), ("srnn + foresight at evaluation", "srnn")]
-    for v in cfg.variants:
-        if v.model not in ("srnn", "fsrnn") or v.params_of is not None:
-            continue
-        mcfg = study.calibrated_config(cfg, v, feats, trained)
-        final = trained[v.label][max(trained[v.label])]
-        splits = [diagnostics.variance_split(np.asarray(_open_loop(_member(final, g), mcfg,
-                                                                   feats[d].x)[1]),
-                                             *demo_events(demos[d]))
-                  for g, d in enumerate(set_index)]
-        add(f"predicted variance around the branch (open loop on demos): {v.label}",
-            "variance_split", _mean_dicts(splits))
-    for label, params_of in searched:
-        v = next((x for x in cfg.variants if x.label == label), None)
-        if v is None or params_of not in trained:
-            continue
-        mcfg = study.calibrated_config(cfg, v, feats, trained)
-        final = trained[params_of][max(trained[params_of])]
-        div, share = [], []
-        for g, d in enumerate(set_index):
-            s = search_on_demos(_member(final, g), mcfg, feats[d].x,
-                                      jax.random.PRNGKey(g))
-            s = {k: np.moveaxis(np.asarray(a), (2, 3), (0, 1)) if a.ndim >= 5
-                 else np.moveaxis(np.asarray(a), 2, 0) if k == "stat" else np.asarray(a)
-                 for k, a in s.items()}
-            grasp, onset = demo_events(demos[d])
-            t = np.arange(feats[d].x.shape[1])
-            branch = (t >= grasp[:, None] - 2) & (t <= onset[:, None] + 3)
-            div.append(diagnostics.candidate_diversity(s, branch))
-            share.append(diagnostics.argmin_share(s, mcfg.foresight.dims))
-        add(f"candidate diversity (open loop on demos): {label}", "candidate_diversity",
-            _mean_dicts(div))
-        add(f"what decides the argmin (open loop on demos): {label}", "argmin_share",
-            _mean_dicts(share))
-    return out
-
-
-def _mean_dicts(ds: list):
-    """Element-wise mean over members of identically structured dicts of numbers (None kept
-    out of the mean; a key None for every member stays None)."""
-    d0 = ds[0]
-    if isinstance(d0, dict):
-        return {k: _mean_dicts([d[k] for d in ds]) for k in d0}
-    vals = [d for d in ds if d is not None]
-    if not vals:
-        return None
-    if isinstance(d0, (list, tuple)):
-        return [_mean_dicts([d[i] for d in vals]) for i in range(len(d0))]
-    return float(np.mean(vals)) if isinstance(d0, (int, float, np.number)) else d0
-
-
 def recovery_gifs(cfg, env, records, figdir: str, out: str):
     """One GIF per base model: its analysis-subset episode with the latest recovery."""
     figures, missing = {}, []
@@ -251,14 +136,20 @@ slug = study.slug
 
 def analyse(work, env, demos, feats, trained, fit, records, out: str) -> dict:
     cfg = work.cfg
+    configs = {v.label: study.variant_config(cfg, v, feats[0], fit) for v in cfg.variants}
     figdir = os.path.join(out, "figures")
     os.makedirs(figdir, exist_ok=True)
-    attractor, lyap, figures = claims_analysis(cfg, feats, demos, trained, records, figdir, out)
+    attractor, lyap, figures = claims_analysis(cfg, configs, feats, demos, trained, records,
+                                               figdir, out)
+    diag, figs = mechanism.diagnostics_list(cfg, configs, feats, demos, trained, fit, records,
+                                            figdir)
+    figures.update({k: os.path.relpath(v, out) for k, v in figs.items()})
     gifs, missing = recovery_gifs(cfg, env, records, figdir, out)
     figures.update(gifs)
-    return {"analysis": {"attractor": attractor, "lyapunov": lyap},
-            "diagnostics": mechanism(cfg, feats, demos, trained, fit, records),
-            "figures": figures, "missing": missing}
+    return {"analysis": {"attractor": attractor, "lyapunov": lyap}, "diagnostics": diag,
+            "figures": figures, "missing": missing,
+            "matched_noise": {v.label: configs[v.label].hidden_noise_std for v in cfg.variants
+                              if v.noise_of is not None}}
 
 
 def results_dict(cfg, rows, report, wall, command, compiles=None) -> dict:
@@ -266,17 +157,25 @@ def results_dict(cfg, rows, report, wall, command, compiles=None) -> dict:
     {phase: compile_time.CompileStats} of the same phases (absent: no compile columns)."""
     dev = jax.devices()[0]
     G = cfg.demo_sets * len(cfg.seeds)
-    e = cfg.evaluation
+    e, fc = cfg.evaluation, cfg.model.foresight
     design = (
         f"{cfg.demo_sets} demonstration sets (expert keys {cfg.data_seed}.."
         f"{cfg.data_seed + cfg.demo_sets - 1}) x {len(cfg.seeds)} training seeds "
         f"{list(cfg.seeds)} = {G} members; {cfg.per_type} demos per door type per set "
         f"({cfg.door.image_size}x{cfg.door.image_size} px), one CAE per set "
         f"({cfg.cae.feature_dim} features, {cfg.cae_train.epochs} epochs), frozen; "
-        f"{cfg.model.cell} cell, {cfg.model.hidden} units; foresight n={cfg.model.foresight.n}, "
-        f"T={cfg.model.foresight.horizon}; {cfg.train.epochs} epochs, checkpoints every "
+        f"{cfg.model.cell} cell, {cfg.model.hidden} units; foresight n={fc.n}, "
+        f"T={fc.horizon}, noise scale f in [{fc.noise_min:g}, {fc.noise_max:g}] from the "
+        + (f"model's own {fc.lo_pct:g}th-{fc.hi_pct:g}th percentile range of the statistic "
+           f"(running, per member)" if fc.f_map == "running" else
+           f"fixed map {fc.var_lo:g} .. {fc.var_hi:g}")
+        + f", read as the noise {'std' if fc.as_std else 'variance'}; NLL beta "
+        f"{cfg.train.nll_beta:g}; {cfg.train.epochs} epochs, checkpoints every "
         f"{cfg.ckpt_every}. Variants: " + "; ".join(
             v.label + (f" (parameters of {v.params_of})" if v.params_of else "")
+            + (f" (state noise std {report['matched_noise'][v.label]:.3f}, the mean noise std "
+               f"of {v.noise_of} in training)" if v.label in report.get("matched_noise", {})
+               else "")
             for v in cfg.variants) + f". Evaluation: {e.steps}-step episodes; random: "
         f"{e.episodes_per_type} episodes per door type per member (set d's seed {e.seed}+d), "
         f"every checkpoint of the base models; demo: each set's {cfg.per_type} demo placements "
@@ -288,7 +187,7 @@ def results_dict(cfg, rows, report, wall, command, compiles=None) -> dict:
                      f"{platform.python_version()}",
            "date": f"{datetime.datetime.now():%Y-%m-%d %H:%M}", "config": cfg.to_json(),
            "design_text": design, "door_types": list(DOORS), "dists": list(study.DISTRIBUTIONS),
-           "dist_text": DIST_TEXT, "claims": verdicts.CLAIMS, "figures": report["figures"],
+           "dist_text": study.DIST_TEXT, "claims": verdicts.CLAIMS, "figures": report["figures"],
            "missing_figures": report["missing"], "wall_s": dict(wall),
            "diagnostics": report["diagnostics"], "analysis": report["analysis"], "rows": rows}
     res["wall_s"]["total"] = float(sum(wall.values()))
@@ -321,10 +220,10 @@ def success_figures(res: dict, out: str) -> dict:
                     for d in list(res["door_types"]) + ["all"]} for m in labels}
         figs[f"Final success per door type ({dist})"] = plots.plot_success_bars(
             bars, os.path.join(figdir, f"success_bars_{dist}.png"),
-            title=f"final-epoch success per door type, {DIST_TEXT[dist]} (members)")
+            title=f"final-epoch success per door type, {study.DIST_TEXT[dist]} (members)")
         figs[f"Paired effects ({dist})"] = plots.plot_effects(
             res["effects"][dist], os.path.join(figdir, f"effects_{dist}.png"),
-            title=f"paired differences, final epoch, {DIST_TEXT[dist]}")
+            title=f"paired differences, final epoch, {study.DIST_TEXT[dist]}")
     return {k: os.path.relpath(v, out) for k, v in figs.items()}
 
 

@@ -1,8 +1,10 @@
-"""The premise grid: its definition, decision rules and report writer (no training)."""
+"""The premise grid (round 2): its definition, decision rules and report writer (no training
+but one small demonstration set)."""
 import dataclasses
 import json
 import os
 
+import numpy as np
 import pytest
 
 from experiments import premise as cli
@@ -37,6 +39,7 @@ def test_every_condition_changes_exactly_its_declared_fields(base):
 def test_condition_values_by_hand():
     by = {c.name: flatten(premise.apply(cli.FULL, c).to_json()) for c in
           premise.conditions(cli.FULL)}
+    assert by["fixed_scene"]["door.placement_noise"] == by["fixed_scene"]["door.start_noise"] == 0
     assert by["sharp_onset"]["expert.opening_profile"] == "sharp"
     assert by["var_floor_1e-6"]["model.var_floor"] == 1e-6
     assert by["input_noise_0.005"]["train.input_noise_std"] == 0.005
@@ -44,24 +47,51 @@ def test_condition_values_by_hand():
     # 4 arm joints + gripper, then the CAE's 12 features: dims 5..16
     assert by["stat_features"]["model.foresight.dims"] == [5, 17]
     assert by["cell_hier"]["model.cell"] == "hier"
-    cal = {v["label"]: v["calibrate"] for v in by["f_map_calibrated"]["variants"]}
-    assert cal == {"srnn": None, "fsrnn": [5.0, 95.0], "fsrnn n=1": [5.0, 95.0],
-                   "srnn + foresight at evaluation": [5.0, 95.0]}
+    assert by["default"]["model.foresight.f_map"] == "running"
+    assert by["f_map_fixed"]["model.foresight.f_map"] == "fixed"
+    assert by["default"]["model.foresight.as_std"] is False
+    assert by["f_reading"]["model.foresight.as_std"] is True
+    noise_of = {v["label"]: v["noise_of"] for v in by["noise_matched"]["variants"]}
+    assert noise_of[premise.MATCHED] == "fsrnn"
+    assert {v["label"]: v["noise_of"] for v in by["default"]["variants"]}[premise.MATCHED] \
+        == "fsrnn n=1"
     comb = by["combined"]
     for part in premise.COMBINED:
         for path, _ in next(c for c in premise.conditions(cli.FULL) if c.name == part).changes:
             assert comb[path] == by[part][path]
+    assert [c.name for c in premise.conditions(cli.FULL)] == [
+        "default", "fixed_scene", "sharp_onset", "var_floor_1e-6", "input_noise_0.005",
+        "stat_arm", "stat_features", "cell_hier", "f_map_fixed", "f_reading", "noise_matched",
+        "combined"]
 
 
 def test_grid_variants_and_presets():
     v = {x.label: x for x in cli.FULL.variants}
-    assert list(v) == ["srnn", "fsrnn", "fsrnn n=1", "srnn + foresight at evaluation"]
+    assert list(v) == ["srnn", "fsrnn", "fsrnn n=1", "noise_rnn matched",
+                       "srnn + foresight at evaluation"]
     assert v["srnn + foresight at evaluation"].params_of == "srnn"
     assert v["fsrnn n=1"].foresight == (("n", 1),)
+    assert v["noise_rnn matched"].model == "noise_rnn"
     assert cli.FULL.ckpt_every == cli.FULL.train.epochs
-    assert cli.FULL.demo_sets >= 4 and len(cli.FULL.seeds) >= 5
+    # the powered design: >= 8 demonstration sets x 3 seeds
+    assert cli.FULL.demo_sets >= 8 and len(cli.FULL.seeds) >= 3
     names = [c.name for c in premise.conditions(cli.QUICK)]
     assert set(premise.QUICK_CONDITIONS) <= set(names)
+
+
+def test_fixed_scene_demos_succeed_and_share_placement_and_start_pose():
+    from envs import expert
+    from envs.door import DoorEnv
+    cfg = premise.apply(cli.QUICK, next(c for c in premise.conditions(cli.QUICK)
+                                        if c.name == "fixed_scene"))
+    env = DoorEnv(dataclasses.replace(cfg.door, image_size=16))
+    demos = expert.make_demos(env, premise.study.demo_key(cfg, 0), 2, cfg.expert)
+    assert (demos["success"] == 1).all()
+    start = demos["joints"][:, 0]
+    assert np.ptp(start, axis=0).max() < 1e-6          # one start pose for every demo
+    assert (np.ptp(demos["images"][:, 0].astype(int), axis=0) == 0).all()   # one placement
+    # the phase timing still differs between demonstrations: the grasp steps are not all one
+    assert len(set(np.argmax(demos["grasped"], axis=1).tolist())) > 1
 
 
 def test_apply_and_select_refuse_bad_input():
@@ -72,8 +102,8 @@ def test_apply_and_select_refuse_bad_input():
         premise.select(premise.conditions(cli.FULL), ["nope"])
 
 
-def m_(arm, f, lo):
-    return {"arm_ratio": arm, "f_ratio": f,
+def m_(stat, f, lo):
+    return {"stat_ratio": stat, "f_ratio": f,
             "effects": {"random": {"selection": None if lo is None else
                                    {"mean": lo + 0.1, "lo": lo, "hi": lo + 0.2}}}}
 
@@ -83,6 +113,7 @@ def test_rules_on_hand_made_numbers():
     assert premise.premise_verdict(m_(1.99, 5.0, 0)) == premise.NOT
     assert premise.premise_verdict(m_(5.0, 1.29, 0)) == premise.NOT
     assert premise.premise_verdict(m_(None, 2.0, 0)) == premise.NODATA
+    assert premise.premise_verdict(m_(3.0, None, 0)) == premise.NODATA
     assert premise.helps_verdict(m_(1, 1, 0.01)) == premise.HELPS
     assert premise.helps_verdict(m_(1, 1, 0.0)) == premise.NO_HELP         # lo must be > 0
     assert premise.helps_verdict(m_(1, 1, None)) == premise.NODATA
@@ -98,13 +129,16 @@ def test_rules_on_hand_made_numbers():
 def fake_results(cfg, arm, f, sel_lo, per_member):
     """A results dict with the keys premise.measure reads. ``per_member``: {label: [[D x S]]}
     final success; the 'training' effect is left to be computed from these rows."""
-    diag = [{"name": premise.DIAG["variance"] + "fsrnn",
-             "data": {"arm": {"branch_over_approach": arm}}},
-            {"name": premise.DIAG["trigger"] + "fsrnn",
-             "data": {"f": {"blocked": 0.1 * f, "moving": 0.1, "blocked_over_moving": f},
-                      "var": {"arm": {"blocked_over_moving": 1.1}}}},
-            {"name": premise.DIAG["diversity"] + "fsrnn", "data": {"centroid": {"branch": 0.004}}},
-            {"name": premise.DIAG["argmin"] + "fsrnn",
+    names = premise.mechanism.NAMES
+    diag = [{"name": names["variance"] + "fsrnn",
+             "data": {"statistic": {"branch_over_approach": arm, "branch_over_after": 1.0},
+                      "arm": {"branch_over_approach": 0.5 * arm}}},
+            {"name": names["trigger"] + "fsrnn",
+             "data": {"f": {"stalled": 0.1 * f, "moving": 0.1, "stalled_over_moving": f},
+                      "var": {"statistic": {"stalled_over_moving": 1.1}}, "stall_rise": 0.2}},
+            {"name": names["diversity"] + "fsrnn", "data": {"centroid": {"branch": 0.004}}},
+            {"name": names["futures"] + "fsrnn", "data": {"distinct_mean": 1.5}},
+            {"name": names["argmin"] + "fsrnn",
              "data": {"variance": {"arm": 0.1, "gripper": 0.5, "features": 0.4}}}]
     rows = [{"model": m, "dist": "random", "set": d, "seed": s, "epoch": 10, "door_type": "push",
              "episodes": 4, "success": v[d][i], "grasped": 1.0}
@@ -136,7 +170,8 @@ def test_report_writer_on_synthetic_results(tmp_path):
     tr = by["default"]["measurements"]["effects"]["random"]["training"]
     assert tr["mean"] == pytest.approx((0.1 + 0.2 + 0.0 + 0.2) / 4)   # from the rows
     assert by["default"]["measurements"]["effects"]["random"]["foresight"] is None
-    assert by["default"]["measurements"]["diversity_eval_only"] is None
+    assert by["default"]["measurements"]["stall_rise"] == 0.2
+    assert by["default"]["measurements"]["arm_ratio"] == pytest.approx(0.6)
     assert "holds in 1 of the 2 measured conditions (sharp_onset)" in s["headline"]
     md = (tmp_path / "REPORT.md").read_text()
     for c in conds:
@@ -145,6 +180,13 @@ def test_report_writer_on_synthetic_results(tmp_path):
     assert os.path.getsize(tmp_path / s["figure"]) > 0
     assert set(s["figure_left_out"]) == {c.name for c in conds} - {"default", "sharp_onset"}
     assert json.loads((tmp_path / "premise.json").read_text())["headline"] == s["headline"]
+    assert "Round 1" not in md                                      # none beside it here
+    # round 1's section, read back from the committed round's folder
+    s = premise.write_report(str(tmp_path), premise.summarise("quick", conds, outcomes), "cmd",
+                             round1_dir="results/premise/round1")
+    md = (tmp_path / "REPORT.md").read_text()
+    assert md.index("## Headline (round 2)") < md.index("## Round 1") and "| default |" in md
+    assert "arm var branch/approach" in md[md.index("## Round 1"):]
 
 
 def test_cli_reads_back_finished_conditions_and_shares_data(tmp_path, monkeypatch):
@@ -163,6 +205,7 @@ def test_cli_reads_back_finished_conditions_and_shares_data(tmp_path, monkeypatc
     monkeypatch.setattr(cli.reproduce, "run", no_training)
     s = cli.run(cli.QUICK, ["default"], str(out), str(work), "quick", grid_names=["default"])
     assert s["conditions"][0]["verdicts"]["premise"] == "holds"
+    assert cli.main(["--round", "1"]) == 0                   # the committed round 1 read back
     finished = {"default": cfg}
     floor = premise.apply(cli.QUICK, conds["var_floor_1e-6"])
     sharp = premise.apply(cli.QUICK, conds["sharp_onset"])

@@ -55,10 +55,25 @@ def test_tiny_study_outputs(tiny):
                  "lyapunov.png", "pca_fsrnn.png"):
         assert os.path.exists(os.path.join(out, "figures", name)), name
     names = [d["name"] for d in res["diagnostics"]]
-    for prefix in ("closed-loop behaviour: fsrnn", "trigger", "predicted variance around",
+    for prefix in ("closed-loop behaviour: fsrnn", "trigger (stalled", "predicted variance around",
                    "candidate diversity (open loop on demos): srnn + foresight",
-                   "what decides the argmin"):
+                   "what decides the argmin", "noise scale f", "one-step prediction per output",
+                   "imagined future of the unperturbed state", "door types the candidates"):
         assert any(n.startswith(prefix) for n in names), prefix
+    diag = {d["name"]: d["data"] for d in res["diagnostics"]}
+    fit = diag["one-step prediction per output group (held-out demos, open loop)"]
+    assert set(fit) == {v.label for v in cfg.variants if v.params_of is None}
+    assert set(fit["rnn"]) == {"arm", "gripper", "features"} and fit["rnn"]["arm"]["std"] is None
+    var = diag["predicted variance around the branch (open loop on demos): fsrnn"]
+    assert {"arm", "gripper", "features", "statistic", "n_demos"} <= set(var)
+    assert isinstance(var["n_demos"], int)                  # a count stays a count
+    f = diag["noise scale f (open loop on demos; closed loop, random placements): fsrnn"]
+    assert f["demos"]["steps"] > 0 and {"approach", "branch", "after"} <= set(f["windows"])
+    assert os.path.exists(os.path.join(out, "figures", "noise_scale_fsrnn.png"))
+    # the noise-matched variant runs with fsrnn n=1's training noise std
+    fit_metrics = diag["training fit (final epoch, mean over members)"]
+    assert "noise_rnn matched" in res["design_text"]
+    assert f"{fit_metrics['fsrnn n=1']['noise_std']:.3f}" in res["design_text"]
     fin = res["tables"]["final"]["random"]["fsrnn"]["all"]["success"]
     assert len(fin["per_set"]) == cfg.demo_sets and fin["n_seeds"] == len(cfg.seeds)
 
@@ -68,6 +83,10 @@ def test_tiny_models_are_run_directories(tiny):
     run_dir = os.path.join(work, "models", "set1", "fsrnn_n_1")
     rc = checkpoint.read_config(run_dir)
     assert rc.seeds == cfg.seeds and rc.model.foresight.n == 1 and rc.data["demo_set"] == 1
+    matched = checkpoint.read_config(os.path.join(work, "models", "set0", "noise_rnn_matched"))
+    want = float(np.mean(np.load(os.path.join(work, "train", "fsrnn_n_1.npz"))["noise_std"]))
+    assert matched.model.model == "noise_rnn"
+    assert matched.model.hidden_noise_std == pytest.approx(want)
     assert checkpoint.list_steps(run_dir) == list(range(0, cfg.train.epochs + 1,
                                                         cfg.ckpt_every))
     p = checkpoint.restore(run_dir)
