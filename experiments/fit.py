@@ -1,0 +1,153 @@
+"""Which NLL weighting lets the stochastic RNN fit its mean as well as the rnn does?
+
+examples:
+    python -m experiments.fit                        # the 2-core CPU measurement
+    python -m experiments.fit --betas 0,0.5 --sets 1 --seeds 0 --epochs 20   # a smoke test
+
+Demonstration sets d = 0..D-1 (the study's expert keys), one CAE per set; the deterministic rnn
+and the srnn trained with the beta-NLL for every beta of --betas (``losses``: each element's
+NLL weighted by stop_gradient(var) ** beta; 0 = the plain NLL) on every (set, seed) member, as
+one vmapped program per model; then each member's one-step prediction of the next set's demos
+(held out, encoded by the member's own CAE), RMS error per output group (arm joints, gripper,
+image features; the first diagnostics.TRANSIENT steps left out) beside "it stays as it is".
+
+Decision (``fsrnn_jax.analysis.prediction.choose_by_fit``, fixed before the measurement): the
+smallest beta whose srnn predicts every group at least as well as the rnn (mean over members),
+else the beta whose worst group is nearest to the rnn's. Writes OUT/fit.json and OUT/FIT.md.
+"""
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import sys
+import time
+
+from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
+
+# isort: split
+import jax
+import numpy as np
+
+from envs import expert
+from envs.door import DoorConfig, DoorEnv
+from fsrnn_jax import cae, diagnostics, mechanism, models, pipeline, results, train
+from fsrnn_jax.analysis import prediction
+from fsrnn_jax.normalize import JointNormalizer
+
+
+def measure(betas, sets: int, seeds, epochs: int, image_size: int, cae_epochs: int,
+            progress: bool = True) -> dict:
+    """Per model (``rnn``, ``srnn beta=b``): the members' mean one-step errors per group on
+    held-out demos; plus the rule's decision."""
+    env = DoorEnv(DoorConfig(image_size=image_size))
+    norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
+    demos, feats = [], []
+    for d in range(sets):
+        demos.append(expert.make_demos(env, jax.random.PRNGKey(d), 5))
+        feats.append(pipeline.make_features(demos[-1]["images"], demos[-1]["joints"],
+                                            demos[-1]["door_type"], norm, cae.CAEConfig(),
+                                            cae.CAETrainConfig(epochs=cae_epochs)))
+        if progress:
+            print(f"demo set {d}: demos and CAE done", flush=True)
+    held = mechanism.heldout_inputs(feats, demos)
+    set_index = np.repeat(np.arange(sets), len(seeds))
+    member_seeds = [int(s) for s in np.tile(seeds, sets)]
+    xs = pipeline.member_inputs(feats, set_index)
+    errors, nll = {}, {}
+    for name, model, beta in [("rnn", "rnn", 0.0)] + [(f"srnn beta={b:g}", "srnn", b)
+                                                      for b in betas]:
+        t0 = time.perf_counter()
+        cfg = pipeline.model_config(feats[0], models.ModelConfig(model=model))
+        tcfg = train.TrainConfig(epochs=epochs, nll_beta=beta)
+        params, _, _ = pipeline.train_models(xs, cfg, tcfg, member_seeds, epochs)
+        per, nl = [], []
+        for g, d in enumerate(set_index):
+            p = mechanism.member(params, g)
+            mean, var, _ = train.predict(p, cfg, held[d], "open")
+            per.append(prediction.one_step_errors(np.asarray(mean), held[d],
+                                                  diagnostics.GROUPS, skip=diagnostics.TRANSIENT))
+            if cfg.stochastic:
+                y = held[d][:, 1 + diagnostics.TRANSIENT:]
+                m, v = (np.asarray(a)[:, diagnostics.TRANSIENT:-1] for a in (mean, var))
+                nl.append(float(np.mean(0.5 * np.log(2 * np.pi * v) + (y - m) ** 2 / (2 * v))))
+        errors[name] = mechanism.mean_dicts(per)
+        nll[name] = float(np.mean(nl)) if nl else None
+        if progress:
+            print(f"{name}: trained and measured in {time.perf_counter() - t0:.0f} s", flush=True)
+    err = lambda name: {g: v["error"] for g, v in errors[name].items()}  # noqa: E731
+    decision = prediction.choose_by_fit({b: err(f"srnn beta={b:g}") for b in betas}, err("rnn"))
+    return {"errors": errors, "heldout_nll": nll, "decision": decision,
+            "design": {"betas": list(betas), "sets": sets, "seeds": list(seeds),
+                       "epochs": epochs, "image_size": image_size, "cae_epochs": cae_epochs}}
+
+
+def write(out: str, res: dict, command: str) -> str:
+    groups = list(diagnostics.GROUPS)
+    rnn = res["errors"]["rnn"]
+    body = [[name] + [f"{e[g]['error']:.4f} (x{e[g]['error'] / rnn[g]['error']:.2f})"
+                      for g in groups] + [diagnostics.fmt(res["heldout_nll"][name], ".3f")]
+            for name, e in res["errors"].items()]
+    body.append(["it stays as it is"] + [f"{rnn[g]['baseline']:.4f}" for g in groups] + [""])
+    d = res["decision"]
+    L = ["# One-step fit per output group: the NLL's beta", "",
+         "<!-- generated by experiments/fit.py; do not edit by hand -->", "",
+         f"Command: `{command}`; device: {res['device']}; date: {res['date']}; "
+         f"{res['wall_s']:.0f} s.", "",
+         f"Design: {res['design']['sets']} demonstration sets x {len(res['design']['seeds'])} "
+         f"seeds, {res['design']['image_size']} px, {res['design']['epochs']} epochs; each "
+         f"member predicts the next set's demos (held out), open loop, one step ahead; RMS "
+         f"error per group over steps {1 + diagnostics.TRANSIENT}.., mean over members (x: "
+         f"ratio to the rnn's).", "",
+         results.md_table(["model"] + groups + ["held-out NLL"], body), "",
+         f"Decision (smallest beta whose every group is at least as well predicted as by the "
+         f"rnn, else the nearest): **beta = {d['choice']:g}**" + (
+             "" if d["meets_reference"] else " (no beta meets the rnn in every group)")
+         + "; worst-group ratio per beta: " + ", ".join(
+             f"{b:g}: {r:.2f}" for b, r in d["worst_ratio"].items()) + "."]
+    os.makedirs(out, exist_ok=True)
+    results.write_json(os.path.join(out, "fit.json"), res)
+    path = os.path.join(out, "FIT.md")
+    with open(path + ".tmp", "w") as f:
+        f.write("\n".join(L) + "\n")
+    os.replace(path + ".tmp", path)
+    return path
+
+
+def main(argv=None) -> int:
+    p = cli.parser(__doc__, prog="python -m experiments.fit")
+    p.add_argument("--out", default="results/fit", help="output directory")
+    p.add_argument("--betas", default="0,0.25,0.5,1", help="comma-separated NLL betas, in "
+                   "order of preference")
+    p.add_argument("--sets", type=int, default=2, help="demonstration sets (>= 2: held out)")
+    p.add_argument("--seeds", default="0,1", help="comma-separated training seeds")
+    p.add_argument("--epochs", type=int, default=300, help="training epochs")
+    p.add_argument("--image-size", type=int, default=32, help="camera pixels")
+    p.add_argument("--cae-epochs", type=int, default=20, help="CAE pre-training epochs")
+    a = p.parse_args(argv)
+
+    def body():
+        try:
+            betas = [float(b) for b in a.betas.split(",") if b]
+            seeds = [int(s) for s in a.seeds.split(",") if s]
+            for b in betas:
+                train.TrainConfig(nll_beta=b)
+        except ValueError as e:
+            raise cli.UsageError(f"--betas/--seeds: {e}") from None
+        if not betas or not seeds or a.sets < 1 or a.epochs < 1:
+            raise cli.UsageError("need betas, seeds, --sets >= 1 and --epochs >= 1")
+        t0 = time.perf_counter()
+        res = measure(betas, a.sets, seeds, a.epochs, a.image_size, a.cae_epochs)
+        dev = jax.devices()[0]
+        res.update(wall_s=time.perf_counter() - t0,
+                   date=f"{datetime.datetime.now():%Y-%m-%d %H:%M}",
+                   device=f"{dev.platform} {getattr(dev, 'device_kind', '')}, jax "
+                          f"{jax.__version__}, python {platform.python_version()}")
+        path = write(a.out, res, cli.command_line("experiments.fit", argv))
+        print(f"beta = {res['decision']['choice']:g}; wrote {path}")
+
+    return cli.run(body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
