@@ -131,18 +131,21 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
               tcfg: train_lib.TrainConfig, cae_cfg: cae_lib.CAEConfig | None = None,
               cae_tcfg: cae_lib.CAETrainConfig | None = None,
               ckpt_every: int = 50, progress: bool = True, data_info: dict | None = None,
-              door_type=None, log: Callable[[str], None] | None = None
-              ) -> train_lib.TrainState:
+              door_type=None, log: Callable[[str], None] | None = None,
+              resume_from: int | None = None) -> train_lib.TrainState:
     """Pre-train (or restore) the CAE, then train (or resume) the RNN, all inside ``run_dir``.
 
     images uint8 ``[N, T, H, W, 3]``, joints ``[N, T, J]``, door_type ``[N]`` (optional, part
     of the dataset fingerprint); ``meta`` needs joint_low/high. Checkpoints: epoch 0, every
     ``ckpt_every`` epochs, and the last epoch. Resuming an existing ``run_dir`` continues from
-    its latest checkpoint; the result equals an uninterrupted run with the same configs. The
-    run's config.json is (re)written only once the CAE and the RNN state are restored, so a
-    failed resume leaves the run as it was. Raises ValueError (one line) for an incompatible
-    run_dir or other data (by fingerprint). ``log(line)``: what happened (CAE trained or
-    restored, resumed from epoch N).
+    its latest checkpoint, or from checkpoint ``resume_from`` (which must verify; the run's
+    later checkpoints are moved to ``RUN/ckpt_set_aside/``); the result equals an uninterrupted
+    run with the same configs. The run's config.json is (re)written only once the CAE and the
+    RNN state are restored, so a failed resume leaves the run as it was. Raises ValueError (one
+    line) for an incompatible run_dir or other data (by fingerprint), and
+    ``checkpoint.DamagedCheckpoint`` for a checkpoint whose files differ from its checksums
+    (naming the last verified one). ``log(line)``: what happened (CAE trained or restored,
+    resumed from epoch N, a torn metrics line dropped, checkpoints set aside).
     """
     if ckpt_every < 1:
         raise ValueError(f"ckpt_every must be >= 1, got {ckpt_every}")
@@ -152,6 +155,12 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
     model_cfg, cae_cfg = rc.model, rc.cae
     images = np.asarray(images)
     resuming = checkpoint.is_run_dir(run_dir)
+    steps = checkpoint.list_steps(run_dir) if resuming else []
+    if resume_from is not None:
+        if resume_from not in steps:
+            raise ValueError(f"run {run_dir} has no checkpoint {resume_from} to resume from; "
+                             f"it has {steps}")
+        checkpoint.check_step(run_dir, resume_from)
     if resuming:
         checkpoint.check_compatible(checkpoint.read_config(run_dir), rc, run_dir)
     else:
@@ -161,7 +170,7 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
         cae_params = checkpoint.restore_cae(run_dir, cae_cfg)
         log(f"CAE restored from {os.path.join(run_dir, 'cae')}")
     else:
-        cae_log = os.path.join(run_dir, "cae_metrics.jsonl")
+        cae_log = os.path.join(run_dir, checkpoint.CAE_METRICS)
         if os.path.exists(cae_log):
             os.remove(cae_log)
         cae_params, hist = cae_lib.train_cae(
@@ -171,16 +180,23 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
         if hist:
             log(f"CAE trained {len(hist)} epochs, reconstruction MSE {hist[-1]['recon_mse']:.5f}")
 
-    metrics = os.path.join(run_dir, "metrics.jsonl")
-    steps = checkpoint.list_steps(run_dir)
+    metrics = os.path.join(run_dir, checkpoint.METRICS)
+    if resume_from is not None:
+        steps = [s for s in steps if s <= resume_from]
     if steps:
         state = checkpoint.restore_state(run_dir, steps[-1])
         log(f"resumed from epoch {state.epoch}")
     else:
         state = checkpoint.init_state(rc)
+    later = [s for s in checkpoint.list_steps(run_dir) if s > state.epoch]
+    if later:  # only with resume_from: the restore succeeded, now they may leave the run
+        moved = checkpoint.set_aside(run_dir, later)
+        log(f"checkpoints {later} moved to {os.path.dirname(moved[0])}")
     if resuming:  # the restores succeeded: now the new config (e.g. more epochs) may replace
         checkpoint.write_config(run_dir, rc)
-    checkpoint.truncate_metrics(metrics, state.epoch)
+    torn = checkpoint.truncate_metrics(metrics, state.epoch)
+    if torn:
+        log(torn)
     if not steps:
         checkpoint.save_state(run_dir, state)
     x = pipeline.encode_sequences(cae_params, cae_cfg, rc.normalizer, images, joints)

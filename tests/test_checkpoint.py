@@ -1,6 +1,8 @@
 """Run directories written through the public checkpoint functions: single and stacked runs,
-version-1 configs, and one-line errors for damaged or missing checkpoint files."""
+version-1 configs, checksums checked with hashlib, checkpoints of earlier versions written with
+orbax's CheckpointManager, one-line errors for damaged or missing files, torn metrics lines."""
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
@@ -112,27 +114,136 @@ def _array_files(root):
             if os.path.basename(r) == "d"]
 
 
-# a failed tensorstore read leaves orbax's async callbacks to a closed event loop
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-@pytest.mark.parametrize("damage", ["truncate", "delete_arrays", "delete_item"])
-def test_damaged_checkpoint_is_one_line(tmp_path, damage):
+def _flip_byte(path, at=0.5):
+    with open(path, "r+b") as f:
+        f.seek(int(os.path.getsize(path) * at))
+        b = f.read(1)
+        f.seek(-1, os.SEEK_CUR)
+        f.write(bytes([b[0] ^ 0xFF]))
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "delete_arrays", "delete_item", "sums"])
+def test_damaged_checkpoint_is_refused_before_any_read(tmp_path, damage):
     _write_stacked(tmp_path)
     step_dir = tmp_path / "ckpt" / "2"
     item = step_dir / "default"
-    if damage == "delete_item":
+    files = sorted((p for p in _array_files(item) if os.path.getsize(p) > 0),
+                   key=os.path.getsize)
+    assert files, sorted(os.listdir(item))
+    if damage == "flip":  # one byte of the largest array file
+        _flip_byte(files[-1])
+    elif damage == "delete_item":
         shutil.rmtree(item)
+    elif damage == "sums":
+        (step_dir / checkpoint.CHECKSUMS).write_text("not a list of sums\n")
     else:
-        files = [p for p in _array_files(item) if os.path.getsize(p) > 0]
-        assert files, sorted(os.listdir(item))
         for p in files:
             if damage == "truncate":
                 with open(p, "r+b") as f:
                     f.truncate(os.path.getsize(p) // 2)
             else:
                 os.remove(p)
-    with pytest.raises(ValueError) as e:
+    with pytest.raises(checkpoint.DamagedCheckpoint) as e:
         checkpoint.restore_state(str(tmp_path))
     msg = str(e.value)
     assert "\n" not in msg and "checkpoint 2" in msg and str(step_dir) in msg, msg
-    assert "earlier checkpoint" in msg
+    assert ("incomplete" if damage == "delete_item" else "damaged") in msg, msg
+    assert msg.endswith("the last verified checkpoint is 0"), msg
+    assert (e.value.step, e.value.last_verified) == (2, 0)
+    assert checkpoint.last_verified(str(tmp_path)) == 0
     _equal(checkpoint.restore(str(tmp_path), 0), _stacked_state(SEEDS, 0)[0].params)
+
+
+def test_damaged_cae_is_refused(tmp_path):
+    _write_stacked(tmp_path)
+    _flip_byte(max(_array_files(tmp_path / "cae"), key=os.path.getsize))
+    with pytest.raises(checkpoint.DamagedCheckpoint, match="CAE checkpoint of .* is damaged"):
+        checkpoint.restore_cae(str(tmp_path), CAE)
+
+
+def test_checksums_are_sha256_of_every_file(tmp_path):
+    """SHA256SUMS reads back with hashlib (and ``sha256sum -c``): every file of the
+    checkpoint folder but itself, once."""
+    _write_stacked(tmp_path, steps=(2,))
+    for root in (tmp_path / "ckpt" / "2", tmp_path / "cae"):
+        listed = {}
+        for line in (root / checkpoint.CHECKSUMS).read_text().splitlines():
+            digest, rel = line.split("  ", 1)
+            listed[rel] = digest
+        on_disk = {os.path.relpath(os.path.join(r, f), root) for r, _, fs in os.walk(root)
+                   for f in fs} - {checkpoint.CHECKSUMS}
+        assert set(listed) == on_disk and any(p.startswith("default/") for p in listed) == (
+            root.name == "2")
+        for rel, digest in listed.items():
+            assert hashlib.sha256((root / rel).read_bytes()).hexdigest() == digest
+
+
+def test_a_save_cut_short_leaves_no_checkpoint(tmp_path):
+    """What a kill during a save leaves (a hidden folder being written) is no checkpoint; the
+    next save of that step removes it and commits the complete one."""
+    _write_stacked(tmp_path, steps=(0,))
+    partial = tmp_path / "ckpt" / ".2.tmp"
+    shutil.copytree(tmp_path / "ckpt" / "0", partial)
+    os.remove(partial / checkpoint.CHECKSUMS)
+    assert checkpoint.list_steps(str(tmp_path)) == [0]
+    state, _ = _stacked_state(SEEDS, 2)
+    checkpoint.save_state(str(tmp_path), state)
+    assert sorted(os.listdir(tmp_path / "ckpt")) == ["0", "2"]
+    assert checkpoint.verify_step(str(tmp_path), 2)
+    _equal(checkpoint.restore_state(str(tmp_path)).opt_state, state.opt_state)
+
+
+def test_checkpoints_of_earlier_versions_read_unverified(tmp_path):
+    """A run written by orbax's CheckpointManager, as before checksums existed (ckpt/<step>/
+    default, no SHA256SUMS), restores as it did."""
+    import orbax.checkpoint as ocp
+    checkpoint.write_config(str(tmp_path), _config(SEEDS))
+    state, _ = _stacked_state(SEEDS, 2)
+    opts = ocp.CheckpointManagerOptions(max_to_keep=None, create=True,
+                                        enable_async_checkpointing=False)
+    with ocp.CheckpointManager(str(tmp_path / "ckpt"), options=opts,
+                               item_handlers=ocp.StandardCheckpointHandler()) as mgr:
+        mgr.save(2, args=ocp.args.StandardSave({"params": state.params,
+                                                "opt_state": state.opt_state}))
+        mgr.wait_until_finished()
+    assert checkpoint.list_steps(str(tmp_path)) == [2]
+    assert checkpoint.verify_step(str(tmp_path), 2) is False
+    _equal(checkpoint.restore_state(str(tmp_path)).params, state.params)
+
+
+def test_set_aside_moves_checkpoints_out_of_the_run(tmp_path):
+    _write_stacked(tmp_path, steps=(0, 2))
+    moved = checkpoint.set_aside(str(tmp_path), [2])
+    assert moved == [str(tmp_path / checkpoint.SET_ASIDE / "2")]
+    assert checkpoint.list_steps(str(tmp_path)) == [0]
+    checkpoint.save_state(str(tmp_path), _stacked_state(SEEDS, 2)[0])
+    assert checkpoint.set_aside(str(tmp_path), [2]) == [
+        str(tmp_path / checkpoint.SET_ASIDE / "2.1")]
+    assert checkpoint.verify(moved[0], "set aside")
+
+
+@pytest.mark.parametrize("content", ["[1, 2]\n", "\x00\xff", ""])
+def test_a_config_that_is_not_a_run_config_is_one_line(tmp_path, content):
+    _write_stacked(tmp_path, steps=(0,))
+    (tmp_path / "config.json").write_bytes(content.encode("latin-1"))
+    with pytest.raises(ValueError) as e:
+        checkpoint.read_config(str(tmp_path))
+    assert str(tmp_path / "config.json") in str(e.value) and "\n" not in str(e.value)
+
+
+def test_torn_last_metrics_line_is_skipped_and_dropped(tmp_path):
+    path = str(tmp_path / "metrics.jsonl")
+    for e in (1, 2, 3):
+        checkpoint.append_jsonl(path, {"epoch": e, "loss": 1.0 / e})
+    with open(path, "a") as f:
+        f.write('{"epoch": 4, "lo')  # a write cut short
+    assert [r["epoch"] for r in checkpoint.read_jsonl(path)] == [1, 2, 3]
+    msg = checkpoint.truncate_metrics(path, 2)
+    assert msg.startswith(path) and "torn last line" in msg and "\n" not in msg
+    assert open(path).read() == "".join(
+        json.dumps({"epoch": e, "loss": 1.0 / e}) + "\n" for e in (1, 2))
+    assert checkpoint.truncate_metrics(path, 2) is None
+    with open(path, "a") as f:
+        f.write('{"epoch": 3, "lo\n{"epoch": 4}\n')  # damage that is not a torn last line
+    with pytest.raises(ValueError, match=r"metrics.jsonl: line 3 is not valid JSON"):
+        checkpoint.read_jsonl(path)
