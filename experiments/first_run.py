@@ -29,13 +29,10 @@ import os
 import sys
 import time
 
-from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
-
-# isort: split
 import jax
 
 from envs.door import DOOR_TYPES, DoorConfig
-from fsrnn_jax import cae, foresight, models, quickstart, train, video
+from fsrnn_jax import cae, cli, foresight, models, quickstart, train, video
 
 MODELS = ("rnn", "fsrnn")
 # Sized from the time budget (the whole command in <= 15 min on 2 CPU cores, installation

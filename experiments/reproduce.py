@@ -17,14 +17,11 @@ from __future__ import annotations
 import dataclasses
 import sys
 
-from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
-
-# isort: split
 import jax
 
 from envs import expert
 from envs.door import DoorConfig, DoorEnv
-from fsrnn_jax import cae, foresight, models, results, study, study_report, train
+from fsrnn_jax import cae, cli, foresight, models, results, study, study_report, train
 from fsrnn_jax.normalize import JointNormalizer
 
 FULL = study.StudyConfig(door=DoorConfig(image_size=64), expert=expert.ExpertConfig())
@@ -50,29 +47,32 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
     work = study.Work(work_dir, cfg, ["demos", "cae"] + [f"train:{v.label}" for v in
                                                          trained_variants]
                       + ["eval", "analysis", "write"], progress)
-    env = DoorEnv(cfg.door)
-    with work.phase("demos"):
-        demos = [work.cached_arrays(f"demos/set{d}", lambda d=d: expert.make_demos(
-            env, study.demo_key(cfg, d), cfg.per_type, cfg.expert))
-            for d in range(cfg.demo_sets)]
-        study.check_demos(demos)
-    with work.phase("cae"):
-        norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
-        feats = study.features(work, demos, norm)
-    trained, fit = {}, {}
-    for v in trained_variants:
-        with work.phase(f"train:{v.label}"):
-            trained[v.label], fit[v.label] = study.train(work, v, feats, demos)
-    with work.phase("eval"):
-        rows, records = study.evaluate(work, env, feats, trained, demos)
-    with work.phase("analysis"):
-        report = study_report.analyse(work, env, demos, feats, trained, fit, records, out)
-    with work.phase("write"):
-        res = study_report.results_dict(cfg, rows, report, work.wall, command, work.compile)
-        res = results.finalize(res)
-        res["figures"].update(study_report.success_figures(res, out))
-        results.write_outputs(out, res)
-    work.close()
+    # the phase bar closed on every exit: an error's line starts on a line of its own
+    try:
+        env = DoorEnv(cfg.door)
+        with work.phase("demos"):
+            demos = [work.cached_arrays(f"demos/set{d}", lambda d=d: expert.make_demos(
+                env, study.demo_key(cfg, d), cfg.per_type, cfg.expert))
+                for d in range(cfg.demo_sets)]
+            study.check_demos(demos)
+        with work.phase("cae"):
+            norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
+            feats = study.features(work, demos, norm)
+        trained, fit = {}, {}
+        for v in trained_variants:
+            with work.phase(f"train:{v.label}"):
+                trained[v.label], fit[v.label] = study.train(work, v, feats, demos)
+        with work.phase("eval"):
+            rows, records = study.evaluate(work, env, feats, trained, demos)
+        with work.phase("analysis"):
+            report = study_report.analyse(work, env, demos, feats, trained, fit, records, out)
+        with work.phase("write"):
+            res = study_report.results_dict(cfg, rows, report, work.wall, command, work.compile)
+            res = results.finalize(res)
+            res["figures"].update(study_report.success_figures(res, out))
+            results.write_outputs(out, res)
+    finally:
+        work.close()
     return res
 
 

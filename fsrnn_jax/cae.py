@@ -168,17 +168,18 @@ def train_cae(images, cfg: CAEConfig, tcfg: CAETrainConfig,
     params = init_params(k_init, cfg)
     opt_state = optax.adam(tcfg.lr).init(params)
     history = []
-    bar = tqdm(range(tcfg.epochs), desc="cae", disable=not progress)
-    for e in bar:
-        t0 = time.perf_counter()
-        params, opt_state, loss = train_epoch(params, opt_state, images,
-                                              jax.random.fold_in(k_train, e), cfg, tcfg)
-        loss = float(loss)
-        if not jnp.isfinite(loss):
-            raise FloatingPointError(f"CAE reconstruction loss is {loss} at epoch {e + 1}")
-        rec = {"epoch": e + 1, "recon_mse": loss, "time": time.perf_counter() - t0}
-        history.append(rec)
-        bar.set_postfix(mse=f"{loss:.5f}")
-        if on_epoch is not None:
-            on_epoch(rec)
+    # a context manager: an error closes the bar first, so its line ends before the error's
+    with tqdm(range(tcfg.epochs), desc="cae", disable=not progress) as bar:
+        for e in bar:
+            t0 = time.perf_counter()
+            params, opt_state, loss = train_epoch(params, opt_state, images,
+                                                  jax.random.fold_in(k_train, e), cfg, tcfg)
+            loss = float(loss)
+            if not jnp.isfinite(loss):
+                raise FloatingPointError(f"CAE reconstruction loss is {loss} at epoch {e + 1}")
+            rec = {"epoch": e + 1, "recon_mse": loss, "time": time.perf_counter() - t0}
+            history.append(rec)
+            bar.set_postfix(mse=f"{loss:.5f}")
+            if on_epoch is not None:
+                on_epoch(rec)
     return params, history

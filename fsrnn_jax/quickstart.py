@@ -177,24 +177,24 @@ def evaluate_models(env: DoorEnv, feats: pipeline.Features,
     keys, types = pipeline.random_episode_keys([cfg.eval_seed], cfg.episodes_per_type, [0],
                                                len(DOOR_TYPES))
     chunks = [np.flatnonzero(types == d) for d in range(len(DOOR_TYPES))]
-    bar = tqdm(total=len(names) * len(chunks), desc="evaluate", disable=not progress)
-    bar.set_postfix_str("compiling the closed loop")
-    first = pipeline.eval_params(0, member(pipeline.union_params(results[names[0]].params,
-                                                                 template)), cae)
-    ev.compile(first, keys[chunks[0]], types[chunks[0]])
     evals = {}
-    for which, m in enumerate(names):
-        params = pipeline.eval_params(
-            which, member(pipeline.union_params(results[m].params, template)), cae)
-        parts = []
-        for idx in chunks:
-            bar.set_postfix_str(f"{m} {DOOR_TYPES[int(types[idx[0]])]}")
-            got = jax.device_get(ev(params, keys[idx], types[idx]))
-            parts.append({k: np.asarray(v)[0] for k, v in got.items()})
-            bar.update()
-        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        evals[m] = (out, closed_loop.summarize(out, DOOR_TYPES))
-    bar.close()
+    # a context manager: an error closes the bar first, so its line ends before the error's
+    with tqdm(total=len(names) * len(chunks), desc="evaluate", disable=not progress) as bar:
+        bar.set_postfix_str("compiling the closed loop")
+        first = pipeline.eval_params(0, member(pipeline.union_params(results[names[0]].params,
+                                                                     template)), cae)
+        ev.compile(first, keys[chunks[0]], types[chunks[0]])
+        for which, m in enumerate(names):
+            params = pipeline.eval_params(
+                which, member(pipeline.union_params(results[m].params, template)), cae)
+            parts = []
+            for idx in chunks:
+                bar.set_postfix_str(f"{m} {DOOR_TYPES[int(types[idx[0]])]}")
+                got = jax.device_get(ev(params, keys[idx], types[idx]))
+                parts.append({k: np.asarray(v)[0] for k, v in got.items()})
+                bar.update()
+            out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            evals[m] = (out, closed_loop.summarize(out, DOOR_TYPES))
     return evals
 
 

@@ -223,23 +223,26 @@ def train(x, cfg: M.ModelConfig, tcfg: TrainConfig, state: TrainState | None = N
     if mesh is not None:
         x = sharding_lib.replicate(x, mesh)
     history = []
-    bar = tqdm(range(state.epoch, tcfg.epochs), desc=cfg.model, disable=not progress,
-               initial=state.epoch, total=tcfg.epochs)
-    for e in bar:
-        t0 = time.perf_counter()
-        params, opt_state, m = train_epoch(state.params, state.opt_state, x,
-                                           epoch_key(tcfg, e), cfg, tcfg, mesh)
-        m = {k: float(v) for k, v in m.items()}
-        if not all(math.isfinite(v) for v in m.values()):
-            raise FloatingPointError(
-                f"non-finite training metrics at epoch {e + 1} ({m}); training stopped, "
-                f"state of epoch {state.epoch} kept")
-        state = TrainState(params, opt_state, e + 1)
-        m = {"epoch": e + 1, **m, "time": time.perf_counter() - t0}
-        history.append(m)
-        bar.set_postfix(loss=f"{m['loss']:.4f}")
-        if on_epoch is not None:
-            on_epoch(state, m)
+    if state.epoch >= tcfg.epochs:  # nothing to train: no (finished) bar to print
+        return state, history
+    # a context manager: an error closes the bar first, so its line ends before the error's
+    with tqdm(range(state.epoch, tcfg.epochs), desc=cfg.model, disable=not progress,
+              initial=state.epoch, total=tcfg.epochs) as bar:
+        for e in bar:
+            t0 = time.perf_counter()
+            params, opt_state, m = train_epoch(state.params, state.opt_state, x,
+                                               epoch_key(tcfg, e), cfg, tcfg, mesh)
+            m = {k: float(v) for k, v in m.items()}
+            if not all(math.isfinite(v) for v in m.values()):
+                raise FloatingPointError(
+                    f"non-finite training metrics at epoch {e + 1} ({m}); training stopped, "
+                    f"state of epoch {state.epoch} kept")
+            state = TrainState(params, opt_state, e + 1)
+            m = {"epoch": e + 1, **m, "time": time.perf_counter() - t0}
+            history.append(m)
+            bar.set_postfix(loss=f"{m['loss']:.4f}")
+            if on_epoch is not None:
+                on_epoch(state, m)
     return state, history
 
 
