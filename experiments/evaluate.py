@@ -8,6 +8,10 @@ examples:
 --run is a run directory (one model, or several training seeds stacked in one run as the
 reproduction trains them) or any directory with run directories below it: every run found is
 evaluated, or those whose path below --run matches a --select glob (e.g. 'set0/*', '*/fsrnn').
+Every checkpoint is checked against the SHA-256 sums saved with it before anything is
+computed: a damaged one is refused, naming the run's last verified checkpoint. --out and the
+GIFs of --video may not be, or lie inside, a file or folder of the runs read (config.json,
+metrics, cae/, ckpt/).
 
 One compiled program (vmapped episodes, scanned control steps, camera and physics inside)
 evaluates every checkpoint and member: parameters are arguments, not constants. Every
@@ -17,7 +21,7 @@ interval in brackets; a stacked run has one row per member (its training seed) a
 row over all its members' episodes. --out writes the rows as JSON records
 {run, model, member, train_seed, step, seed, success, ci95, episodes, final_opening, ...}.
 
-Exit status: 0 done, 2 bad arguments, 1 a run's files cannot be read.
+Exit status: 0 done, 2 bad arguments, 1 a run's files are damaged or cannot be read.
 """
 from __future__ import annotations
 
@@ -29,15 +33,12 @@ import os
 import sys
 import time
 
-from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
-
-# isort: split
 import jax
 import numpy as np
 from tqdm.auto import tqdm
 
 from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
-from fsrnn_jax import api, checkpoint, closed_loop
+from fsrnn_jax import api, checkpoint, cli, closed_loop
 
 POOLED = "pooled"
 
@@ -132,28 +133,29 @@ def evaluate_run(run_dir: str, steps: list[int] | None = None, episodes_per_type
             "episodes_per_type": episodes_per_type, "control_steps": num_steps}
     records, raw = [], {}
     todo = [(s, i) for s in steps for i in range(len(run.members))]
-    bar = tqdm(total=len(todo), desc=f"evaluate {label or run_dir}", disable=not progress)
-    for s in steps:
-        stacked = api.restore(run_dir, s)
-        outs = []
-        for i, train_seed in enumerate(run.members):
-            t0 = time.perf_counter()
-            out = jax.device_get(fn({"rnn": _member_params(run, stacked, i),
-                                     "cae": run.cae_params}, keys, types))
-            outs.append(out)
-            records.append({**base, "member": i, "train_seed": train_seed, "step": int(s),
-                            **closed_loop.summarize(out, DOOR_TYPES),
-                            "wall_s": time.perf_counter() - t0})
-            if keep:
-                raw[(int(s), i)] = {k: np.asarray(out[k]) for k in keep + ("door_type",)}
-            bar.update()
-        if run.seeds is not None:
-            pooled = {k: np.concatenate([np.asarray(o[k]) for o in outs])
-                      for k in ("final_success", "door_type", "opening")}
-            records.append({**base, "member": POOLED, "train_seed": None, "step": int(s),
-                            **closed_loop.summarize(pooled, DOOR_TYPES),
-                            "wall_s": sum(r["wall_s"] for r in records[-len(outs):])})
-    bar.close()
+    # a context manager: an error mid-way closes the bar first, so its line ends before the
+    # error's line starts
+    with tqdm(total=len(todo), desc=f"evaluate {label or run_dir}", disable=not progress) as bar:
+        for s in steps:
+            stacked = api.restore(run_dir, s)
+            outs = []
+            for i, train_seed in enumerate(run.members):
+                t0 = time.perf_counter()
+                out = jax.device_get(fn({"rnn": _member_params(run, stacked, i),
+                                         "cae": run.cae_params}, keys, types))
+                outs.append(out)
+                records.append({**base, "member": i, "train_seed": train_seed, "step": int(s),
+                                **closed_loop.summarize(out, DOOR_TYPES),
+                                "wall_s": time.perf_counter() - t0})
+                if keep:
+                    raw[(int(s), i)] = {k: np.asarray(out[k]) for k in keep + ("door_type",)}
+                bar.update()
+            if run.seeds is not None:
+                pooled = {k: np.concatenate([np.asarray(o[k]) for o in outs])
+                          for k in ("final_success", "door_type", "opening")}
+                records.append({**base, "member": POOLED, "train_seed": None, "step": int(s),
+                                **closed_loop.summarize(pooled, DOOR_TYPES),
+                                "wall_s": sum(r["wall_s"] for r in records[-len(outs):])})
     return records, raw
 
 
@@ -174,6 +176,15 @@ def format_table(records) -> str:
         lines.append(f"{str(r['run']):<{width}} {r['model']:<9} {who:>10} {r['step']:>6} "
                      + " ".join(cells))
     return "\n".join(lines)
+
+
+def video_paths(rc: checkpoint.RunConfig, step: int, out_dir: str, per_type: int,
+                member: int = 0) -> list[str]:
+    """The GIFs ``write_videos`` writes for a run of config ``rc``: the first ``per_type``
+    episodes of each door type, in the evaluator's type-major episode order."""
+    tag = "" if rc.seeds is None else f"_seed{rc.seeds[member]}"
+    return [os.path.join(out_dir, f"{rc.model.model}{tag}_step{step}_{name}_{k}.gif")
+            for name in DOOR_TYPES for k in range(per_type)]
 
 
 def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int,
@@ -199,18 +210,15 @@ def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int
         print(f"videos: episodes done in {time.perf_counter() - t0:.0f} s; writing GIFs",
               flush=True)
     os.makedirs(out_dir, exist_ok=True)
-    tag = "" if run.seeds is None else f"_seed{run.members[member]}"
-    paths = []
-    for i in tqdm(range(len(types)), desc="GIFs", disable=not progress):
-        name = DOOR_TYPES[int(types[i])]
-        ok = bool(out["final_success"][i] > 0.5)
-        path = os.path.join(out_dir, f"{run.model_cfg.model}{tag}_step{step}_{name}_"
-                            f"{i % per_type}.gif")
-        video.write_gif(path, out["frames"][i], out["opening"][i],
-                        f"{run.model_cfg.model} | {name} door | "
-                        f"{'opened' if ok else 'failed'}",
-                        fps=round(1 / env_cfg.control_dt))
-        paths.append(path)
+    paths = video_paths(run.config, step, out_dir, per_type, member)
+    with tqdm(range(len(types)), desc="GIFs", disable=not progress) as bar:
+        for i in bar:
+            name = DOOR_TYPES[int(types[i])]
+            ok = bool(out["final_success"][i] > 0.5)
+            video.write_gif(paths[i], out["frames"][i], out["opening"][i],
+                            f"{run.model_cfg.model} | {name} door | "
+                            f"{'opened' if ok else 'failed'}",
+                            fps=round(1 / env_cfg.control_dt))
     return paths
 
 
@@ -244,8 +252,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def video_dir(a, root: str, run_dir: str, n_runs: int) -> str:
+    """Where the GIFs of ``run_dir`` go: --video, or one folder per run below it."""
+    return a.video if n_runs == 1 else os.path.join(a.video, run_label(root, run_dir))
+
+
 def _validate(a) -> tuple[list[str], dict[str, list[int]]]:
-    """Every argument checked (cli.UsageError) before anything is computed."""
+    """Every argument checked (cli.UsageError) before anything is computed; then every
+    checkpoint to be read checked against its checksums (a damaged one: ValueError, exit 1)."""
     cli.check(a.episodes_per_type >= 1,
               f"--episodes-per-type must be positive, got {a.episodes_per_type}")
     cli.check(a.steps is None or a.steps >= 1, f"--steps must be positive, got {a.steps}")
@@ -256,12 +270,28 @@ def _validate(a) -> tuple[list[str], dict[str, list[int]]]:
         cli.check(not os.path.isdir(a.out), f"--out {a.out} is a directory, not a file")
     runs = find_runs(a.run, a.select)
     steps = {}
+    outputs = {"--out": [a.out] if a.out else [], "--video": []}
     for r in runs:
         rc = checkpoint.read_config(r)
         n = 1 if rc.seeds is None else len(rc.seeds)
         cli.check(not a.video or a.video_member < n,
                   f"--video-member {a.video_member}: run {r} has {n} member(s)")
         steps[r] = resolve_steps(r, a.step, a.all_steps)
+    for r in runs:
+        if a.video:
+            outputs["--video"] += video_paths(checkpoint.read_config(r), steps[r][-1],
+                                              video_dir(a, a.run, r, len(runs)),
+                                              a.videos_per_type, a.video_member)
+    cli.check_outputs(outputs, [p for r in runs for p in checkpoint.run_files(r)])
+    for r in runs:
+        checkpoint.check_cae(r)
+        for s in steps[r]:
+            try:
+                checkpoint.check_step(r, s)
+            except checkpoint.DamagedCheckpoint as e:
+                offer = ("" if e.last_verified is None else
+                         f" (evaluate it with --step {e.last_verified})")
+                raise ValueError(f"{e}{offer}") from None
     return runs, steps
 
 
@@ -289,7 +319,7 @@ def main(argv=None) -> int:
             print(f"wrote {len(records)} records to {a.out}")
         if a.video:
             for r in runs:
-                out_dir = a.video if len(runs) == 1 else os.path.join(a.video, run_label(a.run, r))
+                out_dir = video_dir(a, a.run, r, len(runs))
                 paths = write_videos(r, steps[r][-1], out_dir, a.videos_per_type, a.seed,
                                      a.steps, a.video_member, not a.no_progress)
                 print(f"wrote {len(paths)} GIFs to {out_dir}")

@@ -6,8 +6,10 @@ examples:
 
 Writes DIR/demos.npz + DIR/meta.json (fsrnn_jax.dataset format), DIR/demos.gif (demo 0 of
 each door type side by side) and DIR/contact_sheet.png (rows = door types, columns = time).
-Everything is written to a temporary directory beside DIR and renamed into place at the end,
-so DIR is never half written. An existing dataset in DIR is kept unless --force replaces it.
+Everything is written to a temporary directory beside DIR first: a new DIR is that directory
+renamed into place, so it is never half written. An existing dataset in DIR is kept unless
+--force replaces it, and then only those four files are replaced, each by one rename (the
+dataset, demos.npz, last); any other file in DIR is kept.
 
 Exit status: 0 done, 2 bad arguments (DIR holds a dataset and no --force, or is a non-empty
 directory without one), 1 the expert failed on a demonstration (nothing written).
@@ -20,17 +22,14 @@ import sys
 import tempfile
 import time
 
-from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
-
-# isort: split
 import jax
 import numpy as np
 from tqdm import tqdm
 
 from envs import expert as expert_lib
 from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
+from fsrnn_jax import cli, video
 from fsrnn_jax import dataset as dataset_lib
-from fsrnn_jax import video
 
 MIN_IMAGE_SIZE = 8
 
@@ -66,15 +65,19 @@ def check_out(out: str, force: bool) -> None:
                   f"dataset; choose another")
 
 
+DATASET_FILES = (dataset_lib.FILENAME, dataset_lib.META_FILENAME, "demos.gif",
+                 "contact_sheet.png")
+
+
 def write_dataset(out: str, demos: dict[str, np.ndarray], env: DoorEnv) -> str:
-    """Dataset and media of ``demos`` written to a temporary sibling of ``out``, then renamed
-    to ``out`` (replacing what was there only once the new one is complete). Returns the npz
-    path."""
+    """Dataset and media of ``demos`` (``DATASET_FILES``) written to a temporary sibling of
+    ``out``, then moved into place: a new ``out`` is the temporary directory renamed; in an
+    existing one each of the four files is replaced by a rename, demos.npz last, and nothing
+    else there is touched. Returns the npz path."""
     parent = os.path.dirname(os.path.abspath(out))
     os.makedirs(parent, exist_ok=True)
     name = os.path.basename(os.path.abspath(out))
     tmp = tempfile.mkdtemp(dir=parent, prefix=f".{name}.tmp-")
-    old = None
     try:
         umask = os.umask(0)
         os.umask(umask)
@@ -89,17 +92,14 @@ def write_dataset(out: str, demos: dict[str, np.ndarray], env: DoorEnv) -> str:
         write_gif(os.path.join(tmp, "demos.gif"), demos, config.control_dt)
         write_contact_sheet(os.path.join(tmp, "contact_sheet.png"), demos)
         if os.path.isdir(out):
-            old = tempfile.mkdtemp(dir=parent, prefix=f".{name}.old-")
-            os.rmdir(old)
-            os.rename(out, old)
-        os.rename(tmp, out)
-    except BaseException:
+            # the previews and the human-readable metadata first: until the last rename the
+            # dataset itself is the old one, complete
+            for f in DATASET_FILES[1:] + DATASET_FILES[:1]:
+                os.replace(os.path.join(tmp, f), os.path.join(out, f))
+        else:
+            os.rename(tmp, out)
+    finally:
         shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None and not os.path.exists(out):
-            os.rename(old, out)
-        raise
-    if old is not None:
-        shutil.rmtree(old)
     return os.path.join(out, dataset_lib.FILENAME)
 
 
@@ -112,7 +112,8 @@ def build_parser():
     p.add_argument("--image-size", type=int, default=DoorConfig.image_size,
                    help="camera image side in pixels")
     p.add_argument("--force", action="store_true",
-                   help="replace a dataset already in --out")
+                   help="replace a dataset already in --out (its four files; other files in "
+                        "--out are kept)")
     return p
 
 
@@ -128,33 +129,32 @@ def _run(args) -> int:
     check_out(args.out, args.force)
 
     t_start = time.time()
-    bar = tqdm(total=4, desc="make_demos", unit="phase")
     config = DoorConfig(image_size=args.image_size)
-    env = DoorEnv(config)
-    keys, types = expert_lib.demo_inputs(jax.random.PRNGKey(args.seed), args.per_type)
+    # a context manager: an error closes the bar first, so its line ends before the error's
+    with tqdm(total=4, desc="make_demos", unit="phase") as bar:
+        env = DoorEnv(config)
+        keys, types = expert_lib.demo_inputs(jax.random.PRNGKey(args.seed), args.per_type)
 
-    bar.set_postfix_str("compile")
-    t0 = time.time()
-    run = jax.jit(expert_lib.batched_rollout(env)).lower(keys, types).compile()
-    t_compile = time.time() - t0
-    bar.update()
+        bar.set_postfix_str("compile")
+        t0 = time.time()
+        run = jax.jit(expert_lib.batched_rollout(env)).lower(keys, types).compile()
+        t_compile = time.time() - t0
+        bar.update()
 
-    bar.set_postfix_str("rollout")
-    t0 = time.time()
-    demos = expert_lib.to_numpy(run(keys, types), types)
-    t_rollout = time.time() - t0
-    bar.update()
+        bar.set_postfix_str("rollout")
+        t0 = time.time()
+        demos = expert_lib.to_numpy(run(keys, types), types)
+        t_rollout = time.time() - t0
+        bar.update()
 
-    stats = expert_lib.summarize(demos)
-    if not demos["success"].all():
-        bar.close()
-        failed = np.nonzero(demos["success"] < 1)[0].tolist()
-        raise ValueError(f"expert failed on demos {failed} ({stats}); nothing written")
+        stats = expert_lib.summarize(demos)
+        if not demos["success"].all():
+            failed = np.nonzero(demos["success"] < 1)[0].tolist()
+            raise ValueError(f"expert failed on demos {failed} ({stats}); nothing written")
 
-    bar.set_postfix_str("write")
-    path = write_dataset(args.out, demos, env)
-    bar.update(2)
-    bar.close()
+        bar.set_postfix_str("write")
+        path = write_dataset(args.out, demos, env)
+        bar.update(2)
     gif = os.path.join(args.out, "demos.gif")
     sheet = os.path.join(args.out, "contact_sheet.png")
 

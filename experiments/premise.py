@@ -17,10 +17,12 @@ all nine conditions. --quick (2-core CPU, under 30 minutes): ``reproduce.QUICK``
 240 epochs) with the grid's variants and half its evaluation episodes (3 random placements per
 door type, the demo placements once), the two conditions ``premise.QUICK_CONDITIONS`` (default,
 combined).
+
+Exit status: 0 done, 2 bad arguments (an unknown condition, an output path that is the
+reference), 1 a failure at run time (a saved condition of another config).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -129,49 +131,59 @@ def run(base, names, out: str, work: str, mode: str, command: str = "", progress
         outcomes.get("default"), reference, default_cfg))
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser():
+    p = cli.parser(__doc__, prog="python -m experiments.premise")
     p.add_argument("--quick", action="store_true", help="the reduced 2-core CPU grid")
-    p.add_argument("--out", default=None, help="results directory (default results/premise, "
-                   "with --quick results/premise_quick)")
-    p.add_argument("--work", default=None, help="work directory (default runs/premise_work, "
-                   "with --quick runs/premise_work_quick); a rerun resumes from it")
-    p.add_argument("--conditions", default=None, help="comma-separated conditions to run "
-                   "(default: the whole grid); the report covers the whole grid")
+    p.add_argument("--out", default=None, help="results directory; default results/premise, "
+                   "with --quick results/premise_quick")
+    p.add_argument("--work", default=None, help="work directory (a rerun resumes from it); "
+                   "default runs/premise_work, with --quick runs/premise_work_quick")
+    p.add_argument("--conditions", default=None, help="comma-separated conditions to run; "
+                   "default: the whole grid (the report always covers the whole grid)")
     p.add_argument("--report-only", action="store_true", help="only rebuild the report from the "
                    "conditions' saved results")
     p.add_argument("--cache", default=".jax_cache", help="persistent compilation cache "
                    "directory ('' disables)")
     p.add_argument("--reference", default=None, help="the decisive study's results.json, "
-                   "compared with the default condition (default: results/results.json, with "
-                   "--quick results/quick/results.json; skipped if absent or of another design)")
+                   "compared with the default condition; default results/results.json, with "
+                   "--quick results/quick/results.json (skipped if absent or of another design)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
     mode = "quick" if a.quick else "full"
     base, grid_names = PRESETS[mode]
     suffix = "" if mode == "full" else f"_{mode}"
     out, work = a.out or f"results/premise{suffix}", a.work or f"runs/premise_work{suffix}"
     names = None if a.conditions is None else [n for n in a.conditions.split(",") if n]
-    if a.cache and not a.report_only:
-        jax.config.update("jax_compilation_cache_dir", a.cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    reference = a.reference or REFERENCES[mode]
     cmd = cli.command_line("experiments.premise", argv)
-    try:
+
+    def body():
+        grid = premise.select(premise.conditions(base), grid_names)
         if names is not None:
-            premise.select(premise.select(premise.conditions(base), grid_names), names)
-        summary = run(base, names, out, work, mode, cmd, not a.no_progress,
-                      a.report_only, grid_names, a.reference or REFERENCES[mode])
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    for r in summary["conditions"]:
-        v = r.get("verdicts") or {}
-        print(f"{r['name']}: {r['status']}" + (f"; premise {v['premise']}, {v['helps']}"
-                                               if v else ""))
-    print(summary["headline"])
-    print(f"wrote {out}/REPORT.md")
-    return 0
+            try:
+                premise.select(grid, names)
+            except ValueError as e:
+                raise cli.UsageError(f"--conditions: {e}") from None
+        written = [os.path.join(out, f) for f in ("REPORT.md", "premise.json", "figures")]
+        cli.check_outputs({"--out": written + [os.path.join(out, c.name) for c in grid]},
+                          [reference])
+        if a.cache and not a.report_only:
+            jax.config.update("jax_compilation_cache_dir", a.cache)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        summary = run(base, names, out, work, mode, cmd, not a.no_progress, a.report_only,
+                      grid_names, reference)
+        for r in summary["conditions"]:
+            v = r.get("verdicts") or {}
+            print(f"{r['name']}: {r['status']}" + (f"; premise {v['premise']}, {v['helps']}"
+                                                   if v else ""))
+        print(summary["headline"])
+        print(f"wrote {out}/REPORT.md")
+
+    return cli.run(body)
 
 
 if __name__ == "__main__":

@@ -9,20 +9,22 @@ The CAE is pre-trained on the dataset's frames first, then the RNN; --out receiv
 config.json, cae/, ckpt/<epoch>/ and metrics.jsonl (see fsrnn_jax/checkpoint.py). Re-running
 the same command on an existing --out resumes from its latest checkpoint (and can extend
 --epochs); a different model config or another dataset (by content fingerprint) is refused.
-Evaluate the result with `python -m experiments.evaluate --run OUT`.
+Every checkpoint carries the SHA-256 of its files: a damaged one is refused, naming the last
+verified checkpoint, and --resume-from STEP continues from that one instead (the later
+checkpoints are moved to OUT/ckpt_set_aside/, nothing is deleted). A metrics line cut short by
+a kill is dropped on resume, with a line saying so. Evaluate the result with
+`python -m experiments.evaluate --run OUT`.
 
-Exit status: 0 done, 2 bad arguments, 1 the dataset or the run cannot be used or training
-diverged. Nothing is written unless every argument and the dataset are valid.
+Exit status: 0 done, 2 bad arguments, 1 the dataset or the run cannot be used (damaged or
+mismatched files) or training diverged. Nothing is written unless every argument and the
+dataset are valid.
 """
 from __future__ import annotations
 
 import os
 import sys
 
-from fsrnn_jax import cli  # first: silences mujoco's optional-Warp import message
-
-# isort: split
-from fsrnn_jax import api, checkpoint, models
+from fsrnn_jax import api, checkpoint, cli, models
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import dataset as dataset_lib
 from fsrnn_jax import train as train_lib
@@ -51,6 +53,10 @@ def build_parser():
                    help="image features the CAE encodes each frame to")
     p.add_argument("--cae-epochs", type=int, default=cae_lib.CAETrainConfig.epochs,
                    help="CAE pre-training epochs")
+    p.add_argument("--resume-from", type=int, default=None, metavar="STEP",
+                   help="resume from checkpoint STEP of --out (e.g. the last verified one "
+                        "when a later one is damaged) instead of the latest; later checkpoints "
+                        "are moved to OUT/ckpt_set_aside/")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -71,6 +77,45 @@ def validate(a) -> None:
         cli.check(os.path.isdir(a.out), f"--out {a.out} is a file, not a run directory")
         cli.check(checkpoint.is_run_dir(a.out) or not os.listdir(a.out),
                   f"--out {a.out} is neither a run directory nor empty; choose another")
+    cli.check_outputs({"--out": checkpoint.run_files(a.out)},
+                      [npz, os.path.join(os.path.dirname(npz), dataset_lib.META_FILENAME)])
+    if a.resume_from is not None:
+        cli.check(checkpoint.is_run_dir(a.out),
+                  f"--resume-from needs a run in --out; {a.out} holds none")
+        steps = checkpoint.list_steps(a.out)
+        cli.check(a.resume_from in steps,
+                  f"--resume-from {a.resume_from}: run {a.out} has no such checkpoint; it has "
+                  f"{steps}")
+
+
+def resume_offer(e: checkpoint.DamagedCheckpoint, out: str) -> str:
+    """The error line of a damaged checkpoint, with how to go on from the last verified one."""
+    if e.step is None or e.last_verified is None:
+        return str(e)
+    return (f"{e}; resume from it with --resume-from {e.last_verified} (checkpoints after it "
+            f"move to {os.path.join(out, checkpoint.SET_ASIDE)})")
+
+
+def train(a) -> None:
+    """The training run of validated arguments ``a``, printing what it does."""
+    ds = dataset_lib.load_dataset(a.data)
+    print(f"training {a.model} ({a.cell}, hidden {a.hidden}, seed {a.seed}) to epoch "
+          f"{a.epochs} on {a.data} ({ds.num_demos} demos x {ds.num_steps} steps, "
+          f"{ds.images.shape[2]}px images) -> {a.out}", flush=True)
+    state = api.train_run(
+        a.out, ds.images, ds.joints, ds.meta,
+        models.ModelConfig(model=a.model, cell=a.cell, hidden=a.hidden),
+        train_lib.TrainConfig(epochs=a.epochs, lr=a.lr, batch_size=a.batch_size, seed=a.seed),
+        cae_lib.CAEConfig(feature_dim=a.feature_dim),
+        cae_lib.CAETrainConfig(epochs=a.cae_epochs, seed=a.seed),
+        ckpt_every=a.ckpt_every, progress=not a.no_progress, data_info={"path": str(a.data)},
+        door_type=ds.door_type, log=lambda line: print(line, flush=True),
+        resume_from=a.resume_from)
+    last = (checkpoint.read_jsonl(os.path.join(a.out, checkpoint.METRICS)) or [{}])[-1]
+    loss = f"{last['loss']:.4f}" if "loss" in last else "n/a"
+    print(f"done: {a.model} trained to epoch {state.epoch}, final loss {loss}; "
+          f"checkpoints {checkpoint.list_steps(a.out)} in {os.path.join(a.out, 'ckpt')}")
+    print(f"evaluate it: python -m experiments.evaluate --run {a.out}")
 
 
 def main(argv=None) -> int:
@@ -78,25 +123,10 @@ def main(argv=None) -> int:
 
     def body():
         validate(a)
-        ds = dataset_lib.load_dataset(a.data)
-        print(f"training {a.model} ({a.cell}, hidden {a.hidden}, seed {a.seed}) to epoch "
-              f"{a.epochs} on {a.data} ({ds.num_demos} demos x {ds.num_steps} steps, "
-              f"{ds.images.shape[2]}px images) -> {a.out}", flush=True)
-        state = api.train_run(
-            a.out, ds.images, ds.joints, ds.meta,
-            models.ModelConfig(model=a.model, cell=a.cell, hidden=a.hidden),
-            train_lib.TrainConfig(epochs=a.epochs, lr=a.lr, batch_size=a.batch_size,
-                                  seed=a.seed),
-            cae_lib.CAEConfig(feature_dim=a.feature_dim),
-            cae_lib.CAETrainConfig(epochs=a.cae_epochs, seed=a.seed),
-            ckpt_every=a.ckpt_every, progress=not a.no_progress,
-            data_info={"path": str(a.data)}, door_type=ds.door_type,
-            log=lambda line: print(line, flush=True))
-        last = (checkpoint.read_jsonl(os.path.join(a.out, "metrics.jsonl")) or [{}])[-1]
-        loss = f"{last['loss']:.4f}" if "loss" in last else "n/a"
-        print(f"done: {a.model} trained to epoch {state.epoch}, final loss {loss}; "
-              f"checkpoints {checkpoint.list_steps(a.out)} in {os.path.join(a.out, 'ckpt')}")
-        print(f"evaluate it: python -m experiments.evaluate --run {a.out}")
+        try:
+            train(a)
+        except checkpoint.DamagedCheckpoint as e:
+            raise ValueError(resume_offer(e, a.out)) from None
 
     return cli.run(body)
 

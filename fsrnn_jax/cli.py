@@ -4,35 +4,19 @@
   does not exist, a checkpoint the run does not have), 1 failure at run time (a file's content
   is damaged or does not fit, training diverged).
 - Every error is one line on stderr, ``error: <file>: <what is wrong>``, and nothing is written.
+- No output path may be, contain or lie inside a file or folder the command reads
+  (``check_outputs``), so a typo cannot overwrite an input.
 - ``--help`` shows each option's default and keeps the description's example lines as written.
-
-Importing this module first also imports ``mujoco.mjx`` with the optional Warp backend's
-"Failed to import warp / mujoco_warp" lines (printed to stdout by mujoco when the ``warp``
-package is absent; the backend is not used here) filtered out; any other output passes.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
+import os
 import shlex
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
-_WARP_LINES = ("Failed to import warp:", "Failed to import mujoco_warp:")
-
-
-def _import_mjx_quietly() -> None:
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        import mujoco.mjx  # noqa: F401
-    rest = [line for line in buf.getvalue().splitlines(keepends=True)
-            if not line.startswith(_WARP_LINES)]
-    sys.stdout.write("".join(rest))
-
-
-_import_mjx_quietly()
 
 
 class UsageError(ValueError):
@@ -67,6 +51,33 @@ def check(cond: bool, message: str) -> None:
     """Raise ``UsageError(message)`` unless ``cond``."""
     if not cond:
         raise UsageError(message)
+
+
+def _real(path: str) -> str:
+    return os.path.realpath(os.path.abspath(os.fspath(path)))
+
+
+def _within(path: str, folder: str) -> bool:
+    return path == folder or path.startswith(folder.rstrip(os.sep) + os.sep)
+
+
+def check_outputs(outputs: Mapping[str, Iterable[str]], inputs: Iterable[str]) -> None:
+    """Raise ``UsageError`` if a path a command writes (``outputs``: option -> the files and
+    folders it writes or replaces under that option) is one it reads (``inputs``: files and
+    folders, present or not), lies inside an input folder, or holds an input (a folder it
+    writes into). Paths are compared after resolving symlinks."""
+    ins = [(i, _real(i)) for i in inputs]
+    for flag, paths in outputs.items():
+        for p in paths:
+            rp = _real(p)
+            for i, ri in ins:
+                if rp == ri:
+                    raise UsageError(f"{flag} {p} is an input of this command; choose "
+                                     f"another output")
+                if _within(rp, ri) or _within(ri, rp):
+                    how = "lies inside" if _within(rp, ri) else "would hold"
+                    raise UsageError(f"{flag} {p} {how} {i}, which this command reads; "
+                                     f"choose another output")
 
 
 def command_line(module: str, argv: Sequence[str] | None = None) -> str:

@@ -1,16 +1,23 @@
-"""Bad inputs to experiments.train and experiments.make_demos: exit code (2 bad usage, 1 failure
-at run time), one line on stderr naming the file and what is wrong, and nothing lost."""
+"""Bad inputs to the command-line programs: exit code (2 bad usage, 1 failure at run time), one
+line on stderr naming the file and what is wrong, and nothing lost: damaged checkpoints, torn
+metrics lines, outputs that would overwrite inputs, --force that keeps other files."""
 import hashlib
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
 
+import jax
 import numpy as np
 import pytest
 
-from experiments import make_demos, train
+from experiments import evaluate, make_demos, train
 from fsrnn_jax import checkpoint, cli
 from fsrnn_jax import dataset as dataset_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 N, TT, H, J = 3, 10, 16, 2
 TINY = ["--model", "srnn", "--hidden", "8", "--feature-dim", "3", "--cae-epochs", "1",
@@ -93,14 +100,28 @@ def test_other_data_of_the_same_shape_is_refused(trained, tmp_path, capsys):
     assert fp != dataset_lib.fingerprint(dataset_lib.load_dataset(str(trained / "b")))
 
 
-# a failed tensorstore read leaves orbax's async callbacks to a closed event loop
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-@pytest.mark.parametrize("damage", ["arrays", "item"])
+def _flip_byte(path):
+    with open(path, "r+b") as f:
+        f.seek(os.path.getsize(path) // 2)
+        b = f.read(1)
+        f.seek(-1, os.SEEK_CUR)
+        f.write(bytes([b[0] ^ 0xFF]))
+
+
+def _largest_array_file(item):
+    files = [os.path.join(r, f) for r, _, fs in os.walk(item) for f in fs
+             if os.path.basename(r) == "d"]
+    return max(files, key=os.path.getsize)
+
+
+@pytest.mark.parametrize("damage", ["flip", "arrays", "item"])
 def test_resume_on_a_damaged_checkpoint_writes_nothing(trained, tmp_path, capsys, damage):
     run = _copy_run(trained, tmp_path)
     item = run / "ckpt" / "3" / "default"
     if damage == "item":
         shutil.rmtree(item)
+    elif damage == "flip":
+        _flip_byte(_largest_array_file(item))
     else:
         for r, _, files in os.walk(item):
             for f in files:
@@ -109,8 +130,110 @@ def test_resume_on_a_damaged_checkpoint_writes_nothing(trained, tmp_path, capsys
     before = _digest(run)
     assert train.main(["--data", str(trained / "a"), "--out", str(run), "--epochs", "6",
                        *TINY]) == 1
-    _one_line_error(capsys, "checkpoint 3", run / "ckpt" / "3", "earlier checkpoint")
+    _one_line_error(capsys, "checkpoint 3", run / "ckpt" / "3",
+                    "the last verified checkpoint is 2", "--resume-from 2")
     assert _digest(run) == before  # config.json still says 3 epochs
+
+
+def _metrics(run):
+    return [{k: v for k, v in r.items() if k != "time"}
+            for r in checkpoint.read_jsonl(run / "metrics.jsonl")]
+
+
+def _state_files(run, step):
+    """The arrays of a checkpoint, as restored (bitwise comparison)."""
+    st = checkpoint.restore_state(str(run), step)
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves((st.params, st.opt_state))]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(trained, tmp_path_factory):
+    """The run trained to epoch 4 in one go, from scratch."""
+    run = tmp_path_factory.mktemp("ref") / "run"
+    assert train.main(["--data", str(trained / "a"), "--out", str(run), "--epochs", "4",
+                       "--ckpt-every", "2", *TINY]) == 0
+    assert checkpoint.list_steps(str(run)) == [0, 2, 4]
+    return run
+
+
+def _assert_same_run(run, ref):
+    """Same metrics (but wall times) and a bitwise equal final checkpoint."""
+    assert _metrics(run) == _metrics(ref)
+    for a, b in zip(_state_files(run, 4), _state_files(ref, 4), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_resume_from_the_last_verified_checkpoint(trained, uninterrupted, tmp_path, capsys):
+    run = _copy_run(trained, tmp_path)
+    _flip_byte(_largest_array_file(run / "ckpt" / "3" / "default"))
+    damaged = _digest(run / "ckpt" / "3")
+    args = ["--data", str(trained / "a"), "--out", str(run), "--epochs", "4", "--ckpt-every",
+            "2", *TINY]
+    assert train.main(args) == 1
+    capsys.readouterr()
+    assert train.main(args + ["--resume-from", "3"]) == 1  # the damaged one itself: refused
+    _one_line_error(capsys, "checkpoint 3", "damaged")
+    assert train.main(args + ["--resume-from", "2"]) == 0
+    out = capsys.readouterr().out
+    aside = run / checkpoint.SET_ASIDE
+    assert "resumed from epoch 2" in out and f"checkpoints [3] moved to {aside}" in out
+    assert _digest(aside / "3") == damaged  # kept, not deleted
+    assert checkpoint.list_steps(str(run)) == [0, 2, 4]
+    _assert_same_run(run, uninterrupted)
+    assert train.main(args + ["--resume-from", "7"]) == 2
+    _one_line_error(capsys, "--resume-from 7", "has no such checkpoint")
+
+
+def test_resume_after_a_writer_killed_mid_line(trained, uninterrupted, tmp_path, capsys):
+    """A process appending to metrics.jsonl is killed with half a line written: the resume
+    drops that line (saying so once) and ends where an uninterrupted run ends."""
+    run = _copy_run(trained, tmp_path)
+    line = json.dumps({"epoch": 4, "loss": 0.123456789, "time": 1.0}) + "\n"
+    writer = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\n"
+         "f = open(sys.argv[1], 'a')\n"
+         "f.write(sys.argv[2][: len(sys.argv[2]) // 2]); f.flush()\n"
+         "print('written', flush=True); time.sleep(60)\n",
+         str(run / "metrics.jsonl"), line], stdout=subprocess.PIPE, text=True)
+    assert writer.stdout.readline().strip() == "written"
+    writer.send_signal(signal.SIGKILL)
+    writer.wait()
+    torn = (run / "metrics.jsonl").read_text()
+    assert not torn.endswith("\n") and torn.endswith(line[: len(line) // 2])
+    assert train.main(["--data", str(trained / "a"), "--out", str(run), "--epochs", "4",
+                       "--ckpt-every", "2", *TINY]) == 0
+    out = capsys.readouterr().out
+    assert out.count("torn last line") == 1 and str(run / "metrics.jsonl") in out
+    assert checkpoint.list_steps(str(run)) == [0, 2, 3, 4]
+    _assert_same_run(run, uninterrupted)
+
+
+def test_evaluate_refuses_a_damaged_checkpoint_in_one_line(trained, tmp_path):
+    """In a fresh process, as a user runs it: exit 1, one line on stderr, no traceback (from
+    the main thread or the checkpoint reader's), nothing on stdout."""
+    run = _copy_run(trained, tmp_path)
+    _flip_byte(_largest_array_file(run / "ckpt" / "3" / "default"))
+    p = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--run", str(run),
+                        "--no-progress"], cwd=ROOT, capture_output=True, text=True,
+                       env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert p.returncode == 1, p.stderr
+    assert p.stdout == "" and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    for part in ("checkpoint 3", str(run / "ckpt" / "3"), "damaged", "--step 2"):
+        assert part in p.stderr, (part, p.stderr)
+
+
+@pytest.mark.parametrize("target, option", [
+    ("config.json", "--out"), ("metrics.jsonl", "--out"), ("ckpt/3/x.json", "--out"),
+    ("cae", "--video"), (".", "--out")])
+def test_evaluate_refuses_an_output_that_is_a_run_file(trained, tmp_path, capsys, target,
+                                                        option):
+    run = _copy_run(trained, tmp_path)
+    before = _digest(run)
+    assert evaluate.main(["--run", str(run), option, str(run / target), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and option in err, err
+    assert _digest(run) == before
+    assert checkpoint.read_config(str(run)).train.epochs == 3
 
 
 def _bad_dataset(d, kind):
@@ -231,6 +354,53 @@ def test_make_demos_replaces_only_a_complete_dataset(tmp_path, monkeypatch):
     umask = os.umask(0)
     os.umask(umask)
     assert oct(os.stat(out).st_mode & 0o777) == oct(0o777 & ~umask)  # as os.mkdir makes it
+
+
+def test_make_demos_force_replaces_only_the_dataset_files(tmp_path):
+    out = tmp_path / "demos"
+    make_demos.write_dataset(str(out), _demos(0), _Env)
+    (out / "notes.txt").write_text("mine")
+    (out / "other_run").mkdir()
+    (out / "other_run" / "results.json").write_text("{}")
+    make_demos.check_out(str(out), force=True)  # a dataset plus other files: --force may
+    make_demos.write_dataset(str(out), _demos(1), _Env)
+    np.testing.assert_array_equal(dataset_lib.load_dataset(str(out)).images, _demos(1)["images"])
+    assert (out / "notes.txt").read_text() == "mine"
+    assert (out / "other_run" / "results.json").read_text() == "{}"
+    assert sorted(os.listdir(out)) == sorted([*make_demos.DATASET_FILES, "notes.txt",
+                                              "other_run"])
+    assert os.listdir(tmp_path) == ["demos"]  # no temporary directory left
+
+
+def test_premise_help_and_bad_conditions(capsys):
+    from experiments import premise
+    with pytest.raises(SystemExit) as e:
+        premise.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: python -m experiments.premise")
+    assert "(default: .jax_cache)" in " ".join(out.split())
+    assert premise.main(["--conditions", "default,nope", "--out", "x", "--work", "y"]) == 2
+    _one_line_error(capsys, "--conditions", "nope")
+    assert not os.path.exists("x") and not os.path.exists("y")
+
+
+def test_check_outputs_by_hand(tmp_path):
+    run = tmp_path / "run"
+    (run / "ckpt").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (tmp_path / "link").symlink_to(run)
+    inputs = [str(run / "config.json"), str(run / "ckpt")]
+    ok = {"--out": [str(run / "eval.json"), str(tmp_path / "elsewhere" / "x.json"),
+                    str(tmp_path / "run2" / "config.json")]}
+    cli.check_outputs(ok, inputs)  # beside the inputs, not on them: fine
+    for out, how in [(run / "config.json", "is an input"),
+                     (tmp_path / "link" / "config.json", "is an input"),  # through a symlink
+                     (run / "ckpt" / "3" / "x.json", "lies inside"),
+                     (run, "would hold"), (tmp_path, "would hold")]:
+        with pytest.raises(cli.UsageError, match=how) as e:
+            cli.check_outputs({"--out": [str(out)]}, inputs)
+        assert str(e.value).startswith(f"--out {out} ")
 
 
 def test_recorded_command_is_the_command_a_shell_takes_back():

@@ -1,6 +1,7 @@
 """Scripted expert and the make_demos script."""
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -156,3 +157,20 @@ def test_stored_demo_replays_from_its_stored_key(script_output):
     np.testing.assert_allclose(np.asarray(out["joints"])[::3], ds.joints, atol=1e-5)
     np.testing.assert_allclose(np.asarray(out["opening"])[::3], ds.opening, atol=1e-5)
     assert np.all(np.asarray(out["success"]) == 1)
+
+
+def test_make_demos_force_keeps_other_files(script_output, tmp_path, capsys):
+    """--force into a dataset directory that also holds a user's file: the dataset is
+    replaced (another seed: other reset keys), the user's file is kept."""
+    from experiments import make_demos
+    out = tmp_path / "demos"
+    shutil.copytree(script_output, out)
+    (out / "notes.txt").write_text("my notes")
+    old = dataset_lib.load_dataset(str(out))
+    rc = make_demos.main(["--out", str(out), "--per-type", str(PER_TYPE), "--seed", "1",
+                          "--image-size", str(IMAGE_SIZE), "--force"])
+    assert rc == 0, capsys.readouterr().err
+    new = dataset_lib.load_dataset(str(out))
+    assert not np.array_equal(new.reset_keys, old.reset_keys)
+    assert (out / "notes.txt").read_text() == "my notes"
+    assert sorted(os.listdir(out)) == sorted([*make_demos.DATASET_FILES, "notes.txt"])
