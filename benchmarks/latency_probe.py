@@ -19,7 +19,6 @@ of it.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -28,6 +27,7 @@ import tempfile
 import time
 
 from benchmarks import latency, physics, report
+from fsrnn_jax import cli
 
 _CMDBUF_LOOPS = ("--xla_gpu_enable_command_buffer="
                  "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL")
@@ -109,7 +109,7 @@ def markdown_table(results: list[dict]) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = cli.parser(__doc__, prog="python -m benchmarks.latency_probe")
     p.add_argument("--variants", default="default,unrolled_linalg,fixed_solver+unrolled_linalg")
     p.add_argument("--json", default=None)
     p.add_argument("--timeout", type=float, default=190.0, help="seconds per variant")
@@ -123,6 +123,10 @@ def main(argv=None):
     p.add_argument("--note", action="append", default=[], help="with --out: a line under the "
                    "table's heading (card, date)")
     args = p.parse_args(argv)
+    try:  # the table may not overwrite the results it is made from
+        cli.check_outputs({"--out": [args.out] if args.out else []}, args.table or [])
+    except cli.UsageError as e:
+        p.error(str(e))
     if args.table:
         results = []
         for path in args.table:

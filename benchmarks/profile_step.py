@@ -31,7 +31,6 @@ there is no device plane in the trace; the script says so and reports the wall t
 """
 from __future__ import annotations
 
-import argparse
 import collections
 import dataclasses
 import glob
@@ -46,7 +45,7 @@ import numpy as np
 from benchmarks import report, workloads
 from envs.door import DoorConfig, DoorEnv, batched_rollout_actions
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig
-from fsrnn_jax import closed_loop
+from fsrnn_jax import cli, closed_loop
 
 TARGETS = ("physics", "replay", "fused", "stepper")
 
@@ -175,7 +174,7 @@ def markdown_table(results: list[dict]) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = cli.parser(__doc__, prog="python -m benchmarks.profile_step")
     p.add_argument("--target", default="physics", choices=TARGETS)
     p.add_argument("--model", default="fsrnn", choices=("rnn", "noise_rnn", "srnn", "fsrnn"),
                    help="policy of the fused, stepper and replay targets (random weights)")
@@ -197,6 +196,10 @@ def main(argv=None):
     p.add_argument("--note", action="append", default=[], help="with --out: a line under the "
                    "table's heading (card, date)")
     args = p.parse_args(argv)
+    try:  # the table may not overwrite the results it is made from
+        cli.check_outputs({"--out": [args.out] if args.out else []}, args.table or [])
+    except cli.UsageError as e:
+        p.error(str(e))
     if args.table:
         results = []
         for path in args.table:

@@ -17,7 +17,6 @@ last JSON (`<run>_scale.png`).
 """
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
 import os
@@ -29,6 +28,7 @@ import jax
 import mujoco
 
 from benchmarks import breakdown, fused, latency, physics, scale
+from fsrnn_jax import cli
 
 DERIVED = ("breakdown:", "ratio:")
 
@@ -239,12 +239,16 @@ def render(paths: list[str], out: str, notes: list[str] = (), label: str = "") -
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = cli.parser(__doc__, prog="python -m benchmarks.report")
     p.add_argument("runs", nargs="+", help="JSON files written by `python -m benchmarks --json`")
     p.add_argument("--out", default="BENCHMARKS.md")
     p.add_argument("--note", action="append", default=[], help="extra line for the notes")
     p.add_argument("--label", default="", help="tells this table from another of the device")
     args = p.parse_args(argv)
+    try:  # the table may not overwrite the saved runs it is made from
+        cli.check_outputs({"--out": [args.out]}, args.runs)
+    except cli.UsageError as e:
+        p.error(str(e))
     try:
         rows = render(args.runs, args.out, args.note, args.label)
     except (OSError, ValueError, KeyError) as e:

@@ -35,7 +35,6 @@ with scale rows also their plot, next to --json (else --out) as `<name>_scale.pn
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -64,7 +63,7 @@ from fsrnn_jax import cae, cli
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = cli.parser(__doc__, prog="python -m benchmarks")
     p.add_argument("--quick", action="store_true", help="small batches and short rollouts (CPU)")
     p.add_argument("--sections", default=",".join(config.DEFAULT_SECTIONS),
                    help=f"comma-separated, of {','.join(config.SECTIONS)}")
@@ -102,6 +101,13 @@ def parse_args(argv):
     p.add_argument("--encoder-dtype", default=config.BenchConfig.encoder_dtype,
                    choices=cae.DTYPES, help="compute dtype of the policies' CAE encoder")
     args = p.parse_args(argv)
+    try:  # the outputs may not overwrite the saved runs this command reads
+        cli.check_outputs({"--out": [args.out], "--json": [args.json] if args.json else []},
+                          args.from_json)
+        cli.check(args.json is None or os.path.realpath(args.json) != os.path.realpath(args.out),
+                  f"--json and --out are both {args.out}")
+    except cli.UsageError as e:
+        p.error(str(e))
     sections = args.sections.split(",")
     unknown = set(sections) - set(config.SECTIONS)
     if unknown:
