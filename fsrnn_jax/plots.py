@@ -9,6 +9,8 @@ the user's backend, and the helpers are safe in scripts, tests and headless mach
 - ``plot_lyapunov``: per-time-step (largest) Lyapunov exponent per model, events marked
   (Fig. 4).
 - ``plot_success_bars``: success per model per door type with CIs.
+- ``plot_seed_strips``: one point per seed, per model and door type, medians marked (the
+  spread over seeds of a run repeated on one machine).
 - ``plot_success_vs_epoch_pooled``: success over training pooled over demonstration sets and
   seeds, with the two-level (hierarchical) bootstrap band; per-set means as thin lines.
 - ``plot_effects``: forest plot of paired differences with their intervals (0 marked).
@@ -41,6 +43,7 @@ __all__ = [
     "plot_pca_trajectories",
     "plot_lyapunov",
     "plot_success_bars",
+    "plot_seed_strips",
     "plot_success_vs_epoch_pooled",
     "plot_effects",
     "plot_loglog",
@@ -267,6 +270,58 @@ def plot_success_bars(
     ax.set_xticklabels(doors)
     ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    if title:
+        _set_title(ax, title)
+    return _save(fig, path)
+
+
+def plot_seed_strips(
+    values: Mapping[str, Mapping[str, ArrayLike]],
+    path: PathLike,
+    *,
+    seeds: Sequence[int] | None = None,
+    ylabel: str = "success rate",
+    title: str | None = None,
+    colors: Mapping[str, str] | None = None,
+) -> str:
+    """Strip plot: groups (e.g. door types) on the x axis, one column of points per model in
+    each group, one point per seed (labelled with ``seeds[i]`` if given), a bar at the median.
+
+    Args:
+      values: ``model -> {group -> [value of seed i]}``, every list in ``seeds``' order.
+      seeds: the seed of each value; points with equal values are spread sideways in seed
+        order (deterministic, no random jitter), so every seed stays visible.
+    """
+    models = list(values)
+    groups = list(dict.fromkeys(g for m in models for g in values[m]))
+    cmap = _color_map(models, colors)
+    fig = _new_figure((1.6 + 1.1 * len(groups) * max(1, len(models)) / 2.0, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    width = 0.8 / max(1, len(models))
+    for gi, g in enumerate(groups):
+        for mi, m in enumerate(models):
+            v = np.asarray(values[m].get(g, []), dtype=float).reshape(-1)
+            if not v.size:
+                continue
+            x0 = gi + (mi - (len(models) - 1) / 2) * width
+            rank = np.array([np.sum(v[:i] == v[i]) for i in range(len(v))])
+            same = np.array([np.sum(v == v[i]) for i in range(len(v))])
+            xs = x0 + (rank - (same - 1) / 2) * 0.5 * width / max(1, same.max())
+            ax.scatter(xs, v, s=18, color=cmap[m], zorder=3,
+                       label=m if gi == 0 else None)
+            med = float(np.median(v))
+            ax.plot([x0 - 0.4 * width, x0 + 0.4 * width], [med, med], color="k", lw=1.2,
+                    zorder=4)
+            if seeds is not None:
+                for x, y, s in zip(xs, v, seeds, strict=True):
+                    ax.annotate(str(s), (x, y), xytext=(3, 0), textcoords="offset points",
+                                fontsize=6, va="center", color="0.35")
+    ax.set_xticks(np.arange(len(groups)))
+    ax.set_xticklabels(groups)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(-0.05, 1.05)
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     if title:

@@ -134,3 +134,86 @@ def test_tiny_run_prints_and_writes_the_table_results_and_gif(tmp_path, capsys):
     with pytest.raises(cli.UsageError, match="--force"):
         first_run.run(TINY, out, seed=0, progress=False)
     assert {n: os.path.getmtime(os.path.join(out, n)) for n in os.listdir(out)} == before
+
+
+# ----------------------------------------------------------------------------- the spread command
+
+def _fake_first_run(calls):
+    """Stands in for first_run.run: rnn opens seed s's first s doors of 6 (push, push, pull,
+    pull, slide, slide), fsrnn opens all but one; writes results.json as first_run does."""
+    def fake(cfg, out, seed, progress=True, force=False, command=""):
+        calls.append(seed)
+        types = [0, 0, 1, 1, 2, 2]
+        rnn = [1.0 if i < seed else 0.0 for i in range(6)]
+        fsrnn = [0.0] + [1.0] * 5
+        rec = {"seed": seed, "models": ["rnn", "fsrnn"],
+               "config": dataclasses.asdict(first_run.with_seed(cfg, seed)),
+               "success": {m: closed_loop.summarize(_record(v, types), DOOR_TYPES)
+                           for m, v in (("rnn", rnn), ("fsrnn", fsrnn))}}
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, "results.json"), "w") as f:
+            json.dump(rec, f, default=str)
+        return json.loads(json.dumps(rec, default=str))
+    return fake
+
+
+def test_spread_table_resume_and_readme_block(tmp_path, monkeypatch, capsys):
+    from experiments import first_run_spread as spread
+    calls = []
+    monkeypatch.setattr(first_run, "run", _fake_first_run(calls))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{spread.BEGIN}\nold table\n{spread.END}\nrest\n")
+    out, work = tmp_path / "out", tmp_path / "work"
+    res = spread.run(TINY, [0, 2, 3], str(out), str(work), str(readme), progress=False)
+    assert calls == [0, 2, 3]
+    # rnn over all door types: 0/6, 2/6, 3/6 -> median 2/6, range 0-0.5; fsrnn 5/6 each
+    assert res["models"]["rnn"]["all"] == pytest.approx({"median": 2 / 6, "min": 0.0,
+                                                         "max": 0.5})
+    assert res["models"]["fsrnn"]["all"] == pytest.approx({"median": 5 / 6, "min": 5 / 6,
+                                                           "max": 5 / 6})
+    table = (out / "SPREAD.md").read_text()
+    assert "| 2 | rnn | 1.00 | 0.00 | 0.00 | **0.33** (2/6) [0.10, 0.70] |" in table
+    assert "| 3 | fsrnn | 0.50 | 1.00 | 1.00 | **0.83** (5/6) [0.44, 0.97] |" in table
+    assert "across seeds 0, 2, 3 (3 seeds): rnn median 0.33, range 0.00-0.50; fsrnn " \
+           "median 0.83, range 0.83-0.83" in table
+    text = readme.read_text()
+    assert text.startswith(f"intro\n{spread.BEGIN}\n| seed | model |")
+    assert text.endswith(f"![The spread over seeds](out/spread.png)\n{spread.END}\nrest\n")
+    assert "old table" not in text
+    assert (out / "spread.png").stat().st_size > 0
+    assert json.loads((out / "spread.json").read_text())["seeds"] == [0, 2, 3]
+
+    # a rerun reads every seed back; another config runs again
+    spread.run(TINY, [0, 2, 3], str(out), str(work), progress=False)
+    assert calls == [0, 2, 3]
+    other = dataclasses.replace(TINY, episodes_per_type=2)
+    spread.run(other, [0, 2], str(out), str(work), progress=False)
+    assert calls == [0, 2, 3, 0, 2]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--seeds", "3"], "at least 2 seeds"),
+    (["--seeds", "0-2,1"], "repeated"),
+    (["--seeds", "a-b"], "expected e.g. 0-4"),
+    (["--readme", "NOPE.md"], "is not a file"),
+])
+def test_spread_bad_arguments_before_any_run(args, message, tmp_path, monkeypatch, capsys):
+    from experiments import first_run_spread as spread
+    calls = []
+    monkeypatch.setattr(first_run, "run", _fake_first_run(calls))
+    monkeypatch.chdir(tmp_path)
+    assert spread.main(args) == cli.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert calls == [] and os.listdir(tmp_path) == []
+
+
+def test_spread_refuses_a_readme_without_its_markers(tmp_path, monkeypatch, capsys):
+    from experiments import first_run_spread as spread
+    calls = []
+    monkeypatch.setattr(first_run, "run", _fake_first_run(calls))
+    (tmp_path / "README.md").write_text("no markers here\n")
+    assert spread.main(["--readme", str(tmp_path / "README.md"), "--out",
+                        str(tmp_path / "o"), "--work", str(tmp_path / "w")]) == cli.EXIT_USAGE
+    assert "first_run_spread: begin" in capsys.readouterr().err
+    assert calls == [] and (tmp_path / "README.md").read_text() == "no markers here\n"
