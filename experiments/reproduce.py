@@ -15,6 +15,7 @@ and member); --quick (2-core CPU: 2 x 2, 32 px, 240 epochs, 6 episodes per door 
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 
 import jax
@@ -99,14 +100,18 @@ def main(argv=None) -> int:
         if a.rewrite:
             res = study_report.rewrite(out)
         else:
+            work = a.work or f"runs/study_work{suffix}"
+            # the results may not land in the work directory the study reads back (nor it
+            # inside their figures)
+            cli.check_outputs({"--out": [os.path.join(out, f) for f in (
+                "results.json", "results.csv", "RESULTS.md", "figures")]}, [work])
             if a.cache:
                 jax.config.update("jax_compilation_cache_dir", a.cache)
                 # Every program, small ones too: the study has ~170 programs under 1 s
                 # (CAE, analysis) that would otherwise be recompiled on every run.
                 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
             cmd = cli.command_line("experiments.reproduce", argv)
-            res = run(PRESETS[name], out, a.work or f"runs/study_work{suffix}", cmd,
-                      not a.no_progress)
+            res = run(PRESETS[name], out, work, cmd, not a.no_progress)
         for k, v in res["verdicts"].items():
             print(f"{k}: {v['verdict']}")
         print(f"wrote {out}/RESULTS.md")

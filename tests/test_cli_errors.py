@@ -385,6 +385,14 @@ def test_premise_help_and_bad_conditions(capsys):
     assert not os.path.exists("x") and not os.path.exists("y")
 
 
+def test_reproduce_refuses_results_inside_its_work_directory(tmp_path, capsys):
+    from experiments import reproduce
+    assert reproduce.main(["--tiny", "--out", str(tmp_path / "w" / "out"), "--work",
+                           str(tmp_path / "w"), "--no-progress"]) == 2
+    _one_line_error(capsys, "--out", "lies inside", tmp_path / "w")
+    assert os.listdir(tmp_path) == []
+
+
 def test_check_outputs_by_hand(tmp_path):
     run = tmp_path / "run"
     (run / "ckpt").mkdir(parents=True)
