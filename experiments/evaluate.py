@@ -35,7 +35,7 @@ import time
 
 import jax
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
 from fsrnn_jax import api, checkpoint, cli, closed_loop

@@ -20,7 +20,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 DTYPES = ("float32", "bfloat16")
 

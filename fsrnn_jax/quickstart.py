@@ -29,7 +29,7 @@ from functools import partial
 
 import jax
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from envs import expert as expert_lib
 from envs.door import DOOR_TYPES, DoorConfig, DoorEnv

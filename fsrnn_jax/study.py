@@ -34,7 +34,7 @@ from typing import Any
 
 import jax
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import (

@@ -27,7 +27,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import optax
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from fsrnn_jax import losses
 from fsrnn_jax import models as M
