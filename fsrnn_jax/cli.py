@@ -8,7 +8,10 @@
 
 Importing this module first also imports ``mujoco.mjx`` with the optional Warp backend's
 "Failed to import warp / mujoco_warp" lines (printed to stdout by mujoco when the ``warp``
-package is absent; the backend is not used here) filtered out; any other output passes.
+package is absent; the backend is not used here) filtered out; any other output passes. It
+also puts the project's float32 matmul precision and deterministic-ops choice in force
+(``fsrnn_jax.precision.apply``; ``FSRNN_MATMUL_PRECISION``, ``FSRNN_DETERMINISTIC_OPS``), before
+any computation starts the backend; a bad value there is a usage error (exit 2).
 """
 from __future__ import annotations
 
@@ -18,6 +21,8 @@ import io
 import shlex
 import sys
 from collections.abc import Callable, Sequence
+
+from fsrnn_jax import precision
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 _WARP_LINES = ("Failed to import warp:", "Failed to import mujoco_warp:")
@@ -33,6 +38,12 @@ def _import_mjx_quietly() -> None:
 
 
 _import_mjx_quietly()
+
+try:  # every command computes under the project's policy (fsrnn_jax/precision.py)
+    precision.apply()
+except ValueError as _e:
+    sys.stderr.write(f"error: {_e}\n")
+    raise SystemExit(EXIT_USAGE) from None
 
 
 class UsageError(ValueError):

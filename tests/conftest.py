@@ -1,5 +1,6 @@
-"""Shared test setup: CPU JAX with fast-compiling XLA flags, a persistent compilation cache, and
-shared fixtures."""
+"""Shared test setup: CPU JAX with fast-compiling XLA flags (JAX_PLATFORMS=cuda runs the suite
+on a GPU: tests/gpu.sh), the project's float32 matmul precision (fsrnn_jax/precision.py), a
+persistent compilation cache, and shared fixtures."""
 import os
 import subprocess
 import sys
@@ -21,6 +22,12 @@ if os.environ["JAX_PLATFORMS"] == "cpu" and _missing:
         os.environ["XLA_FLAGS"] = _flags
 
 import jax  # noqa: E402
+
+from fsrnn_jax import precision  # noqa: E402
+
+# The tests run under the policy the programs run under (FSRNN_MATMUL_PRECISION and
+# FSRNN_DETERMINISTIC_OPS choose another); tests/tolerances.py follows what is in force.
+precision.apply()
 
 # Shared by the pytest-xdist workers: an entry one worker is still writing reads as a JAX warning
 # and a recompile in the other, never as a wrong program.
