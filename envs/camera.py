@@ -170,7 +170,21 @@ def cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig(),
     per geom tested, so casting the episode-static bodies once per episode saves their share).
     Returns (dist float32 [H, W], -1 where nothing is hit; geomid int32 [H, W], -1 on a miss),
     the same convention as MuJoCo C's `mj_multiRay` (see `cast_mujoco`).
+
+    The rays' changes of frame run in full float32 whatever the matmul precision in force
+    (fsrnn_jax/precision.py): at TF32, a GPU's default, each ray direction is rounded to 10
+    mantissa bits, a hit point moves by about a millimetre and `shade`'s finite-difference
+    normals, checkerboard and silhouettes with it; and since XLA lowers these small products
+    to different kernels in a batched and an unbatched program, the same state rendered in
+    each differed (a TF32 emulation on the CPU: 10% of a 16x16 frame's values, a few pixels by
+    up to 133). They are 3x3 rotations: tensor cores have nothing to speed up.
     """
+    with jax.default_matmul_precision("highest"):
+        return _cast(m, d, cfg, bodies)
+
+
+def _cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig, bodies: np.ndarray | None
+          ) -> tuple[jax.Array, jax.Array]:
     dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
     origin = jnp.asarray(cfg.pos, jnp.float32)
     if cfg.caster == "primitives":
