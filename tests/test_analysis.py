@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tolerances
 
 from fsrnn_jax.analysis import (
     PCA,
@@ -60,7 +61,11 @@ def test_pca_closed_form_axes():
 def test_pca_matches_numpy_cov_eig_and_sign_convention():
     rng = np.random.default_rng(1)
     x = rng.standard_normal((3, 50, 6)) @ rng.standard_normal((6, 6)) + 2.0  # [n, T, D]
-    pca = fit_pca(jnp.asarray(x, jnp.float32), n_components=4)
+    with tolerances.full_float32():  # against numpy's float64: full float32 on a GPU too
+        pca = fit_pca(jnp.asarray(x, jnp.float32), n_components=4)
+        z = transform(pca, jnp.asarray(x, jnp.float32))
+        full = fit_pca(jnp.asarray(x, jnp.float32), n_components=6)
+        back = inverse_transform(full, transform(full, x))
     flat = x.reshape(-1, 6)
     evals, evecs = np.linalg.eigh(np.cov(flat, rowvar=False))
     order = np.argsort(evals)[::-1][:4]
@@ -73,12 +78,10 @@ def test_pca_matches_numpy_cov_eig_and_sign_convention():
     comps = np.asarray(pca.components)
     assert np.all(comps[np.arange(4), np.argmax(np.abs(comps), axis=1)] > 0)
     # transform against the numpy projection; shapes [..., D] -> [..., k]
-    z = transform(pca, jnp.asarray(x, jnp.float32))
     assert z.shape == (3, 50, 4)
     np.testing.assert_allclose(z, (x - flat.mean(0)) @ evecs.T, atol=1e-3)
     # full-rank PCA reconstructs exactly
-    full = fit_pca(jnp.asarray(x, jnp.float32), n_components=6)
-    np.testing.assert_allclose(inverse_transform(full, transform(full, x)), x, atol=1e-4)
+    np.testing.assert_allclose(back, x, atol=1e-4)
 
 
 def test_pca_mask_and_jit():

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+import tolerances
 from conftest_env import expert_demos, small_env
 from mujoco import mjx
 
@@ -265,10 +266,11 @@ class _FakeProgram:
                                generated_code_size_in_bytes=0)
 
 
-def test_scale_rows_memory_and_plot_on_cpu(tmp_path):
+def test_scale_rows_memory_and_plot(tmp_path):
     """The scale section on the real fused program (16x16 images, 2-step episodes, batch 1
     and 2): two rows per batch with the fields, memory per episode positive and finite, no
-    allocator statistics on the CPU; the plot and the table block with its link are written."""
+    allocator statistics on the CPU (on a GPU: the peak where this program raised it); the
+    plot and the table block with its link are written."""
     import math
 
     from benchmarks import config, report, scale
@@ -282,7 +284,11 @@ def test_scale_rows_memory_and_plot_on_cpu(tmp_path):
     for r in rows:
         assert set(scale.FIELDS) <= set(r)
         assert r["fits"] and r["model"] == "rnn" and r["compile_s"] > 0
-        assert r["peak_bytes_in_use"] is None and r["peak_bytes_per_episode"] is None  # CPU
+        if tolerances.ON_CPU:  # CPU only: its allocator keeps no statistics
+            assert r["peak_bytes_in_use"] is None and r["peak_bytes_per_episode"] is None
+        elif r["peak_bytes_in_use"] is not None:  # None: an earlier program's peak was higher
+            assert r["peak_bytes_in_use"] > 0 and r["peak_bytes_per_episode"] == (
+                r["peak_bytes_in_use"] * r["devices"] / r["batch"])
         mem = r["program_bytes"]
         assert mem["total"] == mem["argument"] + mem["output"] + mem["temp"] - mem["alias"]
         assert math.isfinite(r["bytes_per_episode"]) and r["bytes_per_episode"] > 0

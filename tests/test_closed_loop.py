@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tolerances
 
 from envs.door import DoorConfig, DoorEnv
 from fsrnn_jax import cae as cae_lib
@@ -84,19 +85,24 @@ def test_fused_matches_python_loop(env, fsrnn, episodes, batch_out):
 
 def test_stepper_matches_fused_episode(env, fsrnn, episodes, batch_out):
     """One packed jitted call per step gives the fused program's episode (same key split and
-    per-step keys), its state unpacks to a real door State, and a bad key is refused."""
+    per-step keys), its state unpacks to a real door State, and a bad key is refused. Both
+    run in full float32 (on a GPU the fused episode is rerun so: tests/tolerances.py)."""
     spec, params, _ = fsrnn
     keys, types = episodes
     idx, out = batch_out
     b = 1  # a pull episode
-    stepper = closed_loop.make_stepper(env, spec)
-    x = stepper.reset(keys[idx[b]], types[idx[b]])
-    assert len(x) < 8  # a handful of buffers, not the ~100 leaves of (State, carry)
-    recs = []
-    for _ in range(STEPS - 1):
-        x, rec = stepper.step(params, x)
-        recs.append(jax.device_get(rec))
-    x = stepper.step_state(params, x)  # the last step without its record
+    with tolerances.full_float32():
+        if not tolerances.ON_CPU:  # a new evaluator: the fixture's keeps its one program
+            out = jax.device_get(closed_loop.make_evaluator(env, spec, STEPS)(
+                params, keys[idx], types[idx]))
+        stepper = closed_loop.make_stepper(env, spec)
+        x = stepper.reset(keys[idx[b]], types[idx[b]])
+        assert len(x) < 8  # a handful of buffers, not the ~100 leaves of (State, carry)
+        recs = []
+        for _ in range(STEPS - 1):
+            x, rec = stepper.step(params, x)
+            recs.append(jax.device_get(rec))
+        x = stepper.step_state(params, x)  # the last step without its record
     state, carry = stepper.unpack(x)
     assert stepper.steps_taken(x) == STEPS
     for k in ("mean", "var", "chosen", "action", "opening", "joints"):

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tolerances
 from conftest_env import c_rollout, cross_replay, expert_demos, small_env
 
 from envs import mjc_reference
@@ -140,9 +141,10 @@ def test_replay_is_deterministic(env):
     demos, rep = expert_demos(), cross_replay()
     rows = 3 * np.arange(len(demos["door_type"])) + demos["door_type"]
     np.testing.assert_allclose(rep["joints"][rows], demos["joints"], atol=1e-5)
-    # Images come from a differently fused XLA program: allow rare off-by-one rounding.
-    diff = np.abs(rep["images"][rows].astype(int) - demos["images"])
-    assert diff.max() <= 1 and (diff > 0).mean() < 1e-3
+    # Images come from a differently fused XLA program: allow rare off-by-one rounding (on a
+    # GPU also a few edge pixels, tests/tolerances.py).
+    tolerances.assert_images_match(rep["images"][rows], demos["images"], max_diff=1,
+                                   max_fraction=1e-3)
 
 
 def test_reset_images_identical_across_types_and_differ_once_door_moves(env):
@@ -207,8 +209,7 @@ def test_render_qpos_gives_the_recorded_frames(env):
     render = jax.jit(jax.vmap(env.render_qpos, in_axes=(0, None)))
     frames = np.asarray(render(jnp.asarray(rep["qpos"][3 * demo + k]), mocap))
     assert frames.shape == demos["images"][demo].shape and frames.dtype == np.uint8
-    diff = np.abs(frames.astype(int) - demos["images"][demo])
-    assert diff.max() <= 1, diff.max()
+    tolerances.assert_images_match(frames, demos["images"][demo], max_diff=1)
     assert np.abs(demos["images"][demo][-1].astype(int) - demos["images"][demo][0]).max() > 50
     with pytest.raises(ValueError, match="render_qpos needs qpos"):
         env.render_qpos(jnp.zeros(3), mocap)

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tolerances
 
 from fsrnn_jax import foresight, models
 
@@ -86,8 +87,9 @@ def test_search_matches_python_loop_reference(cell):
     cfg, params, state, x, var, key = _setup(cell)
     search = jax.jit(lambda p, s, x, v, k: foresight.search(_cell_fn(cfg), p, s, x, v, k,
                                                             cfg.foresight))
-    got = search(params, state, x, var, key)
-    ref = _reference(cfg, params, state, x, var, key)
+    with tolerances.full_float32():  # both sides full float32 on a GPU too
+        got = search(params, state, x, var, key)
+        ref = _reference(cfg, params, state, x, var, key)
     fc, B = cfg.foresight, x.shape[0]
     np.testing.assert_allclose(got["noise_std"], ref["std"], rtol=1e-5)
     assert got["mean"].shape == got["var"].shape == (fc.n, fc.horizon, B, D)
@@ -126,9 +128,11 @@ def test_dims_restrict_the_statistic(dims, statistic):
     cfg, params, state, x, var, key = _setup("lstm", fcfg=fc)
     v = np.asarray(var)
     np.testing.assert_allclose(foresight.variance_statistic(var, fc),
-                               [_stat(v[b], fc) for b in range(v.shape[0])], rtol=1e-6)
-    got = foresight.search(_cell_fn(cfg), params, state, x, var, key, fc)
-    ref = _reference(cfg, params, state, x, var, key)
+                               [_stat(v[b], fc) for b in range(v.shape[0])],
+                               **tolerances.tol(rtol=1e-6))
+    with tolerances.full_float32():  # both sides full float32 on a GPU too
+        got = foresight.search(_cell_fn(cfg), params, state, x, var, key, fc)
+        ref = _reference(cfg, params, state, x, var, key)
     np.testing.assert_allclose(got["stat"], ref["stat"], rtol=1e-5)
     np.testing.assert_array_equal(got["chosen"], ref["chosen"])
     # the restriction matters: the statistic over all dims differs

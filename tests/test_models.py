@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tolerances
 
 from fsrnn_jax import cae, foresight, models
 from fsrnn_jax.train import TrainConfig, fit, predict
@@ -59,14 +60,16 @@ def test_aux_records_the_state_fed_to_the_cell(model, cell):
     carry = {"rnn": state, "var": var}
     x = jnp.linspace(-0.5, 0.5, 20, dtype=jnp.float32).reshape(4, 5)
     step = jax.jit(models.model_step, static_argnames="cfg")
-    new, mean, var_out, aux = step(params, cfg, carry, x, key)
+    tol = tolerances.tol(rtol=1e-6, atol=1e-6)
+    with tolerances.full_float32():  # the step and the cell full float32 on a GPU too
+        new, mean, var_out, aux = step(params, cfg, carry, x, key)
+        fed, (m2, v2) = models.cell(params, cfg, aux["cell_state"], x)
     assert (jax.tree_util.tree_structure(aux)
             == jax.tree_util.tree_structure(models.empty_aux(cfg, (4,))))
-    fed, (m2, v2) = models.cell(params, cfg, aux["cell_state"], x)
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6),
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, **tol),
                            new["rnn"], fed)
-    np.testing.assert_allclose(mean, m2, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(var_out, v2, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(mean, m2, **tol)
+    np.testing.assert_allclose(var_out, v2, **tol)
     moved = max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(
         lambda a, b: float(jnp.abs(a - b).max()), aux["cell_state"], state)))
     if model in ("rnn", "srnn"):
@@ -75,13 +78,13 @@ def test_aux_records_the_state_fed_to_the_cell(model, cell):
     assert moved > 0.0
     if model == "fsrnn":
         cell_fn = lambda p, s, inp: models.cell(p, cfg, s, inp)  # noqa: E731
-        found = foresight.search(cell_fn, params, state, x, var, key, cfg.foresight)
+        with tolerances.full_float32():
+            found = foresight.search(cell_fn, params, state, x, var, key, cfg.foresight)
         chosen = foresight.apply_choice(state, found["noise"], found["chosen"],
                                         found["noise_std"])
         np.testing.assert_array_equal(aux["chosen"], found["chosen"])
-        jax.tree_util.tree_map(
-            lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6),
-            aux["cell_state"], chosen)
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, **tol),
+                               aux["cell_state"], chosen)
 
 
 def test_config_errors():

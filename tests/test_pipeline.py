@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tolerances
 
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import closed_loop, models, pipeline
@@ -84,6 +85,17 @@ def test_random_keys_shared_within_a_set():
 
 
 def test_demo_episodes_start_from_the_demos_reset_states():
+    """An episode of the demo distribution resets from its demo's own reset key: the same
+    placement and start pose, hence the demo's first joints and frame.
+
+    The key and the joints are compared exactly on every backend, the frame too on the CPU.
+    On a GPU the demos' batched program and this unbatched reset are different XLA programs,
+    and at TF32 (a GPU's default matmul precision) they rounded the camera's ray transforms
+    differently: 12% of the frames' values differed, some by up to 106, on an H100 (a TF32
+    emulation on the CPU: 10.5%, up to 133). The camera now casts in full float32 on every
+    backend (envs/camera.py); what is left is the kinematics' own rounding (the emulation:
+    0.02% of the values, off by one), so on a GPU up to a few edge pixels may differ
+    (tests/tolerances.py) and every other value must be equal."""
     env = small_env()
     demos = expert_demos()
     keys, types, placement = pipeline.demo_episode_keys([demos["reset_keys"]], 2, 0, [0])
@@ -92,12 +104,17 @@ def test_demo_episodes_start_from_the_demos_reset_states():
     np.testing.assert_array_equal(np.bincount(types), [per_type * 2] * 3)
     spec = closed_loop.PolicySpec(*_member_policy(env, "fsrnn", 0)[:3])
     start = jax.jit(lambda k, d: closed_loop.episode_start(env, spec, k, d)[0])
+    frames, firsts = [], []
     for b in range(len(types)):
         # demo i of each type shares its placement; take the demo of this episode's type
         n = int(np.flatnonzero(demos["door_type"] == types[b])[placement[b]])
+        k_env, _ = closed_loop.split_episode_key(jnp.asarray(keys[b, 0]))
+        np.testing.assert_array_equal(np.asarray(k_env), demos["reset_keys"][n])
         s = start(jnp.asarray(keys[b, 0]), jnp.int32(types[b]))
-        np.testing.assert_array_equal(np.asarray(s.obs["image"]), demos["images"][n, 0])
         np.testing.assert_array_equal(np.asarray(s.obs["joints"]), demos["joints"][n, 0])
+        frames.append(np.asarray(s.obs["image"]))
+        firsts.append(demos["images"][n, 0])
+    tolerances.assert_images_match(np.stack(frames), np.stack(firsts))
     # the repeats differ only in the model key
     np.testing.assert_array_equal(keys[0, 0, 0], keys[1, 0, 0])
     assert not np.array_equal(keys[0, 0, 1], keys[1, 0, 1])
