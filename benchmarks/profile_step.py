@@ -31,6 +31,9 @@ there is no device plane in the trace; the script says so and reports the wall t
 """
 from __future__ import annotations
 
+from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/precision.py)
+
+# isort: split
 import argparse
 import collections
 import dataclasses

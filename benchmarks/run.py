@@ -60,7 +60,7 @@ from benchmarks import train as train_section
 from envs.camera import CASTERS, CameraConfig
 from envs.door import DoorConfig
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg
-from fsrnn_jax import cae, cli
+from fsrnn_jax import cae, cli, precision
 
 
 def parse_args(argv):
@@ -137,7 +137,7 @@ def notes_for(cfg: config.BenchConfig) -> list[str]:
              f"camera ray caster {cfg.door.camera.caster} (the camera section times each); "
              f"CAE encoder in {cfg.encoder_dtype}",
              f"fused closed loop and reference: {cfg.eval_steps}-step episodes; latency: "
-             f"{cfg.latency_steps} calls"]
+             f"{cfg.latency_steps} calls", precision.describe()]
     if jax.devices()[0].platform == "cpu":
         notes.append("CPU figures on a shared machine: noisy; compare rows of one run only")
     return notes
