@@ -268,6 +268,8 @@ def _array_diff(a: np.ndarray, b: np.ndarray) -> dict | None:
     differs: element count, the largest absolute difference (numbers)."""
     if a.shape != b.shape or a.dtype != b.dtype:
         return {"shape": [list(a.shape), list(b.shape)], "dtype": [str(a.dtype), str(b.dtype)]}
+    if a.dtype.kind == "O":  # not an array of numbers: compared as Python values
+        return None if a.tolist() == b.tolist() else {"differing": int(a.size)}
     if a.dtype.kind in "fc":
         same = (a == b) | (np.isnan(a) & np.isnan(b))
     else:
@@ -302,7 +304,8 @@ def _checkpoint_arrays(run_dir: str) -> dict:
     from fsrnn_jax import checkpoint
     out = {}
     for step in checkpoint.list_steps(run_dir):
-        out.update(_flat(checkpoint.restore_state(run_dir, step), f"ckpt{step}"))
+        st = checkpoint.restore_state(run_dir, step)
+        out.update(_flat({"params": st.params, "opt_state": st.opt_state}, f"ckpt{step}"))
     if os.path.isdir(os.path.join(run_dir, "cae")):
         out.update(_flat(checkpoint.restore_cae(run_dir, checkpoint.read_config(run_dir).cae),
                          "cae"))

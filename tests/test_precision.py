@@ -164,6 +164,10 @@ def test_compare_runs_bitwise_with_timings_left_out(tmp_path):
                                     "key": "/rows/0/success", "a": 1.0, "b": 1.25}
     nan = np.array([np.nan, 1.0])
     assert bench_precision._array_diff(nan, nan.copy()) is None
+    objs = np.array([{"a": 1}, None], dtype=object)
+    assert bench_precision._array_diff(objs, objs.copy()) is None
+    assert bench_precision._array_diff(objs, np.array([{"a": 2}, None], dtype=object)) == {
+        "differing": 2}
 
 
 def test_summary_tables_and_render(tmp_path):
