@@ -27,8 +27,9 @@ CELL_TIMEOUT = 600
 
 @pytest.fixture
 def kernel_env(tmp_path, monkeypatch):
-    """Environment of the notebook kernel: tiny config, outputs in tmp, CPU JAX, shared cache,
-    and a kernelspec for this interpreter."""
+    """Environment of the notebook kernel: tiny config, outputs in tmp, the suite's JAX
+    backend (CPU, or the GPU of tests/gpu.sh) and precision settings, shared cache, and a
+    kernelspec for this interpreter."""
     spec_dir = tmp_path / "jupyter" / "kernels" / KERNEL
     spec_dir.mkdir(parents=True)
     (spec_dir / "kernel.json").write_text(json.dumps({
@@ -41,7 +42,7 @@ def kernel_env(tmp_path, monkeypatch):
         "JUPYTER_PATH": str(tmp_path / "jupyter"),
         "FSRNN_NOTEBOOK_TINY": "1",
         "FSRNN_NOTEBOOK_OUT": str(out),
-        "JAX_PLATFORMS": "cpu",
+        "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"),
         "MPLBACKEND": "module://matplotlib_inline.backend_inline",
         "PYTHONPATH": os.pathsep.join([ROOT] + [p for p in os.environ.get("PYTHONPATH", "")
                                                 .split(os.pathsep) if p]),
