@@ -3,7 +3,7 @@
     python -m benchmarks.precision [--sections fused,study,repeat] [--root runs/precision]
                                    [--json FILE] [--repeat-with mini|reproduce]
                                    [--repeat-cache shared|fresh] [--tiny] [--force]
-    python -m benchmarks.precision --table FILE.json [--out BENCHMARKS.md]   # render a saved run
+    python -m benchmarks.precision --table FILE.json [--table ...] [--out BENCHMARKS.md]
     bash benchmarks/gpu.sh precision [args]   # a GPU host without internet (wheels in .whl/)
 
 The candidates of the project's policy (fsrnn_jax/precision.py): float32 matmuls at "default"
@@ -445,7 +445,8 @@ def _repeat(study: str, cache_mode: str, tiny: bool, root: str, det: bool) -> di
 
 def _summary_tables(res: Mapping) -> str:
     lines = [f"device: {res['meta'].get('device', '?')}, jax {res['meta'].get('jax', '?')}, "
-             f"{res['meta']['date']}, sizes {res['meta']['sizes_name']}", ""]
+             f"{res['meta']['date']}, sizes {res['meta']['sizes_name']}, "
+             f"policy {res['meta'].get('policy', '?')}", ""]
     head = ["arm", "fused fsrnn control steps/s", "camera: batched vs single (values differing, "
             "max)", "val NLL srnn", "val NLL fsrnn", "success srnn", "success fsrnn",
             "process s"]
@@ -478,19 +479,36 @@ def _summary_tables(res: Mapping) -> str:
     return "\n".join(lines)
 
 
-def render(path: str, out: str | None) -> str:
-    """The tables of a saved run; with ``out``, also written there as block
+def merge(saved: Sequence[Mapping]) -> dict:
+    """Saved runs as one (e.g. `--sections fused,study` and `--sections repeat` run apart):
+    their arms and repeats in order, the first run's meta with every run's command."""
+    res = {"meta": dict(saved[0]["meta"]), "arms": [], "repeat": []}
+    for r in saved:
+        res["arms"] += r.get("arms", [])
+        res["repeat"] += r.get("repeat", [])
+        for k in ("device", "jax"):
+            res["meta"][k] = res["meta"].get(k) or r["meta"].get(k)
+    res["commands"] = [r["meta"]["command"] for r in saved]
+    return res
+
+
+def render(paths: Sequence[str], out: str | None) -> str:
+    """The tables of saved runs (merged); with ``out``, also written there as block
     ``precision:<device>``."""
     from benchmarks import report
-    with open(path) as f:
-        res = json.load(f)
+    saved = []
+    for path in paths:
+        with open(path) as f:
+            saved.append(json.load(f))
+    res = merge(saved)
     text = _summary_tables(res)
     if out:
-        dev = res["meta"].get("device", "unknown")
+        dev = res["meta"].get("device") or "unknown"
+        runs = " and ".join(f"`{c}`" for c in res["commands"])
         report.write_block(out, f"precision:{report.slug(dev)}", "\n".join([
             f"## Precision and reproducibility: {dev}", "",
-            f"`{res['meta']['command']}` ({res['meta']['date']}; rendered by `python -m "
-            f"benchmarks.precision --table {path}`)", "", text]))
+            f"{runs} ({res['meta']['date']}; rendered by `python -m benchmarks.precision "
+            + " ".join(f"--table {p}" for p in paths) + "`)", "", text]))
     return text
 
 
@@ -507,7 +525,8 @@ def main(argv=None) -> int:
                    help="the repeat section's two runs share one compilation cache, or not")
     p.add_argument("--tiny", action="store_true", help="CPU sizes: a test of the script")
     p.add_argument("--force", action="store_true", help="empty --root first")
-    p.add_argument("--table", default=None, help="only render this saved JSON (no runs)")
+    p.add_argument("--table", action="append", default=[], help="only render this saved "
+                   "JSON (no runs); repeat to merge runs")
     p.add_argument("--out", default=None, help="with --table: write the tables into this "
                    "Markdown file (block precision:<device>)")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)

@@ -190,9 +190,18 @@ def test_summary_tables_and_render(tmp_path):
     path = tmp_path / "p.json"
     path.write_text(json.dumps(res))
     out = tmp_path / "B.md"
-    bench_precision.render(str(path), str(out))
+    bench_precision.render([str(path)], str(out))
     md = out.read_text()
     assert md.count("<!-- bench:precision:nvidia-h100-x1 -->") == 2 and text in md
+    # two runs (arms apart from the repeat) render as one table
+    fused_only = {**res, "repeat": []}
+    repeat_only = {"meta": {**res["meta"], "command": "c2", "device": None}, "arms": [],
+                   "repeat": res["repeat"]}
+    parts = [tmp_path / "a.json", tmp_path / "b.json"]
+    for q, r in zip(parts, (fused_only, repeat_only), strict=True):
+        q.write_text(json.dumps(r))
+    assert bench_precision.render([str(q) for q in parts], str(out)) == text
+    assert "`python -m benchmarks.precision` and `c2`" in out.read_text()
 
 
 def test_suite_record_counts_and_table(tmp_path):
