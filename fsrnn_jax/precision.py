@@ -5,16 +5,16 @@ Two settings decide what a float32 program computes on a GPU:
 - **matmul precision** (``jax_default_matmul_precision``, every float32 matmul and convolution
   that names no precision of its own): ``"default"`` is XLA's choice, TF32 tensor cores on
   NVIDIA cards since Ampere (inputs rounded to 10 mantissa bits, about 1e-3 relative error per
-  product; batched and unbatched programs can even differ, since XLA runs some small products
-  as exact float32 multiply-adds and others as TF32 GEMMs); ``"highest"`` is full float32 on
-  every backend. On the CPU both compute in float32. MuJoCo Playground recommends
-  ``"highest"`` for MJX on such cards (its README, "TF32 precision").
+  product; a batched and an unbatched program can even differ, since XLA may lower one small
+  product to float32 multiply-adds in one and to a TF32 GEMM in the other); ``"highest"`` is
+  full float32 on every backend. On the CPU both compute in float32. MuJoCo Playground
+  recommends ``"highest"`` for MJX on such cards (its README's note on Ampere GPUs).
 - **deterministic ops** (XLA's ``--xla_gpu_deterministic_ops=true``): the same program gives
   bitwise the same result on every run (no atomics in scatters and reductions, deterministic
   algorithms only); off by default, as in XLA. It is an XLA flag, so it must be in ``XLA_FLAGS``
   before the backend starts.
 
-``POLICY`` is the project's choice of the first (README, "Precision on a GPU", says why, with
+``POLICY`` is the project's choice of the first (README, "Running on a GPU", says why, with
 the numbers of ``python -m benchmarks.precision``); ``apply`` puts both in force for this
 process. Every entry point calls it: importing ``fsrnn_jax.cli`` does (every command in
 ``experiments/`` and ``benchmarks/``), as do ``tests/conftest.py`` and the notebooks. Library
@@ -35,7 +35,7 @@ from collections.abc import Mapping
 import jax
 
 PRECISIONS: tuple[str, ...] = ("default", "highest")
-# The policy: XLA's default until a measurement says otherwise (README, "Precision on a GPU").
+# The policy: XLA's default until a measurement says otherwise (README, "Running on a GPU").
 POLICY = "default"
 
 ENV_PRECISION = "FSRNN_MATMUL_PRECISION"

@@ -3,10 +3,10 @@ CPU and on a GPU without being any weaker on the CPU.
 
 On the CPU every float32 matmul is full float32, and the tests' tolerances are the CPU's. On a
 GPU at the project's default matmul precision (fsrnn_jax/precision.py) XLA computes float32
-matmuls and convolutions with TF32 (~1e-3 relative error per product), and batched and
-unbatched programs differ at that level (XLA runs some small products as exact float32
-multiply-adds, others as TF32 GEMMs): a function computed two ways differed by up to 1.8e-4 on
-an H100. Two helpers keep the tests' meaning there:
+matmuls and convolutions with TF32 (~1e-3 relative error per product), and a batched and an
+unbatched program can differ at that level (XLA may lower one small product to float32
+multiply-adds in one and to a TF32 GEMM in the other): a function computed two ways differed
+by up to 1.8e-4 on an H100. Two helpers keep the tests' meaning there:
 
 - ``full_float32()``: a test that compares two computations of one function (a vectorised one
   and a Python-loop reference, a fused program and a stepped one) runs both inside it, so that
