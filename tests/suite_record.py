@@ -52,6 +52,9 @@ def counts(junit: str) -> dict:
 def environment() -> dict:
     """Card, jax version and the precision settings of this process's environment."""
     sys.path.insert(0, ROOT)
+    from fsrnn_jax import cli  # noqa: F401  first: mujoco's optional-Warp lines filtered
+
+    # isort: split
     import jax
 
     from benchmarks import report
@@ -123,7 +126,11 @@ def main(argv=None) -> int:
     if a.add:
         print(add(a.add, a.records, a.out, a.commit))
         return 0
-    rec = record(a.junit, a.wall, a.commit or "unknown", a.command.strip())
+    try:
+        rec = record(a.junit, a.wall, a.commit or "unknown", a.command.strip())
+    except (OSError, ET.ParseError) as e:
+        print(f"error: {a.junit}: no readable JUnit XML ({e}); did pytest run?", file=sys.stderr)
+        return 1
     print(f"{rec['card']}: {rec['passed']} passed, {rec['failed']} failed, {rec['errors']} "
           f"errors, {rec['skipped']} skipped in {_wall(rec['wall_s'])} ({rec['precision']})")
     for name in rec["failures"]:
