@@ -11,8 +11,8 @@
 # goes to $OUT (default: the current directory): the benchmark's table (BENCHMARKS.md), its rows
 # (bench.json, rewritten after every row), the scale section's plot (bench_scale.png) and the
 # log; profile_step appends to profile.jsonl, latency_probe writes probe.json; precision
-# writes precision.json and precision.log, works in /tmp/fsrnn_precision (emptied first) and
-# copies its children's logs to precision_logs/.
+# writes precision.json (or its --json) and appends to precision.log, works in
+# /tmp/fsrnn_precision (emptied first) and copies its children's logs to precision_logs/.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT="${OUT:-.}"
@@ -27,7 +27,7 @@ case "${1:-}" in
     shift
     root=/tmp/fsrnn_precision
     python3 -m benchmarks.precision --root "$root" --force --json "$OUT/precision.json" "$@" \
-      2>&1 | tee "$OUT/precision.log"
+      2>&1 | tee -a "$OUT/precision.log"
     rc=${PIPESTATUS[0]}
     mkdir -p "$OUT/precision_logs"
     for f in "$root"/*.log "$root"/*/run.log; do
