@@ -1,5 +1,6 @@
 """The precision policy (fsrnn_jax/precision.py), the tests' backend-aware comparisons
-(tests/tolerances.py), the repeat comparison and tables of benchmarks/precision.py, and the
+(tests/tolerances.py), the camera's pinned precision, the repeat comparison and tables of
+benchmarks/precision.py, and the
 suite's record (tests/suite_record.py)."""
 import json
 import os
@@ -84,6 +85,43 @@ def test_describe_and_in_force():
         "float32 matmuls: highest (full float32); XLA deterministic ops: on"
     with jax.default_matmul_precision("highest"):
         assert precision.in_force()["matmul_precision"] == "highest"
+
+
+def _dot_precisions(jaxpr) -> list:
+    """The precision of every dot_general in a jaxpr, sub-jaxprs (scan, cond, pjit) included."""
+    out = []
+    for e in jaxpr.eqns:
+        if e.primitive.name == "dot_general":
+            out.append(e.params["precision"])
+        for p in e.params.values():
+            for sub in (p if isinstance(p, (list, tuple)) else [p]):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    out += _dot_precisions(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    out += _dot_precisions(sub)
+    return out
+
+
+@pytest.mark.parametrize("caster", ["mjx", "primitives"])
+def test_camera_casts_in_full_float32_whatever_the_policy(caster):
+    """envs/camera.py pins its rays' changes of frame to HIGHEST even under the default
+    precision (at TF32 the same state rendered differently in a batched and an unbatched
+    program); a matmul outside it keeps the precision in force."""
+    import dataclasses
+
+    from conftest_env import small_env
+
+    from envs import camera
+    env = small_env()
+    cfg = dataclasses.replace(env.config.camera_config, caster=caster)
+    data = jax.eval_shape(env.initial_data, jax.random.PRNGKey(0), jnp.int32(0))
+    with jax.default_matmul_precision(None):
+        jaxpr = jax.make_jaxpr(lambda d: camera.cast(env.mjx_model, d, cfg))(data).jaxpr
+        plain = jax.make_jaxpr(lambda a: a @ a)(jnp.ones((2, 2))).jaxpr
+    highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
+    found = _dot_precisions(jaxpr)
+    assert found and all(p == highest for p in found), set(map(str, found))
+    assert _dot_precisions(plain) == [None]
 
 
 def test_full_float32_and_tol_follow_the_backend(monkeypatch):
