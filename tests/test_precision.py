@@ -1,7 +1,6 @@
 """The precision policy (fsrnn_jax/precision.py), the tests' backend-aware comparisons
 (tests/tolerances.py), the camera's pinned precision, the repeat comparison and tables of
-benchmarks/precision.py, and the
-suite's record (tests/suite_record.py)."""
+benchmarks/precision.py, and the suite's record (tests/suite_record.py)."""
 import json
 import os
 import subprocess
