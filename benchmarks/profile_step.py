@@ -31,6 +31,9 @@ there is no device plane in the trace; the script says so and reports the wall t
 """
 from __future__ import annotations
 
+from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/precision.py)
+
+# isort: split
 import collections
 import dataclasses
 import glob
@@ -45,7 +48,7 @@ import numpy as np
 from benchmarks import report, workloads
 from envs.door import DoorConfig, DoorEnv, batched_rollout_actions
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig
-from fsrnn_jax import cli, closed_loop
+from fsrnn_jax import closed_loop
 
 TARGETS = ("physics", "replay", "fused", "stepper")
 

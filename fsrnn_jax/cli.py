@@ -7,6 +7,10 @@
 - No output path may be, contain or lie inside a file or folder the command reads
   (``check_outputs``), so a typo cannot overwrite an input.
 - ``--help`` shows each option's default and keeps the description's example lines as written.
+
+Importing this module puts the project's float32 matmul precision and deterministic-ops choice
+in force (``fsrnn_jax.precision.apply``; ``FSRNN_MATMUL_PRECISION``, ``FSRNN_DETERMINISTIC_OPS``)
+before any computation starts the backend; a bad value there is a usage error (exit 2).
 """
 from __future__ import annotations
 
@@ -16,7 +20,15 @@ import shlex
 import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
+from fsrnn_jax import precision
+
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+
+try:  # every command computes under the project's policy (fsrnn_jax/precision.py)
+    precision.apply()
+except ValueError as _e:
+    sys.stderr.write(f"error: {_e}\n")
+    raise SystemExit(EXIT_USAGE) from None
 
 
 class UsageError(ValueError):

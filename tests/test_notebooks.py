@@ -30,10 +30,14 @@ def _path(name):
 
 
 def _kernel_env():
-    """CPU JAX and the suite's compilation cache in the kernel too."""
+    """The suite's JAX backend (CPU, or the GPU of tests/gpu.sh), precision settings and
+    compilation cache in the kernel too."""
     import jax
 
-    env = {"JAX_PLATFORMS": "cpu"}
+    env = {"JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+    env.update({k: os.environ[k] for k in ("FSRNN_MATMUL_PRECISION", "FSRNN_DETERMINISTIC_OPS",
+                                           "XLA_PYTHON_CLIENT_MEM_FRACTION",
+                                           "XLA_PYTHON_CLIENT_PREALLOCATE") if k in os.environ})
     cache = jax.config.jax_compilation_cache_dir
     if cache:
         env.update(JAX_COMPILATION_CACHE_DIR=str(cache),
