@@ -26,7 +26,8 @@ Index alignment: ``var[t]`` is predicted at step t for observation step ``t + 1`
   of each class, stalled / moving ratios, and ``stall_rise``: the share of episodes with a
   stall whose ``f`` rises >= ``RISE`` x within ``RISE_WINDOW`` steps of its onset ``s``
   (``max f[s+1 .. s+RISE_WINDOW] >= RISE * f[s]``: the f caused by the first stalled states
-  against the one caused by the last state before the stall).
+  against the one caused by the last state before the stall; episodes with no noise scale
+  there, as for a model without foresight, are not counted).
 - ``f_distribution(f, noise_min, noise_max)``: percentiles of the noise scale and the share
   of its range that its 5th-95th percentiles cover.
 - ``candidate_diversity(search, branch)``: imagined arm displacement of candidate k over the
@@ -152,13 +153,16 @@ def variance_split(var, grasp, onset, groups: Mapping = GROUPS) -> dict:
 
 
 def _rises(f, onset) -> np.ndarray:
-    """Per episode with a stall (``onset >= 1``): whether ``max f[s+1..s+RISE_WINDOW] >= RISE *
+    """Per episode with a stall (``onset >= 1``) and a noise scale before it (``f[s] > 0``;
+    a model without foresight has none): whether ``max f[s+1..s+RISE_WINDOW] >= RISE *
     f[s]`` (``f [..., T]``, ``onset [...]``). Returns bool ``[M]`` over those episodes."""
     f = np.asarray(f, dtype=float).reshape(-1, f.shape[-1])
     s = np.asarray(onset).reshape(-1)
     T = f.shape[-1]
     out = []
     for i in np.flatnonzero((s >= 1) & (s + 1 < T)):
+        if not f[i, s[i]] > 0:
+            continue
         after = f[i, s[i] + 1:min(s[i] + 1 + RISE_WINDOW, T)]
         out.append(bool(after.max() >= RISE * f[i, s[i]]))
     return np.array(out, bool)

@@ -288,6 +288,22 @@ def diagnostics_list(cfg: study.StudyConfig, configs: Mapping[str, models.ModelC
     return out, figures
 
 
+def rederive(diags: Sequence[Mapping]) -> list[dict]:
+    """Stored diagnostics brought up to the current rules where the stored summary fixes the
+    answer exactly (``study_report.rewrite``): a trigger whose f was 0 on every class (a model
+    without foresight) has no stall whose f rises (``diagnostics.trigger`` counts only stalls
+    with a noise scale before them)."""
+    out = []
+    for d in diags:
+        d = dict(d)
+        f = (d.get("data") or {}).get("f") if d["name"].startswith(NAMES["trigger"]) else None
+        if f and all(not f.get(k) for k in diagnostics.CLASSES) and d["data"].get("stall_rise"):
+            d["data"] = {**d["data"], "stall_rise": None, "stalled_episodes": 0}
+            d["text"] = diagnostics.describe("trigger", d["data"])
+        out.append(d)
+    return out
+
+
 def noise_scale_figure(fc: foresight_lib.ForesightConfig, f_demo: Sequence[np.ndarray],
                        demos: Sequence[Mapping], rec: Mapping, set_index,
                        door_names: Sequence[str], path: str) -> str:

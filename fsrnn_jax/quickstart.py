@@ -297,7 +297,7 @@ def foresight_search(params, cfg: models.ModelConfig, carry, x, key):
     ``[n, T, ..., Hsum]``, and ``refined``: ``H^_t = apply_choice(...)``, the state the model
     step feeds its cell (its ``aux['cell_state']`` with the same ``key``)."""
     found = foresight.search(lambda p, s, i: models.cell(p, cfg, s, i), params, carry["rnn"],
-                             x, carry["var"], key, cfg.foresight)
+                             x, carry["var"], key, cfg.foresight, params.get("fmap"))
     found["hidden"] = models.hidden_vector(cfg, found["states"])
     found["refined"] = foresight.apply_choice(carry["rnn"], found["noise"], found["chosen"],
                                               found["noise_std"])

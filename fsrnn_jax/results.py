@@ -93,6 +93,8 @@ def pooled(values: np.ndarray | None) -> dict | None:
     if values is None:
         return None
     out = stats.pooled_interval(values, N_BOOT, BOOT_SEED)
+    # rates: the t interval is clipped to [0, 1] (it is symmetric, the rate is bounded)
+    out["lo"], out["hi"] = max(out["lo"], 0.0), min(out["hi"], 1.0)
     out["per_set"] = [float(v) for v in values.mean(1)]
     return out
 

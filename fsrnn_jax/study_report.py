@@ -234,7 +234,9 @@ def rewrite(out: str) -> dict:
     if not os.path.exists(path):
         raise ValueError(f"{path} not found: nothing to rewrite")
     with open(path) as f:
-        res = results.finalize(json.load(f))
+        res = json.load(f)
+    res["diagnostics"] = mechanism.rederive(res.get("diagnostics", []))
+    res = results.finalize(res)
     res["figures"].update(success_figures(res, out))
     for title, rel in list(res["figures"].items()):
         if not os.path.exists(os.path.join(out, rel)):

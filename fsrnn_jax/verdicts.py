@@ -8,7 +8,7 @@ thresholds were fixed before any result was looked at; they are never tuned to t
 Pooling: a study has G members = (demonstration set, training seed) pairs. "Pooled mean" is
 the mean over members of the per-member success; differences between models are paired
 within a member (same data, same seed, same episodes) and their intervals are the two-level
-bootstrap of ``fsrnn_jax.stats`` (resample sets, then seeds within each set).
+t interval over the per-set means of ``fsrnn_jax.stats`` (the two-level bootstrap beside it).
 """
 from __future__ import annotations
 
@@ -72,8 +72,8 @@ RULES = {
     "ablation": (
         "Foresight isolated (srnn = fsrnn without foresight): difference d = fsrnn - srnn in "
         "final-epoch success (all door types), paired within each (demo set, seed) member and "
-        "pooled over all members; 95% two-level bootstrap interval (sets, then seeds within "
-        "sets). holds: interval above 0; partly: mean d > 0 but the interval includes 0; does "
+        "pooled over all members; 95% Student-t interval over the per-set means (df = sets - "
+        "1). holds: interval above 0; partly: mean d > 0 but the interval includes 0; does "
         "not hold: mean d <= 0."),
     "selection": (
         "The foresight's selection isolated (fsrnn n=1 = the same variance-scaled noise with one "

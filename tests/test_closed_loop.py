@@ -70,9 +70,14 @@ def test_fused_matches_python_loop(env, fsrnn, episodes, batch_out):
     spec, params, _ = fsrnn
     keys, types = episodes
     idx, out = batch_out
+    with tolerances.full_float32():  # both programs in full float32 on a GPU (TF32 otherwise)
+        if not tolerances.ON_CPU:  # a new evaluator: the fixture's keeps its one program
+            out = jax.device_get(closed_loop.make_evaluator(env, spec, STEPS)(
+                params, keys[idx], types[idx]))
+        refs = {b: python_loop_episode(env, spec, params, keys[idx[b]], types[idx[b]])
+                for b in (0, 3)}
     for b in (0, 3):  # a push episode and a slide episode
-        e = idx[b]
-        ref = python_loop_episode(env, spec, params, keys[e], types[e])
+        ref = refs[b]
         np.testing.assert_allclose(out["mean"][b], np.stack([r["mean"] for r in ref]),
                                    atol=2e-4)
         np.testing.assert_allclose(out["var"][b], np.stack([r["var"] for r in ref]),

@@ -121,7 +121,9 @@ def test_trigger_hand_made():
     rec["f"] = np.full_like(rec["f"], 0.1)                    # a constant f never rises
     assert diagnostics.trigger(rec)["stall_rise"] == 0.0
     rec["f"] = np.zeros_like(rec["f"])                        # no foresight: f = 0
-    assert diagnostics.trigger(rec)["f"]["stalled_over_moving"] is None
+    r = diagnostics.trigger(rec)
+    assert r["f"]["stalled_over_moving"] is None
+    assert (r["stall_rise"], r["stalled_episodes"]) == (None, 0)   # nothing to rise
     rec["opening"] = np.zeros_like(rec["opening"])            # door never moves
     rec["success"] = np.zeros_like(rec["success"])
     r = diagnostics.trigger(rec)
@@ -242,3 +244,21 @@ def test_closed_loop_behaviour_hand_made():
         diagnostics.closed_loop_behaviour(rec, ["push", "pull"])
     with pytest.raises(ValueError, match="no text"):
         diagnostics.describe("nope", r)
+
+
+def test_rederive_a_stored_trigger_without_foresight():
+    """A trigger stored before stalls without a noise scale were left out: all-zero f (srnn)
+    means no stall can rise; one with a foresight is kept as stored."""
+    from fsrnn_jax import mechanism
+    rec = _trigger_record()
+    with_f = diagnostics.trigger(rec)
+    stored = {**with_f, "f": {**{k: 0.0 for k in diagnostics.CLASSES},
+                              "stalled_over_moving": None}, "stall_rise": 1.0,
+              "stalled_episodes": 1}
+    name = mechanism.NAMES["trigger"]
+    out = mechanism.rederive([{"name": name + "srnn", "data": stored, "text": "old"},
+                              {"name": name + "fsrnn", "data": with_f, "text": "kept"},
+                              {"name": "other", "data": {}, "text": "x"}])
+    assert (out[0]["data"]["stall_rise"], out[0]["data"]["stalled_episodes"]) == (None, 0)
+    assert "n/a of 0 stalled episodes" in out[0]["text"]
+    assert out[1] == {"name": name + "fsrnn", "data": with_f, "text": "kept"}

@@ -290,12 +290,17 @@ def test_a_body_stopped_by_a_closed_exit_is_in_the_branch_state():
     np.testing.assert_array_equal(ev["onset"], td)
     np.testing.assert_array_equal(ev["delay"], ecfg.wait_steps + 1)
     assert not ev["recovery"].any() and not ev["regrasp"].any()
-    blocked = events.blocked_mask(rep["grasped"][~own][:, 1:], rep["opening"][~own][:, 1:])
+    never = np.zeros_like(rep["opening"][~own][:, 1:])                  # a closed exit: no success
+    stalled = events.step_classes(rep["grasped"][~own][:, 1:], rep["opening"][~own][:, 1:],
+                                  never)["stalled"]
     # stalled from the first step at which the demos are moving (their onset is the last
-    # step before the events' blocked window opens)
-    assert td + 1 == g[0] + events.BLOCKED_AFTER_GRASP
-    assert blocked[:, td + 1:].all() and not blocked[:, :td + 1].any()
-    assert not events.blocked_mask(d["grasped"][:, 1:], d["opening"][:, 1:])[:, :td + 3].any()
+    # step before the events' stalled window opens)
+    assert td + 1 == g[0] + events.STALL_AFTER_GRASP
+    assert stalled[:, td + 1:].all() and not stalled[:, :td + 1].any()
+    opened = d["opening"][:, 1:] >= JunctionConfig().success_opening
+    demo_classes = events.step_classes(d["grasped"][:, 1:], d["opening"][:, 1:], opened)
+    assert not demo_classes["stalled"].any()                  # a demo never stalls
+    assert demo_classes["moving"][:, td].all() and demo_classes["holding"][:, -1].all()
 
 
 def test_junction_ambiguity_is_large_against_the_floor_and_the_demos_elsewhere():
