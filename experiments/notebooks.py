@@ -136,8 +136,11 @@ def execute(path: str, tiny: bool, figures: str | None = None,
                                    if p]),
                      **(env or {})}
         with _environment(overrides):
+            # startup_timeout: nbclient's 60 s default is too short on a loaded machine (the
+            # suite's 8 workers on one host, or 2 busy cores)
             client = nbclient.NotebookClient(
-                nb, timeout=timeout, kernel_name=KERNEL, record_timing=False,
+                nb, timeout=timeout, startup_timeout=300, kernel_name=KERNEL,
+                record_timing=False,
                 resources={"metadata": {"path": os.path.dirname(os.path.abspath(path))}})
             try:  # started up front: a failure here, and only here, means "no kernel"
                 client.km = client.create_kernel_manager()
