@@ -147,6 +147,10 @@ def execute(path: str, tiny: bool, figures: str | None = None,
                 # local sockets: over TCP the kernel warns on every start that its traffic
                 # is unencrypted
                 client.km.transport = "ipc"
+                # ipc sockets are paths: absolute, in the run's temporary folder, or the kernel
+                # (started in the notebook's folder) and this process (in its own) miss each
+                # other, and stale sockets would be left beside the notebooks
+                client.km.ip = os.path.join(jupyter, "kernel-ipc")
                 client.start_new_kernel(cwd=os.path.dirname(os.path.abspath(path)))
                 client.start_new_kernel_client()
             except Exception as e:  # noqa: BLE001
