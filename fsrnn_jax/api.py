@@ -34,14 +34,14 @@ from fsrnn_jax.normalize import JointNormalizer
 class Run:
     run_dir: str
     config: checkpoint.RunConfig
-    cae_params: dict
+    cae_params: dict | None
 
     @property
     def model_cfg(self) -> models.ModelConfig:
         return self.config.model
 
     @property
-    def cae_cfg(self) -> cae_lib.CAEConfig:
+    def cae_cfg(self) -> cae_lib.CAEConfig | None:
         return self.config.cae
 
     @property
@@ -65,9 +65,10 @@ class Run:
 
 
 def load_run(run_dir: str) -> Run:
-    """Configs, joint normaliser and CAE params of a run (RNN params: ``restore``)."""
+    """Configs, joint normaliser and CAE params of a run (RNN params: ``restore``); a run of a
+    world without a camera has no CAE (``cae_params`` None)."""
     rc = checkpoint.read_config(run_dir)
-    return Run(run_dir, rc, checkpoint.restore_cae(run_dir, rc.cae))
+    return Run(run_dir, rc, None if rc.cae is None else checkpoint.restore_cae(run_dir, rc.cae))
 
 
 def member(params, i: int):

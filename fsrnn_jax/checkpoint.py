@@ -83,12 +83,13 @@ class RunConfig:
     """Everything that defines a run. ``data``: joint_dim, image_size, feature_dim, the
     dataset's ``fingerprint`` (``dataset.fingerprint``) and descriptive meta (door_types,
     joint_names, control_dt, path). ``seeds``: None for a single run, else the training seed
-    of each stacked member (see the module docstring)."""
+    of each stacked member (see the module docstring). ``cae`` and ``cae_train`` None: a
+    world without a camera (no ``RUN/cae``; the model reads the normalised joints alone)."""
 
     model: models.ModelConfig
     train: train_lib.TrainConfig
-    cae: cae_lib.CAEConfig
-    cae_train: cae_lib.CAETrainConfig
+    cae: cae_lib.CAEConfig | None
+    cae_train: cae_lib.CAETrainConfig | None
     normalizer: JointNormalizer
     data: dict
     seeds: tuple[int, ...] | None = None
@@ -102,8 +103,10 @@ class RunConfig:
 
     def to_json(self) -> dict:
         return {"version": FORMAT_VERSION, "model": dataclasses.asdict(self.model),
-                "train": dataclasses.asdict(self.train), "cae": dataclasses.asdict(self.cae),
-                "cae_train": dataclasses.asdict(self.cae_train),
+                "train": dataclasses.asdict(self.train),
+                "cae": None if self.cae is None else dataclasses.asdict(self.cae),
+                "cae_train": None if self.cae_train is None else dataclasses.asdict(
+                    self.cae_train),
                 "normalizer": dataclasses.asdict(self.normalizer), "data": self.data,
                 "seeds": None if self.seeds is None else list(self.seeds)}
 
@@ -115,8 +118,9 @@ class RunConfig:
         seeds = d.get("seeds")
         return cls(model_config_from_dict(d["model"]),
                    _build(train_lib.TrainConfig, d["train"], "train"),
-                   _build(cae_lib.CAEConfig, d["cae"], "cae"),
-                   _build(cae_lib.CAETrainConfig, d["cae_train"], "cae_train"),
+                   None if d["cae"] is None else _build(cae_lib.CAEConfig, d["cae"], "cae"),
+                   None if d["cae_train"] is None else _build(cae_lib.CAETrainConfig,
+                                                              d["cae_train"], "cae_train"),
                    _build(JointNormalizer, d["normalizer"], "normalizer"), d["data"],
                    None if seeds is None else tuple(seeds))
 
@@ -182,8 +186,10 @@ def check_compatible(old: RunConfig, new: RunConfig, run_dir: str) -> None:
     b = dataclasses.replace(new, train=dataclasses.replace(new.train, epochs=0)).to_json()
     a["data"] = {k: a["data"].get(k) for k in _DATA_KEYS}
     b["data"] = {k: b["data"].get(k) for k in _DATA_KEYS}
-    diff = sorted(f"{s}.{k}" for s in a if isinstance(a[s], dict)
-                  for k in set(a[s]) | set(b[s]) if a[s].get(k) != b[s].get(k))
+    # a section that is None (no CAE) differs in all its keys from one that is not
+    a, b = ({s: c[s] or {} for s in c if isinstance(c[s], dict) or c[s] is None} for c in (a, b))
+    diff = sorted(f"{s}.{k}" for s in a for k in set(a[s]) | set(b.get(s, {}))
+                  if a[s].get(k) != b.get(s, {}).get(k))
     if diff:
         raise ValueError(f"run {run_dir} was made with another config (differs in "
                          f"{', '.join(diff)}); use a new --out directory")

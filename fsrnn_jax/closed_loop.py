@@ -4,7 +4,8 @@ Each control step of an episode (``episode_step``; one ``lax.scan`` over steps o
 over the batch, ``run_episodes``):
 
     obs = state.obs                               image uint8 [H,W,3] (ray-cast in jit), joints [J]
-    x_t = (normalise(joints), encode(image))      [D] = [J + F]
+    x_t = (normalise(joints), encode(image))      [D] = [J + F]; without a camera x_t =
+                                                  normalise(joints), [D] = [J] (F = 0)
     carry, mean, var, aux = model_step(...)       cell + noise (noise_rnn) / foresight (fsrnn)
     action = denormalise(mean[:J])                the predicted next joints are position targets
     state = env.step(state, action)               MJX physics substeps, grasp rule, metrics
@@ -19,9 +20,9 @@ therefore depend only on its own key, door type and the parameters, never on the
 shares (tested).
 
 The environment is anything that satisfies ``Env`` (below): pure ``reset(key, door_type)`` and
-``step(state, action)`` returning states with ``obs['image']``, ``obs['joints']``,
-``metrics['opening']``, ``metrics['success']`` and ``info['grasped']``. This module never
-imports a concrete environment.
+``step(state, action)`` returning states with ``obs['joints']`` (and ``obs['image']`` for a
+world with a camera), ``metrics['opening']``, ``metrics['success']`` and ``info['grasped']``.
+This module never imports a concrete environment.
 """
 from __future__ import annotations
 
@@ -45,7 +46,8 @@ class Env(Protocol):
 
     ``reset(key [2] uint32, door_type int32 []) -> State`` and ``step(State, action [J]) ->
     State`` are pure and jit/vmap-able; a State is a pytree with ``obs['image']`` uint8
-    ``[H, W, 3]``, ``obs['joints']`` float32 ``[J]`` (robot units), ``metrics['opening']`` and
+    ``[H, W, 3]`` (a world with a camera; a world without one has no ``'image'`` and its policy
+    no CAE), ``obs['joints']`` float32 ``[J]`` (robot units), ``metrics['opening']`` and
     ``metrics['success']`` float32 ``[]`` (success latched 0/1), ``info['grasped']`` bool ``[]``
     and ``data`` with ``qpos`` and ``mocap_pos`` (recorded when ``record_state``). The door type
     is an argument of ``reset`` only: nothing in ``obs`` may reveal it.
@@ -59,14 +61,20 @@ class Env(Protocol):
 @dataclass(frozen=True)
 class PolicySpec:
     """The static half of a trained policy (hashable). Its arrays live in ``params``:
-    ``{'rnn': model params, 'cae': CAE params}``."""
+    ``{'rnn': model params, 'cae': CAE params}``. ``cae`` None: a world without a camera,
+    whose model reads the normalised joints alone (``F = 0``; ``params['cae']`` None)."""
 
     model: models.ModelConfig
-    cae: cae_lib.CAEConfig
+    cae: cae_lib.CAEConfig | None
     normalizer: JointNormalizer
 
+    @property
+    def feature_dim(self) -> int:
+        """F: image features in the model's input (0 without a CAE)."""
+        return 0 if self.cae is None else self.cae.feature_dim
+
     def __post_init__(self):
-        J, F = self.normalizer.dim, self.cae.feature_dim
+        J, F = self.normalizer.dim, self.feature_dim
         if self.model.joint_dim != J or self.model.input_dim != J + F:
             raise ValueError(f"model expects joint_dim={self.model.joint_dim}, input_dim="
                              f"{self.model.input_dim}; normaliser/CAE give J={J}, J+F={J + F}")
@@ -74,9 +82,13 @@ class PolicySpec:
 
 def policy_input(spec: PolicySpec, cae_params, image, joints):
     """Model input ``x_t [..., D]`` from raw observations (uint8 image ``[..., H, W, 3]``,
-    joints ``[..., J]`` in robot units)."""
+    joints ``[..., J]`` in robot units); without a CAE (``spec.cae`` None) the normalised
+    joints alone, ``[..., J]``, and ``image`` is not read (None)."""
+    joints = spec.normalizer.normalize(joints)
+    if spec.cae is None:
+        return joints
     feats = cae_lib.encode(cae_params, spec.cae, image)
-    return jnp.concatenate([spec.normalizer.normalize(joints), feats], axis=-1)
+    return jnp.concatenate([joints, feats], axis=-1)
 
 
 def policy_step(spec: PolicySpec, params, carry, obs, key, model_step: Callable | None = None):
@@ -85,7 +97,7 @@ def policy_step(spec: PolicySpec, params, carry, obs, key, model_step: Callable 
     ``model_step(rnn_params, carry, x, key) -> (carry, mean, var, aux)`` replaces
     ``models.model_step(rnn_params, spec.model, ...)`` if given (e.g. a ``lax.switch`` over
     several models of one state structure, so one compiled program evaluates all of them)."""
-    x = policy_input(spec, params["cae"], obs["image"], obs["joints"])
+    x = policy_input(spec, params.get("cae"), obs.get("image"), obs["joints"])
     if model_step is None:
         carry, mean, var, aux = models.model_step(params["rnn"], spec.model, carry, x, key)
     else:
@@ -147,6 +159,10 @@ def episode_step(env, spec: PolicySpec, params, state, carry, k_model, t,
     nxt, carry, rec = control_step(env, spec, params, state, carry,
                                    jax.random.fold_in(k_model, t), model_step)
     if record_frames:
+        if "image" not in nxt.obs:
+            raise ValueError("record_frames needs a world with a camera (obs['image']); "
+                             "without one record_state and draw frames from qpos "
+                             "(env.render_qpos)")
         rec["frame"] = nxt.obs["image"]
     if record_state:
         rec["state"] = models.state_vector(spec.model, carry["rnn"])

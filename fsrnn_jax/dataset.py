@@ -8,6 +8,9 @@ replays exactly by `env.reset(reset_keys[n], door_type[n])` and stepping its act
 This module does not depend on `envs`: metadata (door type names, joint names and bounds,
 control rate, the env config) travels inside the file as a JSON string.
 
+`images` are optional: a world without a camera (e.g. the junction world) stores none, its
+metadata's `image_size` is null, and the counts N and T come from `joints`.
+
 `fingerprint` identifies the demonstrations a model is trained on (images, joints, door types):
 a run stores it and refuses to resume on other data of the same shape.
 """
@@ -30,13 +33,14 @@ META_FILENAME = "meta.json"
 
 # name -> (dtype, number of dims); N demos, T steps, H x W images, J joints.
 _ARRAYS: dict[str, tuple[type, int]] = {
-    "images": (np.uint8, 5),  # [N, T, H, W, 3]
+    "images": (np.uint8, 5),  # [N, T, H, W, 3]; optional (OPTIONAL)
     "joints": (np.float32, 3),  # [N, T, J]
     "actions": (np.float32, 3),  # [N, T, J]
     "door_type": (np.int32, 1),  # [N]
     "reset_keys": (np.uint32, 2),  # [N, 2]
     "opening": (np.float32, 2),  # [N, T]
 }
+OPTIONAL = ("images",)  # absent in a world without a camera
 _META_KEYS = ("door_types", "joint_names", "joint_low", "joint_high", "control_dt",
               "image_size", "env_config", "format_version")
 
@@ -45,7 +49,7 @@ _META_KEYS = ("door_types", "joint_names", "joint_low", "joint_high", "control_d
 class Dataset:
     """Demonstrations (arrays as documented in the module docstring) plus metadata."""
 
-    images: np.ndarray  # uint8 [N, T, H, W, 3]
+    images: np.ndarray | None  # uint8 [N, T, H, W, 3]; None without a camera
     joints: np.ndarray  # float32 [N, T, J]
     actions: np.ndarray  # float32 [N, T, J]
     door_type: np.ndarray  # int32 [N]
@@ -55,11 +59,11 @@ class Dataset:
 
     @property
     def num_demos(self) -> int:
-        return self.images.shape[0]
+        return self.joints.shape[0]
 
     @property
     def num_steps(self) -> int:
-        return self.images.shape[1]
+        return self.joints.shape[1]
 
     @property
     def num_joints(self) -> int:
@@ -84,15 +88,22 @@ _FINGERPRINTED = (("images", np.uint8), ("joints", np.float32), ("door_type", np
 
 def fingerprint(arrays: Mapping[str, np.ndarray] | Dataset) -> str:
     """sha256 (hex) over images ``[N, T, H, W, 3]``, joints ``[N, T, J]`` and door_type ``[N]``,
-    each as name, dtype, shape and C-order bytes after casting to uint8 / float32 / int32.
+    each as name, dtype, shape and C-order bytes after casting to uint8 / float32 / int32;
+    demonstrations without images (no camera; the key absent or None) are hashed over joints
+    and door_type alone.
 
     ``arrays``: a mapping with those keys, or a ``Dataset``. Two datasets of the same shapes
     but different content get different fingerprints; reordering the demos changes it too
     (minibatches differ, so it is other training data)."""
-    get = arrays.__getitem__ if isinstance(arrays, Mapping) else (
-        lambda k: getattr(arrays, k))
+    def get(name):
+        if isinstance(arrays, Mapping):
+            return arrays.get(name) if name in OPTIONAL else arrays[name]
+        return getattr(arrays, name)
+
     h = hashlib.sha256()
     for name, dtype in _FINGERPRINTED:
+        if name in OPTIONAL and get(name) is None:
+            continue
         a = np.ascontiguousarray(np.asarray(get(name), dtype))
         h.update(f"{name}|{a.dtype.str}|{a.shape};".encode())
         h.update(memoryview(a).cast("B"))
@@ -105,6 +116,8 @@ def _check(arrays: dict[str, np.ndarray], meta: dict[str, Any], where: str) -> N
         raise ValueError(f"{where}: {msg}")
 
     for name, (dtype, ndim) in _ARRAYS.items():
+        if name not in arrays and name in OPTIONAL:
+            continue
         if name not in arrays:
             fail(f"missing array {name!r}")
         a = arrays[name]
@@ -116,11 +129,16 @@ def _check(arrays: dict[str, np.ndarray], meta: dict[str, Any], where: str) -> N
         fail(f"metadata lacks {missing}")
     if meta["format_version"] != FORMAT_VERSION:
         fail(f"format version {meta['format_version']} != supported {FORMAT_VERSION}")
-    n, t, h, w, c = arrays["images"].shape
+    n, t = arrays["joints"].shape[:2]
     j = len(meta["joint_names"])
-    expected = {"images": (n, t, meta["image_size"], meta["image_size"], 3),
-                "joints": (n, t, j), "actions": (n, t, j), "door_type": (n,),
+    expected = {"joints": (n, t, j), "actions": (n, t, j), "door_type": (n,),
                 "reset_keys": (n, 2), "opening": (n, t)}
+    if "images" in arrays:
+        if meta["image_size"] is None:
+            fail("metadata image_size is null but the dataset has images")
+        expected["images"] = (n, t, meta["image_size"], meta["image_size"], 3)
+    elif meta["image_size"] is not None:
+        fail(f"metadata image_size is {meta['image_size']} but the dataset has no images")
     for name, shape in expected.items():
         if arrays[name].shape != shape:
             fail(f"{name} has shape {arrays[name].shape}, expected {shape}")
@@ -141,27 +159,31 @@ def _default_mode() -> int:
     return 0o666 & ~umask
 
 
-def save_dataset(directory: str, *, images: np.ndarray, joints: np.ndarray,
+def save_dataset(directory: str, *, images: np.ndarray | None, joints: np.ndarray,
                  actions: np.ndarray, door_type: np.ndarray, reset_keys: np.ndarray,
                  opening: np.ndarray, door_types: tuple[str, ...], joint_names: tuple[str, ...],
                  joint_low: np.ndarray, joint_high: np.ndarray, control_dt: float,
                  env_config: dict[str, Any]) -> str:
     """Validates and writes DIR/demos.npz atomically (temp file + os.replace) and
-    DIR/meta.json. Returns the npz path. Shapes as in `Dataset`."""
+    DIR/meta.json. Returns the npz path. Shapes as in `Dataset`; ``images`` None for a world
+    without a camera."""
     arrays = {
-        "images": np.asarray(images, np.uint8), "joints": np.asarray(joints, np.float32),
+        "joints": np.asarray(joints, np.float32),
         "actions": np.asarray(actions, np.float32),
         "door_type": np.asarray(door_type, np.int32),
         "reset_keys": np.asarray(reset_keys, np.uint32),
         "opening": np.asarray(opening, np.float32),
     }
+    if images is not None:
+        arrays["images"] = np.asarray(images, np.uint8)
     meta = {
         "door_types": list(door_types), "joint_names": list(joint_names),
         "joint_low": [float(x) for x in np.asarray(joint_low)],
         "joint_high": [float(x) for x in np.asarray(joint_high)],
-        "control_dt": float(control_dt), "image_size": int(arrays["images"].shape[2]),
+        "control_dt": float(control_dt),
+        "image_size": None if images is None else int(arrays["images"].shape[2]),
         "env_config": env_config, "format_version": FORMAT_VERSION,
-        "num_demos": int(arrays["images"].shape[0]), "num_steps": int(arrays["images"].shape[1]),
+        "num_demos": int(arrays["joints"].shape[0]), "num_steps": int(arrays["joints"].shape[1]),
     }
     _check(arrays, meta, "save_dataset")
     os.makedirs(directory, exist_ok=True)
@@ -209,4 +231,4 @@ def load_dataset(path: str) -> Dataset:
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: metadata is not valid JSON ({e})") from None
     _check(arrays, meta, path)
-    return Dataset(meta=meta, **{k: arrays[k] for k in _ARRAYS})
+    return Dataset(meta=meta, **{k: arrays.get(k) for k in _ARRAYS})

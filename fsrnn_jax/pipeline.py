@@ -6,6 +6,7 @@ functions; the environment and the demonstrations are arguments (this library ne
 ``envs``)::
 
     feats = make_features(images, joints, door_type, normalizer, cae_cfg, cae_tcfg)  # per demo set
+    feats = joint_features(joints, door_type, normalizer)   # a world without a camera: no CAE
     xs = member_inputs([feats_a, feats_b], set_index)            # [G, N, T, D]
     params, opt_state, history = train_models(xs, model_cfg, tcfg, seeds, ckpt_every)
     ev = make_evaluator(env, spec, [cfg_rnn, cfg_fsrnn, ...], num_steps)
@@ -44,10 +45,15 @@ from fsrnn_jax.normalize import JointNormalizer
 # ----------------------------------------------------------------------------- features
 
 
-def encode_sequences(cae_params, cae_cfg: cae_lib.CAEConfig, normalizer: JointNormalizer,
+def encode_sequences(cae_params, cae_cfg: cae_lib.CAEConfig | None, normalizer: JointNormalizer,
                      images, joints, chunk: int = 256):
     """Dataset arrays (uint8 ``[N, T, H, W, 3]``, robot joints ``[N, T, J]``) -> model inputs
-    ``x [N, T, J + F]`` = (normalised joints, CAE features), encoded in chunks of frames."""
+    ``x [N, T, J + F]`` = (normalised joints, CAE features), encoded in chunks of frames.
+    Without a CAE (``cae_cfg`` None: a world without a camera) ``x [N, T, J]`` = the
+    normalised joints, and ``images`` is not read (None)."""
+    joints = normalizer.normalize(jnp.asarray(joints, jnp.float32))
+    if cae_cfg is None:
+        return joints
     images = np.asarray(images)
     N, T = images.shape[:2]
     flat = images.reshape((-1,) + images.shape[2:])
@@ -55,24 +61,46 @@ def encode_sequences(cae_params, cae_cfg: cae_lib.CAEConfig, normalizer: JointNo
     feats = np.concatenate([np.asarray(enc(cae_params, flat[i:i + chunk]))
                             for i in range(0, len(flat), chunk)])
     feats = feats.reshape(N, T, cae_cfg.feature_dim)
-    return jnp.concatenate([normalizer.normalize(jnp.asarray(joints, jnp.float32)), feats], -1)
+    return jnp.concatenate([joints, feats], -1)
 
 
 @dataclass(frozen=True)
 class Features:
     """One demonstration set turned into model inputs: ``x [N, T, D]`` = (normalised joints,
-    CAE features), with the CAE that made them (pre-trained on the set's frames, frozen)."""
+    CAE features), with the CAE that made them (pre-trained on the set's frames, frozen).
+    A world without a camera has no CAE (``cae_cfg``, ``cae_params`` None) and ``x [N, T, J]``
+    is the normalised joints alone."""
 
     x: np.ndarray
     door_type: np.ndarray  # [N] int32
-    cae_cfg: cae_lib.CAEConfig
-    cae_params: dict
+    cae_cfg: cae_lib.CAEConfig | None
+    cae_params: dict | None
     normalizer: JointNormalizer
     cae_history: list
 
     @property
     def joint_dim(self) -> int:
         return self.normalizer.dim
+
+    @property
+    def feature_dim(self) -> int:
+        """F: image features per step (0 without a CAE)."""
+        return 0 if self.cae_cfg is None else self.cae_cfg.feature_dim
+
+    def encode(self, images, joints):
+        """Other demonstrations (``images`` uint8 ``[N, T, H, W, 3]`` or None without a CAE,
+        ``joints [N, T, J]``) as inputs ``[N, T, D]`` under this set's normaliser and CAE."""
+        return encode_sequences(self.cae_params, self.cae_cfg, self.normalizer, images, joints)
+
+
+def joint_features(joints, door_type, normalizer: JointNormalizer) -> Features:
+    """The features of a world without a camera: ``x [N, T, J]`` = the normalised joints
+    ``joints [N, T, J]`` (robot units), no CAE."""
+    joints = np.asarray(joints, np.float32)
+    if joints.ndim != 3 or joints.shape[-1] != normalizer.dim:
+        raise ValueError(f"joints must be [N, T, J={normalizer.dim}], got {joints.shape}")
+    x = np.asarray(encode_sequences(None, None, normalizer, None, joints))
+    return Features(x, np.asarray(door_type, np.int32), None, None, normalizer, [])
 
 
 def make_features(images, joints, door_type, normalizer: JointNormalizer,
@@ -142,7 +170,8 @@ def union_params(p: dict, template: dict) -> dict:
 
 def eval_params(which: int, rnn_params, cae_params) -> dict:
     """The ``params`` argument of ``make_evaluator``'s program: model ``which`` of its list,
-    rnn params ``[G, ...]`` (union structure: ``union_params``), CAE params ``[G, ...]``."""
+    rnn params ``[G, ...]`` (union structure: ``union_params``), CAE params ``[G, ...]`` (None
+    for a world without a camera)."""
     return {"which": jnp.int32(which), "rnn": rnn_params, "cae": cae_params}
 
 
