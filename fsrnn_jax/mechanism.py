@@ -22,8 +22,10 @@ member (set d, seed s) and averaged over members (``mean_dicts``), or pooled ove
   the imagination of the unperturbed state against the data's future per phase, and which
   door type's future each candidate's imagination comes nearest to at the branch.
 
-Shapes follow ``fsrnn_jax.diagnostics``: demos ``x [N, T, D]`` type-major, demo i of each type
-sharing its placement (so ``x[k * P + i]`` is demo i's future under door type k).
+The world's output groups, type names and motion group come from a ``study.WorldSpec`` (the
+door world's by default). Shapes follow ``fsrnn_jax.diagnostics``: demos ``x [N, T, D]``
+type-major, demo i of each type sharing its placement (so ``x[k * P + i]`` is demo i's future
+under door type k).
 """
 from __future__ import annotations
 
@@ -39,7 +41,6 @@ from fsrnn_jax import foresight as foresight_lib
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.analysis import events, prediction
 
-DOORS = ("push", "pull", "slide")
 SEARCHED = ("fsrnn", "srnn + foresight at evaluation")  # the search taken apart for these
 NAMES = {"trigger": "trigger (stalled vs moving steps, closed loop): ",
          "f": "noise scale f (open loop on demos; closed loop, random placements): ",
@@ -112,12 +113,12 @@ def mean_dicts(ds: Sequence):
 
 
 def heldout_inputs(feats: Sequence[pipeline.Features], demos: Sequence[Mapping]) -> list:
-    """Per demo set d, the next set's demos ``(d + 1) % D`` encoded by set d's CAE
-    ``[N, T, D]``: demonstrations set d's models never saw (set d's own with one set)."""
+    """Per demo set d, the next set's demos ``(d + 1) % D`` encoded by set d's CAE (without a
+    camera: normalised) ``[N, T, D]``: demonstrations set d's models never saw (set d's own
+    with one set)."""
     D = len(feats)
-    return [np.asarray(pipeline.encode_sequences(
-        f.cae_params, f.cae_cfg, f.normalizer, demos[(d + 1) % D]["images"],
-        demos[(d + 1) % D]["joints"])) for d, f in enumerate(feats)]
+    return [np.asarray(f.encode(demos[(d + 1) % D].get("images"), demos[(d + 1) % D]["joints"]))
+            for d, f in enumerate(feats)]
 
 
 def type_futures(x, types, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -165,11 +166,11 @@ def _imagination_text(d: Mapping) -> str:
         for phase, groups in d.items()) + " (RMS error of o_{t+T} against the data)"
 
 
-def _futures_text(d: Mapping, door_names: Sequence[str]) -> str:
+def _futures_text(d: Mapping, door_names: Sequence[str], group: str) -> str:
     if not d.get("steps"):
         return "no branch steps"
     share = ", ".join(f"{n} {v:.0%}" for n, v in zip(door_names, d["share"], strict=False))
-    return (f"candidates nearest each type's future (arm joints): {share}; own type "
+    return (f"candidates nearest each type's future ({group}): {share}; own type "
             f"{diagnostics.fmt(d['own_share'], '.0%')}; distinct types per step "
             f"{d['distinct_mean']:.2f} (1: {d['distinct_share']['1']:.0%}, all "
             f"{len(d['share'])}: {d['distinct_share'][str(len(d['share']))]:.0%}) over "
@@ -179,12 +180,14 @@ def _futures_text(d: Mapping, door_names: Sequence[str]) -> str:
 def diagnostics_list(cfg: study.StudyConfig, configs: Mapping[str, models.ModelConfig],
                      feats: Sequence[pipeline.Features], demos: Sequence[Mapping],
                      trained: Mapping, fit: Mapping, records: Mapping, figdir: str | None = None,
-                     door_names: Sequence[str] = DOORS) -> tuple[list[dict], dict]:
+                     world: study.WorldSpec = study.DOOR_SPEC) -> tuple[list[dict], dict]:
     """The diagnostics list ``[{name, data, text}]`` (see the module docstring) and the
     figures ``{title: path}`` written to ``figdir`` (none if None); ``configs``: each
-    variant's model config (``study.variant_config``)."""
+    variant's model config (``study.variant_config``); ``world``: the world's type names,
+    output groups and motion group (on which the candidates' diversity and futures are
+    measured)."""
     set_index, _ = study.members(cfg)
-    groups = diagnostics.GROUPS
+    groups, door_names, motion = world.groups, world.types, world.motion_group
     out, figures = [], {}
 
     def add(name, data, text):
@@ -271,20 +274,20 @@ def diagnostics_list(cfg: study.StudyConfig, configs: Mapping[str, models.ModelC
             sd = {"mean": np.moveaxis(s["mean"], (2, 3), (0, 1)),
                   "var": np.moveaxis(s["var"], (2, 3), (0, 1)),
                   "stat": np.moveaxis(s["stat"], 2, 0)}
-            div.append(diagnostics.candidate_diversity(sd, win["branch"], "arm", groups))
+            div.append(diagnostics.candidate_diversity(sd, win["branch"], motion, groups))
             share.append(diagnostics.argmin_share(sd, fc.dims, groups=groups))
             imag.append(prediction.imagination_errors(s["plain"], feats[d].x, fc.horizon,
                                                       groups, win))
             futures, true = type_futures(feats[d].x, feats[d].door_type, fc.horizon)
             fut.append(prediction.candidate_futures(s["mean"][:, :, :, -1], futures,
-                                                    win["branch"], groups["arm"], true))
+                                                    win["branch"], groups[motion], true))
         for key, kind, data in (("diversity", "candidate_diversity", mean_dicts(div)),
                                 ("argmin", "argmin_share", mean_dicts(share))):
             add(NAMES[key] + label, data, diagnostics.describe(kind, data))
         data = mean_dicts(imag)
         add(NAMES["imagination"] + label, data, _imagination_text(data))
         data = mean_dicts(fut)
-        add(NAMES["futures"] + label, data, _futures_text(data, door_names))
+        add(NAMES["futures"] + label, data, _futures_text(data, door_names, motion))
     return out, figures
 
 

@@ -213,7 +213,11 @@ def effect(res: Mapping, a: str, b: str, dist: str) -> dict | None:
 
 
 def measure(res: Mapping) -> dict:
-    """The premise links and the outcomes of one condition's results dict (None: missing)."""
+    """The premise links and the outcomes of one condition's (or study's) results dict (None:
+    missing). The output groups and the motion group are the results' own (``groups``,
+    ``motion_group``; results written before they were stored are the door world's)."""
+    groups = res.get("groups") or diagnostics.GROUPS
+    motion = res.get("motion_group") or "arm"
     diag = {d["name"]: d["data"] for d in res.get("diagnostics", [])}
     var = diag.get(mechanism.NAMES["variance"] + "fsrnn")
     trig = diag.get(mechanism.NAMES["trigger"] + "fsrnn")
@@ -222,8 +226,9 @@ def measure(res: Mapping) -> dict:
     return {
         "stat_ratio": _get(var, "statistic", "branch_over_approach"),
         "stat_after_ratio": _get(var, "statistic", "branch_over_after"),
-        "arm_ratio": _get(var, "arm", "branch_over_approach"),
-        "arm_after_ratio": _get(var, "arm", "branch_over_after"),
+        "motion_group": motion,
+        "motion_ratio": _get(var, motion, "branch_over_approach"),
+        "motion_after_ratio": _get(var, motion, "branch_over_after"),
         "f_ratio": _get(trig, "f", "stalled_over_moving"),
         "f_stalled": _get(trig, "f", "stalled"), "f_moving": _get(trig, "f", "moving"),
         "stat_stall_ratio": _get(trig, "var", "statistic", "stalled_over_moving"),
@@ -232,7 +237,7 @@ def measure(res: Mapping) -> dict:
                                 "branch"),
         "futures_distinct": _get(diag.get(mechanism.NAMES["futures"] + "fsrnn"),
                                  "distinct_mean"),
-        "argmin_share": {g: _get(share, "variance", g) for g in GROUP_NAMES},
+        "argmin_share": {g: _get(share, "variance", g) for g in groups},
         "success": {dist: {m: _cell(_get(final, dist, m, "all", "success"))
                            for m in GRID_LABELS} for dist in study.DISTRIBUTIONS},
         "effects": {dist: {k: effect(res, a, b, dist) for k, _, a, b in EFFECTS}
@@ -257,6 +262,19 @@ def helps_verdict(m: Mapping) -> str:
     if lo is None:
         return NODATA
     return HELPS if lo > 0 else NO_HELP
+
+
+def assess(res: Mapping) -> dict:
+    """The premise and helps rules on one study's results dict (after ``results.finalize``):
+    ``{"rules", "thresholds", "measurements", "verdicts": {"premise", "helps"}}``, as
+    RESULTS.md prints it (``results.premise_md``)."""
+    m = measure(res)
+    return results.jsonable({"rules": RULES, "thresholds": {"stat_ratio": STAT_RATIO_MIN,
+                                                            "f_ratio": F_RATIO_MIN},
+                             "effects": [[k, lab] for k, lab, *_ in EFFECTS],
+                             "measurements": m,
+                             "verdicts": {"premise": premise_verdict(m),
+                                          "helps": helps_verdict(m)}})
 
 
 def headline(verdicts: Mapping[str, Mapping[str, str]]) -> str:
@@ -345,10 +363,10 @@ def _table(summary: Mapping) -> str:
         m, v = r["measurements"], r["verdicts"]
         body.append(
             [r["name"], r["text"], f"{_f(m['stat_ratio'])} ({_f(m['stat_after_ratio'])})",
-             f"{_f(m['arm_ratio'])} ({_f(m['arm_after_ratio'])})", _f(m["f_ratio"]),
+             f"{_f(m['motion_ratio'])} ({_f(m['motion_after_ratio'])})", _f(m["f_ratio"]),
              _f(m["stat_stall_ratio"]), _f(m["stall_rise"], ".0%"),
              _f(m["diversity_fsrnn"], ".3g"), _f(m["futures_distinct"]),
-             " / ".join(_f(m["argmin_share"][g], ".0%") for g in GROUP_NAMES)]
+             " / ".join(_f(m["argmin_share"].get(g), ".0%") for g in GROUP_NAMES)]
             + [" / ".join(_f(_get(m, "success", d, lab, "mean")) for lab in GRID_LABELS)
                for d in study.DISTRIBUTIONS]
             + [_effect_cell(m["effects"][d][k]) for d in study.DISTRIBUTIONS

@@ -39,6 +39,9 @@ EFFECTS = (
     ("fsrnn - rnn", "fsrnn", "rnn"),
     ("horizon: fsrnn - fsrnn T=1", "fsrnn", "fsrnn T=1"),
     ("arm-only statistic: fsrnn arm-only - fsrnn", "fsrnn arm-only statistic", "fsrnn"),
+    # the junction world's restricted statistic (its motion group is the position)
+    ("position-only statistic: fsrnn position-only - fsrnn", "fsrnn position-only statistic",
+     "fsrnn"),
     # the noise scaled by the uncertainty against the same mean noise, unscaled
     ("uncertainty scaling: fsrnn n=1 - noise_rnn matched", "fsrnn n=1", "noise_rnn matched"),
     ("noise map: fsrnn - fsrnn fixed map", "fsrnn", "fsrnn fixed map"),
@@ -328,6 +331,48 @@ def wall_md(res: Mapping) -> str:
                     body)
 
 
+def premise_md(p: Mapping | None) -> list[str]:
+    """RESULTS.md's premise section from ``fsrnn_jax.premise.assess``'s dict (none without
+    one): the two verdicts, the measurements they read and the effects with their intervals."""
+    if not p:
+        return []
+    m, v = p["measurements"], p["verdicts"]
+
+    def f(x, spec=".2f"):
+        return "n/a" if x is None else format(x, spec)
+
+    motion = m.get("motion_group") or "motion group"
+    body = [
+        ["foresight statistic's predicted variance, branch / approach (open loop on demos; "
+         "after the start-up transient)", f(m.get("stat_ratio"))],
+        ["the same, branch / after", f(m.get("stat_after_ratio"))],
+        [f"{motion} variance, branch / approach (branch / after)",
+         f"{f(m.get('motion_ratio'))} ({f(m.get('motion_after_ratio'))})"],
+        ["f used on stalled / moving steps (closed loop, random placements)",
+         f"{f(m.get('f_ratio'))} ({f(m.get('f_stalled'), '.3f')} / "
+         f"{f(m.get('f_moving'), '.3f')})"],
+        ["statistic's variance, stalled / moving", f(m.get("stat_stall_ratio"))],
+        ["stalled episodes whose f rises >= 1.3x within 5 steps", f(m.get("stall_rise"), ".0%")],
+        [f"candidates' spread at the branch ({motion}, centroid)",
+         f(m.get("diversity_fsrnn"), ".3g")],
+        ["types the candidates imagine per branch step (1..K)", f(m.get("futures_distinct"))],
+        ["argmin share of the candidates' statistic variance", ", ".join(
+            f"{g} {f(x, '.0%')}" for g, x in (m.get("argmin_share") or {}).items())],
+    ]
+    L = ["", "## Premise and selection (rules fixed before the runs; "
+         "`fsrnn_jax.premise`)", "",
+         f"Premise: **{v['premise']}**; the method helps: **{v['helps']}**.", ""]
+    L += [f"- **{k}**: {r}" for k, r in p["rules"].items()]
+    L += ["", md_table(["measurement (fsrnn)", "value"], body), ""]
+    eff = m.get("effects") or {}
+    rows = [[lab] + [fmt_interval((eff.get(d) or {}).get(k), signed=True) for d in eff]
+            for k, lab in p.get("effects", [])]
+    if eff:
+        L += [md_table(["effect (final epoch, all types; pooled [95% t interval])"]
+                       + [f"{d}" for d in eff], rows), ""]
+    return L
+
+
 def write_results_md(path: str, res: Mapping) -> str:
     """RESULTS.md from the results dict (as written to results.json)."""
     doors, t = res["door_types"], res["tables"]
@@ -347,6 +392,7 @@ def write_results_md(path: str, res: Mapping) -> str:
         L.append(f"| {name} | **{v['verdict']}** | {_num(v.get('numbers', {}))} |")
     L += ["", "Rules (fixed before the runs; thresholds are not tuned to the data):", ""]
     L += [f"- **{k}**: {v}" for k, v in verdicts.RULES.items()]
+    L += premise_md(res.get("premise"))
     for dist in res["dists"]:
         L += ["", f"## Effects: {res['dist_text'][dist]}", "", effects_md(res["effects"][dist])]
     L += ["", "## Success rates", ""]

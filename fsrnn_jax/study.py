@@ -2,6 +2,11 @@
 
 Design (fixed in code before any run; ``StudyConfig``):
 
+- The world: ``StudyConfig.world`` names it (the door world by default), ``door`` and
+  ``expert`` hold its env's and expert's configs; what this library needs to know of it (the
+  hidden types' names, the output groups, which group moves) is a ``WorldSpec`` passed in by
+  the caller (``DOOR_SPEC``: the door world's). A world without a camera has no CAE
+  (``cae`` None): the models read the normalised joints alone.
 - Members ``g = (set d, seed s)``, G = D * S, set-major (``members``). Demo set d is made by the
   expert from ``PRNGKey(data_seed + d)``; each set has its own CAE (pre-trained once on the
   set's frames, frozen) shared by every model variant of that set.
@@ -31,6 +36,7 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -46,6 +52,7 @@ from fsrnn_jax import (
     compile_time,
     config_compat,
     dataset,
+    diagnostics,
     models,
     multiseed,
     pipeline,
@@ -54,6 +61,33 @@ from fsrnn_jax import train as train_lib
 from fsrnn_jax.normalize import JointNormalizer
 
 DISTRIBUTIONS = ("random", "demo")
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """What the study's code needs to know of a world (its env and demonstrations are
+    arguments): ``types``, the hidden types' names in index order (the door world's door
+    types); ``groups``, the output dims by name, ``{name: (lo, hi)}`` (hi None: to the end;
+    every variance diagnostic keeps them apart); ``motion_group``, the group that moves the
+    robot (the candidates' diversity and imagined futures are measured on it, and the
+    restricted-statistic variant reads it alone)."""
+
+    types: tuple[str, ...]
+    groups: Mapping[str, tuple[int, int | None]]
+    motion_group: str
+
+    def __post_init__(self):
+        if self.motion_group not in self.groups:
+            raise ValueError(f"motion group {self.motion_group!r} is not one of the groups "
+                             f"{list(self.groups)}")
+
+    @property
+    def motion_dims(self) -> tuple[int, int | None]:
+        return tuple(self.groups[self.motion_group])
+
+
+# the door world's (push / pull / slide; arm joints, gripper, image features)
+DOOR_SPEC = WorldSpec(("push", "pull", "slide"), diagnostics.GROUPS, "arm")
 DIST_TEXT = {"random": "random door placements and start poses",
              "demo": "the demonstrations' own placements and start poses"}
 
@@ -74,6 +108,11 @@ class Variant:
     noise_of: str | None = None
 
 
+def restricted_label(world: WorldSpec) -> str:
+    """The label of the variant whose statistic reads the world's motion group alone."""
+    return f"fsrnn {world.motion_group}-only statistic"
+
+
 VARIANTS = (
     Variant("rnn", "rnn", curve=True),
     Variant("noise_rnn", "noise_rnn", curve=True),
@@ -92,6 +131,14 @@ VARIANTS = (
 )
 
 
+def world_variants(world: WorldSpec) -> tuple[Variant, ...]:
+    """``VARIANTS`` for a world: the restricted statistic on its motion group (the door
+    world's: the 4 arm joints, ``VARIANTS`` itself)."""
+    old = restricted_label(DOOR_SPEC)
+    return tuple(Variant(restricted_label(world), "fsrnn", (("dims", world.motion_dims),))
+                 if v.label == old else v for v in VARIANTS)
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """episodes_per_type: random-distribution episodes per door type per member;
@@ -107,20 +154,25 @@ class EvalConfig:
 
 @dataclass(frozen=True)
 class StudyConfig:
-    """Everything that defines a study run. ``door`` / ``expert``: the environment's and the
-    demonstrator's configs (e.g. ``envs.door.DoorConfig``, ``envs.expert.ExpertConfig``; the
-    image size comes from ``door``). ``model``: the shared model settings (cell, sizes,
-    variance floor, foresight); each variant sets the model and its foresight overrides."""
+    """Everything that defines a study run. ``world``: the world's name (the caller maps it to
+    its env, expert and ``WorldSpec``; a config saved before the field existed reads as the
+    door world). ``door`` / ``expert``: the environment's and the demonstrator's configs (e.g.
+    ``envs.door.DoorConfig``, ``envs.expert.ExpertConfig``; the image size comes from
+    ``door``). ``cae`` None: a world without a camera (no CAE; the models read the normalised
+    joints; ``cae_train`` is then not read, and None in the presets). ``model``: the shared
+    model settings (cell, sizes, variance floor, foresight); each variant sets the model and
+    its foresight overrides."""
 
     door: Any
     expert: Any
+    world: str = "door"
     mode: str = "full"
     demo_sets: int = 8
     per_type: int = 5
     data_seed: int = 0
     seeds: tuple[int, ...] = (0, 1, 2)
-    cae: cae_lib.CAEConfig = field(default_factory=cae_lib.CAEConfig)
-    cae_train: cae_lib.CAETrainConfig = field(default_factory=cae_lib.CAETrainConfig)
+    cae: cae_lib.CAEConfig | None = field(default_factory=cae_lib.CAEConfig)
+    cae_train: cae_lib.CAETrainConfig | None = field(default_factory=cae_lib.CAETrainConfig)
     model: models.ModelConfig = field(default_factory=models.ModelConfig)
     train: train_lib.TrainConfig = field(default_factory=train_lib.TrainConfig)
     ckpt_every: int = 200
@@ -244,9 +296,16 @@ class Work:
 # ----------------------------------------------------------------------------- stages
 
 def features(work: Work, demos: list[dict], normalizer: JointNormalizer) -> list[pipeline.Features]:
-    """One CAE per demo set (saved as ``cae/set<d>/``, restored when present)."""
+    """One CAE per demo set (saved as ``cae/set<d>/``, restored when present); without a CAE
+    (``cfg.cae`` None, a world without a camera) the normalised joints
+    (``pipeline.joint_features``)."""
+    if work.cfg.cae is None:
+        return [pipeline.joint_features(d["joints"], d["door_type"], normalizer) for d in demos]
     out = []
     for d, demo in enumerate(demos):
+        if "images" not in demo:
+            raise ValueError(f"demo set {d} has no images, but the study's config has a CAE "
+                             f"(a world without a camera needs cae=None)")
         run_dir = work.path("cae", f"set{d}")
         cae_cfg = dataclasses.replace(work.cfg.cae, image_size=demo["images"].shape[2])
         params = checkpoint.restore_cae(run_dir, cae_cfg) if os.path.isdir(
@@ -261,11 +320,15 @@ def features(work: Work, demos: list[dict], normalizer: JointNormalizer) -> list
 
 
 def _run_config(cfg: StudyConfig, mcfg, feats: pipeline.Features, demo: dict, d: int):
-    data = {"joint_dim": feats.joint_dim, "image_size": feats.cae_cfg.image_size,
-            "feature_dim": feats.cae_cfg.feature_dim, "n_sequences": int(feats.x.shape[0]),
+    data = {"joint_dim": feats.joint_dim,
+            "image_size": None if feats.cae_cfg is None else feats.cae_cfg.image_size,
+            "feature_dim": feats.feature_dim, "n_sequences": int(feats.x.shape[0]),
             "seq_len": int(feats.x.shape[1]), "demo_set": d,
-            "fingerprint": dataset.fingerprint(demo)}
-    return checkpoint.RunConfig(mcfg, cfg.train, feats.cae_cfg, cfg.cae_train,
+            "fingerprint": dataset.fingerprint(demo),
+            # which world and env config the demos came from (experiments.evaluate rebuilds it)
+            "world": cfg.world, "env_config": config_compat.to_json(cfg.door)}
+    return checkpoint.RunConfig(mcfg, cfg.train, feats.cae_cfg,
+                                None if feats.cae_cfg is None else cfg.cae_train,
                                 feats.normalizer, data, seeds=tuple(int(s) for s in cfg.seeds))
 
 
@@ -307,7 +370,8 @@ def train(work: Work, v: Variant, feats: list[pipeline.Features], demos: list[di
 
     for d, run_dir in enumerate(dirs):
         checkpoint.write_config(run_dir, _run_config(cfg, mcfg, feats[d], demos[d], d))
-        checkpoint.save_cae(run_dir, feats[d].cae_params)
+        if feats[d].cae_params is not None:
+            checkpoint.save_cae(run_dir, feats[d].cae_params)
     xs = pipeline.member_inputs(feats, set_index)
     _, _, history = pipeline.train_models(xs, mcfg, cfg.train, [int(s) for s in seeds],
                                           cfg.ckpt_every, on_checkpoint)
@@ -332,8 +396,10 @@ def analysis_subset(types: np.ndarray, per_type: int) -> np.ndarray:
 
 
 def evaluate(work: Work, env, feats: list[pipeline.Features], trained: dict,
-             demos: list[dict], fit: dict) -> tuple[list[dict], dict]:
-    """Every variant in closed loop (see the module docstring). Returns (rows, records):
+             demos: list[dict], fit: dict, world: WorldSpec = DOOR_SPEC
+             ) -> tuple[list[dict], dict]:
+    """Every variant in closed loop (see the module docstring); ``world``: the world's spec
+    (its type names label the rows). Returns (rows, records):
     rows of per-member success per (variant, distribution, epoch, door type); records
     ``{(label, dist): evaluated record}`` at the final epoch (``FULL_FIELDS`` for every
     episode, ``ANALYSIS_FIELDS`` for ``analysis_subset``, members on axis 0)."""
@@ -348,9 +414,11 @@ def evaluate(work: Work, env, feats: list[pipeline.Features], trained: dict,
     template = jax.device_get(multiseed.init_states(fs_cfg, cfg.train, [0] * len(seeds))[0])
     episodes = {
         "random": pipeline.random_episode_keys([ecfg.seed + d for d in range(cfg.demo_sets)],
-                                               ecfg.episodes_per_type, set_index)[:2],
+                                               ecfg.episodes_per_type, set_index,
+                                               len(world.types))[:2],
         "demo": pipeline.demo_episode_keys([dm["reset_keys"] for dm in demos],
-                                           ecfg.demo_repeats, ecfg.seed, set_index)[:2]}
+                                           ecfg.demo_repeats, ecfg.seed, set_index,
+                                           len(world.types))[:2]}
     rows, records = [], {}
     for vi, v in enumerate(cfg.variants):
         ck = trained[v.params_of or v.label]
@@ -375,7 +443,8 @@ def evaluate(work: Work, env, feats: list[pipeline.Features], trained: dict,
                 return rec
 
             rec = work.cached_arrays(name, run)
-            rows += success_rows(v.label, dist, e, rec, np.asarray(types), set_index, seeds)
+            rows += success_rows(v.label, dist, e, rec, np.asarray(types), set_index, seeds,
+                                 world.types)
             if e == final:
                 records[(v.label, dist)] = {**rec, "door_type": np.asarray(types),
                                             "set_index": set_index, "seed": seeds}
@@ -387,8 +456,8 @@ ROW_FIELDS = ("model", "dist", "set", "seed", "epoch", "door_type", "episodes", 
 
 
 def success_rows(label: str, dist: str, epoch: int, rec: dict, types: np.ndarray,
-                 set_index: np.ndarray, seeds: np.ndarray, door_names=("push", "pull", "slide")
-                 ) -> list[dict]:
+                 set_index: np.ndarray, seeds: np.ndarray,
+                 door_names: tuple[str, ...] = DOOR_SPEC.types) -> list[dict]:
     """One row per (member, door type): success, grasp rate, success among grasped episodes
     (None if none grasped), mean final opening."""
     succ = np.asarray(rec["final_success"]) > 0.5          # [G, B]

@@ -2,8 +2,8 @@
 
 Stages after evaluation (``experiments.reproduce``)::
 
-    report = analyse(work, env, demos, feats, trained, fit, records, out)
-    res = results.finalize(results_dict(cfg, rows, report, wall, command))
+    report = analyse(work, env, demos, feats, trained, fit, records, out, world)
+    res = finalize(results_dict(cfg, rows, report, wall, command, world=world))
 
 ``analyse`` computes, from the final-epoch records and parameters of every member:
 - attractor visits (claim 3; ``analysis.attractors``) and per-step Lyapunov exponents of the
@@ -27,12 +27,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from fsrnn_jax import mechanism, models, plots, results, study, verdicts, video
+from fsrnn_jax import mechanism, models, plots, premise, results, study, verdicts, video
 from fsrnn_jax.analysis import attractors, events
 from fsrnn_jax.analysis import lyapunov as lyapunov_lib
 from fsrnn_jax.analysis import pca as pca_lib
 
-DOORS = ("push", "pull", "slide")
 BASE = ("rnn", "noise_rnn", "srnn", "fsrnn")
 LYAP_BURN_IN = 3  # steps excluded from the Lyapunov peak search (frame alignment)
 
@@ -51,7 +50,8 @@ def lyapunov_curves(params, cfg, cell_states, xs):
     return jax.vmap(one)(cell_states, xs)
 
 
-def claims_analysis(cfg, configs, feats, demos, trained, records, figdir: str, out: str):
+def claims_analysis(cfg, configs, feats, demos, trained, records, figdir: str, out: str,
+                    door_names=study.DOOR_SPEC.types):
     """Attractor visits, Lyapunov exponents and the PCA figure of the base models."""
     set_index, _ = study.members(cfg)
     attractor, lyap, figures = {}, {}, {}
@@ -82,9 +82,9 @@ def claims_analysis(cfg, configs, feats, demos, trained, records, figdir: str, o
                 pc = pca_lib.fit_pca(np.asarray(demo_h), 2)
                 types = rec["door_type"][sub]
                 dproj = {n: np.asarray(pca_lib.transform(pc, np.asarray(demo_h)[
-                    feats[d].door_type == t])) for t, n in enumerate(DOORS)}
+                    feats[d].door_type == t])) for t, n in enumerate(door_names)}
                 oproj = {n: np.asarray(pca_lib.transform(pc, rec["hidden"][g][types == t]))
-                         for t, n in enumerate(DOORS)}
+                         for t, n in enumerate(door_names)}
                 f = plots.plot_pca_trajectories(
                     dproj, oproj, os.path.join(figdir, f"pca_{label}.png"),
                     explained_variance_ratio=np.asarray(pc.explained_variance_ratio),
@@ -104,7 +104,7 @@ def claims_analysis(cfg, configs, feats, demos, trained, records, figdir: str, o
     return attractor, lyap, figures
 
 
-def recovery_gifs(cfg, env, records, figdir: str, out: str):
+def recovery_gifs(cfg, env, records, figdir: str, out: str, door_names=study.DOOR_SPEC.types):
     """One GIF per base model: its analysis-subset episode with the latest recovery."""
     figures, missing = {}, []
     render = jax.jit(jax.vmap(env.render_qpos, in_axes=(0, None)))
@@ -125,7 +125,7 @@ def recovery_gifs(cfg, env, records, figdir: str, out: str):
         path = os.path.join(figdir, f"recovery_{slug(label)}.gif")
         opening = rec["opening"][g, sub[j]]
         video.write_gif(path, frames[::2], opening[::2],
-                        f"{label} {DOORS[rec['door_type'][sub[j]]]} grasp@{ev['grasp'][g, j]} "
+                        f"{label} {door_names[rec['door_type'][sub[j]]]} grasp@{ev['grasp'][g, j]} "
                         f"moves@{ev['onset'][g, j]}", fps=5, scale=3)
         figures[f"Recovery episode: {label}"] = os.path.relpath(path, out)
     return figures, missing
@@ -134,17 +134,20 @@ def recovery_gifs(cfg, env, records, figdir: str, out: str):
 slug = study.slug
 
 
-def analyse(work, env, demos, feats, trained, fit, records, out: str) -> dict:
+def analyse(work, env, demos, feats, trained, fit, records, out: str,
+            world: study.WorldSpec = study.DOOR_SPEC) -> dict:
+    """Claims 3-4, the mechanism diagnostics and the figures of a study (module docstring);
+    ``world``: the world's spec (type names, output groups and motion group)."""
     cfg = work.cfg
     configs = {v.label: study.variant_config(cfg, v, feats[0], fit) for v in cfg.variants}
     figdir = os.path.join(out, "figures")
     os.makedirs(figdir, exist_ok=True)
     attractor, lyap, figures = claims_analysis(cfg, configs, feats, demos, trained, records,
-                                               figdir, out)
+                                               figdir, out, world.types)
     diag, figs = mechanism.diagnostics_list(cfg, configs, feats, demos, trained, fit, records,
-                                            figdir)
+                                            figdir, world)
     figures.update({k: os.path.relpath(v, out) for k, v in figs.items()})
-    gifs, missing = recovery_gifs(cfg, env, records, figdir, out)
+    gifs, missing = recovery_gifs(cfg, env, records, figdir, out, world.types)
     figures.update(gifs)
     return {"analysis": {"attractor": attractor, "lyapunov": lyap}, "diagnostics": diag,
             "figures": figures, "missing": missing,
@@ -152,41 +155,57 @@ def analyse(work, env, demos, feats, trained, fit, records, out: str) -> dict:
                               if v.noise_of is not None}}
 
 
-def results_dict(cfg, rows, report, wall, command, compiles=None) -> dict:
-    """The results dict before ``results.finalize``. wall: {phase: seconds}; compiles:
-    {phase: compile_time.CompileStats} of the same phases (absent: no compile columns)."""
+def _inputs_text(cfg, world: study.WorldSpec) -> str:
+    """The design text's words on what the models read."""
+    if cfg.cae is None:
+        return ("no camera: the models read the normalised joints alone (" + ", ".join(
+            f"{g} dims {lo}..{hi - 1 if hi is not None else 'end'}"
+            for g, (lo, hi) in world.groups.items()) + "), no CAE")
+    return (f"{cfg.door.image_size}x{cfg.door.image_size} px), one CAE per set "
+            f"({cfg.cae.feature_dim} features, {cfg.cae_train.epochs} epochs), frozen")
+
+
+def results_dict(cfg, rows, report, wall, command, compiles=None,
+                 world: study.WorldSpec = study.DOOR_SPEC) -> dict:
+    """The results dict before ``finalize``. wall: {phase: seconds}; compiles:
+    {phase: compile_time.CompileStats} of the same phases (absent: no compile columns);
+    ``world``: the world's spec (its type names, output groups and motion group are stored,
+    for the instruments that read the results back)."""
     dev = jax.devices()[0]
     G = cfg.demo_sets * len(cfg.seeds)
     e, fc = cfg.evaluation, cfg.model.foresight
     design = (
+        f"The {cfg.world} world (hidden types {'/'.join(world.types)}). "
         f"{cfg.demo_sets} demonstration sets (expert keys {cfg.data_seed}.."
         f"{cfg.data_seed + cfg.demo_sets - 1}) x {len(cfg.seeds)} training seeds "
-        f"{list(cfg.seeds)} = {G} members; {cfg.per_type} demos per door type per set "
-        f"({cfg.door.image_size}x{cfg.door.image_size} px), one CAE per set "
-        f"({cfg.cae.feature_dim} features, {cfg.cae_train.epochs} epochs), frozen; "
+        f"{list(cfg.seeds)} = {G} members; {cfg.per_type} demos per type per set "
+        f"({_inputs_text(cfg, world)}; "
         f"{cfg.model.cell} cell, {cfg.model.hidden} units; foresight n={fc.n}, "
         f"T={fc.horizon}, noise scale f in [{fc.noise_min:g}, {fc.noise_max:g}] from the "
         + (f"model's own {fc.lo_pct:g}th-{fc.hi_pct:g}th percentile range of the statistic "
            f"(running, per member)" if fc.f_map == "running" else
            f"fixed map {fc.var_lo:g} .. {fc.var_hi:g}")
         + f", read as the noise {'std' if fc.as_std else 'variance'}; NLL beta "
-        f"{cfg.train.nll_beta:g}; {cfg.train.epochs} epochs, checkpoints every "
+        f"{cfg.train.nll_beta:g}; {cfg.train.epochs} epochs (Adam lr {cfg.train.lr:g}), "
+        f"checkpoints every "
         f"{cfg.ckpt_every}. Variants: " + "; ".join(
             v.label + (f" (parameters of {v.params_of})" if v.params_of else "")
             + (f" (state noise std {report['matched_noise'][v.label]:.3f}, the mean noise std "
                f"of {v.noise_of} in training)" if v.label in report.get("matched_noise", {})
                else "")
             for v in cfg.variants) + f". Evaluation: {e.steps}-step episodes; random: "
-        f"{e.episodes_per_type} episodes per door type per member (set d's seed {e.seed}+d), "
+        f"{e.episodes_per_type} episodes per type per member (set d's seed {e.seed}+d), "
         f"every checkpoint of the base models; demo: each set's {cfg.per_type} demo placements "
-        f"x 3 door types x {e.demo_repeats} model keys, final epoch. Common random numbers "
-        f"within a set.")
+        f"x {len(world.types)} types x {e.demo_repeats} model keys, final epoch. Common random "
+        f"numbers within a set.")
     res = {"command": command or "experiments.reproduce.run", "mode": cfg.mode,
            "device": f"{dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()} "
                      f"({os.cpu_count()} CPU cores visible); jax {jax.__version__}, python "
                      f"{platform.python_version()}",
            "date": f"{datetime.datetime.now():%Y-%m-%d %H:%M}", "config": cfg.to_json(),
-           "design_text": design, "door_types": list(DOORS), "dists": list(study.DISTRIBUTIONS),
+           "design_text": design, "world": cfg.world, "door_types": list(world.types),
+           "groups": {g: list(v) for g, v in world.groups.items()},
+           "motion_group": world.motion_group, "dists": list(study.DISTRIBUTIONS),
            "dist_text": study.DIST_TEXT, "claims": verdicts.CLAIMS, "figures": report["figures"],
            "missing_figures": report["missing"], "wall_s": dict(wall),
            "diagnostics": report["diagnostics"], "analysis": report["analysis"], "rows": rows}
@@ -196,6 +215,14 @@ def results_dict(cfg, rows, report, wall, command, compiles=None) -> dict:
         fields = next(iter(res["compile"].values()), {})
         res["compile"]["total"] = {f: sum(c[f] for c in res["compile"].values()) for f in fields}
     return results.jsonable(res)
+
+
+def finalize(res: dict) -> dict:
+    """``results.finalize`` (tables, effects, claim verdicts) plus the premise and helps rules
+    of ``fsrnn_jax.premise`` on the result (``res['premise']``, ``premise.assess``)."""
+    res = results.finalize(res)
+    res["premise"] = premise.assess(res)
+    return res
 
 
 def success_figures(res: dict, out: str) -> dict:
@@ -234,7 +261,7 @@ def rewrite(out: str) -> dict:
     if not os.path.exists(path):
         raise ValueError(f"{path} not found: nothing to rewrite")
     with open(path) as f:
-        res = results.finalize(json.load(f))
+        res = finalize(json.load(f))
     res["figures"].update(success_figures(res, out))
     for title, rel in list(res["figures"].items()):
         if not os.path.exists(os.path.join(out, rel)):

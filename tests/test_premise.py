@@ -171,7 +171,7 @@ def test_report_writer_on_synthetic_results(tmp_path):
     assert tr["mean"] == pytest.approx((0.1 + 0.2 + 0.0 + 0.2) / 4)   # from the rows
     assert by["default"]["measurements"]["effects"]["random"]["foresight"] is None
     assert by["default"]["measurements"]["stall_rise"] == 0.2
-    assert by["default"]["measurements"]["arm_ratio"] == pytest.approx(0.6)
+    assert by["default"]["measurements"]["motion_ratio"] == pytest.approx(0.6)
     assert "holds in 1 of the 2 measured conditions (sharp_onset)" in s["headline"]
     md = (tmp_path / "REPORT.md").read_text()
     for c in conds:
