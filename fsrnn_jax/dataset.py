@@ -129,7 +129,8 @@ def _check(arrays: dict[str, np.ndarray], meta: dict[str, Any], where: str) -> N
         fail(f"metadata lacks {missing}")
     if meta["format_version"] != FORMAT_VERSION:
         fail(f"format version {meta['format_version']} != supported {FORMAT_VERSION}")
-    n, t = arrays["joints"].shape[:2]
+    # N and T from the images where there are some (as always), else from the joints
+    n, t = arrays["images" if "images" in arrays else "joints"].shape[:2]
     j = len(meta["joint_names"])
     expected = {"joints": (n, t, j), "actions": (n, t, j), "door_type": (n,),
                 "reset_keys": (n, 2), "opening": (n, t)}
