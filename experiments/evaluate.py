@@ -1,4 +1,4 @@
-"""Evaluate trained runs in closed loop on all three door types.
+"""Evaluate trained runs in closed loop on all three door types (or the junction world's exits).
 
 examples:
     python -m experiments.evaluate --run runs/fsrnn_s0
@@ -18,7 +18,9 @@ evaluates every checkpoint and member: parameters are arguments, not constants. 
 checkpoint, member and run meets the same episodes (door placements, start poses, model noise
 keys) for a given --seed. The table gives the success rate per door type with its Wilson 95%
 interval in brackets; a stacked run has one row per member (its training seed) and a pooled
-row over all its members' episodes. --out writes the rows as JSON records
+row over all its members' episodes. A run records the world its demonstrations came from (the
+door world if it does not say) and is evaluated there; the junction world has no camera, so its
+GIFs are drawn from the recorded positions. --out writes the rows as JSON records
 {run, model, member, train_seed, step, seed, success, ci95, episodes, final_opening, ...}.
 
 Exit status: 0 done, 2 bad arguments, 1 a run's files are damaged or cannot be read.
@@ -37,15 +39,25 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
+from envs import worlds
+from envs.door import DoorConfig
 from fsrnn_jax import api, checkpoint, cli, closed_loop
 
 POOLED = "pooled"
 
 
-def config_for_run(run: api.Run) -> DoorConfig:
-    """The config of the door world the run's demonstrations came from (hence same camera)."""
-    env_cfg = run.config.data.get("env_config")
+def world_of(rc: checkpoint.RunConfig) -> worlds.World:
+    """The world a run's demonstrations came from (``data['world']``; runs that do not say are
+    the door world's)."""
+    return worlds.world(rc.data.get("world", "door"))
+
+
+def config_for_run(run: api.Run):
+    """The config of the world the run's demonstrations came from (hence, for the door world,
+    the same camera as its CAE's)."""
+    w, env_cfg = world_of(run.config), run.config.data.get("env_config")
+    if w.name != "door":
+        return w.config_from_dict(env_cfg) if env_cfg else w.config_class()
     cfg = DoorConfig.from_dict(env_cfg) if env_cfg else DoorConfig(
         image_size=run.cae_cfg.image_size)
     if cfg.image_size != run.cae_cfg.image_size:
@@ -101,13 +113,28 @@ def resolve_steps(run_dir: str, step: int | None, all_steps: bool) -> list[int]:
 
 
 @functools.lru_cache(maxsize=16)
-def _evaluator(env_config: DoorConfig, spec: closed_loop.PolicySpec, num_steps: int,
+def _evaluator(world: str, env_config, spec: closed_loop.PolicySpec, num_steps: int,
                record_frames: bool):
-    """One evaluator per (env config, policy structure, length, frames), shared across runs
-    and calls in this process (the door world is a pure function of its config). Shared, so
-    never AOT-compiled here: `Evaluator.compile` would fix its batch shape for every caller."""
-    return closed_loop.make_evaluator(DoorEnv(env_config), spec, num_steps,
-                                      record_frames=record_frames)
+    """One evaluator per (world, env config, policy structure, length, frames), shared across
+    runs and calls in this process (a world is a pure function of its config). Shared, so
+    never AOT-compiled here: `Evaluator.compile` would fix its batch shape for every caller.
+    Frames of a world without a camera: the recorded positions (``record_state``), drawn by
+    ``pictures``."""
+    w = worlds.world(world)
+    return closed_loop.make_evaluator(w.env(env_config), spec, num_steps,
+                                      record_frames=record_frames and w.camera,
+                                      record_state=record_frames and not w.camera)
+
+
+def pictures(world: str, env_config, out: dict):
+    """uint8 ``[B, T, S, S, 3]`` frames of recorded episodes: the camera's, or without a camera
+    the recorded positions drawn top-down (``env.render_qpos``)."""
+    w = worlds.world(world)
+    if w.camera:
+        return out["frames"]
+    env = w.env(env_config)
+    render = jax.jit(jax.vmap(jax.vmap(env.render_qpos, in_axes=(0, None))))
+    return np.asarray(render(out["qpos"], out["mocap_pos"]))
 
 
 def _member_params(run: api.Run, params, i: int):
@@ -125,10 +152,10 @@ def evaluate_run(run_dir: str, steps: list[int] | None = None, episodes_per_type
     """
     run = api.load_run(run_dir)
     steps = api.list_steps(run_dir) if steps is None else steps
-    env_cfg = config_for_run(run)
+    env_cfg, w = config_for_run(run), world_of(run.config)
     num_steps = num_steps or env_cfg.eval_steps
-    keys, types = closed_loop.episode_keys(seed, episodes_per_type, len(DOOR_TYPES))
-    fn = _evaluator(env_cfg, run.policy_spec, num_steps, False)
+    keys, types = closed_loop.episode_keys(seed, episodes_per_type, len(w.types))
+    fn = _evaluator(w.name, env_cfg, run.policy_spec, num_steps, False)
     base = {"run": label or run_dir, "model": run.model_cfg.model, "seed": seed,
             "episodes_per_type": episodes_per_type, "control_steps": num_steps}
     records, raw = [], {}
@@ -145,7 +172,7 @@ def evaluate_run(run_dir: str, steps: list[int] | None = None, episodes_per_type
                                          "cae": run.cae_params}, keys, types))
                 outs.append(out)
                 records.append({**base, "member": i, "train_seed": train_seed, "step": int(s),
-                                **closed_loop.summarize(out, DOOR_TYPES),
+                                **closed_loop.summarize(out, w.types),
                                 "wall_s": time.perf_counter() - t0})
                 if keep:
                     raw[(int(s), i)] = {k: np.asarray(out[k]) for k in keep + ("door_type",)}
@@ -154,14 +181,20 @@ def evaluate_run(run_dir: str, steps: list[int] | None = None, episodes_per_type
                 pooled = {k: np.concatenate([np.asarray(o[k]) for o in outs])
                           for k in ("final_success", "door_type", "opening")}
                 records.append({**base, "member": POOLED, "train_seed": None, "step": int(s),
-                                **closed_loop.summarize(pooled, DOOR_TYPES),
+                                **closed_loop.summarize(pooled, w.types),
                                 "wall_s": sum(r["wall_s"] for r in records[-len(outs):])})
     return records, raw
 
 
 def format_table(records) -> str:
-    """Rows of success per door type, each cell 'rate [Wilson 95% interval]'."""
-    cols = list(DOOR_TYPES) + ["all"]
+    """Rows of success per door type (the first record's world's types; records of several
+    worlds get one table each), each cell 'rate [Wilson 95% interval]'."""
+    cols = list(records[0]["success"])
+    if any(list(r["success"]) != cols for r in records):
+        groups: dict[tuple, list] = {}
+        for r in records:
+            groups.setdefault(tuple(r["success"]), []).append(r)
+        return "\n\n".join(format_table(g) for g in groups.values())
     width = max([len("run")] + [len(str(r["run"])) for r in records])
     lines = ["success rate per door type, [Wilson 95% interval] of it; episodes per row: "
              + ", ".join(sorted({f"{r['episodes']['all']}" for r in records})),
@@ -184,7 +217,7 @@ def video_paths(rc: checkpoint.RunConfig, step: int, out_dir: str, per_type: int
     episodes of each door type, in the evaluator's type-major episode order."""
     tag = "" if rc.seeds is None else f"_seed{rc.seeds[member]}"
     return [os.path.join(out_dir, f"{rc.model.model}{tag}_step{step}_{name}_{k}.gif")
-            for name in DOOR_TYPES for k in range(per_type)]
+            for name in world_of(rc).types for k in range(per_type)]
 
 
 def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int,
@@ -196,16 +229,17 @@ def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int
     from fsrnn_jax import video
 
     run = api.load_run(run_dir)
-    env_cfg = config_for_run(run)
+    env_cfg, w = config_for_run(run), world_of(run.config)
     num_steps = num_steps or env_cfg.eval_steps
-    keys, types = closed_loop.episode_keys(seed, per_type, len(DOOR_TYPES))
-    fn = _evaluator(env_cfg, run.policy_spec, num_steps, True)
+    keys, types = closed_loop.episode_keys(seed, per_type, len(w.types))
+    fn = _evaluator(w.name, env_cfg, run.policy_spec, num_steps, True)
     if progress:
         print(f"videos: running {len(types)} recorded episodes of {run_dir} (the recording "
               f"program compiles on its first use)", flush=True)
     t0 = time.perf_counter()
     params = _member_params(run, api.restore(run_dir, step), member)
     out = jax.device_get(fn({"rnn": params, "cae": run.cae_params}, keys, types))
+    frames = pictures(w.name, env_cfg, out)
     if progress:
         print(f"videos: episodes done in {time.perf_counter() - t0:.0f} s; writing GIFs",
               flush=True)
@@ -213,11 +247,11 @@ def write_videos(run_dir: str, step: int, out_dir: str, per_type: int, seed: int
     paths = video_paths(run.config, step, out_dir, per_type, member)
     with tqdm(range(len(types)), desc="GIFs", disable=not progress) as bar:
         for i in bar:
-            name = DOOR_TYPES[int(types[i])]
+            name = w.types[int(types[i])]
             ok = bool(out["final_success"][i] > 0.5)
-            video.write_gif(paths[i], out["frames"][i], out["opening"][i],
-                            f"{run.model_cfg.model} | {name} door | "
-                            f"{'opened' if ok else 'failed'}",
+            video.write_gif(paths[i], frames[i], out["opening"][i],
+                            f"{run.model_cfg.model} | {name} {'door' if w.camera else 'exit'}"
+                            f" | {'opened' if ok else 'failed'}",
                             fps=round(1 / env_cfg.control_dt))
     return paths
 
@@ -284,7 +318,8 @@ def _validate(a) -> tuple[list[str], dict[str, list[int]]]:
                                               a.videos_per_type, a.video_member)
     cli.check_outputs(outputs, [p for r in runs for p in checkpoint.run_files(r)])
     for r in runs:
-        checkpoint.check_cae(r)
+        if checkpoint.read_config(r).cae is not None:  # a world without a camera has none
+            checkpoint.check_cae(r)
         for s in steps[r]:
             try:
                 checkpoint.check_step(r, s)
@@ -309,7 +344,7 @@ def main(argv=None) -> int:
         print(format_table(records))
         n_members = sum(1 for r in records if r["member"] != POOLED)
         print(f"{len(runs)} run(s), {n_members} model checkpoint(s) x "
-              f"{len(DOOR_TYPES) * a.episodes_per_type} episodes in "
+              f"{len(records[0]['success']) - 1} types x {a.episodes_per_type} episodes in "
               f"{time.perf_counter() - t0:.1f} s (compile included)")
         if a.out:
             os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)

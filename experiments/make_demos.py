@@ -1,11 +1,14 @@
-"""Scripted demonstrations of the door world -> DIR/demos.npz, a GIF and a contact sheet.
+"""Scripted demonstrations of a world -> DIR/demos.npz, a GIF and a contact sheet.
 
 examples:
     python -m experiments.make_demos --out data/demos
     python -m experiments.make_demos --out data/demos16 --per-type 2 --image-size 16 --force
+    python -m experiments.make_demos --world junction --out data/junction
 
 Writes DIR/demos.npz + DIR/meta.json (fsrnn_jax.dataset format), DIR/demos.gif (demo 0 of
 each door type side by side) and DIR/contact_sheet.png (rows = door types, columns = time).
+The junction world (--world junction) has no camera: its dataset holds no images (--image-size
+does not apply) and the GIF and contact sheet draw the body from its recorded positions.
 Everything is written to a temporary directory beside DIR first: a new DIR is that directory
 renamed into place, so it is never half written. An existing dataset in DIR is kept unless
 --force replaces it, and then only those four files are replaced, each by one rename (the
@@ -27,28 +30,35 @@ import numpy as np
 from tqdm import tqdm
 
 from envs import expert as expert_lib
-from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
+from envs import worlds
+from envs.door import DoorConfig
 from fsrnn_jax import cli, video
 from fsrnn_jax import dataset as dataset_lib
 
 MIN_IMAGE_SIZE = 8
+DOOR = worlds.WORLDS["door"]
 
 
-def write_gif(path: str, demos: dict[str, np.ndarray], control_dt: float) -> None:
-    """Demo 0 of each door type, side by side, one frame per control step, with the opening
-    bar under each."""
-    first = [int(np.nonzero(demos["door_type"] == i)[0][0]) for i in range(len(DOOR_TYPES))]
-    clips = [(f"{DOOR_TYPES[i]} demo", demos["images"][n], demos["opening"][n])
-             for i, n in enumerate(first)]
+def write_gif(path: str, demos: dict[str, np.ndarray], control_dt: float,
+              frames: np.ndarray | None = None, types: tuple[str, ...] = DOOR.types) -> None:
+    """Demo 0 of each type, side by side, one frame per control step, with the opening bar
+    under each. ``frames`` uint8 ``[N, T, S, S, 3]``: the pictures (default: the images)."""
+    frames = demos["images"] if frames is None else frames
+    first = [int(np.nonzero(demos["door_type"] == i)[0][0]) for i in range(len(types))]
+    clips = [(f"{types[i]} demo", frames[n], demos["opening"][n]) for i, n in enumerate(first)]
     video.write_side_by_side_gif(path, clips, fps=round(1 / control_dt),
-                                 scale=max(1, 192 // demos["images"].shape[3]))
+                                 scale=max(1, 192 // frames.shape[3]))
 
 
-def write_contact_sheet(path: str, demos: dict[str, np.ndarray], columns: int = 8) -> None:
-    """Rows = door types (demo 0 of each), columns = evenly spaced time steps."""
-    rows = [(name, demos["images"][int(np.nonzero(demos["door_type"] == i)[0][0])])
-            for i, name in enumerate(DOOR_TYPES)]
-    video.contact_sheet(path, rows, columns, scale=max(1, 96 // demos["images"].shape[3]))
+def write_contact_sheet(path: str, demos: dict[str, np.ndarray], columns: int = 8,
+                        frames: np.ndarray | None = None,
+                        types: tuple[str, ...] = DOOR.types) -> None:
+    """Rows = types (demo 0 of each), columns = evenly spaced time steps; ``frames`` as for
+    ``write_gif``."""
+    frames = demos["images"] if frames is None else frames
+    rows = [(name, frames[int(np.nonzero(demos["door_type"] == i)[0][0])])
+            for i, name in enumerate(types)]
+    video.contact_sheet(path, rows, columns, scale=max(1, 96 // frames.shape[3]))
 
 
 def check_out(out: str, force: bool) -> None:
@@ -69,11 +79,12 @@ DATASET_FILES = (dataset_lib.FILENAME, dataset_lib.META_FILENAME, "demos.gif",
                  "contact_sheet.png")
 
 
-def write_dataset(out: str, demos: dict[str, np.ndarray], env: DoorEnv) -> str:
-    """Dataset and media of ``demos`` (``DATASET_FILES``) written to a temporary sibling of
-    ``out``, then moved into place: a new ``out`` is the temporary directory renamed; in an
-    existing one each of the four files is replaced by a rename, demos.npz last, and nothing
-    else there is touched. Returns the npz path."""
+def write_dataset(out: str, demos: dict[str, np.ndarray], env,
+                  world: worlds.World = DOOR) -> str:
+    """Dataset and media of ``demos`` (``DATASET_FILES``) of ``env`` in ``world`` written to a
+    temporary sibling of ``out``, then moved into place: a new ``out`` is the temporary
+    directory renamed; in an existing one each of the four files is replaced by a rename,
+    demos.npz last, and nothing else there is touched. Returns the npz path."""
     parent = os.path.dirname(os.path.abspath(out))
     os.makedirs(parent, exist_ok=True)
     name = os.path.basename(os.path.abspath(out))
@@ -84,13 +95,16 @@ def write_dataset(out: str, demos: dict[str, np.ndarray], env: DoorEnv) -> str:
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700 directories
         config = env.config
         dataset_lib.save_dataset(
-            tmp, images=demos["images"], joints=demos["joints"], actions=demos["actions"],
-            door_type=demos["door_type"], reset_keys=demos["reset_keys"],
-            opening=demos["opening"], door_types=DOOR_TYPES, joint_names=env.joint_names,
-            joint_low=env.joint_low, joint_high=env.joint_high, control_dt=config.control_dt,
-            env_config=config.to_dict())
-        write_gif(os.path.join(tmp, "demos.gif"), demos, config.control_dt)
-        write_contact_sheet(os.path.join(tmp, "contact_sheet.png"), demos)
+            tmp, images=demos["images"] if world.camera else None, joints=demos["joints"],
+            actions=demos["actions"], door_type=demos["door_type"],
+            reset_keys=demos["reset_keys"], opening=demos["opening"], door_types=world.types,
+            joint_names=env.joint_names, joint_low=env.joint_low, joint_high=env.joint_high,
+            control_dt=config.control_dt, env_config=config.to_dict())
+        frames = world.pictures(env, demos)
+        write_gif(os.path.join(tmp, "demos.gif"), demos, config.control_dt, frames,
+                  world.types)
+        write_contact_sheet(os.path.join(tmp, "contact_sheet.png"), demos, frames=frames,
+                            types=world.types)
         if os.path.isdir(out):
             # the previews and the human-readable metadata first: until the last rename the
             # dataset itself is the old one, complete
@@ -106,11 +120,14 @@ def write_dataset(out: str, demos: dict[str, np.ndarray], env: DoorEnv) -> str:
 def build_parser():
     p = cli.parser(__doc__, prog="python -m experiments.make_demos")
     p.add_argument("--out", required=True, metavar="DIR", help="output dataset directory")
+    p.add_argument("--world", default="door", choices=sorted(worlds.WORLDS),
+                   help="the world whose expert makes the demonstrations")
     p.add_argument("--per-type", type=int, default=5, help="demonstrations per door type")
     p.add_argument("--seed", type=int, default=0,
                    help="expert seed (door placements, start poses, timing)")
-    p.add_argument("--image-size", type=int, default=DoorConfig.image_size,
-                   help="camera image side in pixels")
+    p.add_argument("--image-size", type=int, default=None,
+                   help=f"camera image side in pixels (the door world's; default "
+                        f"{DoorConfig.image_size})")
     p.add_argument("--force", action="store_true",
                    help="replace a dataset already in --out (its four files; other files in "
                         "--out are kept)")
@@ -124,6 +141,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args) -> int:
     cli.check(args.per_type >= 1, f"--per-type must be >= 1, got {args.per_type}")
+    world = worlds.world(args.world)
+    cli.check(world.camera or args.image_size is None,
+              f"--image-size: the {world.name} world has no camera")
+    if world.name != "door":
+        return _run_world(args, world)
+    args.image_size = DoorConfig.image_size if args.image_size is None else args.image_size
     cli.check(args.image_size >= MIN_IMAGE_SIZE,
               f"--image-size must be >= {MIN_IMAGE_SIZE}, got {args.image_size}")
     check_out(args.out, args.force)
@@ -132,7 +155,7 @@ def _run(args) -> int:
     config = DoorConfig(image_size=args.image_size)
     # a context manager: an error closes the bar first, so its line ends before the error's
     with tqdm(total=4, desc="make_demos", unit="phase") as bar:
-        env = DoorEnv(config)
+        env = DOOR.env(config)
         keys, types = expert_lib.demo_inputs(jax.random.PRNGKey(args.seed), args.per_type)
 
         bar.set_postfix_str("compile")
@@ -167,6 +190,28 @@ def _run(args) -> int:
           f"seed {args.seed}) to {path}; all succeeded (final opening: {openings}; grasp at "
           f"step {grasp_t.min()}-{grasp_t.max()}). Compile {t_compile:.1f} s, rollout "
           f"{t_rollout:.1f} s, total {time.time() - t_start:.1f} s. Preview: {gif}, {sheet}.")
+    return 0
+
+
+def _run_world(args, world: worlds.World) -> int:
+    """make_demos for a world other than the door: its expert's ``make_demos`` (one jit,
+    compile included in its time), the same checks and files."""
+    check_out(args.out, args.force)
+    t_start = time.time()
+    env = world.env()
+    demos = world.make_demos(env, jax.random.PRNGKey(args.seed), args.per_type,
+                             world.expert_config_class())
+    t_demos = time.time() - t_start
+    if not demos["success"].all():
+        failed = np.nonzero(demos["success"] < 1)[0].tolist()
+        raise ValueError(f"expert failed on demos {failed}; nothing written")
+    path = write_dataset(args.out, demos, env, world)
+    n, steps = demos["joints"].shape[:2]
+    print(f"Wrote {n} demonstrations of the {world.name} world ({args.per_type} per type, "
+          f"{steps} steps at {1 / env.config.control_dt:.0f} Hz, no camera, seed {args.seed}) "
+          f"to {path}; all succeeded. Demos {t_demos:.1f} s (compile included), total "
+          f"{time.time() - t_start:.1f} s. Preview: {os.path.join(args.out, 'demos.gif')}, "
+          f"{os.path.join(args.out, 'contact_sheet.png')}.")
     return 0
 
 

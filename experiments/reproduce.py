@@ -1,6 +1,6 @@
 """The paper's experiment as a pooled study, end to end, with a verdict per claim.
 
-    python -m experiments.reproduce [--quick] [--out runs/study] [--work DIR]
+    python -m experiments.reproduce [--world {door,junction}] [--quick] [--out DIR] [--work DIR]
 
 D demonstration sets x S training seeds; every model variant (rnn, noise_rnn, srnn, fsrnn and
 the foresight variants of ``fsrnn_jax.study.VARIANTS``) trained on every (set, seed) pair as
@@ -9,8 +9,16 @@ one also on the demonstrations' own placements; success pooled over sets and see
 two-level bootstrap intervals; diagnostics of the mechanism. Writes OUT/results.json,
 results.csv, RESULTS.md and figures/. Phases resume from the work directory.
 
-Modes: default full (one GPU: 8 sets x 3 seeds, 64 px, 1000 epochs, 50 episodes per door type
-and member); --quick (2-core CPU: 2 x 2, 32 px, 240 epochs, 6 episodes per door type).
+Worlds (``envs.worlds``): ``door`` (default), the MJX door world with its camera, and
+``junction``, the camera-free control world where the premise holds by construction; the same
+pipeline, study, variants and diagnostics run on either (``PRESETS[world, mode]``).
+
+Modes of the door world: default full (one GPU: 8 sets x 3 seeds, 64 px, 1000 epochs, 50
+episodes per door type and member); --quick (2-core CPU: 2 x 2, 32 px, 240 epochs, 6 episodes
+per door type); --tiny (the CI smoke test). Modes of the junction world (``JUNCTION_CHANGES``):
+full (the powered 8 x 3 design on 2 CPU cores, <= 15 minutes); --quick (its CI smoke test,
+2 x 2, <= 2 minutes on 2 cores). OUT and WORK default to runs/study[_MODE] and
+runs/study_work[_MODE] (the junction world's: runs/junction[_MODE], runs/junction_work[_MODE]).
 """
 from __future__ import annotations
 
@@ -21,9 +29,10 @@ import sys
 
 import jax
 
-from envs import expert
-from envs.door import DoorConfig, DoorEnv
-from fsrnn_jax import cae, cli, foresight, models, results, study, study_report, train
+from envs import expert, junction_expert, worlds
+from envs.door import DoorConfig
+from envs.junction import JunctionConfig
+from fsrnn_jax import cae, cli, foresight, models, premise, results, study, study_report, train
 from fsrnn_jax.normalize import JointNormalizer
 
 FULL = study.StudyConfig(door=DoorConfig(image_size=64), expert=expert.ExpertConfig())
@@ -39,7 +48,61 @@ TINY = dataclasses.replace(
     train=train.TrainConfig(epochs=4), ckpt_every=2,
     evaluation=study.EvalConfig(episodes_per_type=2, steps=40, demo_repeats=1,
                                 analysis_per_type=1))
-PRESETS = {"full": FULL, "quick": QUICK, "tiny": TINY}
+
+
+def world_spec(w: worlds.World) -> study.WorldSpec:
+    """What the library needs to know of a world (``study.WorldSpec``)."""
+    return study.WorldSpec(w.types, dict(w.groups), w.motion_group)
+
+
+JUNCTION_SPEC = world_spec(worlds.WORLDS["junction"])
+# The junction world's study: the door study (FULL) with exactly these changes, fixed before
+# any of its runs from what the world is (no camera, 4 observed dims, 32-step demos, 80-step
+# episodes) and from what fits the 2-core CPU budget (<= 15 minutes for all 24 members and
+# every variant: training n=8, T=5 foresight variants costs ~0.45 s an epoch for 24 members of
+# 32 units there), never from an outcome. Model: 32 units for 4 inputs (the door's 64 read 17).
+# Training: 200 full-batch Adam steps at lr 3e-3; at the door's 1e-3, 300 steps leave the
+# srnn's predicted variance on the demos spread over the 9 steps around the departure (one-step
+# position error 0.18 after it), at 3e-3 200 steps put its peak on the departure (0.09).
+# Evaluation: the env's 80-step horizon; 20 episodes per type and member (the start position is
+# the only placement noise), the 5 demo starts x 4 model keys (the same batch, so one compiled
+# program serves both distributions).
+JUNCTION_CHANGES = (
+    ("world", "junction"),
+    ("door", JunctionConfig()),
+    ("expert", junction_expert.ExpertConfig()),
+    ("cae", None), ("cae_train", None),
+    ("model.hidden", 32),
+    ("train.epochs", 200),
+    ("train.lr", 3e-3),
+    ("ckpt_every", 50),
+    ("variants", study.world_variants(JUNCTION_SPEC)),
+    ("evaluation.steps", JunctionConfig().eval_steps),
+    ("evaluation.episodes_per_type", 20),
+    ("evaluation.demo_repeats", 4),
+    ("evaluation.analysis_per_type", 5),
+)
+JUNCTION_FULL = premise.apply(FULL, premise.Condition(
+    "junction", JUNCTION_CHANGES, "the junction world (no camera)"))
+# its CI smoke test (<= 2 minutes on 2 cores): 2 sets x 2 seeds, a small model and a short
+# training; a test of the pipeline, not of the premise
+JUNCTION_QUICK = dataclasses.replace(
+    JUNCTION_FULL, mode="quick", demo_sets=2, seeds=(0, 1),
+    model=dataclasses.replace(JUNCTION_FULL.model, hidden=16,
+                              foresight=foresight.ForesightConfig(n=4, horizon=3)),
+    train=dataclasses.replace(JUNCTION_FULL.train, epochs=40), ckpt_every=20,
+    evaluation=study.EvalConfig(episodes_per_type=4, steps=40, demo_repeats=1,
+                                analysis_per_type=2))
+PRESETS = {("door", "full"): FULL, ("door", "quick"): QUICK, ("door", "tiny"): TINY,
+           ("junction", "full"): JUNCTION_FULL, ("junction", "quick"): JUNCTION_QUICK}
+
+
+def preset(world: str, mode: str) -> study.StudyConfig:
+    """``PRESETS[world, mode]``; ValueError naming those there are otherwise."""
+    if (world, mode) not in PRESETS:
+        have = ", ".join(f"{w} {m}" for w, m in PRESETS)
+        raise ValueError(f"no {mode} preset for the {world} world; there are: {have}")
+    return PRESETS[world, mode]
 
 
 # what changed since the previous version of the full study (RESULTS.md's first sentence)
@@ -56,15 +119,17 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
         progress: bool = True, previous: dict | None = None) -> dict:
     """The study's stages in order; returns the results dict written to ``out``.
     ``previous``: the results dict of the previous version, compared in RESULTS.md."""
+    w = worlds.world(cfg.world)
+    spec = world_spec(w)  # what the library needs to know of the world
     trained_variants = [v for v in cfg.variants if v.params_of is None]
     work = study.Work(work_dir, cfg, ["demos", "cae"] + [f"train:{v.label}" for v in
                                                          trained_variants]
                       + ["eval", "analysis", "write"], progress)
     # the phase bar closed on every exit: an error's line starts on a line of its own
     try:
-        env = DoorEnv(cfg.door)
+        env = w.env(cfg.door)
         with work.phase("demos"):
-            demos = [work.cached_arrays(f"demos/set{d}", lambda d=d: expert.make_demos(
+            demos = [work.cached_arrays(f"demos/set{d}", lambda d=d: w.make_demos(
                 env, study.demo_key(cfg, d), cfg.per_type, cfg.expert))
                 for d in range(cfg.demo_sets)]
             study.check_demos(demos)
@@ -76,14 +141,20 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
             with work.phase(f"train:{v.label}"):
                 trained[v.label], fit[v.label] = study.train(work, v, feats, demos, fit)
         with work.phase("eval"):
-            rows, records = study.evaluate(work, env, feats, trained, demos, fit)
+            rows, records = study.evaluate(work, env, feats, trained, demos, fit, spec)
         with work.phase("analysis"):
-            report = study_report.analyse(work, env, demos, feats, trained, fit, records, out)
+            report = study_report.analyse(work, env, demos, feats, trained, fit, records, out,
+                                          spec)
+            if w.demo_figure is not None:  # the world's own picture of its demonstrations
+                path = w.demo_figure(env, demos[0], os.path.join(out, "figures", "demos.png"),
+                                     cfg.expert)
+                report["figures"]["The demonstrations (set 0)"] = os.path.relpath(path, out)
         with work.phase("write"):
-            res = study_report.results_dict(cfg, rows, report, work.wall, command, work.compile)
+            res = study_report.results_dict(cfg, rows, report, work.wall, command, work.compile,
+                                            spec)
             if previous is not None:
                 res["previous"] = results.previous_summary(previous, CHANGES)
-            res = results.finalize(res)
+            res = study_report.finalize(res)
             res["figures"].update(study_report.success_figures(res, out))
             results.write_outputs(out, res)
     finally:
@@ -93,13 +164,18 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
 
 def main(argv=None) -> int:
     p = cli.parser(__doc__, prog="python -m experiments.reproduce")
+    p.add_argument("--world", default="door", choices=sorted(worlds.WORLDS),
+                   help="the world the study runs in")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--quick", action="store_true", help="the 2-core CPU config (< 20 min)")
+    mode.add_argument("--quick", action="store_true", help="the 2-core CPU config (door: < 20 "
+                      "min; junction: its CI smoke test, < 2 min)")
     mode.add_argument("--tiny", action="store_true", help="smallest config (a smoke test)")
-    p.add_argument("--out", default=None, help="results directory (default runs/study[_MODE])")
+    p.add_argument("--out", default=None, help="results directory (default runs/study[_MODE]; "
+                   "junction: runs/junction[_MODE])")
     p.add_argument("--work", default=None, help="work directory: demos, models (orbax run "
                    "directories, readable by experiments.evaluate), evaluation records "
-                   "(default runs/study_work[_MODE]); a rerun resumes from it")
+                   "(default runs/study_work[_MODE]; junction: runs/junction_work[_MODE]); a "
+                   "rerun resumes from it")
     p.add_argument("--cache", default=".jax_cache", help="persistent compilation cache "
                    "directory ('' disables)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -110,13 +186,18 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     name = "quick" if a.quick else "tiny" if a.tiny else "full"
     suffix = "" if name == "full" else f"_{name}"
-    out = a.out or f"runs/study{suffix}"
+    stem = "study" if a.world == "door" else a.world
+    out = a.out or f"runs/{stem}{suffix}"
 
     def body():
         if a.rewrite:
             res = study_report.rewrite(out)
         else:
-            work = a.work or f"runs/study_work{suffix}"
+            try:
+                cfg = preset(a.world, name)
+            except ValueError as e:
+                raise cli.UsageError(str(e)) from None
+            work = a.work or f"runs/{stem}_work{suffix}"
             # the results may not land in the work directory the study reads back (nor it
             # inside their figures)
             cli.check_outputs({"--out": [os.path.join(out, f) for f in (
@@ -131,7 +212,7 @@ def main(argv=None) -> int:
             if a.previous:
                 with open(a.previous) as f:
                     previous = json.load(f)
-            res = run(PRESETS[name], out, work, cmd, not a.no_progress, previous)
+            res = run(cfg, out, work, cmd, not a.no_progress, previous)
         for k, v in res["verdicts"].items():
             print(f"{k}: {v['verdict']}")
         print(f"wrote {out}/RESULTS.md")
