@@ -1,0 +1,274 @@
+"""The junction study's premise taken apart: the predicted variance and the noise scale f at the
+junction, on the demonstrations and on the same demonstrations stalled at the junction, and f by
+kind of step in closed loop.
+
+    python -m experiments.junction_probe [--quick] [--work runs/junction_work]
+                                         [--out results/junction]
+
+Reads a finished junction study's work directory (``experiments.reproduce --world junction``:
+its demos, final models and evaluation records) and writes OUT/PROBE.md, OUT/probe.json and
+OUT/figures/premise_probe.png. Per stochastic trained variant (every member, open loop):
+
+- the foresight statistic's predicted variance of each observation step on the demos, and on
+  the demos *stalled*: from the departure step on, the branch observation (at the junction, at
+  rest) repeated, which is what a body stopped by a closed exit observes;
+- the noise scale f each step's variance gives under the member's own noise map
+  (``foresight.noise_scale``);
+- in closed loop (random placements, the study's records): the f used after stalled, moving and
+  holding steps (``analysis.events.step_classes``, aligned as ``diagnostics.trigger``; for the
+  srnn, which has no foresight, the f its variance would give), the moving ones split into the
+  3 steps from the motion onset (inside the branch window) and the later ones, and the
+  approach steps (after the start-up transient, before the grasp).
+
+Nothing here enters the study's verdicts: the pre-registered rules are read by
+``fsrnn_jax.premise`` from results.json; this says why they come out as they do.
+
+Exit status: 0 done, 2 bad arguments, 1 a work directory without a finished study.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from envs import junction_expert, worlds
+from experiments import reproduce
+from fsrnn_jax import checkpoint, cli, diagnostics, multiseed, results, study, train
+from fsrnn_jax import foresight as foresight_lib
+from fsrnn_jax.analysis import events
+from fsrnn_jax.normalize import JointNormalizer
+
+PROBED = ("srnn", "fsrnn", "fsrnn n=1")
+EARLY_MOVING = 3  # moving steps up to onset + 3 lie in the branch window (diagnostics.windows)
+
+
+def stalled(x, departure: int):
+    """``x [N, T, D]`` with every step after ``departure`` replaced by step ``departure`` (the
+    branch observation): the demos as a body stopped at the junction observes them."""
+    out = np.array(x)
+    out[:, departure + 1:] = out[:, departure:departure + 1]
+    return out
+
+
+def open_loop(params, mcfg, x) -> tuple[np.ndarray, np.ndarray]:
+    """(statistic variance of observation step s, f that variance gives) ``[N, T]`` each; step
+    0 has no prediction (NaN)."""
+    _, var, _ = train.predict(params, mcfg, x, "open")
+    fc = mcfg.foresight
+    stat = np.asarray(foresight_lib.variance_statistic(var, fc))
+    f = np.asarray(foresight_lib.noise_scale(var, fc, params.get("fmap")))
+    pad = np.full((x.shape[0], 1), np.nan)
+    return (np.concatenate([pad, stat[:, :-1]], 1), np.concatenate([pad, f[:, :-1]], 1))
+
+
+def closed_loop_classes(rec, f) -> dict:
+    """Mean f after each kind of step (closed loop record; ``f [G, B, T]`` the noise scale of
+    each step; ``diagnostics.trigger``'s alignment: the state after step t causes f[t + 1])
+    and the step counts."""
+    g, o, s = (np.asarray(rec[k]) for k in ("grasped", "opening", "success"))
+    f = np.asarray(f, float)
+    T = g.shape[-1]
+    t = np.arange(T)
+    f_next = np.concatenate([f[..., 1:], np.full(f.shape[:-1] + (1,), np.nan)], -1)
+    keep = (t >= 1) & (t <= T - 2)
+    cls = {k: m & keep for k, m in events.step_classes(g, o, s).items()}
+    onset = events.onset_steps(o)[..., None]
+    grasp = events.grasp_steps(g)[..., None]
+    masks = {"stalled": cls["stalled"], "moving": cls["moving"],
+             "moving, onset..onset+3": cls["moving"] & (t <= onset + EARLY_MOVING),
+             "moving, later": cls["moving"] & (t > onset + EARLY_MOVING),
+             "holding": cls["holding"],
+             "approach": keep & (t >= 1 + diagnostics.TRANSIENT) & (grasp >= 0)
+             & (t <= grasp - 3)}
+    return {k: {"f": float(np.nanmean(f_next[m])) if m.any() else None, "steps": int(m.sum())}
+            for k, m in masks.items()}
+
+
+def _demo_mean(a) -> np.ndarray:
+    """Mean over demos of ``a [N, T]`` per observation step ``[T]`` (NaN at step 0, which has
+    no prediction)."""
+    return np.concatenate([[np.nan], np.asarray(a)[:, 1:].mean(0)])
+
+
+def probe(cfg: study.StudyConfig, work_dir: str) -> dict:
+    """The probe's numbers (module docstring) for every variant of ``PROBED`` in the study."""
+    if not os.path.exists(os.path.join(work_dir, "study.json")):
+        raise ValueError(f"{work_dir} holds no junction study (no study.json)")
+    work = study.Work(work_dir, cfg, [], progress=False)  # refuses another study's directory
+    work.close()
+    world = worlds.world(cfg.world)
+    env = world.env(cfg.door)
+    norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
+    td = junction_expert.departure_step(cfg.expert)
+    demos = []
+    for d in range(cfg.demo_sets):
+        path = work.path("demos", f"set{d}.npz")
+        if not os.path.exists(path):
+            raise ValueError(f"{work_dir} holds no finished junction study ({path} missing)")
+        demos.append(work.cached_arrays(f"demos/set{d}", dict))
+    set_index, _ = study.members(cfg)
+    # the approach window of diagnostics.windows: after the transient, up to 3 before the grasp
+    # (the arrival, approach_steps - 1: junction_expert.departure_step)
+    out = {"departure_step": td, "approach": (1 + diagnostics.TRANSIENT,
+                                              cfg.expert.approach_steps - 4), "variants": {}}
+    for v in cfg.variants:
+        if v.label not in PROBED:
+            continue
+        run = [work.path("models", f"set{d}", study.slug(v.label)) for d in range(cfg.demo_sets)]
+        final = checkpoint.list_steps(run[0])[-1]
+        mcfg = checkpoint.read_config(run[0]).model
+        S = len(cfg.seeds)
+        curves = {k: [] for k in ("var_demo", "var_stalled", "f_demo", "f_stalled")}
+        rec_path = work.path("eval", f"{study.slug(v.label)}_random_e{final}.npz")
+        with np.load(rec_path) as z:
+            rec = {k: z[k] for k in z.files}
+        # f in closed loop: the foresight's own for fsrnn; for srnn the f its variance would
+        # give under its own map (o_t^var = var[t - 1]; the first step's is left out)
+        f_closed = np.full(rec["grasped"].shape, np.nan)
+        for d in range(cfg.demo_sets):
+            params = checkpoint.restore(run[d], final)
+            x = np.asarray(norm.normalize(jnp.asarray(demos[d]["joints"])))
+            for i in range(S):
+                p = multiseed.unstack(params, i)
+                g = d * S + i
+                if mcfg.model == "fsrnn":
+                    f_closed[g] = foresight_lib.scale_of_std(rec["noise_std"][g], mcfg.foresight)
+                else:
+                    f_closed[g, :, 1:] = foresight_lib.noise_scale(
+                        jnp.asarray(rec["var"][g, :, :-1]), mcfg.foresight, p.get("fmap"))
+                for kind, xx in (("demo", x), ("stalled", stalled(x, td))):
+                    var, f = open_loop(p, mcfg, xx)
+                    curves[f"var_{kind}"].append(_demo_mean(var))
+                    curves[f"f_{kind}"].append(_demo_mean(f))
+        out["variants"][v.label] = {
+            **{k: np.stack(c) for k, c in curves.items()},            # [G, T] each
+            "closed_loop": closed_loop_classes(rec, f_closed), "epoch": final}
+    out["set_index"] = set_index
+    return out
+
+
+def _steps(a, lo, hi):
+    return float(np.nanmean(a[:, lo:hi + 1]))
+
+
+def summary(p: dict) -> dict:
+    """JSON-friendly numbers: per variant, the mean over members of the variance and f at the
+    branch observation's successors on demos vs stalled demos, and the closed-loop classes."""
+    td, (a0, a1) = p["departure_step"], p["approach"]
+    out = {"departure_step": td, "approach": [a0, a1], "variants": {}}
+    for label, v in p["variants"].items():
+        lo, hi = td + 2, td + 4  # the three observations after the first exit step
+        out["variants"][label] = {
+            "var_demo_after_departure": _steps(v["var_demo"], lo, hi),
+            "var_stalled_after_departure": _steps(v["var_stalled"], lo, hi),
+            "var_demo_departure": _steps(v["var_demo"], td + 1, td + 1),
+            "var_demo_approach": _steps(v["var_demo"], a0, a1),
+            "f_demo_after_departure": _steps(v["f_demo"], lo, hi),
+            "f_stalled_after_departure": _steps(v["f_stalled"], lo, hi),
+            "f_demo_departure": _steps(v["f_demo"], td + 1, td + 1),
+            "closed_loop": v["closed_loop"], "epoch": v["epoch"]}
+    return results.jsonable(out)
+
+
+def figure(p: dict, path: str) -> str:
+    """Variance (top, log) and f (bottom) of each observation step, demos vs stalled demos,
+    mean over members with the 5th-95th percentile band, one column per variant."""
+    labels = list(p["variants"])
+    fig = Figure(figsize=(4.2 * len(labels), 6.4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, len(labels), squeeze=False)
+    td = p["departure_step"]
+    for j, label in enumerate(labels):
+        v = p["variants"][label]
+        for i, q in enumerate(("var", "f")):
+            ax = axes[i, j]
+            for kind, color in (("demo", "tab:blue"), ("stalled", "tab:red")):
+                a = v[f"{q}_{kind}"][:, 1:]                  # step 0 has no prediction
+                s = np.arange(1, a.shape[1] + 1)
+                ax.plot(s, a.mean(0), color=color,
+                        label="demos" if kind == "demo" else "demos stalled at the junction")
+                ax.fill_between(s, np.percentile(a, 5, 0), np.percentile(a, 95, 0),
+                                color=color, alpha=0.2)
+            ax.axvline(td + 1, color="0.5", lw=1, ls="--")
+            ax.set_yscale("log" if q == "var" else "linear")
+            ax.set(xlabel="observation step",
+                   ylabel="statistic's predicted variance" if q == "var" else "noise scale f",
+                   title=f"{label}" if i == 0 else None)
+            if i == 0 and j == 0:
+                ax.legend(fontsize=7)
+    fig.suptitle(f"the junction (dashed: the first observation after the departure, step "
+                 f"{td + 1}); mean over members, 5th-95th percentile band", fontsize=9)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def report(s: dict, fig_rel: str, command: str) -> str:
+    """PROBE.md's text."""
+    td = s["departure_step"]
+    L = ["# The junction study's premise, taken apart", "",
+         "<!-- generated by experiments/junction_probe.py; do not edit by hand -->", "",
+         f"Command: `{command}`", "",
+         f"Open loop on the demos and on the demos stalled at the junction (from the departure "
+         f"step {td} on, the branch observation repeated); observation step {td + 1} is the "
+         f"one the demos' ambiguity is about, steps {td + 2}..{td + 4} the three after it "
+         f"(on the exit in the demos, still at the junction when stalled). Means over every "
+         f"member; f under each member's own noise map.", "",
+         results.md_table(
+             ["variant", f"var approach ({s['approach'][0]}..{s['approach'][1]})",
+              f"var step {td + 1}",
+              f"var {td + 2}..{td + 4}: demos", "stalled", f"f step {td + 1}",
+              f"f {td + 2}..{td + 4}: demos", "stalled"],
+             [[lab, f"{v['var_demo_approach']:.4f}", f"{v['var_demo_departure']:.4f}",
+               f"{v['var_demo_after_departure']:.4f}", f"{v['var_stalled_after_departure']:.4f}",
+               f"{v['f_demo_departure']:.3f}", f"{v['f_demo_after_departure']:.3f}",
+               f"{v['f_stalled_after_departure']:.3f}"] for lab, v in s["variants"].items()]),
+         "", "Closed loop (random placements, final epoch): mean f used after each kind of "
+         "step (steps); the moving steps up to 3 after the motion onset lie in the branch "
+         "window.", ""]
+    kinds = list(next(iter(s["variants"].values()))["closed_loop"])
+    L += [results.md_table(["variant", *kinds], [
+        [lab] + [f"{diagnostics.fmt(c['f'], '.3f')} ({c['steps']})"
+                 for c in v["closed_loop"].values()] for lab, v in s["variants"].items()]),
+        "", f"![variance and f at the junction]({fig_rel})", ""]
+    return "\n".join(L)
+
+
+def main(argv=None) -> int:
+    p = cli.parser(__doc__, prog="python -m experiments.junction_probe")
+    p.add_argument("--quick", action="store_true", help="the junction study's --quick preset")
+    p.add_argument("--work", default=None, help="the study's work directory (default "
+                   "runs/junction_work[_quick])")
+    p.add_argument("--out", default=None, help="where PROBE.md goes (default "
+                   "results/junction[_quick])")
+    a = p.parse_args(argv)
+    suffix = "_quick" if a.quick else ""
+    work = a.work or f"runs/junction_work{suffix}"
+    out = a.out or f"results/junction{suffix}"
+
+    def body():
+        cfg = reproduce.preset("junction", "quick" if a.quick else "full")
+        fig = os.path.join(out, "figures", "premise_probe.png")
+        cli.check_outputs({"--out": [os.path.join(out, "PROBE.md"),
+                                     os.path.join(out, "probe.json"), fig]}, [work])
+        pr = probe(cfg, work)
+        s = summary(pr)
+        figure(pr, fig)
+        results.write_json(os.path.join(out, "probe.json"), s)
+        text = report(s, os.path.relpath(fig, out),
+                      cli.command_line("experiments.junction_probe", argv))
+        with open(os.path.join(out, "PROBE.md.tmp"), "w") as f:
+            f.write(text)
+        os.replace(os.path.join(out, "PROBE.md.tmp"), os.path.join(out, "PROBE.md"))
+        print(f"wrote {os.path.join(out, 'PROBE.md')}")
+
+    return cli.run(body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
