@@ -18,7 +18,10 @@ OUT/figures/premise_probe.png. Per stochastic trained variant (every member, ope
   holding steps (``analysis.events.step_classes``, aligned as ``diagnostics.trigger``; for the
   srnn, which has no foresight, the f its variance would give), the moving ones split into the
   3 steps from the motion onset (inside the branch window) and the later ones, and the
-  approach steps (after the start-up transient, before the grasp).
+  approach steps (after the start-up transient, before the grasp); and how the models move
+  there (progress along the open exit per moving step, stalled steps pushing into a closed
+  exit); and, for the foresight's models, that the noise std used at step t is the noise map
+  of the variance predicted for step t (``noise_std_error``: the largest difference).
 
 Nothing here enters the study's verdicts: the pre-registered rules are read by
 ``fsrnn_jax.premise`` from results.json; this says why they come out as they do.
@@ -36,6 +39,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from envs import junction_expert, worlds
+from envs.junction import EXIT_DIRECTIONS
 from experiments import reproduce
 from fsrnn_jax import checkpoint, cli, diagnostics, multiseed, results, study, train
 from fsrnn_jax import foresight as foresight_lib
@@ -88,6 +92,24 @@ def closed_loop_classes(rec, f) -> dict:
             for k, m in masks.items()}
 
 
+def closed_loop_motion(rec, norm: JointNormalizer) -> dict:
+    """How the models move in closed loop: the median progress along the open exit per moving
+    step (the demos': ``max_step / arm_length`` = 0.4), and the share of stalled steps whose
+    position target lies >= 5 cm into an exit other than the open one (a push against a
+    closed exit; the rest aim at the junction or the approach)."""
+    g, o, s = (np.asarray(rec[k]) for k in ("grasped", "opening", "success"))
+    cls = events.step_classes(g, o, s)
+    inc = events.opening_increment(o)
+    target = np.asarray(norm.denormalize(jnp.asarray(rec["mean"][..., :norm.dim])))[..., :2]
+    along = target @ EXIT_DIRECTIONS.T                                 # [G, B, T, 3]
+    k = np.argmax(along, -1)
+    open_type = np.broadcast_to(np.asarray(rec["door_type"])[..., None], k.shape)
+    closed = (k != open_type) & (np.take_along_axis(along, k[..., None], -1)[..., 0] >= 0.05)
+    st = cls["stalled"]
+    return {"moving_progress_median": float(np.median(inc[cls["moving"]])),
+            "stalled_into_closed_exit": float(closed[st].mean()) if st.any() else None}
+
+
 def _demo_mean(a) -> np.ndarray:
     """Mean over demos of ``a [N, T]`` per observation step ``[T]`` (NaN at step 0, which has
     no prediction)."""
@@ -129,6 +151,7 @@ def probe(cfg: study.StudyConfig, work_dir: str) -> dict:
         # f in closed loop: the foresight's own for fsrnn; for srnn the f its variance would
         # give under its own map (o_t^var = var[t - 1]; the first step's is left out)
         f_closed = np.full(rec["grasped"].shape, np.nan)
+        f_error = 0.0  # the foresight's noise std at step t against the map of var[t - 1]
         for d in range(cfg.demo_sets):
             params = checkpoint.restore(run[d], final)
             x = np.asarray(norm.normalize(jnp.asarray(demos[d]["joints"])))
@@ -137,6 +160,9 @@ def probe(cfg: study.StudyConfig, work_dir: str) -> dict:
                 g = d * S + i
                 if mcfg.model == "fsrnn":
                     f_closed[g] = foresight_lib.scale_of_std(rec["noise_std"][g], mcfg.foresight)
+                    std = foresight_lib.noise_std(jnp.asarray(rec["var"][g, :, :-1]),
+                                                  mcfg.foresight, p.get("fmap"))
+                    f_error = max(f_error, float(np.abs(std - rec["noise_std"][g, :, 1:]).max()))
                 else:
                     f_closed[g, :, 1:] = foresight_lib.noise_scale(
                         jnp.asarray(rec["var"][g, :, :-1]), mcfg.foresight, p.get("fmap"))
@@ -146,7 +172,9 @@ def probe(cfg: study.StudyConfig, work_dir: str) -> dict:
                     curves[f"f_{kind}"].append(_demo_mean(f))
         out["variants"][v.label] = {
             **{k: np.stack(c) for k, c in curves.items()},            # [G, T] each
-            "closed_loop": closed_loop_classes(rec, f_closed), "epoch": final}
+            "closed_loop": closed_loop_classes(rec, f_closed),
+            "motion": closed_loop_motion(rec, norm), "epoch": final,
+            "noise_std_error": f_error if mcfg.model == "fsrnn" else None}
     out["set_index"] = set_index
     return out
 
@@ -170,7 +198,8 @@ def summary(p: dict) -> dict:
             "f_demo_after_departure": _steps(v["f_demo"], lo, hi),
             "f_stalled_after_departure": _steps(v["f_stalled"], lo, hi),
             "f_demo_departure": _steps(v["f_demo"], td + 1, td + 1),
-            "closed_loop": v["closed_loop"], "epoch": v["epoch"]}
+            "closed_loop": v["closed_loop"], "motion": v["motion"], "epoch": v["epoch"],
+            "noise_std_error": v["noise_std_error"]}
     return results.jsonable(out)
 
 
@@ -235,6 +264,18 @@ def report(s: dict, fig_rel: str, command: str) -> str:
     L += [results.md_table(["variant", *kinds], [
         [lab] + [f"{diagnostics.fmt(c['f'], '.3f')} ({c['steps']})"
                  for c in v["closed_loop"].values()] for lab, v in s["variants"].items()]),
+        "", "How they move in closed loop: median progress along the open exit per moving "
+        "step (the demos': 0.4 of the exit), and the share of stalled steps whose position "
+        "target lies >= 5 cm into a closed exit; and a check of the method's code: the largest "
+        "difference over all members and steps between the noise std the foresight used at "
+        "step t and the noise map of the variance predicted for step t (n/a: no foresight).",
+        "",
+        results.md_table(["variant", "progress per moving step", "stalled: pushing into a "
+                          "closed exit", "noise std vs map(var[t-1]): largest difference"],
+                         [[lab, f"{v['motion']['moving_progress_median']:.2f}",
+                           diagnostics.fmt(v["motion"]["stalled_into_closed_exit"], ".0%"),
+                           diagnostics.fmt(v["noise_std_error"], ".1e")]
+                          for lab, v in s["variants"].items()]),
         "", f"![variance and f at the junction]({fig_rel})", ""]
     return "\n".join(L)
 

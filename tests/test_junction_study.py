@@ -283,6 +283,9 @@ def test_probe_and_the_side_by_side_table_read_the_study(quick, tmp_path):
     cl = s["variants"]["fsrnn"]["closed_loop"]
     assert cl["moving"]["steps"] == (cl["moving, onset..onset+3"]["steps"]
                                      + cl["moving, later"]["steps"])
+    mo = s["variants"]["fsrnn"]["motion"]
+    assert 0 <= mo["moving_progress_median"] <= 1
+    assert mo["stalled_into_closed_exit"] is None or 0 <= mo["stalled_into_closed_exit"] <= 1
     assert (probe_out / "figures" / "premise_probe.png").exists()
     assert "stalled at the junction" in (probe_out / "PROBE.md").read_text()
     readme = tmp_path / "README.md"
