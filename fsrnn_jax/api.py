@@ -5,7 +5,7 @@ Evaluator recipe (all pure functions, jit/vmap friendly)::
     run = load_run(RUN)                       # configs, normaliser, frozen CAE params
     params = restore(RUN, step)               # RNN params of one checkpoint (list_steps(RUN))
     params = member(params, i)                # member i, if run.seeds (stacked [S, ...] params)
-    carry = models.init_carry(run.model_cfg, (n_envs,), params)  # o_0^var: the prior
+    carry = models.init_carry(run.model_cfg, (n_envs,))
     x = make_input(run, image_uint8, joints)  # [n_envs, D] = (normalised joints, features)
     carry, mean, var, aux = models.model_step(params, run.model_cfg, carry, x, key)
     target = joint_targets(run, mean)         # [n_envs, J] robot units -> position targets

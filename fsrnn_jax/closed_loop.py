@@ -125,17 +125,10 @@ def split_episode_key(key):
     return k_env, k_model
 
 
-def episode_start(env, spec: PolicySpec, key, door_type, rnn_params=None,
-                  initial_var: Callable | None = None):
-    """(reset env State, initial model carry, model key) of an episode key. The carry's
-    ``var`` is ``models.initial_var`` of ``rnn_params`` (the model's prior; ``const_var``
-    without params), or ``initial_var(rnn_params)`` if given (e.g. a switch over several
-    models' configs)."""
+def episode_start(env, spec: PolicySpec, key, door_type):
+    """(reset env State, initial model carry, model key) of an episode key."""
     k_env, k_model = split_episode_key(key)
-    carry = models.init_carry(spec.model, (), None if initial_var else rnn_params)
-    if initial_var is not None:
-        carry["var"] = initial_var(rnn_params)
-    return env.reset(k_env, door_type), carry, k_model
+    return env.reset(k_env, door_type), models.init_carry(spec.model), k_model
 
 
 def control_step(env, spec: PolicySpec, params, state, carry, key,
@@ -292,8 +285,7 @@ def make_evaluator(env, spec: PolicySpec, num_steps: int, record_frames: bool = 
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
 
     def batch(params, keys, door_types):
-        start = jax.vmap(lambda k, d: episode_start(env, spec, k, d, params["rnn"]))(
-            keys, door_types)
+        start = jax.vmap(lambda k, d: episode_start(env, spec, k, d))(keys, door_types)
         step = jax.vmap(lambda s, c, km, t: episode_step(
             env, spec, params, s, c, km, t, record_frames, record_state, model_step),
             in_axes=(0, 0, 0, None))
@@ -307,7 +299,7 @@ class Stepper:
     between steps (notebooks, a robot-style control loop over the simulator)::
 
         stepper = make_stepper(env, spec)
-        x = stepper.reset(key, door_type, params)  # the packed episode: 1-D buffers
+        x = stepper.reset(key, door_type)      # the packed episode: a tuple of 1-D buffers
         for _ in range(T):
             x, rec = stepper.step(params, x)   # rec: control_step's record of this step
         state, carry = stepper.unpack(x)       # env State and model carry after the last step
@@ -325,9 +317,8 @@ class Stepper:
     def __init__(self, env, spec: PolicySpec, model_step: Callable | None = None):
         self.env, self.spec = env, spec
 
-        def init(key, door_type, params=None):
-            rnn = None if params is None else params["rnn"]
-            return (*episode_start(env, spec, key, door_type, rnn), jnp.zeros((), jnp.int32))
+        def init(key, door_type):
+            return (*episode_start(env, spec, key, door_type), jnp.zeros((), jnp.int32))
 
         def advance(params, x):
             state, carry, k_model, t = x
@@ -338,7 +329,7 @@ class Stepper:
         self.layout = packing.pack_spec(jax.eval_shape(
             init, jax.ShapeDtypeStruct((2,), jnp.uint32), jax.ShapeDtypeStruct((), jnp.int32)))
         lay = self.layout
-        self._reset = jax.jit(lambda key, d, p: packing.pack(init(key, d, p), lay))
+        self._reset = jax.jit(lambda key, d: packing.pack(init(key, d), lay))
 
         def step(params, bufs):
             x, rec = advance(params, packing.unpack(bufs, lay))
@@ -347,15 +338,13 @@ class Stepper:
         self._step = jax.jit(step)
         self._step_state = jax.jit(lambda params, bufs: step(params, bufs)[0])  # rec: dead code
 
-    def reset(self, key, door_type, params=None) -> tuple[jax.Array, ...]:
-        """A new episode: ``key`` uint32 [2] (as ``episode_keys`` gives), door_type int [];
-        ``params`` (as ``step`` takes them) give the model's prior variance for the first
-        step, as the fused program does (without them: ``const_var``)."""
+    def reset(self, key, door_type) -> tuple[jax.Array, ...]:
+        """A new episode: ``key`` uint32 [2] (as ``episode_keys`` gives), door_type int []."""
         key = jnp.asarray(key)
         if key.shape != (2,) or key.dtype != jnp.uint32:
             raise ValueError(f"reset: key must be a uint32 [2] PRNGKey, got {key.dtype} "
                              f"{key.shape}")
-        return self._reset(key, jnp.asarray(door_type, jnp.int32), params)
+        return self._reset(key, jnp.asarray(door_type, jnp.int32))
 
     def step(self, params, x) -> tuple[tuple[jax.Array, ...], dict[str, jax.Array]]:
         """One control step: (packed episode, ``control_step``'s record of the step)."""

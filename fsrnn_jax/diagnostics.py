@@ -19,15 +19,16 @@ Index alignment: ``var[t]`` is predicted at step t for observation step ``t + 1`
   (after the transient). ``window_means(values [N, T], grasp, onset)`` is the same split of
   any per-observation-step quantity (e.g. the noise scale ``f``, which at step t reads
   ``o_t^var``).
-- ``trigger(record)``: closed loop, world state after step t (t in 1 .. T-2) classed
-  stalled / moving / holding by ``fsrnn_jax.analysis.events.step_classes``; at that state the
-  model's variance for it is ``var[t]`` and the noise scale it causes is ``f[t + 1]`` (f reads
-  the variance predicted for its own step). Pooled means over all members, episodes and steps
-  of each class, stalled / moving ratios, and ``stall_rise``: the share of episodes with a
-  stall whose ``f`` rises >= ``RISE`` x within ``RISE_WINDOW`` steps of its onset ``s``
-  (``max f[s+1 .. s+RISE_WINDOW] >= RISE * f[s]``: the f caused by the first stalled states
-  against the one caused by the last state before the stall; episodes with no noise scale
-  there, as for a model without foresight, are not counted).
+- ``trigger(record)``: closed loop, world state after step t (t in 1 .. T-3) classed
+  stalled / moving / holding by ``fsrnn_jax.analysis.events.step_classes``. The model reads
+  that state at step t + 1 (its observation ``x_{t+1}``), so its response is the variance it
+  predicts there, ``var[t + 1]``, and the noise scale that variance causes, ``f[t + 2]`` (f
+  reads the variance predicted for its own step). Pooled means over all members, episodes and
+  steps of each class, stalled / moving ratios, and ``stall_rise``: the share of episodes
+  with a stall whose ``f`` rises >= ``RISE`` x within ``RISE_WINDOW`` steps of its onset ``s``
+  (``max f[s+2 .. s+1+RISE_WINDOW] >= RISE * f[s+1]``: the f that read the first stalled
+  states against the one that read the last state before the stall; episodes with no noise
+  scale there, as for a model without foresight, are not counted).
 - ``f_distribution(f, noise_min, noise_max)``: percentiles of the noise scale and the share
   of its range that its 5th-95th percentiles cover.
 - ``candidate_diversity(search, branch)``: imagined arm displacement of candidate k over the
@@ -153,18 +154,19 @@ def variance_split(var, grasp, onset, groups: Mapping = GROUPS) -> dict:
 
 
 def _rises(f, onset) -> np.ndarray:
-    """Per episode with a stall (``onset >= 1``) and a noise scale before it (``f[s] > 0``;
-    a model without foresight has none): whether ``max f[s+1..s+RISE_WINDOW] >= RISE *
-    f[s]`` (``f [..., T]``, ``onset [...]``). Returns bool ``[M]`` over those episodes."""
+    """Per episode with a stall (``onset >= 1``) and a noise scale before it (``f[s+1] > 0``;
+    a model without foresight has none): whether ``max f[s+2..s+1+RISE_WINDOW] >= RISE *
+    f[s+1]`` (``f [..., T]``, ``onset [...]``; module docstring). Returns bool ``[M]`` over
+    those episodes."""
     f = np.asarray(f, dtype=float).reshape(-1, f.shape[-1])
     s = np.asarray(onset).reshape(-1)
     T = f.shape[-1]
     out = []
-    for i in np.flatnonzero((s >= 1) & (s + 1 < T)):
-        if not f[i, s[i]] > 0:
+    for i in np.flatnonzero((s >= 1) & (s + 2 < T)):
+        if not f[i, s[i] + 1] > 0:
             continue
-        after = f[i, s[i] + 1:min(s[i] + 1 + RISE_WINDOW, T)]
-        out.append(bool(after.max() >= RISE * f[i, s[i]]))
+        after = f[i, s[i] + 2:min(s[i] + 2 + RISE_WINDOW, T)]
+        out.append(bool(after.max() >= RISE * f[i, s[i] + 1]))
     return np.array(out, bool)
 
 
@@ -180,9 +182,17 @@ def trigger(record: Mapping, groups: Mapping = GROUPS) -> dict:
     grasped, opening, success, f, var = _need(record, ("grasped", "opening", "success", "f",
                                                        "var"))
     T = grasped.shape[-1]
-    keep = (np.arange(T) >= 1) & (np.arange(T) <= T - 2)
+    keep = (np.arange(T) >= 1) & (np.arange(T) <= T - 3)
     cls = {k: m & keep for k, m in events.step_classes(grasped, opening, success).items()}
-    f_next = np.concatenate([f[..., 1:], np.full(f.shape[:-1] + (1,), np.nan)], -1)
+
+    tax = grasped.ndim - 1  # the time axis of every array
+
+    def ahead(a, k):  # a at t + k, placed at t (NaN past the end): the response to state t
+        a = np.moveaxis(np.asarray(a, dtype=float), tax, 0)
+        return np.moveaxis(np.concatenate([a[k:], np.full((k,) + a.shape[1:], np.nan)]), 0,
+                           tax)
+
+    f_next, var = ahead(f, 2), ahead(var, 1)
 
     def split(x):
         d = {k: (_num(x[m].mean()) if m.any() else None) for k, m in cls.items()}
@@ -190,7 +200,7 @@ def trigger(record: Mapping, groups: Mapping = GROUPS) -> dict:
         return d
 
     rises = _rises(f, events.stall_onsets(grasped, opening, success))
-    return {"f": split(f_next.astype(float)),
+    return {"f": split(f_next),
             "var": {n: split(var[..., group_slice(n, groups)].mean(-1)) for n in groups},
             **{f"n_{k}": int(m.sum()) for k, m in cls.items()},
             "stall_rise": float(rises.mean()) if rises.size else None,

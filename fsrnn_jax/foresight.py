@@ -16,7 +16,9 @@ is ``search`` followed by ``apply_choice`` and returns ``H^_t``:
 
    - ``'running'`` (default): the model's own range. ``l_lo`` and ``l_hi`` are running
      averages of the ``lo_pct``-th and ``hi_pct``-th percentiles of ``log s`` over the
-     variances the model predicts on each training batch, kept with the parameters (as
+     variances the model predicts on each training batch (past its first ``map_skip``
+     predictions: the start-up transient from the zero state, the largest variances of every
+     sequence, which would otherwise set ``l_hi``), kept with the parameters (as
      batch-norm keeps its statistics: ``params['fmap']``, see ``init_map`` and
      ``update_map``), saved with every checkpoint and frozen for evaluation. So ``f`` spans
      ``[noise_min, noise_max]`` over the model's own predictions, whatever the scale of its
@@ -77,9 +79,10 @@ class ForesightConfig:
     perturbation to show up in the predicted variance and short enough that closed-loop drift
     does not dominate. The paper gives only the [0.05, 0.15] range. ``f_map``: ``'running'``
     (the model's own ``lo_pct``-``hi_pct`` percentile range, tracked in training with rate
-    ``map_momentum``) or ``'fixed'`` (``var_lo`` .. ``var_hi``, which also start the running
-    map). ``as_std``: read ``f`` as the noise std instead of its variance. ``dims``: ``(a, b)``
-    restricts the statistic to output dims ``a:b`` (``None``: all).
+    ``map_momentum``, past each training sequence's first ``map_skip`` predictions) or
+    ``'fixed'`` (``var_lo`` .. ``var_hi``, which also start the running map). ``as_std``:
+    read ``f`` as the noise std instead of its variance. ``dims``: ``(a, b)`` restricts the
+    statistic to output dims ``a:b`` (``None``: all).
     """
 
     n: int = 8
@@ -91,6 +94,9 @@ class ForesightConfig:
     lo_pct: float = 5.0
     hi_pct: float = 95.0
     map_momentum: float = 0.1
+    # the start-up transient: 5 predictions (0.5 s), as diagnostics.TRANSIENT leaves out of its
+    # windows; configs saved before the field existed counted every prediction
+    map_skip: int = dataclasses.field(default=5, metadata={"absent": 0})
     var_lo: float = 1e-3
     var_hi: float = 1e-1
     as_std: bool = False
@@ -115,6 +121,8 @@ class ForesightConfig:
         if not (0 <= self.lo_pct < self.hi_pct <= 100):
             raise ValueError(f"foresight needs 0 <= lo_pct < hi_pct <= 100, got "
                              f"{self.lo_pct}, {self.hi_pct}")
+        if self.map_skip < 0:
+            raise ValueError(f"foresight needs map_skip >= 0, got {self.map_skip}")
         if not (0 < self.map_momentum <= 1):
             raise ValueError(f"foresight needs 0 < map_momentum <= 1, got {self.map_momentum}")
         if not (0 <= self.noise_min <= self.noise_max):

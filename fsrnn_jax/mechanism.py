@@ -85,7 +85,7 @@ def search_on_demos(params, cfg: models.ModelConfig, x, key):
             carry, _, _, _ = models.model_step(params, cfg, carry, x_t, kt)
             out = {k_: s[k_] for k_ in ("noise_std", "mean", "var", "stat", "chosen")}
             return carry, {**out, "plain": plain[-1]}
-        init = models.init_carry(cfg, (), params)
+        init = models.init_carry(cfg)
         return jax.lax.scan(step, init, (xs, jax.random.split(k, len(xs))))[1]
 
     keys = jax.random.split(key, x.shape[0])
@@ -93,15 +93,16 @@ def search_on_demos(params, cfg: models.ModelConfig, x, key):
 
 
 def mean_dicts(ds: Sequence):
-    """Element-wise mean over members of identically structured dicts of numbers (None kept
-    out of the mean; a key None for every member stays None). A count (an int) that every
+    """Element-wise mean over members of identically structured dicts of numbers. A None
+    (an undefined number, or a member without that part) is kept out of the mean, whatever
+    the member's place; a key None for every member stays None. A count (an int) that every
     member shares stays that int."""
-    d0 = ds[0]
-    if isinstance(d0, dict):
-        return {k: mean_dicts([d[k] for d in ds]) for k in d0}
     vals = [d for d in ds if d is not None]
     if not vals:
         return None
+    d0 = vals[0]
+    if isinstance(d0, dict):
+        return {k: mean_dicts([d.get(k) for d in vals]) for k in d0}
     if isinstance(d0, (list, tuple)):
         return [mean_dicts([d[i] for d in vals]) for i in range(len(d0))]
     if not isinstance(d0, (int, float, np.number, np.bool_)):

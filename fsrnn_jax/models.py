@@ -33,11 +33,12 @@ Order of one step (``model_step``), with ``H_t`` the state before reading ``x_t`
 
 ``H~_t`` is ``H_t`` for rnn/srnn; the step records it as ``aux['cell_state']``.
 
-The carry passed between steps is ``{'rnn': H_t, 'var': o_t^var}``; ``o_t^var`` is what the
-foresight's noise scale needs. Before the first step no variance has been predicted; the
-carry then holds the variance the heads give at the zero state ``H_0`` (``initial_var``: the
-model's prior, before it has read anything), or ``const_var`` when ``init_carry`` is given no
-parameters (rnn/noise_rnn, whose ``var`` is that constant anyway).
+The carry passed between steps is ``{'rnn': H_t, 'var': o_t^var, 'first': bool}``;
+``o_t^var`` is what the foresight's noise scale needs. Before the first step no variance has
+been predicted (``var`` holds ``const_var``, a placeholder) and ``first`` is True: the fsrnn's
+first step runs without the foresight (``H~_0 = H_0``, noise std 0), since its noise scale
+would read a variance nobody predicted (a constant 1 put ``f`` at ``noise_max`` on every first
+step). A carry without ``first`` (made by hand) counts as past the first step.
 
 Stochastic models (srnn, fsrnn) carry ``params['fmap']``, the foresight's running noise map
 (``foresight.init_map``): not trained by gradient (nothing in the loss depends on it) but
@@ -70,8 +71,10 @@ class ModelConfig:
     var_floor: added to the softplus variance (1e-4 = std 0.01 in normalised units, well
     below the demonstrations' spread). var_init: the initial predicted variance (the head's
     bias). const_var: the variance rnn/noise_rnn output. hidden_noise_std: ``noise_rnn``'s
-    per-step state noise (0.1, the middle of the foresight's [0.05, 0.15], so the two are
-    comparable). perturb: which state leaves ``noise_rnn`` perturbs (same meaning as
+    per-step state noise (0.1: the conventional noised RNN at a fixed std, the middle of the
+    foresight's [0.05, 0.15] read as a std; with the default variance reading the foresight's
+    std is 0.22-0.39, about 3x this, so the study's ``noise_rnn matched`` takes the foresight's
+    own mean std). perturb: which state leaves ``noise_rnn`` perturbs (same meaning as
     ``ForesightConfig.parts``). foresight: the fsrnn's search (``foresight.ForesightConfig``).
     """
 
@@ -166,22 +169,12 @@ def init_state(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
     return {"joint": z(hj), "image": z(hi), "union": z(hu)}
 
 
-def initial_var(params, cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
-    """The variance the heads predict at the zero state ``H_0`` ``[*batch_shape, D]`` (the
-    model's prior before any input; ``const_var`` for rnn/noise_rnn)."""
-    state = init_state(cfg, batch_shape)
-    if cfg.cell == "lstm":
-        return _head(params["head"], state["h"], cfg)[1]
-    return jnp.concatenate([_head(params["joint_head"], state["joint"]["h"], cfg)[1],
-                            _head(params["image_head"], state["image"]["h"], cfg)[1]], -1)
-
-
-def init_carry(cfg: ModelConfig, batch_shape: tuple[int, ...] = (), params=None):
-    """Carry for ``model_step``: ``{'rnn': H_0, 'var': o_0^var [*batch_shape, D]}`` with
-    ``o_0^var = initial_var(params)`` (``const_var`` if ``params`` is None)."""
-    var = (jnp.full(batch_shape + (cfg.input_dim,), cfg.const_var, jnp.float32)
-           if params is None else initial_var(params, cfg, batch_shape))
-    return {"rnn": init_state(cfg, batch_shape), "var": var}
+def init_carry(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
+    """Carry for ``model_step``: ``{'rnn': H_0, 'var': [*batch_shape, D] = const_var,
+    'first': [*batch_shape] True}``."""
+    return {"rnn": init_state(cfg, batch_shape),
+            "var": jnp.full(batch_shape + (cfg.input_dim,), cfg.const_var, jnp.float32),
+            "first": jnp.ones(batch_shape, bool)}
 
 
 # ----------------------------------------------------------------------------- cells
@@ -257,7 +250,8 @@ def model_step(params, cfg: ModelConfig, carry, x, key):
     """One step of any of the four models (see the module docstring for the order).
 
     Args:
-      carry: ``{'rnn': H_t, 'var': o_t^var [..., D]}`` (from ``init_carry`` or a prior step).
+      carry: ``{'rnn': H_t, 'var': o_t^var [..., D], 'first': [...]}`` (from ``init_carry``
+        or a prior step).
       x: normalised input ``x_t = (joints_t, features_t)`` ``[..., D]``.
       key: PRNG key for this step (used by noise_rnn and fsrnn; ignored otherwise).
     Returns:
@@ -273,9 +267,16 @@ def model_step(params, cfg: ModelConfig, carry, x, key):
         state = noise_rnn_perturb(cfg, state, key, batch_shape)
     elif cfg.model == "fsrnn":
         cell_fn = lambda p, s, inp: cell(p, cfg, s, inp)  # noqa: E731
-        state, fs_aux = foresight.refine(cell_fn, params, state, x, carry["var"], key,
-                                         cfg.foresight, params.get("fmap"))
+        refined, fs_aux = foresight.refine(cell_fn, params, state, x, carry["var"], key,
+                                           cfg.foresight, params.get("fmap"))
+        first = carry.get("first")
+        if first is None:
+            state = refined
+        else:  # no foresight before a variance has been predicted (module docstring)
+            state = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(first[..., None], a, b), state, refined)
+            fs_aux = {**fs_aux, "noise_std": jnp.where(first, 0.0, fs_aux["noise_std"])}
         aux.update(fs_aux)
     aux["cell_state"] = state
     state, (mean, var) = cell(params, cfg, state, x)
-    return {"rnn": state, "var": var}, mean, var, aux
+    return {"rnn": state, "var": var, "first": jnp.zeros(batch_shape, bool)}, mean, var, aux

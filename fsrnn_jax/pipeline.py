@@ -206,17 +206,10 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
         return closed_loop.episode_step(env, spec, params, state, carry, k_model, t, False,
                                         record_state, model_step)
 
-    def initial_var(rp):  # the selected model's prior variance for the first step
-        return jax.lax.switch(rp["which"], [lambda p, c=c: models.initial_var(p, c)
-                                            for c in cfgs], rp["rnn"])
-
     def batch(params, keys, types):
         keys = jnp.swapaxes(keys, 0, 1)  # [G, B, 2, 2]
-        rp = {"which": params["which"], "rnn": params["rnn"]}
-        start = jax.vmap(jax.vmap(
-            lambda k, d, p: closed_loop.episode_start(env, spec, k, d, p, initial_var),
-            in_axes=(0, 0, None)), in_axes=(0, None, {"which": None, "rnn": 0}))(keys, types,
-                                                                                 rp)
+        start = jax.vmap(jax.vmap(lambda k, d: closed_loop.episode_start(env, spec, k, d)),
+                         in_axes=(0, None))(keys, types)
         over_episodes = jax.vmap(one_episode, in_axes=(None, None, None, 0, 0, 0, None))
         over_members = jax.vmap(over_episodes, in_axes=(None, 0, 0, 0, 0, 0, None))
         return closed_loop.run_episodes(

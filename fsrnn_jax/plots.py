@@ -391,17 +391,20 @@ def plot_effects(
 
     Args:
       effects: ``label -> {"mean", "lo", "hi"}`` (e.g. ``stats.paired_difference`` outputs),
-        drawn top to bottom in the given order.
+        drawn top to bottom in the given order; ``lo``/``hi`` None (no interval, e.g. one
+        demonstration set): the mean alone.
     """
     labels = list(effects)
     if not labels:
         raise ValueError("plot_effects needs at least one effect")
     vals = []
     for k in labels:
-        missing = [f for f in ("mean", "lo", "hi") if effects[k].get(f) is None]
-        if missing:
+        e = effects[k]
+        missing = [f for f in ("mean", "lo", "hi") if e.get(f) is None]
+        if missing and missing != ["lo", "hi"]:  # no interval at all is allowed, half is not
             raise ValueError(f"effect {k!r} lacks {missing}")
-        vals.append([float(effects[k][f]) for f in ("mean", "lo", "hi")])
+        m = float(e["mean"])
+        vals.append([m] + [m if missing else float(e[f]) for f in ("lo", "hi")])
     m, lo, hi = np.asarray(vals).T
     y = np.arange(len(labels))[::-1]
     fig = _new_figure((7.0, 1.2 + 0.45 * len(labels)))

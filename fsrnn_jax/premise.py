@@ -24,7 +24,8 @@ foresight at evaluation) and one checkpoint at the end. ``conditions(base)``:
 - ``stat_arm`` / ``stat_features``: the foresight's statistic on the 4 arm joints / on the
   image features only (``model.foresight.dims``);
 - ``cell_hier``: the hierarchical cell;
-- ``f_map_fixed``: round 1's fixed map (bounds 1e-3 .. 0.1 for every model), for reference;
+- ``f_map_fixed``: the fixed map (bounds 1e-3 .. 0.1 for every model), for reference (round 1
+  ran it with f read as the std, i.e. this and ``f_reading`` at once);
 - ``f_reading``: the other reading of ``N(0, f)``: ``f`` as the noise std (0.05 .. 0.15)
   instead of its variance (std 0.22 .. 0.39);
 - ``noise_matched``: noise_rnn matched to fsrnn's (n = 8) training noise instead of fsrnn
@@ -144,7 +145,7 @@ def conditions(base: study.StudyConfig) -> tuple[Condition, ...]:
                   "foresight statistic on the image features only"),
         Condition("cell_hier", (("model.cell", "hier"),), "hierarchical cell"),
         Condition("f_map_fixed", (("model.foresight.f_map", "fixed"),),
-                  "the fixed noise map (1e-3 .. 0.1) of round 1"),
+                  "the fixed noise map (1e-3 .. 0.1), f read as the variance"),
         Condition("f_reading", (("model.foresight.as_std", not base.model.foresight.as_std),),
                   "f read as the noise " + ("variance" if base.model.foresight.as_std
                                             else "std") + " (the other reading of N(0, f))"),

@@ -282,7 +282,7 @@ def carry_at(params, cfg: models.ModelConfig, x, t: int, key):
         carry, _, _, aux = models.model_step(params, cfg, carry, x_t, k)
         return carry, aux
 
-    return jax.lax.scan(step, models.init_carry(cfg, (), params), (x[:t], keys))
+    return jax.lax.scan(step, models.init_carry(cfg), (x[:t], keys))
 
 
 def step_key(key, T: int, t: int):

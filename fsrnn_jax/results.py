@@ -7,10 +7,11 @@ Rows (one per model variant, evaluation distribution, member, checkpoint epoch, 
      success_given_grasp, final_opening}
 
 Everything here is plain Python/numpy on measured numbers. A pooled cell is the mean over the
-G = D x S members of the per-member value with its two-level bootstrap interval
-(``fsrnn_jax.stats.hierarchical_bootstrap``: sets resampled, then seeds within each set;
-10,000 replicates from a fixed generator seed); an effect is the paired difference of two
-variants per member, pooled the same way (``stats.paired_difference``). RESULTS.md is
+G = D x S members of the per-member value with its primary interval, Student-t over the D
+per-set means (``fsrnn_jax.stats.set_t_interval``), and the two-level bootstrap's beside it
+(``stats.hierarchical_bootstrap``: sets resampled, then seeds within each set; 10,000
+replicates from a fixed generator seed); an effect is the paired difference of two variants
+per member, pooled the same way (``stats.paired_difference``). RESULTS.md is
 generated from ``results.json`` by ``write_results_md``; never edit it by hand.
 """
 from __future__ import annotations
@@ -97,7 +98,8 @@ def pooled(values: np.ndarray | None) -> dict | None:
         return None
     out = stats.pooled_interval(values, N_BOOT, BOOT_SEED)
     # rates: the t interval is clipped to [0, 1] (it is symmetric, the rate is bounded)
-    out["lo"], out["hi"] = max(out["lo"], 0.0), min(out["hi"], 1.0)
+    if out["lo"] is not None:
+        out["lo"], out["hi"] = max(out["lo"], 0.0), min(out["hi"], 1.0)
     out["per_set"] = [float(v) for v in values.mean(1)]
     return out
 
@@ -275,7 +277,12 @@ def previous_summary(old: Mapping, changes: str) -> dict:
     changed since), the old design and its headline effects (random placements) as reported
     then."""
     eff = (old.get("effects") or {}).get("random") or {}
+    # the interval the old version reported: t over the sets where it has the bootstrap beside
+    interval = ("t interval over the sets" if any((c or {}).get("boot_lo") is not None
+                                                 for c in eff.values())
+                else "two-level bootstrap")
     return {"changes": changes, "date": old.get("date"), "device": old.get("device"),
+            "interval": interval,
             "design": "{} sets x {} seeds".format(old["config"]["demo_sets"],
                                                    len(old["config"]["seeds"])),
             "effects": {k: _pick(eff.get(k)) for k in HEADLINE_EFFECTS}}
@@ -293,10 +300,11 @@ def changes_md(res: Mapping) -> list[str]:
     now = res["effects"]["random"]
     moved = "; ".join(f"{k} {fmt_interval(prev['effects'].get(k), signed=True)} -> "
                       f"{fmt_interval(now.get(k), signed=True)}" for k in HEADLINE_EFFECTS)
+    then = prev.get("interval", "two-level bootstrap")  # summaries before the field: bootstrap
     return ["## Changes from the previous version", "",
             f"{prev['changes']} Headline effects (final epoch, all door types, random "
-            f"placements), then ({prev['design']}, {prev['date']}, two-level bootstrap) -> now "
-            f"(t interval over the sets): {moved}.", ""]
+            f"placements), then ({prev['design']}, {prev['date']}, {then}) -> now (t interval "
+            f"over the sets): {moved}.", ""]
 
 
 POOLING_TEXT = (

@@ -223,11 +223,14 @@ def exact_hierarchical_bootstrap(values, level: float = 0.95) -> dict:
 
 def set_t_interval(values, level: float = 0.95) -> dict:
     """Grand mean of ``values [D, S]`` with the Student-t interval over the D set means
-    (df = D - 1; D = 1: the interval collapses to the mean). Returns ``{"mean", "lo", "hi",
-    "n_sets", "n_seeds"}``."""
+    (df = D - 1). Returns ``{"mean", "lo", "hi", "n_sets", "n_seeds"}``; with one set there
+    is no interval (``lo``, ``hi`` None): its seeds are not independent replications."""
     v = _check_two_level(values)
     if v.ndim != 2:
         raise ValueError(f"the set-level t interval takes [sets, seeds], got {v.shape}")
+    if v.shape[0] < 2:
+        return {"mean": float(v.mean()), "lo": None, "hi": None, "n_sets": 1,
+                "n_seeds": int(v.shape[1])}
     mean, lo, hi = mean_ci(v.mean(1), level=level)
     return _interval(float(v.mean()), float(lo), float(hi), v.shape)
 

@@ -16,7 +16,7 @@ Design (fixed in code before any run; ``StudyConfig``):
   parameters under its own model config (e.g. srnn's parameters with the foresight switched
   on). A noise-matched variant (``noise_of``) is a noise_rnn whose state-noise std is the mean
   noise std the named foresight variant used in its training (final epoch, mean over
-  members): the same amount of noise, not scaled by the uncertainty.
+  members): the same mean noise std, not scaled by the uncertainty.
 - Evaluation: all variants in one fused program (``pipeline.make_evaluator``). Two
   distributions: ``random`` (door placement and start pose drawn from set d's evaluation
   seed ``evaluation.seed + d``) and ``demo`` (set d's own demo placements and start poses,

@@ -67,17 +67,21 @@ def claims_analysis(cfg, configs, feats, demos, trained, records, figdir: str, o
             grasp, onset = mechanism.demo_events(demos[d])
             ev = events.episode_events_batch(rec["grasped"][g][sub], rec["opening"][g][sub],
                                              rec["final_success"][g][sub])
+            # closed-loop events are states after step t, which the model reads at step t + 1
+            # (hidden[t + 1], the driven map's step t + 1); the demos' events are indexed by
+            # the observation step already
+            seen = {k: np.where(ev[k] >= 0, ev[k] + 1, -1) for k in ("grasp", "onset")}
             visits.append(attractors.episode_visits(
                 np.asarray(demo_h), feats[d].door_type, grasp, onset, rec["hidden"][g],
-                ev["grasp"], rec["final_success"][g][sub], rec["door_type"][sub]))
+                seen["grasp"], rec["final_success"][g][sub], rec["door_type"][sub]))
             ls = np.asarray(lyapunov_curves(p, mcfg, jnp.asarray(rec["cell_state"][g]),
                                             jnp.asarray(rec["x"][g])))
             curves.append(ls)
             for j in range(ls.shape[0]):
                 pk = LYAP_BURN_IN + int(np.argmax(ls[j, LYAP_BURN_IN:]))
                 classes.append(verdicts.classify_peak(
-                    pk, int(ev["grasp"][j]) if ev["grasp"][j] >= 0 else None,
-                    int(ev["onset"][j]) if ev["onset"][j] >= 0 else None))
+                    pk, int(seen["grasp"][j]) if seen["grasp"][j] >= 0 else None,
+                    int(seen["onset"][j]) if seen["onset"][j] >= 0 else None))
             if g == 0:
                 pc = pca_lib.fit_pca(np.asarray(demo_h), 2)
                 types = rec["door_type"][sub]

@@ -16,7 +16,8 @@ likelihood with a wide gripper variance and predicted the gripper ~2x worse than
 
 The foresight's running noise map (stochastic models, ``params['fmap']``) is updated after
 every optimiser step from the batch's predicted variances (``foresight.batch_bounds`` of
-``foresight.variance_statistic(var)`` over every sequence and step of the batch, then
+``foresight.variance_statistic(var)`` over every sequence and every step past the first
+``ForesightConfig.map_skip``, then
 ``foresight.update_map``); nothing in the loss depends on it, so its gradient is zero and
 Adam leaves it where the update puts it.
 
@@ -132,7 +133,7 @@ def unroll(params, cfg: M.ModelConfig, x, key, teacher_forcing: float = 1.0,
         carry, mean, var, aux = M.model_step(params, cfg, carry, x_in, k)
         return (carry, mean), (mean, var, carry["rnn"], aux)
 
-    init = (M.init_carry(cfg, (B,), params), noisy[:, 0])
+    init = (M.init_carry(cfg, (B,)), noisy[:, 0])
     _, (mean, var, states, aux) = jax.lax.scan(step, init, xs)
     sw = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
     return sw(mean), sw(var), jax.tree_util.tree_map(sw, states), jax.tree_util.tree_map(sw, aux)
@@ -171,16 +172,20 @@ def sequence_loss(params, cfg: M.ModelConfig, tcfg: TrainConfig, x, key, weights
         m["var_mean"] = avg(var)
         loss = (m["nll"] if tcfg.nll_beta == 0.0 else
                 avg(losses.gaussian_nll_elementwise(y, mean, var, tcfg.nll_beta)))
-        valid = None if weights is None else jnp.broadcast_to(weights[:, None] > 0,
-                                                              var.shape[:2])
+        # past the start-up transient (ForesightConfig.map_skip; a sequence shorter than it
+        # keeps its last prediction), real sequences only
+        skip = min(cfg.foresight.map_skip, var.shape[1] - 1)
+        valid = jnp.broadcast_to(jnp.arange(var.shape[1]) >= skip, var.shape[:2])
+        if weights is not None:
+            valid = valid & (weights[:, None] > 0)
         m["map_lo"], m["map_hi"] = foresight.batch_bounds(
             foresight.variance_statistic(jax.lax.stop_gradient(var), cfg.foresight),
             cfg.foresight, valid)
     else:
         loss = m["mse"]
-    if cfg.model == "fsrnn":
-        m["noise_std"] = avg(aux["noise_std"])
-        m["f"] = avg(foresight.scale_of_std(aux["noise_std"], cfg.foresight))
+    if cfg.model == "fsrnn":  # the first step runs without the foresight (models)
+        m["noise_std"] = avg(aux["noise_std"][:, 1:])
+        m["f"] = avg(foresight.scale_of_std(aux["noise_std"][:, 1:], cfg.foresight))
     m["loss"] = loss
     return loss, m
 
@@ -304,7 +309,7 @@ def _predict(params, cfg, x, key, mode, context):
         return (carry, mean), (mean, var, M.hidden_vector(cfg, carry["rnn"]))
 
     xs = (jnp.arange(T), jnp.swapaxes(x, 0, 1), jax.random.split(key, T))
-    _, out = jax.lax.scan(step, (M.init_carry(cfg, (B,), params), x[:, 0]), xs)
+    _, out = jax.lax.scan(step, (M.init_carry(cfg, (B,)), x[:, 0]), xs)
     return tuple(jnp.swapaxes(a, 0, 1) for a in out)
 
 

@@ -190,7 +190,7 @@ def verdict_effect(diff: Mapping | None, rule: str = "ablation") -> dict:
         return {"verdict": NODATA, "rule": RULES[rule]}
     if diff["mean"] <= 0:
         v = NOT
-    elif diff["n_sets"] * diff["n_seeds"] > 1 and diff["lo"] > 0:
+    elif diff.get("lo") is not None and diff["lo"] > 0:  # no interval from one set
         v = HOLDS
     else:
         v = PARTLY

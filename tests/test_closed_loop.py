@@ -54,7 +54,7 @@ def python_loop_episode(env, spec, params, key, door_type):
     policy = jax.jit(lambda p, c, o, k: closed_loop.policy_step(spec, p, c, o, k))
     k_env, k_model = jax.random.split(key)
     state = reset(k_env, door_type)
-    carry = models.init_carry(spec.model, (), params["rnn"])
+    carry = models.init_carry(spec.model)
     rows = []
     for t in range(STEPS):
         carry, action, rec = policy(params, carry, state.obs, jax.random.fold_in(k_model, t))
@@ -101,7 +101,7 @@ def test_stepper_matches_fused_episode(env, fsrnn, episodes, batch_out):
             out = jax.device_get(closed_loop.make_evaluator(env, spec, STEPS)(
                 params, keys[idx], types[idx]))
         stepper = closed_loop.make_stepper(env, spec)
-        x = stepper.reset(keys[idx[b]], types[idx[b]], params)
+        x = stepper.reset(keys[idx[b]], types[idx[b]])
         assert len(x) < 8  # a handful of buffers, not the ~100 leaves of (State, carry)
         recs = []
         for _ in range(STEPS - 1):

@@ -77,9 +77,9 @@ def test_the_approach_window_leaves_out_the_start_up_transient():
 def _trigger_record():
     # one episode, T 30: grasp at 3; door moves at 13, 14, 15 (+0.05 each), stuck 16..19,
     # moves again 20..23 (+0.1 each: 0.55 at 23, success latched from 23), held to the end.
-    # Classes (states t in 1..28; 29 = T-1 has no next f and is dropped): stalled (grasped,
-    # >= 3 + 6 = 9, door still, before success) 9..12 and 16..19; moving 13, 14, 15, 20, 21,
-    # 22; holding 23..28.
+    # Classes (states t in 1..27; the model reads state t at step t + 1, its f at t + 2 lies
+    # past the end for t >= 28): stalled (grasped, >= 3 + 6 = 9, door still, before success)
+    # 9..12 and 16..19; moving 13, 14, 15, 20, 21, 22; holding 23..27.
     T = 30
     grasped = np.zeros((1, 1, T), bool)
     grasped[..., 3:] = True
@@ -90,7 +90,7 @@ def _trigger_record():
     opening[..., 24:] = 0.55
     success = (opening >= 0.5).astype(float)
     f = np.arange(T, dtype=float)[None, None] / 100          # f[t] = t / 100
-    f[..., 10] = 0.2                                         # a rise right after the stall onset
+    f[..., 11] = 0.2                                         # a rise once the stall is read
     var = np.zeros((1, 1, T, D))
     var[..., :4] = np.arange(T)[:, None] * 1e-3              # arm var[t] = t * 1e-3
     var[..., 4] = 1.0
@@ -99,19 +99,19 @@ def _trigger_record():
 
 
 def test_trigger_hand_made():
-    # f at the next step: stalled states 9..12, 16..19 -> f[10..13], f[17..20] = 0.2, 0.11,
-    # 0.12, 0.13, 0.17..0.20: sum 1.30 / 8; moving states 13..15, 20..22 -> f 14..16, 21..23:
-    # 1.11 / 6; holding 23..28 -> f 24..29: 1.59 / 6. Arm var[t]: stalled mean(9..12, 16..19)
-    # = 14 e-3; moving mean(13..15, 20..22) = 17.5 e-3.
-    # Stall onset 9: f[9] = 0.09, max f[10..14] = 0.2 >= 1.3 * 0.09: the episode rises.
+    # The response to state t: f[t + 2], var[t + 1]. Stalled states 9..12, 16..19 -> f[11..14],
+    # f[18..21] = 0.20, 0.12, 0.13, 0.14, 0.18..0.21: sum 1.37 / 8; moving 13..15, 20..22 ->
+    # f 15..17, 22..24: 1.17 / 6; holding 23..27 -> f 25..29: 1.35 / 5. Arm var[t + 1]: stalled
+    # mean(10..13, 17..20) = 15 e-3; moving mean(14..16, 21..23) = 18.5 e-3.
+    # Stall onset 9: f[10] = 0.10 read the state before it; max f[11..15] = 0.2 >= 1.3 * 0.10.
     r = diagnostics.trigger(_trigger_record())
-    assert (r["n_stalled"], r["n_moving"], r["n_holding"]) == (8, 6, 6)
-    assert r["f"]["stalled"] == pytest.approx(1.30 / 8)
-    assert r["f"]["moving"] == pytest.approx(1.11 / 6)
-    assert r["f"]["holding"] == pytest.approx(1.59 / 6)
-    assert r["f"]["stalled_over_moving"] == pytest.approx(1.30 / 8 / (1.11 / 6))
-    assert r["var"]["arm"]["stalled"] == pytest.approx(14e-3)
-    assert r["var"]["arm"]["moving"] == pytest.approx(17.5e-3)
+    assert (r["n_stalled"], r["n_moving"], r["n_holding"]) == (8, 6, 5)
+    assert r["f"]["stalled"] == pytest.approx(1.37 / 8)
+    assert r["f"]["moving"] == pytest.approx(1.17 / 6)
+    assert r["f"]["holding"] == pytest.approx(1.35 / 5)
+    assert r["f"]["stalled_over_moving"] == pytest.approx(1.37 / 8 / (1.17 / 6))
+    assert r["var"]["arm"]["stalled"] == pytest.approx(15e-3)
+    assert r["var"]["arm"]["moving"] == pytest.approx(18.5e-3)
     assert r["var"]["gripper"] == {"stalled": 1.0, "moving": 1.0, "holding": 1.0,
                                    "stalled_over_moving": 1.0}
     assert (r["stall_rise"], r["stalled_episodes"]) == (1.0, 1)
@@ -262,3 +262,15 @@ def test_rederive_a_stored_trigger_without_foresight():
     assert (out[0]["data"]["stall_rise"], out[0]["data"]["stalled_episodes"]) == (None, 0)
     assert "n/a of 0 stalled episodes" in out[0]["text"]
     assert out[1] == {"name": name + "fsrnn", "data": with_f, "text": "kept"}
+
+
+def test_mean_dicts_over_members():
+    """Members' diagnostics averaged: None (undefined) left out wherever it stands, a part a
+    member lacks likewise, shared counts kept as ints."""
+    from fsrnn_jax import mechanism
+    m = mechanism.mean_dicts
+    assert m([{"a": None}, {"a": 2.0}]) == m([{"a": 2.0}, {"a": None}]) == {"a": 2.0}
+    assert m([{"a": {"x": 1.0}}, {"a": None}, {"a": {"x": 3.0}}]) == {"a": {"x": 2.0}}
+    assert m([None, {"n": 3, "r": 1.0}, {"n": 3, "r": 2.0}]) == {"n": 3, "r": 1.5}
+    assert m([{"n": 2}, {"n": 4}]) == {"n": 3.0} and m([{"v": None}, {"v": None}]) == {"v": None}
+    assert m([{"s": [1.0, None]}, {"s": [3.0, 2.0]}]) == {"s": [2.0, 2.0]}

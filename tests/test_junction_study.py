@@ -166,11 +166,11 @@ def constructed_results(peak: bool) -> dict:
 def test_premise_rule_holds_on_a_model_whose_variance_peaks_at_the_junction():
     m = premise.measure(constructed_results(peak=True))
     assert m["stat_ratio"] >= 10 and m["motion_ratio"] >= 10      # the branch window's share
-    # by hand: every stalled state is the branch state (f at its top, 0.15); an open exit is
-    # left in two moving steps, the first of whose f reads the variance predicted at the
-    # branch (0.15), the second the exit's (0.05): stalled / moving = 0.15 / 0.10
-    assert m["f_stalled"] == pytest.approx(0.15) and m["f_moving"] == pytest.approx(0.10)
-    assert m["f_ratio"] == pytest.approx(1.5)
+    # by hand: every stalled state is the branch state, and the variance the model predicts
+    # on reading it is the branch's (f at its top, 0.15); a moving state is on the exit, and
+    # the variance predicted on reading it is the exit's (f 0.05): stalled / moving = 3
+    assert m["f_stalled"] == pytest.approx(0.15) and m["f_moving"] == pytest.approx(0.05)
+    assert m["f_ratio"] == pytest.approx(3.0)
     assert m["stall_rise"] == 0.0      # f was at its top before the stall: no rise after it
     assert m["motion_group"] == "position"
     assert premise.premise_verdict(m) == premise.HOLDS

@@ -22,7 +22,7 @@ def _cfg(model, cell="lstm"):
 def test_step_shapes_dtypes_purity(model, cell):
     cfg = _cfg(model, cell)
     params = models.init_params(jax.random.PRNGKey(0), cfg)
-    carry = models.init_carry(cfg, (4,), params)
+    carry = models.init_carry(cfg, (4,))
     x = jnp.linspace(-0.5, 0.5, 20, dtype=jnp.float32).reshape(4, 5)
     step = jax.jit(models.model_step, static_argnames="cfg")
     key = jax.random.PRNGKey(1)
@@ -37,13 +37,14 @@ def test_step_shapes_dtypes_purity(model, cell):
                            step(params, cfg, carry, x, key)[0]["rnn"])
     _, mean2, _, _ = step(params, cfg, c1, x, jax.random.PRNGKey(2))
     assert step._cache_size() == n_compiled  # new carry/key values: no recompilation
-    m_other = step(params, cfg, carry, x, jax.random.PRNGKey(7))[1]
+    # the key drives the noise (the fsrnn's from its second step: the first has no foresight)
+    m_other = step(params, cfg, c1, x, jax.random.PRNGKey(7))[1]
     if model in ("noise_rnn", "fsrnn"):
-        assert not np.allclose(m_other, mean)  # the key drives the noise
+        assert not np.allclose(m_other, mean2)
     else:
-        np.testing.assert_array_equal(m_other, mean)
+        np.testing.assert_array_equal(m_other, mean2)
     # unbatched call works too
-    c0, m0, _, _ = models.model_step(params, cfg, models.init_carry(cfg, (), params), x[0], key)
+    c0, m0, _, _ = models.model_step(params, cfg, models.init_carry(cfg), x[0], key)
     assert m0.shape == (5,)
 
 
@@ -135,19 +136,26 @@ def test_cae_shapes_and_learning(size):
 
 
 @pytest.mark.parametrize("cell", models.CELLS)
-def test_the_first_step_reads_the_prior_variance(cell):
-    """Before any prediction the carry holds the variance the heads give at the zero state:
-    softplus(b_v) + var_floor per output (W_v h = 0 at h = 0), not the rnn's constant 1
-    (which put the first step's noise scale at its maximum)."""
+def test_the_first_step_runs_without_the_foresight(cell):
+    """Before any variance has been predicted the fsrnn's step is the srnn's: no noise, the
+    cell reads H_0 (noise std 0 recorded); from the second step on the foresight runs. A carry
+    made by hand (no 'first') runs it at once."""
     cfg = _cfg("fsrnn", cell)
     params = models.init_params(jax.random.PRNGKey(3), cfg)
-    heads = [params["head"]] if cell == "lstm" else [params["joint_head"], params["image_head"]]
-    want = np.concatenate([np.log1p(np.exp(np.asarray(h["bv"], np.float64))) for h in heads])
-    want += cfg.var_floor
-    v0 = models.initial_var(params, cfg, (3,))
-    np.testing.assert_allclose(v0, np.broadcast_to(want, (3, 5)), rtol=1e-6)
-    np.testing.assert_allclose(models.init_carry(cfg, (3,), params)["var"], v0)
-    np.testing.assert_array_equal(models.init_carry(cfg, (3,))["var"], cfg.const_var)
-    rnn = _cfg("rnn", cell)
-    np.testing.assert_array_equal(models.initial_var(models.init_params(
-        jax.random.PRNGKey(3), rnn), rnn), rnn.const_var)
+    x = jnp.linspace(-0.5, 0.5, 15, dtype=jnp.float32).reshape(3, 5)
+    carry = models.init_carry(cfg, (3,))
+    assert carry["first"].shape == (3,) and bool(carry["first"].all())
+    c1, mean, var, aux = models.model_step(params, cfg, carry, x, jax.random.PRNGKey(0))
+    srnn = _cfg("srnn", cell)
+    c_ref, m_ref, v_ref, _ = models.model_step(params, srnn, models.init_carry(srnn, (3,)), x,
+                                               jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(mean, m_ref)
+    np.testing.assert_array_equal(aux["noise_std"], 0.0)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, aux["cell_state"],
+                           models.init_state(cfg, (3,)))
+    assert not bool(c1["first"].any())
+    _, m2, _, aux2 = models.model_step(params, cfg, c1, x, jax.random.PRNGKey(1))
+    assert float(aux2["noise_std"].min()) > 0.0                    # the foresight runs now
+    hand = {"rnn": carry["rnn"], "var": carry["var"]}
+    assert float(models.model_step(params, cfg, hand, x, jax.random.PRNGKey(0))[3][
+        "noise_std"].min()) > 0.0

@@ -82,5 +82,7 @@ def test_pooled_success_and_effects_plots(tmp_path):
     assert (tmp_path / "sub" / "effects.png").stat().st_size > 1000 and p.endswith(".png")
     with pytest.raises(ValueError, match="lacks"):
         plots.plot_effects({"a": {"mean": 0.1, "lo": None, "hi": 0.2}}, tmp_path / "d.png")
+    # no interval (one demonstration set): the mean alone
+    assert plots.plot_effects({"a": {"mean": 0.1, "lo": None, "hi": None}}, tmp_path / "f.png")
     with pytest.raises(ValueError, match="at least one"):
         plots.plot_effects({}, tmp_path / "e.png")

@@ -69,8 +69,10 @@ def test_effect_verdicts():
     assert verdicts.verdict_effect(d(0.1, -0.02, 0.2), "selection")["verdict"] == P
     assert verdicts.verdict_effect(d(-0.01, -0.1, 0.05))["verdict"] == N
     assert verdicts.verdict_effect(None)["verdict"] == NO
-    one = {"mean": 0.3, "lo": 0.3, "hi": 0.3, "n_sets": 1, "n_seeds": 1}
-    assert verdicts.verdict_effect(one)["verdict"] == P   # no interval from one member
+    one = {"mean": 0.3, "lo": None, "hi": None, "n_sets": 1, "n_seeds": 3}
+    assert verdicts.verdict_effect(one)["verdict"] == P   # no interval from one set
+    d1 = stats.paired_difference([[0.6, 0.5, 0.7]], [[0.5, 0.55, 0.5]])
+    assert verdicts.verdict_effect(d1)["verdict"] == P and d1["lo"] is None
 
 
 def _rows(model, values, grasped=1.0):

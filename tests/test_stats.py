@@ -115,7 +115,7 @@ def test_paired_difference():
     assert r["hi"] == pytest.approx(1.25 + 9.52966, abs=1e-4)
     assert (r["n_sets"], r["n_seeds"]) == (2, 2)
     one = stats.set_t_interval([[0.2, 0.4]])
-    assert one["lo"] == one["hi"] == one["mean"] == pytest.approx(0.3)
+    assert one["mean"] == pytest.approx(0.3) and one["lo"] is one["hi"] is None
     with pytest.raises(ValueError, match="equal shapes"):
         stats.paired_difference(a, [[0.0, 0.0, 0.0]] * 2)
 

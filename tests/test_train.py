@@ -66,7 +66,7 @@ def test_resume_equals_uninterrupted_run(tmp_path, data):
     images, joints, _ = data
     x = api.make_input(run, images[:, 0], joints[:, 0])
     assert x.shape == (N, J + CAE.feature_dim) and float(abs(x).max()) <= 1.0
-    carry = models.init_carry(run.model_cfg, (N,), full.params)
+    carry = models.init_carry(run.model_cfg, (N,))
     carry, mean, var, aux = models.model_step(full.params, run.model_cfg, carry, x,
                                          jax.random.PRNGKey(0))
     q = api.joint_targets(run, mean)
@@ -169,7 +169,7 @@ def test_running_noise_map_is_training_state_restored_bit_identical(tmp_path, da
     restored = api.restore(str(tmp_path / "r"), 5)
     jax.tree_util.tree_map(np.testing.assert_array_equal, restored["fmap"], fmap)
     x = np.zeros((2, TT, J + CAE.feature_dim), np.float32)
-    train_lib.predict(restored, MODEL, x, "closed")
+    train_lib.predict(restored, api.load_run(str(tmp_path / "r")).model_cfg, x, "closed")
     jax.tree_util.tree_map(np.testing.assert_array_equal, restored["fmap"], fmap)
     # the epoch-0 checkpoint holds the map before any batch: the fixed map's bounds
     jax.tree_util.tree_map(np.testing.assert_allclose, api.restore(str(tmp_path / "r"), 0)[
@@ -204,3 +204,22 @@ def test_f_spans_its_range_where_the_fixed_map_is_pinned():
     step = t[1:]
     mid, flank = np.abs(step - T / 2) <= 2, (step >= 5) & (np.abs(step - T / 2) >= 9)
     assert f[:, mid].mean() > f[:, flank].mean() + 0.06
+
+
+def test_the_running_map_leaves_out_the_start_up_transient():
+    """The batch's percentile bounds are numpy's over log s of every prediction past the
+    first map_skip of each sequence: the transient's large first variances do not set l_hi."""
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-0.8, 0.8, (3, 12, 4)).astype(np.float32)
+    cfg = models.ModelConfig(model="srnn", input_dim=4, joint_dim=2, hidden=8,
+                             foresight=foresight.ForesightConfig(map_skip=5))
+    params = models.init_params(jax.random.PRNGKey(0), cfg)
+    params["head"]["bv"] = params["head"]["bv"] + 0.5      # var depends on the state
+    tcfg = train_lib.TrainConfig(input_noise_std=0.0, teacher_forcing=1.0)
+    key = jax.random.PRNGKey(1)
+    _, m = train_lib.sequence_loss(params, cfg, tcfg, x, key)
+    _, var, _, _ = train_lib.unroll(params, cfg, x[:, :-1], key, 1.0, 0.0)
+    logs = np.log(np.asarray(foresight.variance_statistic(var, cfg.foresight)))   # [3, 11]
+    np.testing.assert_allclose([m["map_lo"], m["map_hi"]],
+                               np.percentile(logs[:, 5:], [5, 95]), rtol=1e-5)
+    assert not np.allclose(m["map_hi"], np.percentile(logs, 95))   # the skip matters here

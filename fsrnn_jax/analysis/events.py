@@ -1,8 +1,11 @@
 """Task events of recorded door episodes: grasp, door-motion onset, re-grasp, recovery, and
 the stalled / moving / holding steps. Plain numpy on host arrays.
 
-Conventions (the evaluated-record contract): ``grasped [..., T]`` and ``opening [..., T]`` are
-the state *after* control step t. Per episode:
+Conventions: in closed-loop records (the evaluated-record contract) ``grasped [..., T]`` and
+``opening [..., T]`` are the state *after* control step t, which the model reads as its input
+at step t + 1; in demonstration records they are the state observed *at* step t (the model's
+input at t). Every function here takes either and returns steps in the same convention. Per
+episode:
 
 - grasp ``g``: first t with ``grasped[t]``; onset ``o``: first t with ``opening[t] > ONSET``;
 - re-grasp: the gripper lets go after ``g`` and grasps again (a rise of ``grasped`` at some
