@@ -58,7 +58,7 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None], steps: int = 10)
     for b in sorted({min(cfg.batches), max(cfg.batches)}):
         state = workloads.reset_batch(env, b)
         args = (params, state.obs["image"], jnp.zeros((b, mcfg.input_dim)),
-                models.init_carry(mcfg, (b,), params["rnn"]), jax.random.PRNGKey(0))
+                models.init_carry(mcfg, (b,)), jax.random.PRNGKey(0))
         for name, fn in stages.items():
             jobs.append(lambda fn=fn, a=args: jax.jit(fn).lower(*a).compile())
             meta.append((name, b, args))

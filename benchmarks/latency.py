@@ -41,7 +41,7 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None],
             return closed_loop.policy_step(spec, params, carry, obs, key)[:2]
 
         state = env.reset(jax.random.PRNGKey(0), 0)
-        carry = models.init_carry(spec.model, (), params["rnn"])
+        carry = models.init_carry(spec.model)
         action = jnp.zeros(env.action_size)
         sim_step = jax.jit(sim_body)
         # The Stepper's model keys are fold_in(key, t) inside its program.
@@ -49,7 +49,7 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None],
         variants = (
             (KINDS[0], lambda x, k, p=params, f=sim_step: f(p, *x, k), (state, carry)),
             (KINDS[1], lambda x, _, p=params, s=stepper: s.step_state(p, x),
-             stepper.reset(jax.random.PRNGKey(0), 0, params)),
+             stepper.reset(jax.random.PRNGKey(0), 0)),
             (KINDS[2], lambda x, k, p=params, o=state.obs: policy_only(p, o, x[0], k),
              (carry, action)))
         for kind, step, x in variants:

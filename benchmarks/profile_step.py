@@ -145,7 +145,7 @@ def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
     if batch != 1:
         raise ValueError(f"--target stepper runs one episode: --batch must be 1, got {batch}")
     stepper = closed_loop.make_stepper(env, spec)
-    x0 = stepper.reset(keys[0], types[0], params)  # the fused target's first episode
+    x0 = stepper.reset(keys[0], types[0])  # the fused target's first episode
     jax.block_until_ready(stepper.step_state(params, x0))
 
     def run():  # the latency row's loop, one synchronised call per control step; every run

@@ -47,7 +47,7 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None],
             return carry, action
 
         d = mjc_reference.mujoco_data(env, env.reset(jax.random.PRNGKey(0), 0).data)
-        carry = models.init_carry(spec.model, (), params["rnn"])
+        carry = models.init_carry(spec.model)
 
         def episode(d, carry, n, params=params, policy=policy):
             grasped = False
