@@ -381,7 +381,8 @@ def _f_text(d: Mapping) -> str:
     tail = "" if not wm else (
         f"; on the demos by phase: approach {fmt(wm['approach'], '.3f')}, branch "
         f"{fmt(wm['branch'], '.3f')}, after {fmt(wm['after'], '.3f')}")
-    return "; ".join(one(k) for k in ("demos", "closed_loop") if k in d) + tail
+    return ("past the start-up transient: " + "; ".join(one(k) for k in ("demos", "closed_loop")
+                                                         if k in d) + tail)
 
 
 def _diversity_text(d: Mapping) -> str:

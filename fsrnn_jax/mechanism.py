@@ -11,8 +11,9 @@ member (set d, seed s) and averaged over members (``mean_dicts``), or pooled ove
 - the trigger: f and the predicted variance (per output group and of the foresight's
   statistic) on stalled / moving / holding steps, closed loop on random placements, for every
   stochastic variant;
-- the noise scale f: its distribution open loop on the member's own demos and in closed loop,
-  and its mean per phase of the demos (approach / branch / after), for every fsrnn variant;
+- the noise scale f: its distribution open loop on the member's own demos and in closed loop
+  (past the start-up transient), and its mean per phase of the demos (approach / branch /
+  after), for every fsrnn variant;
 - one-step prediction per output group on held-out demos (set d's models on set d+1's demos,
   encoded by set d's CAE), against the rnn and against "it stays as it is";
 - the predicted variance around the branch, per output group and of the statistic (open
@@ -249,13 +250,17 @@ def diagnostics_list(cfg: study.StudyConfig, configs: Mapping[str, models.ModelC
         fc = configs[label].foresight
         rec = records.get((label, "random"))
         f_demo = [foresight_lib.scale_of_std(s["noise_std"], fc) for s in per]
-        d = {"demos": diagnostics.f_distribution(np.concatenate([f.ravel() for f in f_demo]),
-                                                 fc.noise_min, fc.noise_max),
+        # f's distribution past the start-up transient (f at step t reads o_t^var; steps
+        # 1..TRANSIENT read the transient, step 0 runs without the foresight)
+        past = 1 + diagnostics.TRANSIENT
+        d = {"demos": diagnostics.f_distribution(np.concatenate(
+                 [f[:, past:].ravel() for f in f_demo]), fc.noise_min, fc.noise_max),
              "windows": mean_dicts([diagnostics.window_means(f, *demo_events(demos[d]))
                                     for f, d in zip(f_demo, set_index, strict=True)])}
         if rec is not None:
             d["closed_loop"] = diagnostics.f_distribution(
-                foresight_lib.scale_of_std(rec["noise_std"], fc), fc.noise_min, fc.noise_max)
+                foresight_lib.scale_of_std(np.asarray(rec["noise_std"])[..., past:], fc),
+                fc.noise_min, fc.noise_max)
         add(NAMES["f"] + label, d, diagnostics.describe("f_distribution", d))
         if figdir is not None and label == "fsrnn" and rec is not None:
             figures["Noise scale f along the episodes: fsrnn"] = noise_scale_figure(
