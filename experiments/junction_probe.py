@@ -71,14 +71,14 @@ def open_loop(params, mcfg, x) -> tuple[np.ndarray, np.ndarray]:
 
 def closed_loop_classes(rec, f) -> dict:
     """Mean f after each kind of step (closed loop record; ``f [G, B, T]`` the noise scale of
-    each step; ``diagnostics.trigger``'s alignment: the state after step t causes f[t + 1])
-    and the step counts."""
+    each step; ``diagnostics.trigger``'s alignment: the model reads the state after step t at
+    step t + 1, and the variance it predicts there causes f[t + 2]) and the step counts."""
     g, o, s = (np.asarray(rec[k]) for k in ("grasped", "opening", "success"))
     f = np.asarray(f, float)
     T = g.shape[-1]
     t = np.arange(T)
-    f_next = np.concatenate([f[..., 1:], np.full(f.shape[:-1] + (1,), np.nan)], -1)
-    keep = (t >= 1) & (t <= T - 2)
+    f_next = np.concatenate([f[..., 2:], np.full(f.shape[:-1] + (2,), np.nan)], -1)
+    keep = (t >= 1) & (t <= T - 3)
     cls = {k: m & keep for k, m in events.step_classes(g, o, s).items()}
     onset = events.onset_steps(o)[..., None]
     grasp = events.grasp_steps(g)[..., None]
