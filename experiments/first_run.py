@@ -71,7 +71,7 @@ def _write_text(path: str, text: str) -> None:
 
 def _model_line(m: str, res: train.TrainResult, seconds: float) -> str:
     c = res.cfg
-    loss = "Gaussian NLL" if c.stochastic else "MSE"
+    loss = "beta-NLL" if c.stochastic else "MSE"
     fs = f", foresight n={c.foresight.n} T={c.foresight.horizon}" if m == "fsrnn" else ""
     return (f"{m}: {c.cell.upper()} {c.hidden} units{fs}, {res.tcfg.epochs} epochs, final "
             f"training loss {res.history[-1]['loss']:.4f} ({loss}), {seconds:.0f} s")

@@ -10,7 +10,7 @@ Models (``ModelConfig.model``), all sharing one cell and one output structure
   in evaluation: ``H~_t = H_t + hidden_noise_std * eps``, ``eps ~ N(0, I)`` on the ``perturb``
   leaves.
 - ``srnn``: stochastic RNN (Murata et al. 2013): predicts mean and variance, trained with the
-  Gaussian NLL.
+  Gaussian NLL (beta-weighted: ``fsrnn_jax.losses``).
 - ``fsrnn``: ``srnn`` + the foresight refinement at every step, in training and in evaluation:
   ``H~_t = H^_t = foresight.refine(H_t, o_t^var, x_t)`` (formulas in ``fsrnn_jax.foresight``).
 

@@ -3,7 +3,8 @@
 Data are normalised sequences ``x [N, T, D]`` (joints in [-0.9, 0.9], image features in
 [-1, 1]). Input at ``t`` is ``x_t``, target is ``x_{t+1}``; full-sequence BPTT through
 ``lax.scan`` over time, sequences batched by broadcasting. Loss: MSE for ``rnn``/``noise_rnn``,
-Gaussian NLL for ``srnn``/``fsrnn`` (mean over batch, time and dims).
+the Gaussian NLL, beta-weighted (``losses``), for ``srnn``/``fsrnn`` (mean over batch, time and
+dims).
 
 Input at step t (eipl's scheme): ``x~_t = r * (x_t + eps) + (1 - r) * mean_t`` where
 ``eps ~ N(0, input_noise_std^2)``, ``mean_t`` is the model's own previous prediction (not
