@@ -123,6 +123,7 @@ def test_a_changed_code_cell_makes_stored_outputs_stale():
     for i, c in enumerate(code, 1):  # outputs as an executed notebook has them
         c.execution_count = i
         c.outputs = [nbformat.v4.new_output("stream", name="stdout", text=f"cell {i}\n")]
+    nb.metadata.pop(notebooks.RECORD, None)  # the stored notebook may carry one
     assert "no record" in notebooks.stale(nb)
     nb.metadata[notebooks.RECORD] = {"config": "default",
                                      "source_sha256": notebooks.source_hash(nb)}
