@@ -21,7 +21,7 @@ the strip plot.
 Why a spread: CPU floating point differs between machines and training amplifies it, so the
 same commit and seed give other numbers on another machine; the spread over seeds on one
 machine is what another machine reproduces. Each seed takes what one first run takes (about
-3-4 minutes on 2 CPU cores).
+2-3 minutes on 2 CPU cores).
 
 Exit status: 0 done, 2 bad arguments, 1 a failure while running (e.g. a diverged training).
 """
