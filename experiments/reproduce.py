@@ -106,13 +106,10 @@ def preset(world: str, mode: str) -> study.StudyConfig:
 
 
 # what changed since the previous version of the full study (RESULTS.md's first sentence)
-CHANGES = ("Since the previous version the noise scale f follows each model's own range of "
-           "the statistic (running 5th-95th percentiles, per member) and is read as the noise "
-           "variance, the first step reads the model's prior variance, a grasp engages only as "
-           "the gripper closes, the stochastic models train with the beta-NLL, the design has "
-           "8 demonstration sets x 3 seeds with t intervals over the sets, and the instruments "
-           "split stalled / moving / holding steps, leave out the start-up transient and label "
-           "claim 3 against a shared region.")
+CHANGES = ("Since the previous version the running noise map leaves each training sequence's "
+           "start-up transient out of its percentiles, the fsrnn's first step runs without the "
+           "foresight (no variance has been predicted yet), and the trigger reads the "
+           "variance the model predicts on reading a stalled state, one step later than before.")
 
 
 def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
@@ -151,7 +148,7 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
                 report["figures"]["The demonstrations (set 0)"] = os.path.relpath(path, out)
         with work.phase("write"):
             res = study_report.results_dict(cfg, rows, report, work.wall, command, work.compile,
-                                            spec)
+                                            spec, work.earlier_runs())
             if previous is not None:
                 res["previous"] = results.previous_summary(previous, CHANGES)
             res = study_report.finalize(res)
@@ -182,16 +179,25 @@ def main(argv=None) -> int:
     p.add_argument("--rewrite", action="store_true", help="only regenerate OUT/RESULTS.md, the "
                    "verdicts and the success figures from OUT/results.json")
     p.add_argument("--previous", default=None, help="results.json of the previous version of "
-                   "the study, whose headline effects RESULTS.md compares (read before the run)")
+                   "the study, whose headline effects RESULTS.md compares (read before the run; "
+                   "with --rewrite, replaces the stored comparison)")
     a = p.parse_args(argv)
     name = "quick" if a.quick else "tiny" if a.tiny else "full"
     suffix = "" if name == "full" else f"_{name}"
     stem = "study" if a.world == "door" else a.world
     out = a.out or f"runs/{stem}{suffix}"
 
+    def read_previous():
+        if not a.previous:
+            return None
+        with open(a.previous) as f:
+            return json.load(f)
+
     def body():
         if a.rewrite:
-            res = study_report.rewrite(out)
+            prev = read_previous()
+            res = study_report.rewrite(out, None if prev is None else
+                                       results.previous_summary(prev, CHANGES))
         else:
             try:
                 cfg = preset(a.world, name)
@@ -208,11 +214,7 @@ def main(argv=None) -> int:
                 # (CAE, analysis) that would otherwise be recompiled on every run.
                 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
             cmd = cli.command_line("experiments.reproduce", argv)
-            previous = None
-            if a.previous:
-                with open(a.previous) as f:
-                    previous = json.load(f)
-            res = run(cfg, out, work, cmd, not a.no_progress, previous)
+            res = run(cfg, out, work, cmd, not a.no_progress, read_previous())
         for k, v in res["verdicts"].items():
             print(f"{k}: {v['verdict']}")
         print(f"wrote {out}/RESULTS.md")

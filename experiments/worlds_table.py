@@ -41,7 +41,7 @@ def column(res: Mapping | None) -> dict[str, str]:
     cells = {
         "design": f"{cfg['demo_sets']} sets x {len(cfg['seeds'])} seeds, mode {res['mode']}",
         "run": f"{res['device'].split(';')[0]}, {res.get('date', '?')}, "
-               f"{res['wall_s']['total']:.0f} s",
+               + results.wall_text(res),
         "statistic var branch / approach (/ after)":
             f"{_f(m['stat_ratio'])} ({_f(m['stat_after_ratio'])})",
         "motion group var branch / approach (/ after)":

@@ -33,8 +33,10 @@ continues where it stopped; a work directory made with another config is refused
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import json
 import os
+import sys
 import time
 from collections.abc import Mapping
 from contextlib import contextmanager
@@ -243,7 +245,13 @@ def slug(label: str) -> str:
 # ----------------------------------------------------------------------------- work directory
 
 class Work:
-    """A study's work directory: timed phases (one tqdm bar), their outputs saved and reused."""
+    """A study's work directory: timed phases (one tqdm bar), their outputs saved and reused.
+
+    Every finished phase appends ``{"run", "phase", "wall_s", "compile_s"}`` to
+    ``ROOT/phases.jsonl`` (``run``: when this run started), so that a run which resumes the
+    directory can say what its earlier runs spent (``earlier_runs``), also when one was cut
+    off. Without a progress bar each finished phase prints one line to stderr instead.
+    """
 
     def __init__(self, root: str, cfg: StudyConfig, phases: list[str], progress: bool = True):
         self.root, self.cfg = root, cfg
@@ -261,6 +269,8 @@ class Work:
             os.replace(meta + ".tmp", meta)
         self.wall: dict[str, float] = {}
         self.compile: dict[str, compile_time.CompileStats] = {}
+        self.progress = progress
+        self.started = datetime.datetime.now().isoformat(timespec="microseconds")
         self.bar = tqdm(total=len(phases), desc="study", unit="phase", disable=not progress)
 
     def path(self, *parts: str) -> str:
@@ -276,6 +286,32 @@ class Work:
         self.wall[name] = time.perf_counter() - t0
         self.compile[name] = c
         self.bar.update()
+        entry = {"run": self.started, "phase": name, "wall_s": round(self.wall[name], 3),
+                 "compile_s": round(c.seconds, 3)}
+        with open(self.path("phases.jsonl"), "a") as f:
+            f.write(json.dumps(entry) + "\n")
+        if not self.progress:
+            print(f"study: {name} done in {self.wall[name]:.1f} s ({c.seconds:.1f} s compiling)",
+                  file=sys.stderr, flush=True)
+
+    def earlier_runs(self) -> list[dict]:
+        """The phases that earlier runs of this work directory finished, in the order run:
+        ``[{"started": iso time, "wall_s": {phase: seconds}, "total": seconds}]``. A torn
+        last line (a run killed while writing it) is left out."""
+        path = self.path("phases.jsonl")
+        if not os.path.exists(path):
+            return []
+        runs: dict[str, dict] = {}
+        with open(path) as f:
+            for line in f:
+                try:
+                    e = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if e["run"] != self.started:
+                    runs.setdefault(e["run"], {})[e["phase"]] = e["wall_s"]
+        return [{"started": r, "wall_s": w, "total": round(sum(w.values()), 3)}
+                for r, w in runs.items()]
 
     def cached_arrays(self, name: str, make) -> dict:
         """``make()`` (a dict of arrays) saved as ``name.npz``, or loaded if already there."""

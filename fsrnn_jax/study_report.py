@@ -170,11 +170,12 @@ def _inputs_text(cfg, world: study.WorldSpec) -> str:
 
 
 def results_dict(cfg, rows, report, wall, command, compiles=None,
-                 world: study.WorldSpec = study.DOOR_SPEC) -> dict:
+                 world: study.WorldSpec = study.DOOR_SPEC, earlier: list | None = None) -> dict:
     """The results dict before ``finalize``. wall: {phase: seconds}; compiles:
     {phase: compile_time.CompileStats} of the same phases (absent: no compile columns);
     ``world``: the world's spec (its type names, output groups and motion group are stored,
-    for the instruments that read the results back)."""
+    for the instruments that read the results back); ``earlier``: the earlier runs of a
+    resumed work directory (``study.Work.earlier_runs``), stored as ``earlier_runs``."""
     dev = jax.devices()[0]
     G = cfg.demo_sets * len(cfg.seeds)
     e, fc = cfg.evaluation, cfg.model.foresight
@@ -214,6 +215,8 @@ def results_dict(cfg, rows, report, wall, command, compiles=None,
            "missing_figures": report["missing"], "wall_s": dict(wall),
            "diagnostics": report["diagnostics"], "analysis": report["analysis"], "rows": rows}
     res["wall_s"]["total"] = float(sum(wall.values()))
+    if earlier:
+        res["earlier_runs"] = list(earlier)
     if compiles is not None:
         res["compile"] = {k: compiles[k].to_dict() for k in wall if k in compiles}
         fields = next(iter(res["compile"].values()), {})
@@ -258,15 +261,19 @@ def success_figures(res: dict, out: str) -> dict:
     return {k: os.path.relpath(v, out) for k, v in figs.items()}
 
 
-def rewrite(out: str) -> dict:
+def rewrite(out: str, previous: dict | None = None) -> dict:
     """Recompute tables/verdicts from ``out``/results.json; regenerate RESULTS.md and the
-    success figures. Figures made from the models that are absent move to 'Not produced'."""
+    success figures. Figures made from the models that are absent move to 'Not produced'.
+    ``previous``: a new comparison with the previous version (``results.previous_summary``)
+    in place of the stored one."""
     path = os.path.join(out, "results.json")
     if not os.path.exists(path):
         raise ValueError(f"{path} not found: nothing to rewrite")
     with open(path) as f:
         res = json.load(f)
     res["diagnostics"] = mechanism.rederive(res.get("diagnostics", []))
+    if previous is not None:
+        res["previous"] = previous
     res = finalize(res)
     res["figures"].update(success_figures(res, out))
     for title, rel in list(res["figures"].items()):

@@ -129,3 +129,21 @@ def test_wall_table_has_compile_columns_and_reads_results_without_them():
     old = results.wall_md({"wall_s": {"total": 25.0}})   # results.json from before
     assert old.splitlines()[0] == "| phase | seconds |"
     assert old.splitlines()[-1] == "| total | 25.0 |"
+
+
+def test_changes_md_names_the_cards_only_where_they_differ():
+    eff = {"mean": 0.1, "lo": -0.05, "hi": 0.25, "n_sets": 8, "n_seeds": 3}
+    old = {"date": "2026-01-01 00:00", "device": "gpu NVIDIA H100 80GB HBM3 x1 (16 CPU cores "
+           "visible); jax 0.11.2", "config": {"demo_sets": 8, "seeds": [0, 1, 2]},
+           "effects": {"random": {k: eff for k in results.HEADLINE_EFFECTS}}}
+    now = {"previous": results.previous_summary(old, "Changed."),
+           "effects": {"random": {k: {**eff, "mean": 0.2} for k in results.HEADLINE_EFFECTS}},
+           "device": "gpu NVIDIA H200 x1 (16 CPU cores visible); jax 0.11.2"}
+    text = results.changes_md(now)[2]
+    assert text.startswith("Changed. Headline effects")
+    assert ("then (8 sets x 3 seeds on gpu NVIDIA H100 80GB HBM3 x1, 2026-01-01 00:00, "
+            "two-level bootstrap) -> now on gpu NVIDIA H200 x1 (t interval") in text
+    assert "+0.10 [-0.05, +0.25] -> +0.20 [-0.05, +0.25]" in text
+    now["device"] = old["device"].replace("jax 0.11.2", "jax 0.12.0")
+    text = results.changes_md(now)[2]
+    assert " on gpu" not in text and "then (8 sets x 3 seeds, 2026-01-01" in text

@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from fsrnn_jax import checkpoint, study, verdicts
+from fsrnn_jax import checkpoint, results, study, verdicts
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +100,39 @@ def test_resume_reuses_every_stage_and_refuses_another_config(tiny, tmp_path):
     again = reproduce.run(cfg, out2, work, progress=False)
     assert again["rows"] == res["rows"]
     assert again["wall_s"]["train:fsrnn"] < res["wall_s"]["train:fsrnn"]
+    # the resumed run names what the earlier one spent, phase by phase
+    first = again["earlier_runs"][0]  # the fixture's run, the first on this work directory
+    assert first["wall_s"]["train:fsrnn"] == pytest.approx(res["wall_s"]["train:fsrnn"],
+                                                           abs=1e-3)
+    assert "(resumed; earlier runs finished phases of" in results.wall_text(again)
     other = dataclasses.replace(cfg, seeds=(0, 2))
     with pytest.raises(ValueError, match="another config"):
         study.Work(work, other, [], progress=False)
+
+
+def test_work_logs_phases_and_reads_earlier_runs_past_a_torn_line(tmp_path, capsys):
+    """Each finished phase is logged as it ends (a run cut off later keeps it); a later run
+    reads the earlier runs' phases, not its own, and skips a half-written last line."""
+    from experiments import reproduce
+    cfg = reproduce.QUICK
+    first = study.Work(str(tmp_path), cfg, ["a", "b"], progress=False)
+    with first.phase("a"):
+        pass
+    assert "study: a done in" in capsys.readouterr().err
+    with open(tmp_path / "phases.jsonl", "a") as f:
+        f.write('{"run": "2026-01-01T00:00:00.000000", "phase": "b", "wa')  # killed mid-write
+    again = study.Work(str(tmp_path), cfg, ["a", "b"], progress=False)
+    with again.phase("b"):
+        pass
+    (earlier,) = again.earlier_runs()
+    assert earlier["started"] == first.started and list(earlier["wall_s"]) == ["a"]
+    assert earlier["total"] == pytest.approx(first.wall["a"], abs=1e-3)
+    res = {"wall_s": {"total": 12.4}, "earlier_runs": [
+        {"started": "2026-12-23T14:05:01.5", "wall_s": {"demos": 1.0, "eval": 539.6},
+         "total": 540.6}]}
+    assert results.wall_text(res) == ("12 s (resumed; earlier runs finished phases of 541 s: "
+                                      "2026-12-23 14:05 demos..eval)")
+    assert results.wall_text({"wall_s": {"total": 12.4}}) == "12 s"
 
 
 def test_rewrite_redraws_success_figures_and_drops_absent_ones(tiny, tmp_path):
@@ -119,6 +149,29 @@ def test_rewrite_redraws_success_figures_and_drops_absent_ones(tiny, tmp_path):
     assert any(m.startswith("PCA of hidden states: srnn") for m in js["missing_figures"])
     assert js["verdicts"] == res["verdicts"]
     np.testing.assert_equal(js["tables"]["final_epoch"], res["tables"]["final_epoch"])
+
+
+def test_rewrite_with_previous_restates_the_comparison(tiny, tmp_path):
+    """--rewrite --previous OLD replaces the stored comparison with one against OLD, with the
+    current sentence of what changed; the numbers of the run itself stay as they were."""
+    from experiments import reproduce
+    _, out, _, res = tiny
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    old = json.loads((copy / "results.json").read_text())
+    eff = old["effects"]["random"]["selection: fsrnn - fsrnn n=1"]
+    eff.update(mean=0.5, lo=0.25, hi=0.75)
+    old["date"] = "1999-01-01 00:00"
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    assert reproduce.main(["--rewrite", "--out", str(copy),
+                           "--previous", str(tmp_path / "old.json")]) == 0
+    js = json.loads((copy / "results.json").read_text())
+    assert js["previous"]["date"] == "1999-01-01 00:00"
+    assert js["previous"]["changes"] == reproduce.CHANGES
+    assert js["previous"]["effects"]["selection: fsrnn - fsrnn n=1"]["mean"] == 0.5
+    assert js["effects"] == res["effects"]
+    md = (copy / "RESULTS.md").read_text()
+    assert "1999-01-01 00:00" in md and "+0.50 [+0.25, +0.75] ->" in md
 
 
 def test_evaluate_reads_the_study_models(tiny, capsys):
