@@ -460,15 +460,34 @@ def plot_loglog(
     return _save(fig, path)
 
 
+def aligned_band(x: np.ndarray, align: np.ndarray, min_count: int = 3):
+    """Per step relative to ``align``: the mean and 5th/95th percentiles of ``x`` [M, T] over
+    the episodes (NaN entries left out), at the relative steps with >= ``min_count`` values.
+    align [M] (every entry >= 0). Returns (steps, mean, p5, p95), each a list."""
+    rel = np.arange(x.shape[1])[None] - np.asarray(align)[:, None]
+    xs, mean, lo, hi = [], [], [], []
+    for r in range(int(rel.min()), int(rel.max()) + 1):
+        vals = x[rel == r]
+        vals = vals[np.isfinite(vals)]
+        if vals.size >= min_count:
+            xs.append(r)
+            mean.append(vals.mean())
+            p5, p95 = np.percentile(vals, [5, 95])
+            lo.append(p5)
+            hi.append(p95)
+    return xs, mean, lo, hi
+
+
 def plot_noise_scale(panels: Mapping[str, Mapping[str, tuple]], f_range: tuple[float, float],
                      path: PathLike, title: str | None = None) -> str:
     """The noise scale f along episodes, one panel per entry of ``panels``, and a histogram.
 
-    ``panels[panel][group] = (f [M, T], align [M])``: f per episode and step, and the step each
-    episode is aligned at (e.g. its grasp; episodes with ``align < 0`` are left out). Each
-    group's line is the mean over episodes at each step relative to ``align``, its band the
-    5th-95th percentiles (steps with fewer than 3 episodes are not drawn). The last panel is
-    the histogram of every group's f values; ``f_range`` = (noise_min, noise_max) is marked.
+    ``panels[panel][group] = (f [M, T], align [M])``: f per episode and step (NaN: no foresight
+    ran at that step), and the step each episode is aligned at (e.g. its grasp; episodes with
+    ``align < 0`` are left out). Each group's line is the mean over episodes at each step
+    relative to ``align``, its band the 5th-95th percentiles (``aligned_band``; steps with
+    fewer than 3 values are not drawn). The last panel is the histogram of every group's f
+    values; ``f_range`` = (noise_min, noise_max) is marked.
     """
     fig = _new_figure((4.2 * (len(panels) + 1), 3.6))
     names = [g for groups in panels.values() for g in groups]
@@ -483,21 +502,10 @@ def plot_noise_scale(panels: Mapping[str, Mapping[str, tuple]], f_range: tuple[f
             f, align = f[keep], align[keep]
             if not f.size:
                 continue
-            T = f.shape[1]
-            rel = np.arange(T)[None] - align[:, None]
-            lo_r, hi_r = int(rel.min()), int(rel.max())
-            xs, mean, lo, hi = [], [], [], []
-            for r in range(lo_r, hi_r + 1):
-                vals = f[rel == r]
-                if vals.size >= 3:
-                    xs.append(r)
-                    mean.append(vals.mean())
-                    p5, p95 = np.percentile(vals, [5, 95])
-                    lo.append(p5)
-                    hi.append(p95)
+            xs, mean, lo, hi = aligned_band(f, align)
             ax.plot(xs, mean, color=cmap[g], lw=1.6, label=f"{g} ({f.shape[0]})")
             ax.fill_between(xs, lo, hi, color=cmap[g], alpha=0.18, lw=0)
-            hist.hist(f.ravel(), bins=bins, color=cmap[g], alpha=0.45, density=True,
+            hist.hist(f[np.isfinite(f)], bins=bins, color=cmap[g], alpha=0.45, density=True,
                       label=f"{pname}: {g}")
         ax.axvline(0, color="k", lw=0.6, ls=":")
         for v in f_range:

@@ -18,6 +18,21 @@ def test_confidence_intervals():
     np.testing.assert_allclose([lo, hi], [0.4902, 0.9433], atol=1e-4)  # Wilson 95%, 8/10
 
 
+def test_aligned_band_leaves_out_steps_without_a_value():
+    """Three episodes aligned at steps 1, 2, 0; step 0 of each is NaN (no foresight ran)."""
+    x = np.array([[np.nan, 1.0, 2.0, 3.0],
+                  [np.nan, 4.0, 5.0, 6.0],
+                  [np.nan, 7.0, 8.0, 9.0]])
+    # relative step r holds x[0, r+1], x[1, r+2], x[2, r] where they exist and are finite:
+    # r=-2: none; -1: 4; 0: 1, 5; 1: 2, 6, 7; 2: 3, 8; 3: 9
+    xs, mean, lo, hi = plots.aligned_band(x, np.array([1, 2, 0]), min_count=1)
+    assert xs == [-1, 0, 1, 2, 3]
+    np.testing.assert_allclose(mean, [4.0, 3.0, 5.0, 5.5, 9.0])
+    assert lo[2] == pytest.approx(2.4) and hi[2] == pytest.approx(6.9)  # of 2, 6, 7
+    xs3, mean3, _, _ = plots.aligned_band(x, np.array([1, 2, 0]))  # >= 3 values: r = 1 only
+    assert xs3 == [1] and mean3 == [pytest.approx(5.0)]
+
+
 def test_plots_write_pngs(tmp_path):
     rng = np.random.default_rng(7)
     sig = b"\x89PNG"
