@@ -29,7 +29,7 @@ from envs.door import DOOR_TYPES, DoorConfig, DoorEnv
 from envs.junction import TYPES as JUNCTION_TYPES
 from envs.junction import JunctionConfig, JunctionEnv
 
-__all__ = ["World", "WORLDS", "world"]
+__all__ = ["World", "WORLDS", "world", "of_types"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,3 +86,12 @@ def world(name: str) -> World:
     if name not in WORLDS:
         raise ValueError(f"unknown world {name!r}; the worlds are {sorted(WORLDS)}")
     return WORLDS[name]
+
+
+def of_types(types) -> World | None:
+    """The world whose hidden types are ``types`` (a dataset's ``door_types``: the dataset
+    format does not depend on ``envs``), or None (data of no world here, e.g. a robot's)."""
+    for w in WORLDS.values():
+        if tuple(types) == w.types:
+            return w
+    return None

@@ -6,7 +6,9 @@ examples:
         --seed 1 --ckpt-every 25
 
 The CAE is pre-trained on the dataset's frames first, then the RNN; --out receives
-config.json, cae/, ckpt/<epoch>/ and metrics.jsonl (see fsrnn_jax/checkpoint.py). Re-running
+config.json, cae/, ckpt/<epoch>/ and metrics.jsonl (see fsrnn_jax/checkpoint.py). A dataset of
+a world without a camera (make_demos --world junction) has no frames: no CAE, the model reads
+the normalised joints alone (--feature-dim and --cae-epochs do not apply). Re-running
 the same command on an existing --out resumes from its latest checkpoint (and can extend
 --epochs); a different model config or another dataset (by content fingerprint) is refused.
 Every checkpoint carries the SHA-256 of its files: a damaged one is refused, naming the last
@@ -24,6 +26,7 @@ from __future__ import annotations
 import os
 import sys
 
+from envs import worlds
 from fsrnn_jax import api, checkpoint, cli, models
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import dataset as dataset_lib
@@ -99,16 +102,20 @@ def resume_offer(e: checkpoint.DamagedCheckpoint, out: str) -> str:
 def train(a) -> None:
     """The training run of validated arguments ``a``, printing what it does."""
     ds = dataset_lib.load_dataset(a.data)
+    world = worlds.of_types(ds.door_types)  # recorded for the evaluator; None: no world here
+    seen = (f"{ds.images.shape[2]}px images" if ds.images is not None
+            else "no camera, joints only")
     print(f"training {a.model} ({a.cell}, hidden {a.hidden}, seed {a.seed}) to epoch "
-          f"{a.epochs} on {a.data} ({ds.num_demos} demos x {ds.num_steps} steps, "
-          f"{ds.images.shape[2]}px images) -> {a.out}", flush=True)
+          f"{a.epochs} on {a.data} ({ds.num_demos} demos x {ds.num_steps} steps, {seen}) "
+          f"-> {a.out}", flush=True)
     state = api.train_run(
         a.out, ds.images, ds.joints, ds.meta,
         models.ModelConfig(model=a.model, cell=a.cell, hidden=a.hidden),
         train_lib.TrainConfig(epochs=a.epochs, lr=a.lr, batch_size=a.batch_size, seed=a.seed),
         cae_lib.CAEConfig(feature_dim=a.feature_dim),
         cae_lib.CAETrainConfig(epochs=a.cae_epochs, seed=a.seed),
-        ckpt_every=a.ckpt_every, progress=not a.no_progress, data_info={"path": str(a.data)},
+        ckpt_every=a.ckpt_every, progress=not a.no_progress,
+        data_info={"path": str(a.data), **({"world": world.name} if world else {})},
         door_type=ds.door_type, log=lambda line: print(line, flush=True),
         resume_from=a.resume_from)
     last = (checkpoint.read_jsonl(os.path.join(a.out, checkpoint.METRICS)) or [{}])[-1]

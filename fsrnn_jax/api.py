@@ -99,29 +99,42 @@ def run_config(images, joints, meta: dict, model_cfg: models.ModelConfig,
     """The RunConfig of training ``model_cfg`` on these arrays (validated; raises a one-line
     ValueError). ``model_cfg``'s input_dim/joint_dim and ``cae_cfg.image_size`` are set from
     the data; ``data['fingerprint']`` is ``dataset.fingerprint`` of images, joints and
-    door_type (zeros when not given). Configs left None are the defaults."""
-    cae_cfg = cae_cfg or cae_lib.CAEConfig()
-    cae_tcfg = cae_tcfg or cae_lib.CAETrainConfig()
-    images = np.asarray(images)
+    door_type (zeros when not given). Configs left None are the defaults. ``images`` None: a
+    world without a camera, no CAE (the model reads the normalised joints alone; ``cae_cfg``
+    and ``cae_tcfg`` are not used)."""
     joints = np.asarray(joints, np.float32)
-    if images.ndim != 5 or images.shape[-1] != 3 or images.shape[2] != images.shape[3]:
-        raise ValueError(f"images must be uint8 [N, T, H, H, 3], got {images.shape}")
-    if joints.shape[:2] != images.shape[:2]:
-        raise ValueError(f"joints {joints.shape} and images {images.shape} disagree on [N, T]")
-    door_type = np.zeros(len(images), np.int32) if door_type is None else np.asarray(door_type)
-    if door_type.shape != images.shape[:1]:
-        raise ValueError(f"door_type {door_type.shape} and images {images.shape} disagree on N")
-    n_joints, size = joints.shape[-1], images.shape[2]
+    if joints.ndim != 3:
+        raise ValueError(f"joints must be [N, T, J], got {joints.shape}")
+    door_type = (np.zeros(len(joints), np.int32) if door_type is None
+                 else np.asarray(door_type))
+    if door_type.shape != joints.shape[:1]:
+        raise ValueError(f"door_type {door_type.shape} and joints {joints.shape} disagree on N")
+    arrays = {"joints": joints, "door_type": door_type}
+    if images is None:
+        cae_cfg = cae_tcfg = None
+        size, n_features = None, 0
+    else:
+        cae_cfg = cae_cfg or cae_lib.CAEConfig()
+        cae_tcfg = cae_tcfg or cae_lib.CAETrainConfig()
+        images = np.asarray(images)
+        if images.ndim != 5 or images.shape[-1] != 3 or images.shape[2] != images.shape[3]:
+            raise ValueError(f"images must be uint8 [N, T, H, H, 3], got {images.shape}")
+        if joints.shape[:2] != images.shape[:2]:
+            raise ValueError(f"joints {joints.shape} and images {images.shape} disagree on "
+                             f"[N, T]")
+        size = images.shape[2]
+        cae_cfg = dataclasses.replace(cae_cfg, image_size=size)
+        n_features = cae_cfg.feature_dim
+        arrays["images"] = images
+    n_joints = joints.shape[-1]
     norm = JointNormalizer.from_meta(meta)
     if norm.dim != n_joints:
         raise ValueError(f"meta has bounds for {norm.dim} joints, data has {n_joints}")
-    cae_cfg = dataclasses.replace(cae_cfg, image_size=size)
-    model_cfg = dataclasses.replace(model_cfg, input_dim=n_joints + cae_cfg.feature_dim,
+    model_cfg = dataclasses.replace(model_cfg, input_dim=n_joints + n_features,
                                     joint_dim=n_joints)
-    info = {"joint_dim": n_joints, "image_size": size, "feature_dim": cae_cfg.feature_dim,
+    info = {"joint_dim": n_joints, "image_size": size, "feature_dim": n_features,
             "n_sequences": int(joints.shape[0]), "seq_len": int(joints.shape[1]),
-            "fingerprint": dataset_lib.fingerprint(
-                {"images": images, "joints": joints, "door_type": door_type}),
+            "fingerprint": dataset_lib.fingerprint(arrays),
             **{k: meta[k] for k in ("door_types", "joint_names", "control_dt", "env_config")
                if k in meta},
             **(data_info or {})}
@@ -136,8 +149,9 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
               resume_from: int | None = None) -> train_lib.TrainState:
     """Pre-train (or restore) the CAE, then train (or resume) the RNN, all inside ``run_dir``.
 
-    images uint8 ``[N, T, H, W, 3]``, joints ``[N, T, J]``, door_type ``[N]`` (optional, part
-    of the dataset fingerprint); ``meta`` needs joint_low/high. Checkpoints: epoch 0, every
+    images uint8 ``[N, T, H, W, 3]`` (None: a world without a camera, no CAE), joints
+    ``[N, T, J]``, door_type ``[N]`` (optional, part of the dataset fingerprint); ``meta``
+    needs joint_low/high. Checkpoints: epoch 0, every
     ``ckpt_every`` epochs, and the last epoch. Resuming an existing ``run_dir`` continues from
     its latest checkpoint, or from checkpoint ``resume_from`` (which must verify; the run's
     later checkpoints are moved to ``RUN/ckpt_set_aside/``); the result equals an uninterrupted
@@ -154,7 +168,6 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
     rc = run_config(images, joints, meta, model_cfg, tcfg, cae_cfg, cae_tcfg, door_type,
                     data_info)
     model_cfg, cae_cfg = rc.model, rc.cae
-    images = np.asarray(images)
     resuming = checkpoint.is_run_dir(run_dir)
     steps = checkpoint.list_steps(run_dir) if resuming else []
     if resume_from is not None:
@@ -167,13 +180,16 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
     else:
         checkpoint.write_config(run_dir, rc)
 
-    if os.path.isdir(os.path.join(run_dir, "cae")):
+    if cae_cfg is None:  # no camera: nothing to encode
+        cae_params = None
+    elif os.path.isdir(os.path.join(run_dir, "cae")):
         cae_params = checkpoint.restore_cae(run_dir, cae_cfg)
         log(f"CAE restored from {os.path.join(run_dir, 'cae')}")
     else:
         cae_log = os.path.join(run_dir, checkpoint.CAE_METRICS)
         if os.path.exists(cae_log):
             os.remove(cae_log)
+        images = np.asarray(images)
         cae_params, hist = cae_lib.train_cae(
             images.reshape((-1,) + images.shape[2:]), cae_cfg, cae_tcfg,
             on_epoch=lambda r: checkpoint.append_jsonl(cae_log, r), progress=progress)

@@ -200,3 +200,25 @@ def test_damaged_checkpoint_fails_with_one_line(work_dir, tmp_path, capsys, dama
     assert len(err.splitlines()) == 1 and str(run) in err, err
     assert ("CAE checkpoint" if damage == "cae" else "checkpoint 1") in err
     assert sorted(os.listdir(run)) == before
+
+
+def test_camera_free_world_trains_and_evaluates_from_the_command_line(tmp_path, capsys):
+    """make_demos --world junction -> train (no CAE: the joints alone) -> evaluate in the
+    junction world, each from its command line."""
+    from experiments import make_demos, train
+    data, run = tmp_path / "demos", tmp_path / "run"
+    assert make_demos.main(["--world", "junction", "--out", str(data), "--per-type", "2"]) == 0
+    assert train.main(["--data", str(data), "--model", "srnn", "--out", str(run), "--epochs",
+                       "3", "--hidden", "8", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "no camera, joints only" in out
+    rc = checkpoint.read_config(str(run))
+    assert rc.cae is None and rc.model.input_dim == rc.model.joint_dim == 4
+    assert rc.data["world"] == "junction" and not os.path.exists(run / "cae")
+    assert evaluate.main(["--run", str(run)] + FAST) == 0
+    table = capsys.readouterr().out
+    assert all(t in table for t in ("left", "straight", "right")), table
+    # a rerun resumes the camera-free run as it does a door world's
+    assert train.main(["--data", str(data), "--model", "srnn", "--out", str(run), "--epochs",
+                       "4", "--hidden", "8", "--no-progress"]) == 0
+    assert "resumed from epoch 3" in capsys.readouterr().out

@@ -341,3 +341,10 @@ def test_plot_demos_writes_the_figure(tmp_path):
     path = expert.plot_demos(env(), demos(), str(tmp_path / "fig" / "junction_demos.png"))
     with open(path, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_dataset_names_its_world_by_its_types():
+    from envs import worlds
+    assert worlds.of_types(["left", "straight", "right"]).name == "junction"
+    assert worlds.of_types(("push", "pull", "slide")).name == "door"
+    assert worlds.of_types(["up", "down"]) is None  # data of no world here
