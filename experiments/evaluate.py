@@ -48,7 +48,11 @@ POOLED = "pooled"
 
 def world_of(rc: checkpoint.RunConfig) -> worlds.World:
     """The world a run's demonstrations came from (``data['world']``; runs that do not say are
-    the door world's)."""
+    the door world's, which has a camera: a run without a CAE that names no world is refused
+    in one line)."""
+    if "world" not in rc.data and rc.cae is None:
+        raise ValueError("the run has no CAE (data of a world without a camera) and names no "
+                         "world to evaluate it in (config.json's data.world)")
     return worlds.world(rc.data.get("world", "door"))
 
 

@@ -321,15 +321,14 @@ def noise_scale_figure(fc: foresight_lib.ForesightConfig, f_demo: Sequence[np.nd
     the first grasp, successes and failures)."""
     demo_panel = {}
     for t, name in enumerate(door_names):
-        f = np.concatenate([np.where(fd > 0, fd, np.nan)[demos[d]["door_type"] == t]
-                            for fd, d in zip(f_demo, set_index, strict=True)])
+        f = np.concatenate([fd[demos[d]["door_type"] == t] for fd, d in
+                            zip(f_demo, set_index, strict=True)])
         g = np.concatenate([demo_events(demos[d])[0][demos[d]["door_type"] == t]
                             for d in set_index])
         demo_panel[name] = (f, g)
-    std = np.asarray(rec["noise_std"])
-    # std 0: no foresight ran (an episode's first step), not f = 0
-    f = np.where(std > 0, foresight_lib.scale_of_std(std, fc), np.nan)    # [G, B, T]
+    f = foresight_lib.scale_of_std(np.asarray(rec["noise_std"], float), fc)  # [G, B, T]
     f = f.reshape(-1, f.shape[-1])
+    f[:, 0] = np.nan  # an episode's first step runs without the foresight: no f, not f = 0
     g = events.grasp_steps(np.asarray(rec["grasped"])).reshape(-1)
     ok = np.asarray(rec["final_success"]).reshape(-1) > 0.5
     closed = {"success": (f[ok], g[ok]), "failure": (f[~ok], g[~ok])}

@@ -463,7 +463,10 @@ def plot_loglog(
 def aligned_band(x: np.ndarray, align: np.ndarray, min_count: int = 3):
     """Per step relative to ``align``: the mean and 5th/95th percentiles of ``x`` [M, T] over
     the episodes (NaN entries left out), at the relative steps with >= ``min_count`` values.
-    align [M] (every entry >= 0). Returns (steps, mean, p5, p95), each a list."""
+    align [M] (every entry >= 0). Returns (steps, mean, p5, p95), each a list (empty for
+    M = 0)."""
+    if not len(x):
+        return [], [], [], []
     rel = np.arange(x.shape[1])[None] - np.asarray(align)[:, None]
     xs, mean, lo, hi = [], [], [], []
     for r in range(int(rel.min()), int(rel.max()) + 1):
@@ -505,8 +508,10 @@ def plot_noise_scale(panels: Mapping[str, Mapping[str, tuple]], f_range: tuple[f
             xs, mean, lo, hi = aligned_band(f, align)
             ax.plot(xs, mean, color=cmap[g], lw=1.6, label=f"{g} ({f.shape[0]})")
             ax.fill_between(xs, lo, hi, color=cmap[g], alpha=0.18, lw=0)
-            hist.hist(f[np.isfinite(f)], bins=bins, color=cmap[g], alpha=0.45, density=True,
-                      label=f"{pname}: {g}")
+            finite = f[np.isfinite(f)]
+            if finite.size:
+                hist.hist(finite, bins=bins, color=cmap[g], alpha=0.45, density=True,
+                          label=f"{pname}: {g}")
         ax.axvline(0, color="k", lw=0.6, ls=":")
         for v in f_range:
             ax.axhline(v, color="0.6", lw=0.6, ls="--")

@@ -307,8 +307,8 @@ def changes_md(res: Mapping) -> list[str]:
                       f"{fmt_interval(now.get(k), signed=True)}" for k in HEADLINE_EFFECTS)
     then = prev.get("interval", "two-level bootstrap")  # summaries before the field: bootstrap
     # the card is named where it differs: a change of card moves member outcomes too
-    where = (f" on {_card(prev['device'])}" if prev.get("device") and
-             _card(prev["device"]) != _card(res.get("device")) else "")
+    where = (f" on {_card(prev['device'])}" if prev.get("device") and res.get("device") and
+             _card(prev["device"]) != _card(res["device"]) else "")
     now_where = f" on {_card(res.get('device'))}" if where else ""
     return ["## Changes from the previous version", "",
             f"{prev['changes']} Headline effects (final epoch, all door types, random "

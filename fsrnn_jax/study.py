@@ -288,8 +288,15 @@ class Work:
         self.bar.update()
         entry = {"run": self.started, "phase": name, "wall_s": round(self.wall[name], 3),
                  "compile_s": round(c.seconds, 3)}
-        with open(self.path("phases.jsonl"), "a") as f:
-            f.write(json.dumps(entry) + "\n")
+        log = self.path("phases.jsonl")
+        with open(log, "ab+") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell():  # after a torn last line (a run killed mid-write) start a new one
+                f.seek(-1, os.SEEK_END)
+                torn = f.read(1) != b"\n"
+            else:
+                torn = False
+            f.write((("\n" if torn else "") + json.dumps(entry) + "\n").encode())
         if not self.progress:
             print(f"study: {name} done in {self.wall[name]:.1f} s ({c.seconds:.1f} s compiling)",
                   file=sys.stderr, flush=True)

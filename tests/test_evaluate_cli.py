@@ -222,3 +222,10 @@ def test_camera_free_world_trains_and_evaluates_from_the_command_line(tmp_path, 
     assert train.main(["--data", str(data), "--model", "srnn", "--out", str(run), "--epochs",
                        "4", "--hidden", "8", "--no-progress"]) == 0
     assert "resumed from epoch 3" in capsys.readouterr().out
+    # a camera-free run that names no world is refused in one line, not run in the door world
+    cfg = json.loads((run / "config.json").read_text())
+    del cfg["data"]["world"]
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert evaluate.main(["--run", str(run)] + FAST) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "names no world" in err[0], err

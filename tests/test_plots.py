@@ -31,6 +31,18 @@ def test_aligned_band_leaves_out_steps_without_a_value():
     assert lo[2] == pytest.approx(2.4) and hi[2] == pytest.approx(6.9)  # of 2, 6, 7
     xs3, mean3, _, _ = plots.aligned_band(x, np.array([1, 2, 0]))  # >= 3 values: r = 1 only
     assert xs3 == [1] and mean3 == [pytest.approx(5.0)]
+    assert plots.aligned_band(x[:0], np.array([], int)) == ([], [], [], [])
+
+
+def test_noise_scale_plot_takes_a_group_without_any_f(tmp_path):
+    """A group whose every step is NaN (no foresight ran) draws nothing and warns of nothing."""
+    import warnings
+    f = np.full((4, 10), np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        path = plots.plot_noise_scale({"closed loop": {"none": (f, np.array([2, 3, 2, 4]))}},
+                                      (0.05, 0.15), tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 1000 and path.endswith("f.png")
 
 
 def test_plots_write_pngs(tmp_path):

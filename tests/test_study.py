@@ -127,6 +127,9 @@ def test_work_logs_phases_and_reads_earlier_runs_past_a_torn_line(tmp_path, caps
     (earlier,) = again.earlier_runs()
     assert earlier["started"] == first.started and list(earlier["wall_s"]) == ["a"]
     assert earlier["total"] == pytest.approx(first.wall["a"], abs=1e-3)
+    # the run after the torn line logged its phase on a line of its own: a third run sees both
+    third = study.Work(str(tmp_path), cfg, ["a", "b"], progress=False)
+    assert [list(r["wall_s"]) for r in third.earlier_runs()] == [["a"], ["b"]]
     res = {"wall_s": {"total": 12.4}, "earlier_runs": [
         {"started": "2026-12-23T14:05:01.5", "wall_s": {"demos": 1.0, "eval": 539.6},
          "total": 540.6}]}
