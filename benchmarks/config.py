@@ -7,7 +7,8 @@ section climbs until one does not fit the device, `steps` the control steps of a
 rollout, `eval_steps` the fused closed loop's episode length, `reps` the timed runs per
 program (their median is reported), `latency_steps` the calls per latency row, `train_reps`
 the timed epochs per training row, `encoder_dtype` the compute dtype of the random policies'
-CAE encoder (`cae.CAEConfig.dtype`).
+CAE encoder (`cae.CAEConfig.dtype`), `models` the policies of the fused and scale sections (a
+subset of `FUSED_MODELS`, e.g. to split the scale climb over runs).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ SECTIONS = ("physics", "camera", "mjc", "fused", "scale", "latency", "train", "r
 # `scale` climbs until the device runs out of memory: asked for by name only.
 DEFAULT_SECTIONS = tuple(s for s in SECTIONS if s != "scale")
 GPU_SCALE_BATCHES = (1, 16, 256, 1024, 4096, 8192, 16384, 32768, 65536)
+FUSED_MODELS = ("rnn", "srnn", "fsrnn")  # the policies of the fused and scale sections
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +38,7 @@ class BenchConfig:
     data_dir: str | None = None  # dataset of the train section (None: demos made in-process)
     quick: bool = False  # fewer fused programs (rnn and srnn at the largest batch only)
     encoder_dtype: str = cae.CAEConfig.dtype
+    models: tuple[str, ...] = FUSED_MODELS  # those the fused and scale sections run
 
     def __post_init__(self):
         sizes = dict(steps=self.steps, reps=self.reps, eval_steps=self.eval_steps,
@@ -48,6 +51,9 @@ class BenchConfig:
             bs = getattr(self, name)
             if not bs or any(not isinstance(b, int) or b < 1 for b in bs):
                 raise ValueError(f"BenchConfig.{name} must be ints >= 1, got {bs!r}")
+        if not self.models or not set(self.models) <= set(FUSED_MODELS):
+            raise ValueError(f"BenchConfig.models must be some of {FUSED_MODELS}, got "
+                             f"{self.models!r}")
         if self.encoder_dtype not in cae.DTYPES:
             raise ValueError(f"BenchConfig.encoder_dtype must be one of {cae.DTYPES}, got "
                              f"{self.encoder_dtype!r}")

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from benchmarks import timing, workloads
+from benchmarks import config, timing, workloads
 from benchmarks.config import BenchConfig
 from envs.door import DoorEnv
 from fsrnn_jax import closed_loop
 
-MODELS = ("rnn", "srnn", "fsrnn")
+MODELS = config.FUSED_MODELS
 
 
 def label(model: str) -> str:

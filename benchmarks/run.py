@@ -4,7 +4,7 @@
                           breakdown,scale] [--batches 1,64,1024,4096] [--data DIR]
                          [--scale-batches 1,16,...,65536] [--out BENCHMARKS.md]
                          [--json FILE] [--from-json FILE ...] [--caster mjx|primitives]
-                         [--encoder-dtype float32|bfloat16]
+                         [--encoder-dtype float32|bfloat16] [--models rnn,srnn,fsrnn]
 
 Sections (one module each in this package):
   physics    MJX physics only (no camera), batched control steps
@@ -100,6 +100,8 @@ def parse_args(argv):
                    help="the camera's ray caster outside the camera section (which times each)")
     p.add_argument("--encoder-dtype", default=config.BenchConfig.encoder_dtype,
                    choices=cae.DTYPES, help="compute dtype of the policies' CAE encoder")
+    p.add_argument("--models", default=",".join(config.FUSED_MODELS),
+                   help="comma-separated policies of the fused and scale sections")
     args = p.parse_args(argv)
     try:  # the outputs may not overwrite the saved runs this command reads
         cli.check_outputs({"--out": [args.out], "--json": [args.json] if args.json else []},
@@ -123,7 +125,7 @@ def build_config(p, args) -> config.BenchConfig:
             solver_loop=args.solver_loop, linalg=args.linalg),
             camera=CameraConfig(caster=args.caster))
         changes = dict(compile_threads=args.compile_threads, data_dir=args.data,
-                       encoder_dtype=args.encoder_dtype)
+                       encoder_dtype=args.encoder_dtype, models=tuple(args.models.split(",")))
         for name in ("batches", "scale_batches"):
             if getattr(args, name):
                 changes[name] = tuple(int(b) for b in getattr(args, name).split(","))
@@ -144,6 +146,8 @@ def notes_for(cfg: config.BenchConfig) -> list[str]:
              f"CAE encoder in {cfg.encoder_dtype}",
              f"fused closed loop and reference: {cfg.eval_steps}-step episodes; latency: "
              f"{cfg.latency_steps} calls", precision.describe()]
+    if cfg.models != config.FUSED_MODELS:
+        notes.append(f"fused and scale sections: {', '.join(cfg.models)} only")
     if jax.devices()[0].platform == "cpu":
         notes.append("CPU figures on a shared machine: noisy; compare rows of one run only")
     return notes
@@ -169,9 +173,9 @@ def measure(cfg: config.BenchConfig, sections: list[str], emit) -> None:
     if "mjc" in sections:
         mjc.bench(cfg, keep)
     if "fused" in sections:
-        fused.bench(cfg, keep)
+        fused.bench(cfg, keep, models=cfg.models)
     if "scale" in sections:
-        scale.bench(cfg, keep)
+        scale.bench(cfg, keep, models=cfg.models)
     if "latency" in sections:
         latency.bench(cfg, keep)
     if "ref" in sections:

@@ -152,8 +152,15 @@ def test_bench_config_validates_and_presets():
         config.BenchConfig(encoder_dtype="float16")
     p, args, _ = bench_run.parse_args(["--encoder-dtype", "bfloat16"])
     assert bench_run.build_config(p, args).encoder_dtype == "bfloat16"
+    p, args, _ = bench_run.parse_args(["--models", "fsrnn"])
+    one = bench_run.build_config(p, args)
+    assert one.models == ("fsrnn",) and "fused and scale sections: fsrnn only" in (
+        bench_run.notes_for(one))
+    assert not any("fused and scale sections" in n
+                   for n in bench_run.notes_for(config.BenchConfig()))
     for bad in (["--sections", "physics,gpu"], ["--substeps", "0"], ["--batches", "0"],
-                ["--scale-batches", "0"], ["--caster", "warp"], ["--encoder-dtype", "int8"]):
+                ["--scale-batches", "0"], ["--caster", "warp"], ["--encoder-dtype", "int8"],
+                ["--models", "rnn,lstm"], ["--models", ""]):
         with pytest.raises(SystemExit):
             p, args, _ = bench_run.parse_args(bad)
             bench_run.build_config(p, args)
