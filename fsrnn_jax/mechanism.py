@@ -326,7 +326,7 @@ def noise_scale_figure(fc: foresight_lib.ForesightConfig, f_demo: Sequence[np.nd
         g = np.concatenate([demo_events(demos[d])[0][demos[d]["door_type"] == t]
                             for d in set_index])
         demo_panel[name] = (f, g)
-    f = foresight_lib.scale_of_std(np.asarray(rec["noise_std"], float), fc)  # [G, B, T]
+    f = foresight_lib.scale_of_std(np.array(rec["noise_std"], float), fc)  # [G, B, T], a copy
     f = f.reshape(-1, f.shape[-1])
     f[:, 0] = np.nan  # an episode's first step runs without the foresight: no f, not f = 0
     g = events.grasp_steps(np.asarray(rec["grasped"])).reshape(-1)
