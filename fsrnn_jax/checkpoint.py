@@ -501,9 +501,16 @@ def run_files(run_dir: str) -> list[str]:
 
 def append_jsonl(path: str, rec: dict) -> None:
     """Append one JSON line in one write: a kill leaves at most a torn last line, which
-    ``read_jsonl`` skips and ``truncate_metrics`` drops."""
-    with open(path, "a") as f:
-        f.write(json.dumps(rec) + "\n")
+    ``read_jsonl`` skips, ``truncate_metrics`` drops and the next append replaces (so that the
+    new record is not glued onto it)."""
+    with open(path, "ab+") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell():
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":  # a torn last line: keep the file up to its last newline
+                f.seek(0)
+                f.truncate(f.read().rfind(b"\n") + 1)
+        f.write((json.dumps(rec) + "\n").encode())
 
 
 def _read_records(path: str) -> tuple[list[dict], str | None]:

@@ -286,17 +286,9 @@ class Work:
         self.wall[name] = time.perf_counter() - t0
         self.compile[name] = c
         self.bar.update()
-        entry = {"run": self.started, "phase": name, "wall_s": round(self.wall[name], 3),
-                 "compile_s": round(c.seconds, 3)}
-        log = self.path("phases.jsonl")
-        with open(log, "ab+") as f:
-            f.seek(0, os.SEEK_END)
-            if f.tell():  # after a torn last line (a run killed mid-write) start a new one
-                f.seek(-1, os.SEEK_END)
-                torn = f.read(1) != b"\n"
-            else:
-                torn = False
-            f.write((("\n" if torn else "") + json.dumps(entry) + "\n").encode())
+        checkpoint.append_jsonl(self.path("phases.jsonl"), {
+            "run": self.started, "phase": name, "wall_s": round(self.wall[name], 3),
+            "compile_s": round(c.seconds, 3)})
         if not self.progress:
             print(f"study: {name} done in {self.wall[name]:.1f} s ({c.seconds:.1f} s compiling)",
                   file=sys.stderr, flush=True)
@@ -304,19 +296,11 @@ class Work:
     def earlier_runs(self) -> list[dict]:
         """The phases that earlier runs of this work directory finished, in the order run:
         ``[{"started": iso time, "wall_s": {phase: seconds}, "total": seconds}]``. A torn
-        last line (a run killed while writing it) is left out."""
-        path = self.path("phases.jsonl")
-        if not os.path.exists(path):
-            return []
+        last line (a run killed while writing it) is left out (``checkpoint.read_jsonl``)."""
         runs: dict[str, dict] = {}
-        with open(path) as f:
-            for line in f:
-                try:
-                    e = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if e["run"] != self.started:
-                    runs.setdefault(e["run"], {})[e["phase"]] = e["wall_s"]
+        for e in checkpoint.read_jsonl(self.path("phases.jsonl")):
+            if e["run"] != self.started:
+                runs.setdefault(e["run"], {})[e["phase"]] = e["wall_s"]
         return [{"started": r, "wall_s": w, "total": round(sum(w.values()), 3)}
                 for r, w in runs.items()]
 

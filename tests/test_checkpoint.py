@@ -244,6 +244,12 @@ def test_torn_last_metrics_line_is_skipped_and_dropped(tmp_path):
         json.dumps({"epoch": e, "loss": 1.0 / e}) + "\n" for e in (1, 2))
     assert checkpoint.truncate_metrics(path, 2) is None
     with open(path, "a") as f:
+        f.write('{"epoch": 3, "lo')  # cut short again; the next append replaces it
+    checkpoint.append_jsonl(path, {"epoch": 3, "loss": 0.5})
+    assert [r["epoch"] for r in checkpoint.read_jsonl(path)] == [1, 2, 3]
+    assert open(path).read().endswith('}\n{"epoch": 3, "loss": 0.5}\n')
+    checkpoint.truncate_metrics(path, 2)
+    with open(path, "a") as f:
         f.write('{"epoch": 3, "lo\n{"epoch": 4}\n')  # damage that is not a torn last line
     with pytest.raises(ValueError, match=r"metrics.jsonl: line 3 is not valid JSON"):
         checkpoint.read_jsonl(path)
