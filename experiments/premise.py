@@ -14,7 +14,7 @@ grid; conditions not run yet are listed as such. The grid is round 2 (``fsrnn_ja
 ``--round 1`` prints the first round's conditions and headline, read back from
 OUT/round1/premise.json (the round ran a degenerate variant and is not rerun).
 
-Modes: full (one GPU, one condition per run of about 5 minutes): ``reproduce.FULL`` (8 demo
+Modes: full (one GPU, a few minutes per condition): ``reproduce.FULL`` (8 demo
 sets x 3 seeds) with the grid's variants, all twelve conditions. --quick (2-core CPU):
 ``reproduce.QUICK`` (2 x 2, 32 px, 240 epochs) with the grid's variants and half its evaluation
 episodes (3 random placements per door type, the demo placements once), the two conditions

@@ -320,7 +320,9 @@ def summarise(mode: str, conds: Sequence[Condition], outcomes: Mapping[str, Any]
         if isinstance(out, Mapping):
             m = measure(out)
             row.update(status="done", measurements=m, mode=out.get("mode"),
-                       wall_s=_get(out, "wall_s", "total"), design=out.get("design_text"),
+                       wall_s=_get(out, "wall_s", "total"),
+                       wall=results.wall_text(out) if _get(out, "wall_s", "total") is not None
+                       else None, design=out.get("design_text"),
                        device=out.get("device"), date=out.get("date"),
                        command=out.get("command"))
             verdicts[c.name] = {"premise": premise_verdict(m), "helps": helps_verdict(m)}
@@ -480,10 +482,11 @@ def write_report(out: str, summary: Mapping, command: str = "", extra: Sequence[
         L += [f"Not in the figure (no data): {', '.join(left_out)}.", ""]
     if done and done[0].get("design"):
         L += ["## Design (the first measured condition)", "", done[0]["design"], ""]
-    L += [*extra, "## Runs", "", "Seconds: the condition's last run (a resumed condition's "
-          "earlier phases are not counted).", "", results.md_table(
-              ["condition", "seconds", "device", "date", "command"],
-              [[r["name"], _f(r.get("wall_s"), ".0f"), r.get("device") or "",
+    L += [*extra, "## Runs", "", "Wall time: the condition's last run and, for a condition "
+          "that resumed its work directory, what its earlier runs' finished phases took.", "",
+          results.md_table(
+              ["condition", "wall time", "device", "date", "command"],
+              [[r["name"], r.get("wall") or _f(r.get("wall_s"), ".0f"), r.get("device") or "",
                 r.get("date") or "", f"`{r['command']}`" if r.get("command") else ""]
                for r in done]), ""]
     L += round1_section(round1_dir or os.path.join(out, "round1"), out)

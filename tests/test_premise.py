@@ -159,7 +159,9 @@ def test_report_writer_on_synthetic_results(tmp_path):
     pm = {"fsrnn": [[0.5, 0.7], [0.6, 0.8]], "srnn + foresight at evaluation": [[0.4, 0.5],
                                                                                 [0.6, 0.6]]}
     outcomes = {"default": fake_results(base, 1.2, 1.0, -0.1, pm),
-                "sharp_onset": fake_results(base, 2.5, 1.5, 0.02, pm),
+                "sharp_onset": {**fake_results(base, 2.5, 1.5, 0.02, pm), "earlier_runs": [
+                    {"started": "2026-12-23T16:06:48.1", "wall_s": {"demos": 40.0, "cae": 60.0},
+                     "total": 100.0}]},
                 "cell_hier": "failed: demo set 0: demonstrations [1] did not open the door"}
     s = premise.write_report(str(tmp_path), premise.summarise("quick", conds, outcomes), "cmd")
     by = {r["name"]: r for r in s["conditions"]}
@@ -177,6 +179,9 @@ def test_report_writer_on_synthetic_results(tmp_path):
     for c in conds:
         assert f"| {c.name} |" in md
     assert s["headline"] in md and "Reduced-scale" in md
+    # a resumed condition's earlier runs are not lost from the runs table
+    assert "| sharp_onset | 12 s (resumed; earlier runs finished phases of 100 s: 2026-12-23 " \
+           "16:06 demos..cae) |" in md and "| default | 12 s |" in md
     assert os.path.getsize(tmp_path / s["figure"]) > 0
     assert set(s["figure_left_out"]) == {c.name for c in conds} - {"default", "sharp_onset"}
     assert json.loads((tmp_path / "premise.json").read_text())["headline"] == s["headline"]
