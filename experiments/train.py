@@ -27,7 +27,7 @@ import os
 import sys
 
 from envs import worlds
-from fsrnn_jax import api, checkpoint, cli, models
+from fsrnn_jax import api, checkpoint, cli, jsonl, models
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import dataset as dataset_lib
 from fsrnn_jax import train as train_lib
@@ -118,7 +118,7 @@ def train(a) -> None:
         data_info={"path": str(a.data), **({"world": world.name} if world else {})},
         door_type=ds.door_type, log=lambda line: print(line, flush=True),
         resume_from=a.resume_from)
-    last = (checkpoint.read_jsonl(os.path.join(a.out, checkpoint.METRICS)) or [{}])[-1]
+    last = (jsonl.read(os.path.join(a.out, checkpoint.METRICS)) or [{}])[-1]
     loss = f"{last['loss']:.4f}" if "loss" in last else "n/a"
     print(f"done: {a.model} trained to epoch {state.epoch}, final loss {loss}; "
           f"checkpoints {checkpoint.list_steps(a.out)} in {os.path.join(a.out, 'ckpt')}")

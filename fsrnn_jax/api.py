@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fsrnn_jax import cae as cae_lib
-from fsrnn_jax import checkpoint, closed_loop, models, multiseed, pipeline
+from fsrnn_jax import checkpoint, closed_loop, jsonl, models, multiseed, pipeline
 from fsrnn_jax import dataset as dataset_lib
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.checkpoint import list_steps, restore  # noqa: F401  (re-exported)
@@ -192,7 +192,7 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
         images = np.asarray(images)
         cae_params, hist = cae_lib.train_cae(
             images.reshape((-1,) + images.shape[2:]), cae_cfg, cae_tcfg,
-            on_epoch=lambda r: checkpoint.append_jsonl(cae_log, r), progress=progress)
+            on_epoch=lambda r: jsonl.append(cae_log, r), progress=progress)
         checkpoint.save_cae(run_dir, cae_params)
         if hist:
             log(f"CAE trained {len(hist)} epochs, reconstruction MSE {hist[-1]['recon_mse']:.5f}")
@@ -211,7 +211,7 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
         log(f"checkpoints {later} moved to {os.path.dirname(moved[0])}")
     if resuming:  # the restores succeeded: now the new config (e.g. more epochs) may replace
         checkpoint.write_config(run_dir, rc)
-    torn = checkpoint.truncate_metrics(metrics, state.epoch)
+    torn = jsonl.truncate(metrics, state.epoch)
     if torn:
         log(torn)
     if not steps:
@@ -219,7 +219,7 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
     x = pipeline.encode_sequences(cae_params, cae_cfg, rc.normalizer, images, joints)
 
     def on_epoch(st: train_lib.TrainState, m: dict):
-        checkpoint.append_jsonl(metrics, m)
+        jsonl.append(metrics, m)
         if st.epoch % ckpt_every == 0 or st.epoch == tcfg.epochs:
             checkpoint.save_state(run_dir, st)
 

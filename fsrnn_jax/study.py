@@ -55,6 +55,7 @@ from fsrnn_jax import (
     config_compat,
     dataset,
     diagnostics,
+    jsonl,
     models,
     multiseed,
     pipeline,
@@ -286,7 +287,7 @@ class Work:
         self.wall[name] = time.perf_counter() - t0
         self.compile[name] = c
         self.bar.update()
-        checkpoint.append_jsonl(self.path("phases.jsonl"), {
+        jsonl.append(self.path("phases.jsonl"), {
             "run": self.started, "phase": name, "wall_s": round(self.wall[name], 3),
             "compile_s": round(c.seconds, 3)})
         if not self.progress:
@@ -296,9 +297,9 @@ class Work:
     def earlier_runs(self) -> list[dict]:
         """The phases that earlier runs of this work directory finished, in the order run:
         ``[{"started": iso time, "wall_s": {phase: seconds}, "total": seconds}]``. A torn
-        last line (a run killed while writing it) is left out (``checkpoint.read_jsonl``)."""
+        last line (a run killed while writing it) is left out (``jsonl.read``)."""
         runs: dict[str, dict] = {}
-        for e in checkpoint.read_jsonl(self.path("phases.jsonl")):
+        for e in jsonl.read(self.path("phases.jsonl")):
             if e["run"] != self.started:
                 runs.setdefault(e["run"], {})[e["phase"]] = e["wall_s"]
         return [{"started": r, "wall_s": w, "total": round(sum(w.values()), 3)}

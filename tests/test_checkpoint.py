@@ -229,27 +229,3 @@ def test_a_config_that_is_not_a_run_config_is_one_line(tmp_path, content):
     with pytest.raises(ValueError) as e:
         checkpoint.read_config(str(tmp_path))
     assert str(tmp_path / "config.json") in str(e.value) and "\n" not in str(e.value)
-
-
-def test_torn_last_metrics_line_is_skipped_and_dropped(tmp_path):
-    path = str(tmp_path / "metrics.jsonl")
-    for e in (1, 2, 3):
-        checkpoint.append_jsonl(path, {"epoch": e, "loss": 1.0 / e})
-    with open(path, "a") as f:
-        f.write('{"epoch": 4, "lo')  # a write cut short
-    assert [r["epoch"] for r in checkpoint.read_jsonl(path)] == [1, 2, 3]
-    msg = checkpoint.truncate_metrics(path, 2)
-    assert msg.startswith(path) and "torn last line" in msg and "\n" not in msg
-    assert open(path).read() == "".join(
-        json.dumps({"epoch": e, "loss": 1.0 / e}) + "\n" for e in (1, 2))
-    assert checkpoint.truncate_metrics(path, 2) is None
-    with open(path, "a") as f:
-        f.write('{"epoch": 3, "lo')  # cut short again; the next append replaces it
-    checkpoint.append_jsonl(path, {"epoch": 3, "loss": 0.5})
-    assert [r["epoch"] for r in checkpoint.read_jsonl(path)] == [1, 2, 3]
-    assert open(path).read().endswith('}\n{"epoch": 3, "loss": 0.5}\n')
-    checkpoint.truncate_metrics(path, 2)
-    with open(path, "a") as f:
-        f.write('{"epoch": 3, "lo\n{"epoch": 4}\n')  # damage that is not a torn last line
-    with pytest.raises(ValueError, match=r"metrics.jsonl: line 3 is not valid JSON"):
-        checkpoint.read_jsonl(path)

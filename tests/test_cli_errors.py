@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from experiments import evaluate, make_demos, train
-from fsrnn_jax import checkpoint, cli
+from fsrnn_jax import checkpoint, cli, jsonl
 from fsrnn_jax import dataset as dataset_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -83,7 +83,7 @@ def test_train_prints_what_it_did(trained, tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"training srnn (lstm, hidden 8, seed 0) to epoch 4 on {trained / 'a'}" in out
     assert f"-> {run}" in out and "resumed from epoch 3" in out
-    loss = checkpoint.read_jsonl(run / "metrics.jsonl")[-1]["loss"]
+    loss = jsonl.read(run / "metrics.jsonl")[-1]["loss"]
     assert f"trained to epoch 4, final loss {loss:.4f}" in out
     assert "Failed to import" not in out
 
@@ -137,7 +137,7 @@ def test_resume_on_a_damaged_checkpoint_writes_nothing(trained, tmp_path, capsys
 
 def _metrics(run):
     return [{k: v for k, v in r.items() if k != "time"}
-            for r in checkpoint.read_jsonl(run / "metrics.jsonl")]
+            for r in jsonl.read(run / "metrics.jsonl")]
 
 
 def _state_files(run, step):

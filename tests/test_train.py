@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from fsrnn_jax import api, checkpoint, foresight, models
+from fsrnn_jax import api, checkpoint, foresight, jsonl, models
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import dataset as dataset_lib
 from fsrnn_jax import train as train_lib
@@ -53,8 +53,8 @@ def test_resume_equals_uninterrupted_run(tmp_path, data):
     _assert_trees_equal(full.opt_state, resumed.opt_state)
     assert checkpoint.list_steps(tmp_path / "full") == [0, 2, 4, 5]
     assert checkpoint.list_steps(tmp_path / "cut") == [0, 2, 3, 4, 5]
-    m_full = checkpoint.read_jsonl(tmp_path / "full" / "metrics.jsonl")
-    m_cut = checkpoint.read_jsonl(tmp_path / "cut" / "metrics.jsonl")
+    m_full = jsonl.read(tmp_path / "full" / "metrics.jsonl")
+    m_cut = jsonl.read(tmp_path / "cut" / "metrics.jsonl")
     assert [r["epoch"] for r in m_cut] == [1, 2, 3, 4, 5]
     np.testing.assert_allclose([r["loss"] for r in m_cut], [r["loss"] for r in m_full], atol=1e-6)
 
@@ -85,7 +85,7 @@ def test_nan_stops_with_last_checkpoint_intact(tmp_path, data):
     st = checkpoint.restore_state(str(tmp_path))
     assert st.epoch == 0
     assert all(np.isfinite(a).all() for a in jax.tree_util.tree_leaves(st.params))
-    assert checkpoint.read_jsonl(tmp_path / "metrics.jsonl") == []
+    assert jsonl.read(tmp_path / "metrics.jsonl") == []
 
 
 def test_bad_configs_raise_one_line_errors(tmp_path, data):
@@ -139,7 +139,7 @@ def test_cli_end_to_end(tmp_path, data, capsys):
             "--feature-dim", "3", "--cae-epochs", "1", "--no-progress"]
     assert main(args + ["--hidden", "8", "--epochs", "3", "--ckpt-every", "2"]) == 0
     assert checkpoint.list_steps(tmp_path / "run") == [0, 2, 3]
-    assert len(checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")) == 3
+    assert len(jsonl.read(tmp_path / "run" / "metrics.jsonl")) == 3
     info = checkpoint.read_config(str(tmp_path / "run")).data
     assert info["path"] == str(tmp_path / "demos")
     assert info["fingerprint"] == dataset_lib.fingerprint(
@@ -158,7 +158,7 @@ def test_running_noise_map_is_training_state_restored_bit_identical(tmp_path, da
     checkpoint and restored bit-identical; evaluating does not move it."""
     run = _run(tmp_path / "r", data, 5)
     fc = MODEL.foresight
-    hist = checkpoint.read_jsonl(tmp_path / "r" / "metrics.jsonl")
+    hist = jsonl.read(tmp_path / "r" / "metrics.jsonl")
     lo, hi = hist[0]["map_lo"], hist[0]["map_hi"]
     for h in hist[1:]:
         lo = (1 - fc.map_momentum) * lo + fc.map_momentum * h["map_lo"]
