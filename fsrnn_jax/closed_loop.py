@@ -218,11 +218,13 @@ class Evaluator:
     vmapped over seeds outside the episodes). With several devices the episode batch is padded
     to a multiple of the device count, split over them (``fsrnn_jax.sharding``) and the padding
     dropped from the result; parameters are replicated. With one device it is exactly the
-    jitted function.
+    jitted function. ``prepare(params)``, if given, completes the caller's params with the
+    program's own runtime inputs (e.g. ``pipeline.make_evaluator``'s noise stds) first.
     """
 
-    def __init__(self, fn: Callable, mesh, out_axis: int = 0):
-        self._mesh, self._out_axis = mesh, out_axis
+    def __init__(self, fn: Callable, mesh, out_axis: int = 0,
+                 prepare: Callable[[dict], dict] | None = None):
+        self._mesh, self._out_axis, self._prepare = mesh, out_axis, prepare
         if mesh is None:
             self._jit = jax.jit(fn)
         else:
@@ -236,6 +238,8 @@ class Evaluator:
         return sharding_lib.num_shards(self._mesh)
 
     def _place(self, params, keys, door_types):
+        if self._prepare is not None:
+            params = self._prepare(params)
         if self._mesh is None:
             return (params, keys, door_types), None
         (padded, n) = sharding_lib.pad_batch((keys, door_types), self.num_devices)

@@ -239,14 +239,17 @@ def empty_aux(cfg: ModelConfig, batch_shape: tuple[int, ...] = ()):
             "cell_state": init_state(cfg, batch_shape)}
 
 
-def noise_rnn_perturb(cfg: ModelConfig, state, key, batch_shape: tuple[int, ...] = ()):
+def noise_rnn_perturb(cfg: ModelConfig, state, key, batch_shape: tuple[int, ...] = (),
+                      hidden_noise_std=None):
     """``noise_rnn``'s per-step state noise: ``H_t + hidden_noise_std * eps`` (``perturb``
-    leaves only), ``eps`` drawn from ``key``."""
+    leaves only), ``eps`` drawn from ``key``; ``hidden_noise_std`` (a traced scalar, or None:
+    ``cfg.hidden_noise_std``)."""
+    std = cfg.hidden_noise_std if hidden_noise_std is None else hidden_noise_std
     z = jax.tree_util.tree_map(lambda a: a[0], foresight.unit_noise(key, state, 1, cfg.perturb))
-    return foresight.add_noise(state, z, jnp.full(batch_shape, cfg.hidden_noise_std))
+    return foresight.add_noise(state, z, jnp.full(batch_shape, std, jnp.float32))
 
 
-def model_step(params, cfg: ModelConfig, carry, x, key):
+def model_step(params, cfg: ModelConfig, carry, x, key, hidden_noise_std=None):
     """One step of any of the four models (see the module docstring for the order).
 
     Args:
@@ -254,6 +257,8 @@ def model_step(params, cfg: ModelConfig, carry, x, key):
         or a prior step).
       x: normalised input ``x_t = (joints_t, features_t)`` ``[..., D]``.
       key: PRNG key for this step (used by noise_rnn and fsrnn; ignored otherwise).
+      hidden_noise_std: noise_rnn's state noise std as a traced scalar (None:
+        ``cfg.hidden_noise_std``), so that one compiled program serves any value.
     Returns:
       ``(carry_{t+1}, mean [..., D], var [..., D], aux)``: ``mean``/``var`` predict
       ``x_{t+1}``; ``mean[..., :J]`` denormalised are the next joint position targets.
@@ -264,7 +269,7 @@ def model_step(params, cfg: ModelConfig, carry, x, key):
     batch_shape = x.shape[:-1]
     aux = empty_aux(cfg, batch_shape)
     if cfg.model == "noise_rnn":
-        state = noise_rnn_perturb(cfg, state, key, batch_shape)
+        state = noise_rnn_perturb(cfg, state, key, batch_shape, hidden_noise_std)
     elif cfg.model == "fsrnn":
         cell_fn = lambda p, s, inp: cell(p, cfg, s, inp)  # noqa: E731
         refined, fs_aux = foresight.refine(cell_fn, params, state, x, carry["var"], key,

@@ -187,22 +187,30 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
     ``closed_loop.run_episodes`` (camera, CAE, model, physics in one scan) with its model step
     replaced by ``lax.switch(which, [models.model_step(., cfg_i, .) ...])``; ``which`` is not
     batched, so only the selected model runs, and the physics is compiled once for all models.
+    The configs' ``hidden_noise_std`` reach the program as an argument, not as constants: a
+    noise-matched variant's std is measured in training (and differs between runs on a GPU,
+    whose training is not bitwise repeatable), and the compiled program, the same for any
+    value, is then read from the persistent compilation cache.
     The episode axis is split over ``devices`` (default every visible device; see
     ``closed_loop.make_evaluator``). The candidate variances of the foresight are not
     recorded (their size differs between variants)."""
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
 
+    noise = np.asarray([c.hidden_noise_std for c in cfgs], np.float32)
+    static = [dataclasses.replace(c, hidden_noise_std=0.0) for c in cfgs]
+
     def model_step(rp, carry, x, key):
-        def branch(cfg):
+        def branch(i, cfg):
             def f(p, c, xx, k):
-                c, mean, var, aux = models.model_step(p, cfg, c, xx, k)
+                c, mean, var, aux = models.model_step(p, cfg, c, xx, k, rp["noise"][i])
                 return c, mean, var, {k_: v for k_, v in aux.items() if k_ != "cand_var"}
             return f
-        return jax.lax.switch(rp["which"], [branch(c) for c in cfgs], rp["rnn"], carry, x, key)
+        return jax.lax.switch(rp["which"], [branch(i, c) for i, c in enumerate(static)],
+                              rp["rnn"], carry, x, key)
 
-    def one_episode(which, p, cae, state, carry, k_model, t):
-        params = {"rnn": {"which": which, "rnn": p}, "cae": cae}
+    def one_episode(which, noise_std, p, cae, state, carry, k_model, t):
+        params = {"rnn": {"which": which, "noise": noise_std, "rnn": p}, "cae": cae}
         return closed_loop.episode_step(env, spec, params, state, carry, k_model, t, False,
                                         record_state, model_step)
 
@@ -210,13 +218,14 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
         keys = jnp.swapaxes(keys, 0, 1)  # [G, B, 2, 2]
         start = jax.vmap(jax.vmap(lambda k, d: closed_loop.episode_start(env, spec, k, d)),
                          in_axes=(0, None))(keys, types)
-        over_episodes = jax.vmap(one_episode, in_axes=(None, None, None, 0, 0, 0, None))
-        over_members = jax.vmap(over_episodes, in_axes=(None, 0, 0, 0, 0, 0, None))
+        over_episodes = jax.vmap(one_episode, in_axes=(None, None, None, None, 0, 0, 0, None))
+        over_members = jax.vmap(over_episodes, in_axes=(None, None, 0, 0, 0, 0, 0, None))
         return closed_loop.run_episodes(
-            start, lambda *c: over_members(params["which"], params["rnn"], params["cae"], *c),
-            types, num_steps)
+            start, lambda *c: over_members(params["which"], params["noise"], params["rnn"],
+                                           params["cae"], *c), types, num_steps)
 
-    return closed_loop.Evaluator(batch, sharding_lib.batch_mesh(devices), out_axis=1)
+    return closed_loop.Evaluator(batch, sharding_lib.batch_mesh(devices), out_axis=1,
+                                 prepare=lambda params: {**params, "noise": noise})
 
 
 def _by_member(per_set: np.ndarray, set_index: Sequence[int]) -> np.ndarray:

@@ -73,6 +73,32 @@ def test_multi_evaluator_equals_single_policy_evaluator():
     np.testing.assert_array_equal(rnn["var"], 1.0)
 
 
+def test_noise_std_is_an_argument_of_the_evaluator_not_a_constant():
+    """noise_rnn in the multi-model evaluator = the single-policy evaluator with that std in
+    its config; two stds compile to the same program (so it is cached across them)."""
+    env = small_env()
+    member = _member_policy(env, "noise_rnn", 0)
+    cfg, cae_cfg, norm = member[:3]
+    keys, types = pipeline.random_episode_keys([5], 1, [0])
+    stack = lambda i: jax.tree_util.tree_map(lambda a: a[None], member[i])  # noqa: E731
+    texts, means = [], []
+    for std in (0.3, 0.05):
+        c = dataclasses.replace(cfg, hidden_noise_std=std)
+        ev = pipeline.make_evaluator(env, closed_loop.PolicySpec(c, cae_cfg, norm),
+                                     [c], STEPS)
+        params = pipeline.eval_params(0, stack(3), stack(4))
+        out = jax.device_get(ev(params, keys, types))
+        single = closed_loop.make_evaluator(env, closed_loop.PolicySpec(c, cae_cfg, norm), STEPS)
+        ref = jax.device_get(single({"rnn": member[3], "cae": member[4]}, keys[:, 0], types))
+        for k in ("mean", "joints"):
+            np.testing.assert_allclose(out[k][0], ref[k], rtol=1e-4, atol=1e-5,
+                                       err_msg=f"{k} at std {std}")
+        texts.append(ev.lower(params, keys, types).as_text())
+        means.append(out["mean"])
+    assert texts[0] == texts[1]
+    assert np.abs(means[0] - means[1]).max() > 1e-3         # the std reaches the program
+
+
 def test_random_keys_shared_within_a_set():
     keys, types = pipeline.random_episode_keys([7, 8], 2, [0, 0, 1])
     np.testing.assert_array_equal(keys[:, 0], keys[:, 1])
