@@ -121,8 +121,9 @@ def run(base, names, out: str, work: str, mode: str, command: str = "", progress
                                                     else ""), flush=True)
             try:
                 res = reproduce.run(cfg, cout, os.path.join(work, c.name), command, progress)
-            except ValueError as e:
+            except (ValueError, FloatingPointError) as e:  # e.g. bad demos, diverged training
                 res = f"failed: {e}"
+                print(f"condition {c.name}: {res}", flush=True)
         if isinstance(res, dict):
             finished[c.name] = cfg
         if res is not None:

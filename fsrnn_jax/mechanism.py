@@ -50,7 +50,8 @@ NAMES = {"trigger": "trigger (stalled vs moving steps, closed loop): ",
          "diversity": "candidate diversity (open loop on demos): ",
          "argmin": "what decides the argmin (open loop on demos): ",
          "imagination": "imagined future of the unperturbed state (open loop on demos): ",
-         "futures": "door types the candidates imagine at the branch (open loop on demos): "}
+         "futures": "door types the candidates imagine at the branch (open loop on demos): ",
+         "training": "training fit (final epoch, mean over members)"}
 
 
 def member(tree, g: int):
@@ -212,7 +213,7 @@ def diagnostics_list(cfg: study.StudyConfig, configs: Mapping[str, models.ModelC
         d = diagnostics.trigger({**rec, "f": foresight_lib.scale_of_std(rec["noise_std"], fc)},
                                 stat_groups(configs[v.label], groups))
         add(NAMES["trigger"] + v.label, d, diagnostics.describe("trigger", d))
-    add("training fit (final epoch, mean over members)",
+    add(NAMES["training"],
         {k: {m: float(np.mean(x)) for m, x in f.items()} for k, f in fit.items()},
         "; ".join(f"{k}: " + ", ".join(f"{m} {np.mean(x):.3g}" for m, x in sorted(f.items()))
                   for k, f in fit.items()))

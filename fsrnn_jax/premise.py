@@ -239,6 +239,9 @@ def measure(res: Mapping) -> dict:
         "futures_distinct": _get(diag.get(mechanism.NAMES["futures"] + "fsrnn"),
                                  "distinct_mean"),
         "argmin_share": {g: _get(share, "variance", g) for g in groups},
+        # the state noise std each trained with (noise_rnn matched trains at one of them)
+        "train_noise": {m: _get(diag.get(mechanism.NAMES["training"]), m, "noise_std")
+                        for m in ("fsrnn", "fsrnn n=1")},
         "success": {dist: {m: _cell(_get(final, dist, m, "all", "success"))
                            for m in GRID_LABELS} for dist in study.DISTRIBUTIONS},
         "effects": {dist: {k: effect(res, a, b, dist) for k, _, a, b in EFFECTS}
@@ -279,24 +282,30 @@ def assess(res: Mapping) -> dict:
 
 
 def headline(verdicts: Mapping[str, Mapping[str, str]]) -> str:
-    """One sentence answering the headline question from ``{condition: {premise, helps}}``."""
+    """One sentence answering the headline question from ``{condition: {premise, helps}}``.
+    Each count is over the conditions with data for its rule."""
     measured = [n for n, v in verdicts.items() if v["premise"] != NODATA]
+    tested = [n for n, v in verdicts.items() if v["helps"] != NODATA]
     holds = [n for n, v in verdicts.items() if v["premise"] == HOLDS]
     helps = [n for n, v in verdicts.items() if v["helps"] == HELPS]
     both = [n for n in holds if n in helps]
     names = lambda xs: ", ".join(xs) if xs else "none"  # noqa: E731
-    if not measured:
+    if not measured and not tested:
         return "No condition has been measured yet."
-    if not holds:
+    if not measured:
+        s = "The premise has no data in any condition"
+    elif not holds:
         s = (f"The premise holds in none of the {len(measured)} measured conditions "
              f"(statistic's branch/approach >= {STAT_RATIO_MIN:g} and stalled/moving f >= "
              f"{F_RATIO_MIN:g}), so whether the method helps where it holds is not tested")
     else:
         s = (f"The premise holds in {len(holds)} of the {len(measured)} measured conditions "
              f"({names(holds)}); the method helps in {len(both)} of them ({names(both)})")
-    tail = (f"in none of the {len(measured)}" if not helps else
-            f"in {len(helps)} of the {len(measured)} ({names(helps)})")
-    return s + f"; over all measured conditions the selection effect's interval lies above 0 " \
+    if not tested:
+        return s + "; no condition has a selection effect."
+    tail = (f"in none of the {len(tested)}" if not helps else
+            f"in {len(helps)} of the {len(tested)} ({names(helps)})")
+    return s + f"; over the conditions with a selection effect its interval lies above 0 " \
         f"{tail}."
 
 
@@ -444,6 +453,20 @@ def round1_section(round1_dir: str, rel_from: str) -> list[str]:
             *table, "", f"Round 1's full report: [{rel}]({rel}).", ""]
 
 
+def _noise_line(done: Sequence[Mapping]) -> list[str]:
+    """One line: the state noise std fsrnn and fsrnn n=1 trained with, per measured condition
+    (noise_rnn matched trains at fsrnn n=1's, in ``noise_matched`` at fsrnn's)."""
+    cells = []
+    for r in done:
+        tn = (r.get("measurements") or {}).get("train_noise") or {}
+        if tn.get("fsrnn") is not None and tn.get("fsrnn n=1") is not None:
+            cells.append(f"{r['name']} {tn['fsrnn']:.4f} / {tn['fsrnn n=1']:.4f}")
+    if not cells:
+        return []
+    return [f"Mean state noise std in training, fsrnn / fsrnn n=1 ({MATCHED} trains at fsrnn "
+            f"n=1's, in noise_matched at fsrnn's): " + "; ".join(cells) + ".", ""]
+
+
 def write_report(out: str, summary: Mapping, command: str = "", extra: Sequence[str] = (),
                  round1_dir: str | None = None) -> dict:
     """REPORT.md, premise.json and figures/selection_vs_premise.png under ``out``; ``extra``:
@@ -476,7 +499,10 @@ def write_report(out: str, summary: Mapping, command: str = "", extra: Sequence[
           "share: fsrnn's share of the candidates' statistic variance per output group. "
           "Success: pooled final-epoch means of " + ", ".join(GRID_LABELS) + ". Effects: "
           "pooled paired differences [95% t interval over the sets] (two-level bootstrap): "
-          + "; ".join(lab for _, lab, *_ in EFFECTS) + ".", "", _table(summary), "",
+          + "; ".join(lab for _, lab, *_ in EFFECTS) + ". srnn's parameters never trained "
+          "under state noise, so the training effect includes how badly they take the "
+          "foresight's noise, not only what training with the search adds.", "",
+          _table(summary), "", *_noise_line(done),
           f"![selection effect vs premise measurements]({rel})", ""]
     if left_out:
         L += [f"Not in the figure (no data): {', '.join(left_out)}.", ""]

@@ -169,23 +169,21 @@ def _inputs_text(cfg, world: study.WorldSpec) -> str:
             f"({cfg.cae.feature_dim} features, {cfg.cae_train.epochs} epochs), frozen")
 
 
-def results_dict(cfg, rows, report, wall, command, compiles=None,
-                 world: study.WorldSpec = study.DOOR_SPEC, earlier: list | None = None) -> dict:
-    """The results dict before ``finalize``. wall: {phase: seconds}; compiles:
-    {phase: compile_time.CompileStats} of the same phases (absent: no compile columns);
-    ``world``: the world's spec (its type names, output groups and motion group are stored,
-    for the instruments that read the results back); ``earlier``: the earlier runs of a
-    resumed work directory (``study.Work.earlier_runs``), stored as ``earlier_runs``."""
-    dev = jax.devices()[0]
+def design_text(cfg, world: study.WorldSpec, matched_noise: dict) -> str:
+    """The study's design in one paragraph (RESULTS.md, premise report): sets, seeds, demos,
+    cell, foresight, training, variants (``matched_noise``: {label: state noise std} of the
+    noise-matched variants) and evaluation."""
     G = cfg.demo_sets * len(cfg.seeds)
     e, fc = cfg.evaluation, cfg.model.foresight
-    design = (
+    return (
         f"The {cfg.world} world (hidden types {'/'.join(world.types)}). "
         f"{cfg.demo_sets} demonstration sets (expert keys {cfg.data_seed}.."
         f"{cfg.data_seed + cfg.demo_sets - 1}) x {len(cfg.seeds)} training seeds "
         f"{list(cfg.seeds)} = {G} members; {cfg.per_type} demos per type per set "
         f"({_inputs_text(cfg, world)}; "
-        f"{cfg.model.cell} cell, {cfg.model.hidden} units; foresight n={fc.n}, "
+        + (f"hier cell, {'/'.join(map(str, cfg.model.hier_sizes))} units (joint/image/union)"
+           if cfg.model.cell == "hier" else f"{cfg.model.cell} cell, {cfg.model.hidden} units")
+        + f"; foresight n={fc.n}, "
         f"T={fc.horizon}, noise scale f in [{fc.noise_min:g}, {fc.noise_max:g}] from the "
         + (f"model's own {fc.lo_pct:g}th-{fc.hi_pct:g}th percentile range of the statistic "
            f"(running, per member)" if fc.f_map == "running" else
@@ -195,14 +193,25 @@ def results_dict(cfg, rows, report, wall, command, compiles=None,
         f"checkpoints every "
         f"{cfg.ckpt_every}. Variants: " + "; ".join(
             v.label + (f" (parameters of {v.params_of})" if v.params_of else "")
-            + (f" (state noise std {report['matched_noise'][v.label]:.3f}, the mean noise std "
-               f"of {v.noise_of} in training)" if v.label in report.get("matched_noise", {})
+            + (f" (state noise std {matched_noise[v.label]:.3f}, the mean noise std "
+               f"of {v.noise_of} in training)" if v.label in matched_noise
                else "")
             for v in cfg.variants) + f". Evaluation: {e.steps}-step episodes; random: "
         f"{e.episodes_per_type} episodes per type per member (set d's seed {e.seed}+d), "
         f"every checkpoint of the base models; demo: each set's {cfg.per_type} demo placements "
         f"x {len(world.types)} types x {e.demo_repeats} model keys, final epoch. Common random "
         f"numbers within a set.")
+
+
+def results_dict(cfg, rows, report, wall, command, compiles=None,
+                 world: study.WorldSpec = study.DOOR_SPEC, earlier: list | None = None) -> dict:
+    """The results dict before ``finalize``. wall: {phase: seconds}; compiles:
+    {phase: compile_time.CompileStats} of the same phases (absent: no compile columns);
+    ``world``: the world's spec (its type names, output groups and motion group are stored,
+    for the instruments that read the results back); ``earlier``: the earlier runs of a
+    resumed work directory (``study.Work.earlier_runs``), stored as ``earlier_runs``."""
+    dev = jax.devices()[0]
+    design = design_text(cfg, world, report.get("matched_noise", {}))
     res = {"command": command or "experiments.reproduce.run", "mode": cfg.mode,
            "device": f"{dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()} "
                      f"({os.cpu_count()} CPU cores visible); jax {jax.__version__}, python "

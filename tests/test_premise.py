@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import premise as cli
-from fsrnn_jax import premise
+from fsrnn_jax import premise, study, study_report
 
 
 def flatten(d, prefix=""):
@@ -124,6 +124,24 @@ def test_rules_on_hand_made_numbers():
     assert "above 0 in 2 of the 3 (a, c)" in h
     h = premise.headline({"a": {"premise": "does not hold", "helps": "does not help"}})
     assert "holds in none of the 1" in h and "above 0 in none of the 1" in h
+    # each count over the conditions with data for its rule
+    h = premise.headline({"a": {"premise": "no data", "helps": "helps"},
+                          "b": {"premise": "does not hold", "helps": "helps"},
+                          "c": {"premise": "does not hold", "helps": "no data"}})
+    assert "holds in none of the 2 measured" in h and "above 0 in 2 of the 2 (a, b)" in h
+    h = premise.headline({"a": {"premise": "no data", "helps": "does not help"}})
+    assert "no data in any condition" in h and "above 0 in none of the 1" in h
+    assert premise.headline({"a": {"premise": "no data", "helps": "no data"}}) == \
+        "No condition has been measured yet."
+    assert premise.headline({}) == "No condition has been measured yet."
+
+
+def test_design_text_names_the_cell_that_runs():
+    by = {c.name: premise.apply(cli.FULL, c) for c in premise.conditions(cli.FULL)}
+    text = lambda n: study_report.design_text(by[n], study.DOOR_SPEC, {})  # noqa: E731
+    assert "lstm cell, 64 units" in text("default")
+    assert "hier cell, 32/32/32 units (joint/image/union)" in text("cell_hier")
+    assert "64 units" not in text("cell_hier")
 
 
 def fake_results(cfg, arm, f, sel_lo, per_member):
@@ -138,6 +156,8 @@ def fake_results(cfg, arm, f, sel_lo, per_member):
                       "var": {"statistic": {"stalled_over_moving": 1.1}}, "stall_rise": 0.2}},
             {"name": names["diversity"] + "fsrnn", "data": {"centroid": {"branch": 0.004}}},
             {"name": names["futures"] + "fsrnn", "data": {"distinct_mean": 1.5}},
+            {"name": names["training"], "data": {"fsrnn": {"noise_std": 0.31},
+                                                 "fsrnn n=1": {"noise_std": 0.32}}},
             {"name": names["argmin"] + "fsrnn",
              "data": {"variance": {"arm": 0.1, "gripper": 0.5, "features": 0.4}}}]
     rows = [{"model": m, "dist": "random", "set": d, "seed": s, "epoch": 10, "door_type": "push",
@@ -173,12 +193,15 @@ def test_report_writer_on_synthetic_results(tmp_path):
     assert tr["mean"] == pytest.approx((0.1 + 0.2 + 0.0 + 0.2) / 4)   # from the rows
     assert by["default"]["measurements"]["effects"]["random"]["foresight"] is None
     assert by["default"]["measurements"]["stall_rise"] == 0.2
+    assert by["default"]["measurements"]["train_noise"] == {"fsrnn": 0.31, "fsrnn n=1": 0.32}
     assert by["default"]["measurements"]["motion_ratio"] == pytest.approx(0.6)
     assert "holds in 1 of the 2 measured conditions (sharp_onset)" in s["headline"]
     md = (tmp_path / "REPORT.md").read_text()
     for c in conds:
         assert f"| {c.name} |" in md
     assert s["headline"] in md and "Reduced-scale" in md
+    assert "fsrnn / fsrnn n=1 (noise_rnn matched trains at fsrnn n=1's, in noise_matched at " \
+           "fsrnn's): default 0.3100 / 0.3200; sharp_onset 0.3100 / 0.3200." in md
     # a resumed condition's earlier runs are not lost from the runs table
     assert "| sharp_onset | 12 s (resumed; earlier runs finished phases of 100 s: 2026-12-23 " \
            "16:06 demos..cae) |" in md and "| default | 12 s |" in md
@@ -214,6 +237,21 @@ def test_cli_reads_back_finished_conditions_and_shares_data(tmp_path, monkeypatc
     finished = {"default": cfg}
     floor = premise.apply(cli.QUICK, conds["var_floor_1e-6"])
     sharp = premise.apply(cli.QUICK, conds["sharp_onset"])
+    # a condition that fails (here training diverges) is recorded; the next one still runs
+    ran = []
+
+    def diverges(cfg, cout, *a, **k):
+        ran.append(os.path.basename(cout))
+        if len(ran) == 1:
+            raise FloatingPointError("fsrnn: non-finite loss for member 0 (seed 0) at epoch 3")
+        return res
+    monkeypatch.setattr(cli.reproduce, "run", diverges)
+    s = cli.run(cli.QUICK, ["default", "combined"], str(tmp_path / "o2"), str(tmp_path / "w2"),
+                "quick")
+    assert ran == ["default", "combined"]
+    st = {r["name"]: r["status"] for r in s["conditions"] if r["name"] in ran}
+    assert st == {"default": "failed: fsrnn: non-finite loss for member 0 (seed 0) at epoch 3",
+                  "combined": "done"}
     assert cli.share_data(str(work), str(out), "sharp_onset", sharp, finished) is None
     assert cli.share_data(str(work), str(out), "floor", floor, finished) == "default"
     assert (work / "floor" / "demos" / "set0.npz").read_bytes() == b"x"
