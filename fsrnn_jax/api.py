@@ -211,7 +211,7 @@ def train_run(run_dir: str, images, joints, meta: dict, model_cfg: models.ModelC
         log(f"checkpoints {later} moved to {os.path.dirname(moved[0])}")
     if resuming:  # the restores succeeded: now the new config (e.g. more epochs) may replace
         checkpoint.write_config(run_dir, rc)
-    torn = jsonl.truncate(metrics, state.epoch)
+    torn = jsonl.truncate_after_epoch(metrics, state.epoch)
     if torn:
         log(torn)
     if not steps:

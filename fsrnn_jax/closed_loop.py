@@ -217,9 +217,10 @@ class Evaluator:
     arrays (``out_axis``: where the episode axis sits in the outputs, e.g. 1 for a program
     vmapped over seeds outside the episodes). With several devices the episode batch is padded
     to a multiple of the device count, split over them (``fsrnn_jax.sharding``) and the padding
-    dropped from the result; parameters are replicated. With one device it is exactly the
-    jitted function. ``prepare(params)``, if given, completes the caller's params with the
-    program's own runtime inputs (e.g. ``pipeline.make_evaluator``'s noise stds) first.
+    dropped from the result; parameters are replicated. With one device it is the jitted
+    function itself, called on ``prepare(params)``: ``prepare``, if given, completes the
+    caller's params with the program's own runtime inputs (e.g. ``pipeline.make_evaluator``'s
+    noise stds) before every call, lowering or compile.
     """
 
     def __init__(self, fn: Callable, mesh, out_axis: int = 0,

@@ -3,8 +3,9 @@
 
 One JSON object per line, each appended in one write (``append``). A kill during a write
 leaves at most a torn last line: text after the last newline that is not a complete record.
-``read`` skips it, ``truncate`` (a resume from an earlier checkpoint) drops it with a message,
-and the next ``append`` replaces it rather than gluing its record onto it. Any other line that
+``read`` skips it, ``truncate_after_epoch`` (an epoch log resumed from an earlier checkpoint)
+drops it with a message, and the next ``append`` replaces it rather than gluing its record
+onto it. Any other line that
 is not a JSON object is damage, not a torn write, and raises a one-line ``ValueError`` naming
 the file and line.
 """
@@ -16,7 +17,7 @@ import os
 
 def append(path: str, rec: dict) -> None:
     """Append one JSON line in one write: a kill leaves at most a torn last line, which
-    ``read`` skips, ``truncate`` drops and the next append replaces (so that the
+    ``read`` skips, ``truncate_after_epoch`` drops and the next append replaces (so that the
     new record is not glued onto it)."""
     with open(path, "ab+") as f:
         f.seek(0, os.SEEK_END)
@@ -61,9 +62,10 @@ def read(path: str) -> list[dict]:
     return _records(path)[0]
 
 
-def truncate(path: str, last_epoch: int) -> str | None:
-    """Drop metric lines after ``last_epoch`` (written after the checkpoint we resume from) and
-    a torn last line, rewriting the file atomically. Returns one line saying what was torn, or
+def truncate_after_epoch(path: str, last_epoch: int) -> str | None:
+    """Drop the records of an epoch log (each with an integer ``epoch``) after ``last_epoch``
+    (written after the checkpoint we resume from) and a torn last line, rewriting the file
+    atomically. Returns one line saying what was torn, or
     None."""
     if not os.path.exists(path):
         return None

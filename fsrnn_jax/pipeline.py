@@ -187,7 +187,8 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
     ``closed_loop.run_episodes`` (camera, CAE, model, physics in one scan) with its model step
     replaced by ``lax.switch(which, [models.model_step(., cfg_i, .) ...])``; ``which`` is not
     batched, so only the selected model runs, and the physics is compiled once for all models.
-    The configs' ``hidden_noise_std`` reach the program as an argument, not as constants: a
+    The configs' ``hidden_noise_std`` reach the program as an argument, not as constants
+    (``params['noise'] [len(cfgs)]`` float32, added by the Evaluator itself): a
     noise-matched variant's std is measured in training (and differs between runs on a GPU,
     whose training is not bitwise repeatable), and the compiled program, the same for any
     value, is then read from the persistent compilation cache.
@@ -209,8 +210,8 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
         return jax.lax.switch(rp["which"], [branch(i, c) for i, c in enumerate(static)],
                               rp["rnn"], carry, x, key)
 
-    def one_episode(which, noise_std, p, cae, state, carry, k_model, t):
-        params = {"rnn": {"which": which, "noise": noise_std, "rnn": p}, "cae": cae}
+    def one_episode(which, noise_stds, p, cae, state, carry, k_model, t):
+        params = {"rnn": {"which": which, "noise": noise_stds, "rnn": p}, "cae": cae}
         return closed_loop.episode_step(env, spec, params, state, carry, k_model, t, False,
                                         record_state, model_step)
 

@@ -328,10 +328,10 @@ def summarise(mode: str, conds: Sequence[Condition], outcomes: Mapping[str, Any]
                                                 default=str))}
         if isinstance(out, Mapping):
             m = measure(out)
-            row.update(status="done", measurements=m, mode=out.get("mode"),
-                       wall_s=_get(out, "wall_s", "total"),
-                       wall=results.wall_text(out) if _get(out, "wall_s", "total") is not None
-                       else None, design=out.get("design_text"),
+            last = _get(out, "wall_s", "total")
+            row.update(status="done", measurements=m, mode=out.get("mode"), wall_s=last,
+                       wall=None if last is None else results.wall_text(out),
+                       design=out.get("design_text"),
                        device=out.get("device"), date=out.get("date"),
                        command=out.get("command"))
             verdicts[c.name] = {"premise": premise_verdict(m), "helps": helps_verdict(m)}

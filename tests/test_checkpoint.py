@@ -1,6 +1,6 @@
 """Run directories written through the public checkpoint functions: single and stacked runs,
 version-1 configs, checksums checked with hashlib, checkpoints of earlier versions written with
-orbax's CheckpointManager, one-line errors for damaged or missing files, torn metrics lines."""
+orbax's CheckpointManager, one-line errors for damaged or missing files."""
 import dataclasses
 import hashlib
 import json

@@ -237,7 +237,19 @@ def test_cli_reads_back_finished_conditions_and_shares_data(tmp_path, monkeypatc
     finished = {"default": cfg}
     floor = premise.apply(cli.QUICK, conds["var_floor_1e-6"])
     sharp = premise.apply(cli.QUICK, conds["sharp_onset"])
-    # a condition that fails (here training diverges) is recorded; the next one still runs
+    assert cli.share_data(str(work), str(out), "sharp_onset", sharp, finished) is None
+    assert cli.share_data(str(work), str(out), "floor", floor, finished) == "default"
+    assert (work / "floor" / "demos" / "set0.npz").read_bytes() == b"x"
+    assert (work / "floor" / "cae" / "set0").is_dir()
+    with pytest.raises(ValueError, match="another config"):
+        cli.load_finished(str(out / "default"), floor)
+
+
+def test_a_failing_condition_is_recorded_and_the_grid_goes_on(tmp_path, monkeypatch):
+    """A condition whose training diverges (FloatingPointError) is recorded as failed and the
+    next condition still runs."""
+    cfg = premise.apply(cli.QUICK, premise.conditions(cli.QUICK)[0])
+    res = fake_results(cfg, 3.0, 2.0, 0.05, {"fsrnn": [[1, 1], [1, 1]]})
     ran = []
 
     def diverges(cfg, cout, *a, **k):
@@ -252,12 +264,6 @@ def test_cli_reads_back_finished_conditions_and_shares_data(tmp_path, monkeypatc
     st = {r["name"]: r["status"] for r in s["conditions"] if r["name"] in ran}
     assert st == {"default": "failed: fsrnn: non-finite loss for member 0 (seed 0) at epoch 3",
                   "combined": "done"}
-    assert cli.share_data(str(work), str(out), "sharp_onset", sharp, finished) is None
-    assert cli.share_data(str(work), str(out), "floor", floor, finished) == "default"
-    assert (work / "floor" / "demos" / "set0.npz").read_bytes() == b"x"
-    assert (work / "floor" / "cae" / "set0").is_dir()
-    with pytest.raises(ValueError, match="another config"):
-        cli.load_finished(str(out / "default"), floor)
 
 
 def test_report_compares_the_default_condition_with_the_study(tmp_path):

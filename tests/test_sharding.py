@@ -97,6 +97,8 @@ SCRIPT = textwrap.dedent(r'''
     from fsrnn_jax import pipeline
     cfgs = [models.ModelConfig(model=m, input_dim=9, joint_dim=5, hidden=8)
             for m in ("fsrnn", "srnn")]
+    cfgs.append(models.ModelConfig(model="noise_rnn", input_dim=9, joint_dim=5, hidden=8,
+                                   hidden_noise_std=0.3))  # its std an argument of the program
     spec = closed_loop.PolicySpec(cfgs[0], cae_cfg, norm)
     rnn = jax.vmap(lambda k: models.init_params(k, cfgs[0]))(jax.random.split(
         jax.random.PRNGKey(3), 2))
@@ -108,7 +110,7 @@ SCRIPT = textwrap.dedent(r'''
         ev = pipeline.make_evaluator(env, spec, cfgs, 4, devices=n)
         assert ev.num_devices == n
         ev = ev.compile(pipeline.eval_params(0, rnn, cae), keys, types)
-        for which in (0, 1):
+        for which in (0, 1, 2):
             r = jax.device_get(ev(pipeline.eval_params(which, rnn, cae), keys, types))
             assert np.asarray(r["mean"]).shape[:2] == (2, 6), np.asarray(r["mean"]).shape
             res[f"{n}_{which}"] = {k: np.asarray(r[k]).tolist() for k in ("mean", "opening")}
@@ -141,12 +143,13 @@ def test_four_devices_equal_one():
     for k in ("mean", "var", "opening"):
         np.testing.assert_allclose(four[k], one[k], rtol=1e-5, atol=1e-6, err_msg=k)
     multi = out["multi"]
-    for which in (0, 1):
+    for which in (0, 1, 2):
         for k in ("mean", "opening"):
             np.testing.assert_allclose(multi[f"4_{which}"][k], multi[f"1_{which}"][k],
                                        rtol=1e-5, atol=1e-6, err_msg=f"multi {which} {k}")
     # the switch really selects: fsrnn and srnn differ on the same parameters
     assert not np.allclose(multi["1_0"]["mean"], multi["1_1"]["mean"])
+    assert not np.allclose(multi["1_2"]["mean"], multi["1_1"]["mean"])   # the noise is applied
     for name in ("train_srnn_6", "train_fsrnn_8"):
         one, four = out[name]["1"], out[name]["4"]
         np.testing.assert_allclose(four["loss"], one["loss"], rtol=1e-5, err_msg=name)
