@@ -512,7 +512,7 @@ def write_report(out: str, summary: Mapping, command: str = "", extra: Sequence[
           "that resumed its work directory, what its earlier runs' finished phases took.", "",
           results.md_table(
               ["condition", "wall time", "device", "date", "command"],
-              [[r["name"], r.get("wall") or _f(r.get("wall_s"), ".0f"), r.get("device") or "",
+              [[r["name"], r.get("wall") or "n/a", r.get("device") or "",
                 r.get("date") or "", f"`{r['command']}`" if r.get("command") else ""]
                for r in done]), ""]
     L += round1_section(round1_dir or os.path.join(out, "round1"), out)
