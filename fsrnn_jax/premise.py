@@ -60,6 +60,7 @@ is kept as it was and shown after round 2's (``round1_section``).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -443,7 +444,10 @@ def round1_section(round1_dir: str, rel_from: str) -> list[str]:
     with open(os.path.join(round1_dir, "REPORT.md")) as f:
         lines = f.read().splitlines()
     start = lines.index("## Conditions x measurements x outcomes")
-    table = [x for x in lines[start + 1:] if x.startswith("|")]
+    first = next(i for i in range(start + 1, len(lines)) if lines[i].startswith("|"))
+    # the section's one table: its rows up to the first line that is not a row (later
+    # sections' tables, e.g. the runs table, are not round 1's conditions)
+    table = list(itertools.takewhile(lambda x: x.startswith("|"), lines[first:]))
     rel = os.path.relpath(os.path.join(round1_dir, "REPORT.md"), rel_from)
     done = [r for r in s1["conditions"] if r["status"] == "done"]
     return ["## Round 1 (the degenerate variant; as reported then)", "", ROUND1_TEXT, "",

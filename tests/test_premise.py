@@ -214,7 +214,11 @@ def test_report_writer_on_synthetic_results(tmp_path):
                              round1_dir="results/premise/round1")
     md = (tmp_path / "REPORT.md").read_text()
     assert md.index("## Headline (round 2)") < md.index("## Round 1") and "| default |" in md
-    assert "arm var branch/approach" in md[md.index("## Round 1"):]
+    r1 = md[md.index("## Round 1"):]
+    assert "arm var branch/approach" in r1
+    # only round 1's conditions table: its REPORT.md's later tables (replication, runs) stay out
+    assert "| variant | success study |" not in r1 and "| condition | seconds |" not in r1
+    assert sum(x.startswith("| ") and not x.startswith("| ---") for x in r1.splitlines()) == 10
 
 
 def test_cli_reads_back_finished_conditions_and_shares_data(tmp_path, monkeypatch):
