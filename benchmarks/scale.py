@@ -51,6 +51,17 @@ def out_of_memory(err: BaseException) -> bool:
                                               or "out of memory" in text.lower())
 
 
+def oom_reason(err: BaseException, width: int = 120) -> str:
+    """The error's first line and, where that line does not say so, its first line naming the
+    out-of-memory (e.g. an autotuner's NOT_FOUND whose candidates each ran out of memory)."""
+    lines = [x.strip() for x in str(err).strip().splitlines() if x.strip()] or [""]
+    says = lambda x: "RESOURCE_EXHAUSTED" in x or "out of memory" in x.lower()  # noqa: E731
+    why = [lines[0][:width]]
+    if not says(lines[0]):
+        why += [x[:width] for x in lines[1:] if says(x)][:1]
+    return "; ".join(why)
+
+
 def program_bytes(stats) -> dict[str, int]:
     """Byte counts of a `memory_analysis()` result; `total` = argument + output + temp - alias
     (an aliased output reuses its argument's buffer)."""
@@ -82,7 +93,7 @@ def measure(name: str, batch: int, steps: int, reps: int, job: Callable, args: t
         common = dict(batch=batch, compile_s=time.perf_counter() - t0 if tc is None else tc,
                       model=name, fits=False,
                       **dict.fromkeys(FIELDS), rate=None,
-                      extra=f"does not fit: {str(e).strip().splitlines()[0][:120]}")
+                      extra=f"does not fit: {oom_reason(e)}")
         return [dict(section=label(k, name), unit=u, **common)
                 for k, u in zip(KINDS, UNITS, strict=True)]
     mem = program_bytes(program.memory_analysis())  # per device

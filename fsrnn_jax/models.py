@@ -51,10 +51,12 @@ Shapes: ``x``, ``mean``, ``var`` ``[..., D]``; state leaves ``[..., H]`` (``{'h'
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from fsrnn_jax import foresight
 
@@ -247,6 +249,15 @@ def noise_rnn_perturb(cfg: ModelConfig, state, key, batch_shape: tuple[int, ...]
     std = cfg.hidden_noise_std if hidden_noise_std is None else hidden_noise_std
     z = jax.tree_util.tree_map(lambda a: a[0], foresight.unit_noise(key, state, 1, cfg.perturb))
     return foresight.add_noise(state, z, jnp.full(batch_shape, std, jnp.float32))
+
+
+def split_noise_std(cfg: ModelConfig) -> tuple[ModelConfig, np.float32]:
+    """``(cfg with hidden_noise_std 0, the std as a float32 scalar)``: what a jitted program
+    takes as its static config and as a traced argument, so that one compiled program serves
+    every std (a noise-matched variant's std is measured in training, which a GPU does not
+    repeat bitwise, so a compiled-in std would miss the compilation cache on every rerun)."""
+    return (dataclasses.replace(cfg, hidden_noise_std=0.0),
+            np.float32(cfg.hidden_noise_std))
 
 
 def model_step(params, cfg: ModelConfig, carry, x, key, hidden_noise_std=None):

@@ -58,7 +58,7 @@ def train_keys(seeds: Sequence[int]):
 
 @partial(jax.jit, static_argnames=("cfg", "tcfg", "num_epochs"))
 def train_chunk(params, opt_state, x, base_keys, first_epoch, cfg: M.ModelConfig,
-                tcfg: T.TrainConfig, num_epochs: int):
+                tcfg: T.TrainConfig, num_epochs: int, hidden_noise_std=None):
     """``num_epochs`` epochs of every seed, starting at 0-based epoch ``first_epoch``.
 
     Args:
@@ -66,11 +66,14 @@ def train_chunk(params, opt_state, x, base_keys, first_epoch, cfg: M.ModelConfig
       x: normalised sequences ``[N, T, D]`` shared by all members, or ``[S, N, T, D]``.
       base_keys: ``[S, 2]`` from ``train_keys``.
       first_epoch: int32 [] (traced: one compile serves every chunk of the same length).
+      hidden_noise_std: noise_rnn's std, float32 [] (traced, as ``first_epoch``; None:
+        ``cfg``'s, compiled in); ``train_seeds`` passes it so (``models.split_noise_std``).
     Returns:
       ``(params, opt_state, metrics)`` with metrics ``{name: [num_epochs, S]}``.
     """
     def one_seed(p, o, xx, k, e):
-        return T.train_epoch(p, o, xx, jax.random.fold_in(k, e), cfg, tcfg)
+        return T.train_epoch(p, o, xx, jax.random.fold_in(k, e), cfg, tcfg,
+                             hidden_noise_std=hidden_noise_std)
 
     x_axis = 0 if x.ndim == 4 else None
 
@@ -105,6 +108,7 @@ def train_seeds(x, cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int]
         raise ValueError(f"x must be [N, T, D] or [S, N, T, D], got {tuple(x.shape)}")
     params, opt_state = init_states(cfg, tcfg, seeds)
     keys = train_keys(seeds)
+    static_cfg, noise_std = M.split_noise_std(cfg)
     if on_checkpoint is not None:
         on_checkpoint(0, params, opt_state)
     history, done = [], 0
@@ -112,7 +116,7 @@ def train_seeds(x, cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int]
         k = min(ckpt_every - done % ckpt_every, tcfg.epochs - done)
         t0 = time.perf_counter()
         params, opt_state, ms = train_chunk(params, opt_state, x, keys, jnp.int32(done),
-                                            cfg, tcfg, k)
+                                            static_cfg, tcfg, k, noise_std)
         ms = jax.device_get(ms)
         dt = (time.perf_counter() - t0) / k
         for i in range(k):

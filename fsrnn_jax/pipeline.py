@@ -198,8 +198,8 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
 
-    noise = np.asarray([c.hidden_noise_std for c in cfgs], np.float32)
-    static = [dataclasses.replace(c, hidden_noise_std=0.0) for c in cfgs]
+    split = [models.split_noise_std(c) for c in cfgs]
+    static, noise = [c for c, _ in split], np.asarray([n for _, n in split], np.float32)
 
     def model_step(rp, carry, x, key):
         def branch(i, cfg):

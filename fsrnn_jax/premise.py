@@ -378,7 +378,7 @@ def _table(summary: Mapping) -> str:
             [r["name"], r["text"], f"{_f(m['stat_ratio'])} ({_f(m['stat_after_ratio'])})",
              f"{_f(m['motion_ratio'])} ({_f(m['motion_after_ratio'])})", _f(m["f_ratio"]),
              _f(m["stat_stall_ratio"]), _f(m["stall_rise"], ".0%"),
-             _f(m["diversity_fsrnn"], ".3g"), _f(m["futures_distinct"]),
+             _f(m["diversity_fsrnn"], "#.3g"), _f(m["futures_distinct"]),
              " / ".join(_f(m["argmin_share"].get(g), ".0%") for g in GROUP_NAMES)]
             + [" / ".join(_f(_get(m, "success", d, lab, "mean")) for lab in GRID_LABELS)
                for d in study.DISTRIBUTIONS]
@@ -388,14 +388,21 @@ def _table(summary: Mapping) -> str:
     return results.md_table(header, body)
 
 
+def marker_styles(n: int) -> list[tuple[str, str]]:
+    """``n`` (colour, marker) pairs for the figure's conditions: 10 colours against 11
+    markers, so no two of up to 110 conditions look alike."""
+    return [(f"C{j % 10}", "osD^v<>ph*X"[j % 11]) for j in range(n)]
+
+
 def figure(summary: Mapping, path: str) -> tuple[str, list[str]]:
     """Selection effect (random placements, 95% t interval) against the two premise
     measures, one marker per condition (legend below). Returns (path, conditions left out:
     no data)."""
     fig = Figure(figsize=(11.0, 5.0))
     FigureCanvasAgg(fig)
-    left_out, style = [], {r["name"]: (f"C{j % 10}", "osD^v<>ph*"[j % 10])
-                           for j, r in enumerate(summary["conditions"])}
+    left_out = []
+    style = dict(zip([r["name"] for r in summary["conditions"]],
+                     marker_styles(len(summary["conditions"])), strict=True))
     for i, (key, thr, xlabel) in enumerate((
             ("stat_ratio", STAT_RATIO_MIN, "fsrnn statistic's variance, branch / approach"),
             ("f_ratio", F_RATIO_MIN, "fsrnn f, stalled / moving steps"))):

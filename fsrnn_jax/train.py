@@ -115,8 +115,9 @@ def epoch_key(tcfg: TrainConfig, epoch: int):
 # ----------------------------------------------------------------------------- loss
 
 def unroll(params, cfg: M.ModelConfig, x, key, teacher_forcing: float = 1.0,
-           input_noise_std: float = 0.0):
-    """Run the model over ``x [B, T, D]`` with mixed teacher forcing.
+           input_noise_std: float = 0.0, hidden_noise_std=None):
+    """Run the model over ``x [B, T, D]`` with mixed teacher forcing (``hidden_noise_std``:
+    noise_rnn's std as a traced scalar, None: the config's; ``models.model_step``).
 
     Returns ``mean, var [B, T, D]`` (index t predicts ``x_{t+1}``), the recurrent states
     (pytree, leaves ``[B, T, H]``, state after step t) and ``aux`` (leaves ``[B, T, ...]``).
@@ -131,7 +132,7 @@ def unroll(params, cfg: M.ModelConfig, x, key, teacher_forcing: float = 1.0,
         carry, prev_mean = c
         x_t, k = inp
         x_in = r * x_t + (1.0 - r) * prev_mean
-        carry, mean, var, aux = M.model_step(params, cfg, carry, x_in, k)
+        carry, mean, var, aux = M.model_step(params, cfg, carry, x_in, k, hidden_noise_std)
         return (carry, mean), (mean, var, carry["rnn"], aux)
 
     init = (M.init_carry(cfg, (B,)), noisy[:, 0])
@@ -147,8 +148,10 @@ def _masked_mean(a, weights):
     return jnp.sum(per_seq * weights) / jnp.sum(weights)
 
 
-def sequence_loss(params, cfg: M.ModelConfig, tcfg: TrainConfig, x, key, weights=None):
-    """Training loss on ``x [B, T, D]`` -> ``(loss, metrics)`` (metrics: dict of scalars).
+def sequence_loss(params, cfg: M.ModelConfig, tcfg: TrainConfig, x, key, weights=None,
+                  hidden_noise_std=None):
+    """Training loss on ``x [B, T, D]`` -> ``(loss, metrics)`` (metrics: dict of scalars);
+    ``hidden_noise_std`` as in ``unroll``.
 
     ``weights [B]`` (0/1, optional) drops padding sequences from every mean (used when the
     batch is padded to a multiple of the device count, see ``fsrnn_jax.sharding``).
@@ -156,7 +159,7 @@ def sequence_loss(params, cfg: M.ModelConfig, tcfg: TrainConfig, x, key, weights
     ``map_lo``/``map_hi`` the batch's ``foresight.batch_bounds`` (the running map's update)
     and, for fsrnn, ``noise_std`` / ``f`` the mean noise std and scale the foresight used."""
     mean, var, _, aux = unroll(params, cfg, x[:, :-1], key, tcfg.teacher_forcing,
-                               tcfg.input_noise_std)
+                               tcfg.input_noise_std, hidden_noise_std)
     y = x[:, 1:]
     J = cfg.joint_dim
     if weights is None:
@@ -192,8 +195,12 @@ def sequence_loss(params, cfg: M.ModelConfig, tcfg: TrainConfig, x, key, weights
 
 
 @partial(jax.jit, static_argnames=("cfg", "tcfg", "mesh"))
-def train_epoch(params, opt_state, x, key, cfg: M.ModelConfig, tcfg: TrainConfig, mesh=None):
+def train_epoch(params, opt_state, x, key, cfg: M.ModelConfig, tcfg: TrainConfig, mesh=None,
+                hidden_noise_std=None):
     """One jitted epoch over ``x [N, T, D]`` -> (params, opt_state, metrics averaged over steps).
+
+    hidden_noise_std: noise_rnn's std as a traced scalar (None: ``cfg``'s, compiled in);
+    ``train`` passes it so (``models.split_noise_std``).
 
     mesh: a ``fsrnn_jax.sharding.batch_mesh`` to split each minibatch's sequences over
     devices (None: one device, the plain program). The minibatch is padded to a multiple of
@@ -221,7 +228,7 @@ def train_epoch(params, opt_state, x, key, cfg: M.ModelConfig, tcfg: TrainConfig
         i, k = inp
         xb = sharding_lib.constrain_batch(x[i], mesh)
         (_, m), g = jax.value_and_grad(sequence_loss, has_aux=True)(p, cfg, tcfg, xb, k,
-                                                                    weights)
+                                                                    weights, hidden_noise_std)
         m["grad_norm"] = optax.tree.norm(g)
         upd, o = opt.update(g, o, p)
         p = optax.apply_updates(p, upd)
@@ -257,6 +264,7 @@ def train(x, cfg: M.ModelConfig, tcfg: TrainConfig, state: TrainState | None = N
     if mesh is not None:
         x = sharding_lib.replicate(x, mesh)
     history = []
+    static_cfg, noise_std = M.split_noise_std(cfg)
     if state.epoch >= tcfg.epochs:  # nothing to train: no (finished) bar to print
         return state, history
     # a context manager: an error closes the bar first, so its line ends before the error's
@@ -265,7 +273,8 @@ def train(x, cfg: M.ModelConfig, tcfg: TrainConfig, state: TrainState | None = N
         for e in bar:
             t0 = time.perf_counter()
             params, opt_state, m = train_epoch(state.params, state.opt_state, x,
-                                               epoch_key(tcfg, e), cfg, tcfg, mesh)
+                                               epoch_key(tcfg, e), static_cfg, tcfg, mesh,
+                                               noise_std)
             m = {k: float(v) for k, v in m.items()}
             if not all(math.isfinite(v) for v in m.values()):
                 raise FloatingPointError(
@@ -299,14 +308,14 @@ def fit(x, model: str = "fsrnn", epochs: int = 200, seed: int = 0, joint_dim: in
 
 
 @partial(jax.jit, static_argnames=("cfg", "mode", "context"))
-def _predict(params, cfg, x, key, mode, context):
+def _predict(params, cfg, x, key, mode, context, hidden_noise_std):
     B, T, _ = x.shape
 
     def step(c, inp):
         carry, prev_mean = c
         t, x_t, k = inp
         x_in = jnp.where((mode == "open") | (t < context), x_t, prev_mean)
-        carry, mean, var, _ = M.model_step(params, cfg, carry, x_in, k)
+        carry, mean, var, _ = M.model_step(params, cfg, carry, x_in, k, hidden_noise_std)
         return (carry, mean), (mean, var, M.hidden_vector(cfg, carry["rnn"]))
 
     xs = (jnp.arange(T), jnp.swapaxes(x, 0, 1), jax.random.split(key, T))
@@ -325,4 +334,6 @@ def predict(params, cfg: M.ModelConfig, x, mode: str = "open", key=None, context
     if mode not in ("open", "closed"):
         raise ValueError(f"mode must be 'open' or 'closed', got {mode!r}")
     key = jax.random.PRNGKey(0) if key is None else key
-    return _predict(params, cfg, jnp.asarray(x, jnp.float32), key, mode, context)
+    static_cfg, noise_std = M.split_noise_std(cfg)  # one program for every noise_rnn std
+    return _predict(params, static_cfg, jnp.asarray(x, jnp.float32), key, mode, context,
+                    noise_std)

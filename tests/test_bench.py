@@ -358,6 +358,15 @@ def test_scale_records_out_of_memory_as_does_not_fit(monkeypatch, tmp_path):
     assert scale.out_of_memory(RuntimeError("RESOURCE_EXHAUSTED: Out of memory"))
     assert not scale.out_of_memory(ValueError("RESOURCE_EXHAUSTED"))
     assert not scale.out_of_memory(RuntimeError("INVALID_ARGUMENT: bad shape"))
+    # an autotuner's failure whose candidates ran out of memory: the row keeps why
+    tuned = RuntimeError("NOT_FOUND: All configs failed during profiling.\nFailures (2):\n"
+                         "EXECUTION FAILED: RESOURCE_EXHAUSTED: Out of memory while trying to "
+                         "allocate 45.02GiB\nEXECUTION FAILED: RESOURCE_EXHAUSTED: again")
+    assert scale.out_of_memory(tuned)
+    assert scale.oom_reason(tuned) == ("NOT_FOUND: All configs failed during profiling.; "
+                                       "EXECUTION FAILED: RESOURCE_EXHAUSTED: Out of memory "
+                                       "while trying to allocate 45.02GiB")
+    assert scale.oom_reason(RuntimeError("RESOURCE_EXHAUSTED: x\nmore")) == "RESOURCE_EXHAUSTED: x"
 
     def broken(env, spec, params, batch, steps):
         def job():

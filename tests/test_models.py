@@ -159,3 +159,44 @@ def test_the_first_step_runs_without_the_foresight(cell):
     hand = {"rnn": carry["rnn"], "var": carry["var"]}
     assert float(models.model_step(params, cfg, hand, x, jax.random.PRNGKey(0))[3][
         "noise_std"].min()) > 0.0
+
+
+def test_noise_std_is_an_argument_of_training_and_prediction():
+    """noise_rnn's std reaches training (``train.train``, ``multiseed.train_seeds``) and
+    ``train.predict`` as an argument: a second std compiles nothing, and each result equals
+    the program with that std compiled in (``train_epoch``'s and a plain loop of
+    ``model_step``'s default, the config's std)."""
+    from fsrnn_jax import compile_time, multiseed, train
+    t = np.arange(8)
+    x = jnp.asarray(np.stack([0.5 * np.sin(t / 3 + p) for p in (0.0, 1.0)], -1)[None]
+                    .repeat(3, 0) * np.array([1.0, -1.0, 0.5])[:, None, None], jnp.float32)
+    tcfg = TrainConfig(epochs=2, batch_size=0)
+    key = jax.random.PRNGKey(3)
+    outs = []
+    for i, std in enumerate((0.3, 0.05)):
+        cfg = models.ModelConfig(model="noise_rnn", input_dim=2, joint_dim=1, hidden=8,
+                                 hidden_noise_std=std)
+        with compile_time.measure() as c:
+            state, _ = train.train(x, cfg, tcfg, progress=False)
+            params, _, _ = multiseed.train_seeds(x, cfg, tcfg, [0, 1], ckpt_every=2)
+            mean, _, _ = predict(state.params, cfg, x, key=key)
+        if i == 1:
+            assert c.programs == 0, c                      # every program served both stds
+        ref = train.init_train_state(cfg, tcfg)
+        p, o = ref.params, ref.opt_state
+        for e in range(tcfg.epochs):                      # the std compiled in
+            p, o, _ = train.train_epoch(p, o, x, train.epoch_key(tcfg, e), cfg, tcfg)
+        for a, b in zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(p),
+                        strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        for a, b in zip(jax.tree_util.tree_leaves(params),
+                        jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a: a[None], p)),
+                        strict=True):
+            np.testing.assert_allclose(a[:1], b, rtol=1e-4, atol=1e-5)  # seed 0 under vmap
+        carry, ks, ref_mean = models.init_carry(cfg, (3,)), jax.random.split(key, 8), []
+        for s in range(8):                                # predict's open loop, by hand
+            carry, m, _, _ = models.model_step(state.params, cfg, carry, x[:, s], ks[s])
+            ref_mean.append(m)
+        np.testing.assert_allclose(mean, jnp.stack(ref_mean, 1), rtol=1e-5, atol=1e-6)
+        outs.append(mean)
+    assert np.abs(outs[0] - outs[1]).max() > 1e-3          # the std reaches the program

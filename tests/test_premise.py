@@ -214,6 +214,7 @@ def test_report_writer_on_synthetic_results(tmp_path):
                              round1_dir="results/premise/round1")
     md = (tmp_path / "REPORT.md").read_text()
     assert md.index("## Headline (round 2)") < md.index("## Round 1") and "| default |" in md
+    assert len(set(premise.marker_styles(110))) == 110      # no two conditions look alike
     r1 = md[md.index("## Round 1"):]
     assert "arm var branch/approach" in r1
     # only round 1's conditions table: its REPORT.md's later tables (replication, runs) stay out
