@@ -34,7 +34,7 @@ import sys
 import jax
 
 from experiments import reproduce
-from fsrnn_jax import cli, config_compat, premise, replication
+from fsrnn_jax import cli, config_compat, premise, premise_report, replication
 
 FULL = premise.grid_base(reproduce.FULL)
 # half the evaluation: on a 2-core CPU it is most of a quick condition's time
@@ -130,7 +130,7 @@ def run(base, names, out: str, work: str, mode: str, command: str = "", progress
             outcomes[c.name] = res
     summary = premise.summarise(mode, grid, outcomes)
     default_cfg = premise.apply(base, premise.conditions(base)[0])
-    return premise.write_report(out, summary, command, replication_section(
+    return premise_report.write_report(out, summary, command, replication_section(
         outcomes.get("default"), reference, default_cfg))
 
 
@@ -142,7 +142,7 @@ def print_round1(folder: str) -> int:
         return 1
     with open(path) as f:
         s1 = json.load(f)
-    print(premise.ROUND1_TEXT)
+    print(premise_report.ROUND1_TEXT)
     for r in s1["conditions"]:
         v = r.get("verdicts") or {}
         print(f"{r['name']}: {r['status']}" + (f"; premise {v['premise']}, {v['helps']}"

@@ -235,10 +235,15 @@ def fmt_interval(c: Mapping | None, signed: bool = False) -> str:
     return f"{f.format(c['mean'])} [{f.format(c['lo'])}, {f.format(c['hi'])}]"
 
 
-def md_table(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
-    """A markdown table (first column left-aligned, the others right-aligned)."""
+def md_table(header: Sequence[str], body: Sequence[Sequence[str]],
+             align: str | None = None) -> str:
+    """A markdown table; ``align``: one letter per column, ``l`` left or ``r`` right (default:
+    the first column left, the others right)."""
+    align = align or "l" + "r" * (len(header) - 1)
+    if len(align) != len(header) or set(align) - set("lr"):
+        raise ValueError(f"align {align!r}: one of 'l'/'r' per column ({len(header)})")
     lines = ["| " + " | ".join(header) + " |",
-             "| --- | " + " | ".join(["---:"] * (len(header) - 1)) + " |"]
+             "| " + " | ".join("---" if a == "l" else "---:" for a in align) + " |"]
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in body])
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import premise as cli
-from fsrnn_jax import premise, study, study_report
+from fsrnn_jax import premise, premise_report, study, study_report
 
 
 def flatten(d, prefix=""):
@@ -183,7 +183,8 @@ def test_report_writer_on_synthetic_results(tmp_path):
                     {"started": "2026-12-23T16:06:48.1", "wall_s": {"demos": 40.0, "cae": 60.0},
                      "total": 100.0}]},
                 "cell_hier": "failed: demo set 0: demonstrations [1] did not open the door"}
-    s = premise.write_report(str(tmp_path), premise.summarise("quick", conds, outcomes), "cmd")
+    summary = premise.summarise("quick", conds, outcomes)
+    s = premise_report.write_report(str(tmp_path), summary, "cmd")
     by = {r["name"]: r for r in s["conditions"]}
     assert by["default"]["verdicts"] == {"premise": "does not hold", "helps": "does not help"}
     assert by["sharp_onset"]["verdicts"] == {"premise": "holds", "helps": "helps"}
@@ -210,11 +211,11 @@ def test_report_writer_on_synthetic_results(tmp_path):
     assert json.loads((tmp_path / "premise.json").read_text())["headline"] == s["headline"]
     assert "Round 1" not in md                                      # none beside it here
     # round 1's section, read back from the committed round's folder
-    s = premise.write_report(str(tmp_path), premise.summarise("quick", conds, outcomes), "cmd",
-                             round1_dir="results/premise/round1")
+    s = premise_report.write_report(str(tmp_path), summary, "cmd",
+                                    round1_dir="results/premise/round1")
     md = (tmp_path / "REPORT.md").read_text()
     assert md.index("## Headline (round 2)") < md.index("## Round 1") and "| default |" in md
-    assert len(set(premise.marker_styles(110))) == 110      # no two conditions look alike
+    assert len(set(premise_report.marker_styles(110))) == 110      # no two conditions look alike
     r1 = md[md.index("## Round 1"):]
     assert "arm var branch/approach" in r1
     # only round 1's conditions table: its REPORT.md's later tables (replication, runs) stay out

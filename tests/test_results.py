@@ -147,3 +147,11 @@ def test_changes_md_names_the_cards_only_where_they_differ():
     now["device"] = old["device"].replace("jax 0.11.2", "jax 0.12.0")
     text = results.changes_md(now)[2]
     assert " on gpu" not in text and "then (8 sets x 3 seeds, 2026-01-01" in text
+
+
+def test_md_table_alignment():
+    assert results.md_table(["a", "b"], [["x", "1"]]) == "| a | b |\n| --- | ---: |\n| x | 1 |"
+    assert results.md_table(["a", "b", "c"], [], "lrl").splitlines()[1] == "| --- | ---: | --- |"
+    for bad in ("lr", "lrc"):
+        with pytest.raises(ValueError, match="one of 'l'/'r' per column"):
+            results.md_table(["a", "b", "c"], [], bad)
