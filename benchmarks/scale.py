@@ -46,19 +46,20 @@ def out_of_memory(err: BaseException) -> bool:
     """Whether `err` is XLA's out-of-memory error: a RuntimeError (jax.errors.JaxRuntimeError,
     formerly jaxlib's XlaRuntimeError) reading RESOURCE_EXHAUSTED, raised by the compile when
     buffer assignment does not fit or by a run when an allocation fails."""
-    text = str(err)
-    return isinstance(err, RuntimeError) and ("RESOURCE_EXHAUSTED" in text
-                                              or "out of memory" in text.lower())
+    return isinstance(err, RuntimeError) and _says_out_of_memory(str(err))
+
+
+def _says_out_of_memory(text: str) -> bool:
+    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 
 
 def oom_reason(err: BaseException, width: int = 120) -> str:
     """The error's first line and, where that line does not say so, its first line naming the
     out-of-memory (e.g. an autotuner's NOT_FOUND whose candidates each ran out of memory)."""
     lines = [x.strip() for x in str(err).strip().splitlines() if x.strip()] or [""]
-    says = lambda x: "RESOURCE_EXHAUSTED" in x or "out of memory" in x.lower()  # noqa: E731
     why = [lines[0][:width]]
-    if not says(lines[0]):
-        why += [x[:width] for x in lines[1:] if says(x)][:1]
+    if not _says_out_of_memory(lines[0]):
+        why += [x[:width] for x in lines[1:] if _says_out_of_memory(x)][:1]
     return "; ".join(why)
 
 

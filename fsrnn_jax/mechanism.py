@@ -64,7 +64,8 @@ def demo_events(demo: Mapping) -> tuple[np.ndarray, np.ndarray]:
 
 
 def open_loop(params, cfg: models.ModelConfig, x):
-    """(mean, var, hidden) of the demos read open loop (``train.predict``, jitted per cfg)."""
+    """(mean, var, hidden) of the demos read open loop (``train.predict``: one program per
+    config, noise_rnn's std an argument)."""
     return train_lib.predict(params, cfg, x, "open")
 
 

@@ -51,8 +51,7 @@ Shapes: ``x``, ``mean``, ``var`` ``[..., D]``; state leaves ``[..., H]`` (``{'h'
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import jax
 import jax.numpy as jnp
@@ -255,8 +254,10 @@ def split_noise_std(cfg: ModelConfig) -> tuple[ModelConfig, np.float32]:
     """``(cfg with hidden_noise_std 0, the std as a float32 scalar)``: what a jitted program
     takes as its static config and as a traced argument, so that one compiled program serves
     every std (a noise-matched variant's std is measured in training, which a GPU does not
-    repeat bitwise, so a compiled-in std would miss the compilation cache on every rerun)."""
-    return (dataclasses.replace(cfg, hidden_noise_std=0.0),
+    repeat bitwise, so a compiled-in std would miss the compilation cache on every rerun).
+    The returned config runs noise_rnn without noise unless its std is passed beside it
+    (``model_step(..., hidden_noise_std=)``): never use it alone."""
+    return (replace(cfg, hidden_noise_std=0.0),
             np.float32(cfg.hidden_noise_std))
 
 

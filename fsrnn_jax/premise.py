@@ -232,10 +232,10 @@ def measure(res: Mapping) -> dict:
         "f_stalled": get_path(trig, "f", "stalled"), "f_moving": get_path(trig, "f", "moving"),
         "stat_stall_ratio": get_path(trig, "var", "statistic", "stalled_over_moving"),
         "stall_rise": get_path(trig, "stall_rise"),
-        "diversity_fsrnn": get_path(diag.get(mechanism.NAMES["diversity"] + "fsrnn"), "centroid",
-                                "branch"),
+        "diversity_fsrnn": get_path(diag.get(mechanism.NAMES["diversity"] + "fsrnn"),
+                                    "centroid", "branch"),
         "futures_distinct": get_path(diag.get(mechanism.NAMES["futures"] + "fsrnn"),
-                                 "distinct_mean"),
+                                     "distinct_mean"),
         "argmin_share": {g: get_path(share, "variance", g) for g in groups},
         # the state noise std each trained with (noise_rnn matched trains at one of them)
         "train_noise": {m: get_path(diag.get(mechanism.NAMES["training"]), m, "noise_std")

@@ -122,7 +122,9 @@ def round1_section(round1_dir: str, rel_from: str) -> list[str]:
     with open(os.path.join(round1_dir, "REPORT.md")) as f:
         lines = f.read().splitlines()
     start = lines.index("## Conditions x measurements x outcomes")
-    first = next(i for i in range(start + 1, len(lines)) if lines[i].startswith("|"))
+    first = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("|")), None)
+    if first is None:
+        raise ValueError(f"{round1_dir}/REPORT.md: no table under its conditions heading")
     # the section's one table: its rows up to the first line that is not a row (later
     # sections' tables, e.g. the runs table, are not round 1's conditions)
     table = list(itertools.takewhile(lambda x: x.startswith("|"), lines[first:]))

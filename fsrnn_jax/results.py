@@ -239,7 +239,7 @@ def md_table(header: Sequence[str], body: Sequence[Sequence[str]],
              align: str | None = None) -> str:
     """A markdown table; ``align``: one letter per column, ``l`` left or ``r`` right (default:
     the first column left, the others right)."""
-    align = align or "l" + "r" * (len(header) - 1)
+    align = "l" + "r" * (len(header) - 1) if align is None else align
     if len(align) != len(header) or set(align) - set("lr"):
         raise ValueError(f"align {align!r}: one of 'l'/'r' per column ({len(header)})")
     lines = ["| " + " | ".join(header) + " |",

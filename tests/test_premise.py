@@ -216,6 +216,12 @@ def test_report_writer_on_synthetic_results(tmp_path):
     md = (tmp_path / "REPORT.md").read_text()
     assert md.index("## Headline (round 2)") < md.index("## Round 1") and "| default |" in md
     assert len(set(premise_report.marker_styles(110))) == 110      # no two conditions look alike
+    bad = tmp_path / "round1_bad"                            # a heading without its table
+    bad.mkdir()
+    (bad / "premise.json").write_text("{}")
+    (bad / "REPORT.md").write_text("# x\n\n## Conditions x measurements x outcomes\n\ntext\n")
+    with pytest.raises(ValueError, match="no table under its conditions heading"):
+        premise_report.round1_section(str(bad), str(tmp_path))
     r1 = md[md.index("## Round 1"):]
     assert "arm var branch/approach" in r1
     # only round 1's conditions table: its REPORT.md's later tables (replication, runs) stay out

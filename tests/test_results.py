@@ -152,6 +152,6 @@ def test_changes_md_names_the_cards_only_where_they_differ():
 def test_md_table_alignment():
     assert results.md_table(["a", "b"], [["x", "1"]]) == "| a | b |\n| --- | ---: |\n| x | 1 |"
     assert results.md_table(["a", "b", "c"], [], "lrl").splitlines()[1] == "| --- | ---: | --- |"
-    for bad in ("lr", "lrc"):
+    for bad in ("lr", "lrc", ""):
         with pytest.raises(ValueError, match="one of 'l'/'r' per column"):
             results.md_table(["a", "b", "c"], [], bad)

@@ -67,6 +67,18 @@ SCRIPT = textwrap.dedent(r'''
     cae_cfg = cae_lib.CAEConfig(image_size=16, feature_dim=4, channels=(4, 4))
     norm = JointNormalizer((-1.0,) * 5, (1.0,) * 5)
     out = {}
+
+    def trained(cfg, N):
+        x = jax.random.uniform(jax.random.PRNGKey(N), (N, 6, 9), minval=-0.9, maxval=0.9)
+        tcfg = T.TrainConfig(epochs=2)
+        res = {}
+        for n in (1, 4):
+            st, hist = T.train(x, cfg, tcfg, progress=False, devices=n)
+            res[n] = {"loss": [h["loss"] for h in hist],
+                      "params": [np.asarray(a).ravel().tolist()
+                                 for a in jax.tree_util.tree_leaves(st.params)]}
+        return res
+
     for model in ("fsrnn", "srnn"):
         cfg = models.ModelConfig(model=model, input_dim=9, joint_dim=5, hidden=8)
         k1, k2 = jax.random.split(jax.random.PRNGKey(0))
@@ -84,15 +96,10 @@ SCRIPT = textwrap.dedent(r'''
         # Training: fsrnn with N = 8 (divisible by 4: no padding), srnn with N = 6 (padded
         # to 8 with weight-0 sequences).
         for N in ((6,) if model == "srnn" else (8,)):
-            x = jax.random.uniform(jax.random.PRNGKey(N), (N, 6, 9), minval=-0.9, maxval=0.9)
-            tcfg = T.TrainConfig(epochs=2)
-            res = {}
-            for n in (1, 4):
-                st, hist = T.train(x, cfg, tcfg, progress=False, devices=n)
-                res[n] = {"loss": [h["loss"] for h in hist],
-                          "params": [np.asarray(a).ravel().tolist()
-                                     for a in jax.tree_util.tree_leaves(st.params)]}
-            out[f"train_{model}_{N}"] = res
+            out[f"train_{model}_{N}"] = trained(cfg, N)
+    # noise_rnn's std reaches the sharded training program as an argument
+    out["train_noise_rnn_8"] = trained(models.ModelConfig(
+        model="noise_rnn", input_dim=9, joint_dim=5, hidden=8, hidden_noise_std=0.3), 8)
     # the study's multi-model evaluator: [member, episode] outputs, episodes split over devices
     from fsrnn_jax import pipeline
     cfgs = [models.ModelConfig(model=m, input_dim=9, joint_dim=5, hidden=8)
@@ -150,7 +157,7 @@ def test_four_devices_equal_one():
     # the switch really selects: fsrnn and srnn differ on the same parameters
     assert not np.allclose(multi["1_0"]["mean"], multi["1_1"]["mean"])
     assert not np.allclose(multi["1_2"]["mean"], multi["1_1"]["mean"])   # the noise is applied
-    for name in ("train_srnn_6", "train_fsrnn_8"):
+    for name in ("train_srnn_6", "train_fsrnn_8", "train_noise_rnn_8"):
         one, four = out[name]["1"], out[name]["4"]
         np.testing.assert_allclose(four["loss"], one["loss"], rtol=1e-5, err_msg=name)
         for a, b in zip(four["params"], one["params"], strict=True):
