@@ -5,9 +5,8 @@ One JSON object per line, each appended in one write (``append``). A kill during
 leaves at most a torn last line: text after the last newline that is not a complete record.
 ``read`` skips it, ``truncate_after_epoch`` (an epoch log resumed from an earlier checkpoint)
 drops it with a message, and the next ``append`` replaces it rather than gluing its record
-onto it. Any other line that
-is not a JSON object is damage, not a torn write, and raises a one-line ``ValueError`` naming
-the file and line.
+onto it. Any other line that is not a JSON object is damage, not a torn write, and raises a
+one-line ``ValueError`` naming the file and line.
 """
 from __future__ import annotations
 
@@ -65,8 +64,7 @@ def read(path: str) -> list[dict]:
 def truncate_after_epoch(path: str, last_epoch: int) -> str | None:
     """Drop the records of an epoch log (each with an integer ``epoch``) after ``last_epoch``
     (written after the checkpoint we resume from) and a torn last line, rewriting the file
-    atomically. Returns one line saying what was torn, or
-    None."""
+    atomically. Returns one line saying what was torn, or None."""
     if not os.path.exists(path):
         return None
     recs, torn = _records(path)
