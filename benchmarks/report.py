@@ -8,12 +8,14 @@ derived from the measured rows, never saved as measurements: rendering a saved r
 them again.
 
     python -m benchmarks.report RUN.json [RUN2.json ...] [--note TEXT] [--label TEXT]
-        [--out BENCHMARKS.md]
+        [--out BENCHMARKS.md] [--compare NAME1,NAME2,...]
 
 renders the runs (merged, later rows replacing earlier ones of the same section and batch)
 into --out under a heading for their device (and label), replacing that block if present.
 Scale rows get their own table in the block, below the plot `figure_for` writes next to the
-last JSON (`<run>_scale.png`).
+last JSON (`<run>_scale.png`). With ``--compare`` (a name per run) the runs are set side by
+side instead, a column each (`compare_table`): variants of one program measured in one
+session, e.g. the two ray casters or the encoder's dtypes.
 """
 from __future__ import annotations
 
@@ -101,6 +103,60 @@ def merge_runs(saved: list[dict]) -> tuple[list[dict], dict]:
     meta["command"] = " + ".join(f"run {i}" for i in range(1, len(saved) + 1))
     meta["notes"] = notes + shared
     return with_derived_rows(rows), meta
+
+
+def compare_table(runs: list[tuple[str, dict]]) -> str:
+    """Saved runs side by side: a column per ``(name, run)``, a line per (section, batch) any
+    run measured or derives (first appearance first; blank where a run lacks it), each run's
+    breakdown and ratio rows derived from its own rows, then a line per fused row with its
+    compile seconds. One device only, as `merge_runs`."""
+    devices = {run["meta"]["device"] for _, run in runs}
+    if len(devices) > 1:
+        raise ValueError(f"compare_table: runs from different devices {sorted(devices)}")
+    tables = [{(r["section"], r["batch"]): r for r in with_derived_rows(run["rows"])}
+              for _, run in runs]
+    keys: dict[tuple[str, int], str] = {}
+    for t in tables:
+        for key, r in t.items():
+            keys.setdefault(key, r["unit"])
+
+    def cell(r):
+        if r is None:
+            return ""
+        share = r["extra"].split(" of")[0] if r["section"].startswith("breakdown:") else ""
+        return _rate(r) + (f" ({share})" if share else "")
+
+    lines = ["| section | batch | unit | " + " | ".join(n for n, _ in runs) + " |",
+             "| --- | ---: | --- |" + " ---: |" * len(runs)]
+    for (sec, b), unit in keys.items():
+        lines.append(f"| {sec} | {b} | {unit} | "
+                     + " | ".join(cell(t.get((sec, b))) for t in tables) + " |")
+    for (sec, b) in keys:
+        if sec.startswith("fused closed loop"):
+            lines.append(f"| {sec}: compile | {b} | s | " + " | ".join(
+                f"{t[(sec, b)]['compile_s']:.1f}" if (sec, b) in t else "" for t in tables)
+                + " |")
+    return "\n".join(lines)
+
+
+def write_compare(path: str, runs: list[tuple[str, dict]], label: str,
+                  notes: list[str] = ()) -> str:
+    """`compare_table` of ``runs`` as the block of their device and ``label`` in the Markdown
+    file at ``path``, each column's date, command and own notes above it; returns the table."""
+    table = compare_table(runs)
+    meta = runs[0][1]["meta"]
+    shared = [n for n in meta["notes"] if all(n in run["meta"]["notes"] for _, run in runs)]
+    lines = [f"## {meta['platform'].upper()}: {meta['device']}, {label}", "",
+             f"- {meta['versions']}"]
+    for name, run in runs:
+        m = run["meta"]
+        own = [n for n in m["notes"] if n not in shared]
+        lines.append(f"- **{name}**: {m['date']}, `{m['command']}`"
+                     + "".join(f"; {n}" for n in own))
+    lines += [f"- {n}" for n in [*shared, *notes]]
+    key = f"{meta['platform']}:{slug(meta['device'])}:{slug(label)}"
+    write_block(path, key, "\n".join(lines + ["", table]))
+    return table
 
 
 def device_description() -> str:
@@ -244,12 +300,26 @@ def main(argv=None):
     p.add_argument("--out", default="BENCHMARKS.md")
     p.add_argument("--note", action="append", default=[], help="extra line for the notes")
     p.add_argument("--label", default="", help="tells this table from another of the device")
+    p.add_argument("--compare", default="",
+                   help="comma-separated names, one per run: the runs side by side in one "
+                        "table (a column each) instead of merged; needs --label")
     args = p.parse_args(argv)
+    names = args.compare.split(",") if args.compare else []
+    if names and (len(names) != len(args.runs) or not args.label):
+        p.error(f"--compare names {len(names)} runs and needs --label; got {len(args.runs)} "
+                f"runs and label {args.label!r}")
     try:  # the table may not overwrite the saved runs it is made from
         cli.check_outputs({"--out": [args.out]}, args.runs)
     except cli.UsageError as e:
         p.error(str(e))
     try:
+        if names:
+            runs = []
+            for name, path in zip(names, args.runs, strict=True):
+                with open(path) as f:
+                    runs.append((name, json.load(f)))
+            print(write_compare(args.out, runs, args.label, args.note))
+            return
         rows = render(args.runs, args.out, args.note, args.label)
     except (OSError, ValueError, KeyError) as e:
         p.error(f"{type(e).__name__}: {e}")

@@ -148,6 +148,8 @@ def notes_for(cfg: config.BenchConfig) -> list[str]:
              f"{cfg.latency_steps} calls", precision.describe()]
     if cfg.models != config.FUSED_MODELS:
         notes.append(f"fused and scale sections: {', '.join(cfg.models)} only")
+    if os.environ.get("XLA_FLAGS"):
+        notes.append(f"XLA_FLAGS={os.environ['XLA_FLAGS']}")
     if jax.devices()[0].platform == "cpu":
         notes.append("CPU figures on a shared machine: noisy; compare rows of one run only")
     return notes

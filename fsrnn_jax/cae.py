@@ -98,8 +98,10 @@ def _to_float(images):
     return images.astype(jnp.float32) / 255.0
 
 
+@partial(jax.jit, static_argnames="cfg")
 def init_params(key, cfg: CAEConfig):
-    """CAE parameters ``{'encoder', 'decoder'}``; deterministic given ``key``."""
+    """CAE parameters ``{'encoder', 'decoder'}``; deterministic given ``key``. One program per
+    config (run eagerly, flax's initializers compiled ~70 small programs, none cached)."""
     ke, kd = jax.random.split(key)
     img = jnp.zeros((1, cfg.image_size, cfg.image_size, 3), jnp.float32)
     feat = jnp.zeros((1, cfg.feature_dim), jnp.float32)

@@ -233,6 +233,40 @@ def test_from_json_renders_merged_runs_with_notes(tmp_path):
     assert "| physics (MJX) | physics steps/s | 10 |" not in text
 
 
+def test_compare_puts_runs_side_by_side_each_with_its_own_derived_rows(tmp_path):
+    """`python -m benchmarks.report A B --compare a,b --label L`: a column per run, blank where
+    a run lacks a row, shares derived within each run, compile seconds of the fused rows."""
+    from benchmarks import report
+    meta = dict(device="card", platform="gpu", date="d", command="c", versions="v",
+                notes=["shared", "caster mjx"])
+    fast = [dict(r, ms_per_control_step=r["ms_per_control_step"] / 2, compile_s=7.0)
+            for r in _rows()[1:3]]  # no physics row; fused and encoder twice as fast
+    paths = [tmp_path / "a.json", tmp_path / "b.json"]
+    paths[0].write_text(json.dumps(dict(meta=meta, rows=_rows())))
+    paths[1].write_text(json.dumps(dict(meta=dict(meta, notes=["shared", "caster primitives"]),
+                                        rows=fast)))
+    out = tmp_path / "B.md"
+    report.main([str(p) for p in paths] + ["--compare", "mjx,primitives", "--label", "casters",
+                                           "--out", str(out)])
+    text = out.read_text()
+    assert "## GPU: card, casters" in text and text.count("<!-- bench:gpu:card:casters -->") == 2
+    assert "- **primitives**: d, `c`; caster primitives" in text and "- shared" in text
+    lines = text.splitlines()
+    assert "| section | batch | unit | mjx | primitives |" in lines
+    assert "| physics (MJX) | 1 | physics steps/s | 1 |  |" in lines
+    # the encoder's share is 0.5/4 in one run and 0.25/2 in the other: 12% in both
+    enc = next(ln for ln in lines if ln.startswith("| breakdown: encoder (CAE) |"))
+    assert enc.count("(12%)") == 2, enc
+    assert "| ratio: full loop (fsrnn) / physics-only steps/s | 1 | % | 50.0 |  |" in lines
+    assert "| fused closed loop (fsrnn): compile | 1 | s | 0.0 | 7.0 |" in lines
+    with pytest.raises(SystemExit):  # a name per run, and a label
+        report.main([str(p) for p in paths] + ["--compare", "one", "--label", "x",
+                                               "--out", str(out)])
+    with pytest.raises(ValueError, match="different devices"):
+        report.compare_table([("a", dict(meta=meta, rows=_rows())),
+                              ("b", dict(meta=dict(meta, device="other"), rows=_rows()))])
+
+
 def test_profile_step_replay_steps_the_policys_own_episode():
     """`--target replay` times physics alone on the fused loop's actions: stepping them from
     the episodes' start states with the camera off gives the fused episodes' qpos."""
