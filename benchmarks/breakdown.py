@@ -39,7 +39,8 @@ def _stages(spec, steps: int) -> dict[str, Callable]:
     def search(params, image, x, carry, key):
         def body(c, t):
             s, _ = foresight.refine(cell_fn, params["rnn"], c, x, carry["var"],
-                                    jax.random.fold_in(key, t), mcfg.foresight)
+                                    jax.random.fold_in(key, t), mcfg.foresight,
+                                    params["rnn"].get("fmap"))
             return s, ()
         return jax.lax.scan(body, carry["rnn"], jnp.arange(steps))[0]
 

@@ -108,6 +108,18 @@ def test_ratio_and_breakdown_rows_and_merged_runs():
                                                             rows=rows)])
 
 
+def test_breakdown_stages_run_the_foresight_with_its_noise_map():
+    """The stage rows time the encoder, the cell and the foresight of a random fsrnn (whose
+    running noise map needs the model's map state) at the smallest and largest batch."""
+    from benchmarks import breakdown, config
+    cfg = config.preset(quick=True, gpu=False, door=small_env().config, batches=(1, 2), reps=1)
+    rows = breakdown.bench(cfg, lambda _: None, steps=2)
+    assert [(r["section"].split(" ")[1], r["batch"]) for r in rows] == [
+        ("encoder", 1), ("cell", 1), ("foresight", 1), ("encoder", 2), ("cell", 2),
+        ("foresight", 2)]
+    assert all(r["rate"] > 0 and r["unit"] == "ms/control step" for r in rows)
+
+
 def test_table_has_a_column_per_batch_and_blocks_are_replaced(tmp_path):
     from benchmarks import report
     rows = _rows() + [dict(_rows()[0], batch=64, rate=2000.0, compile_s=3.0)]
