@@ -14,8 +14,8 @@ renders the runs (merged, later rows replacing earlier ones of the same section 
 into --out under a heading for their device (and label), replacing that block if present.
 Scale rows get their own table in the block, below the plot `figure_for` writes next to the
 last JSON (`<run>_scale.png`). With ``--compare`` (a name per run) the runs are set side by
-side instead, a column each (`compare_table`): variants of one program measured in one
-session, e.g. the two ray casters or the encoder's dtypes.
+side instead, a column each (`compare_table`): variants of one program measured on one
+machine, e.g. the two ray casters or the encoder's dtypes.
 """
 from __future__ import annotations
 
@@ -109,10 +109,14 @@ def compare_table(runs: list[tuple[str, dict]]) -> str:
     """Saved runs side by side: a column per ``(name, run)``, a line per (section, batch) any
     run measured or derives (first appearance first; blank where a run lacks it), each run's
     breakdown and ratio rows derived from its own rows, then a line per fused row with its
-    compile seconds. One device only, as `merge_runs`."""
+    compile seconds. A cell is the rate, with a latency row's p95 or a breakdown row's share in
+    brackets. One device only, as `merge_runs`; a run without rows is refused."""
     devices = {run["meta"]["device"] for _, run in runs}
     if len(devices) > 1:
         raise ValueError(f"compare_table: runs from different devices {sorted(devices)}")
+    empty = [name for name, run in runs if not run["rows"]]
+    if empty:
+        raise ValueError(f"compare_table: no rows in the run of column {empty[0]!r}")
     tables = [{(r["section"], r["batch"]): r for r in with_derived_rows(run["rows"])}
               for _, run in runs]
     keys: dict[tuple[str, int], str] = {}
@@ -123,8 +127,9 @@ def compare_table(runs: list[tuple[str, dict]]) -> str:
     def cell(r):
         if r is None:
             return ""
-        share = r["extra"].split(" of")[0] if r["section"].startswith("breakdown:") else ""
-        return _rate(r) + (f" ({share})" if share else "")
+        note = r["extra"].split(" over")[0] if r["extra"].startswith("p95") else ""
+        note = r["extra"].split(" of")[0] if r["section"].startswith("breakdown:") else note
+        return _rate(r) + (f" ({note})" if note else "")
 
     lines = ["| section | batch | unit | " + " | ".join(n for n, _ in runs) + " |",
              "| --- | ---: | --- |" + " ---: |" * len(runs)]
@@ -142,15 +147,20 @@ def compare_table(runs: list[tuple[str, dict]]) -> str:
 def write_compare(path: str, runs: list[tuple[str, dict]], label: str,
                   notes: list[str] = ()) -> str:
     """`compare_table` of ``runs`` as the block of their device and ``label`` in the Markdown
-    file at ``path``, each column's date, command and own notes above it; returns the table."""
+    file at ``path`` (the key `write_markdown` gives that label: one replaces the other), each
+    column's date, command, versions where they differ and own notes above it; returns the
+    table."""
     table = compare_table(runs)
     meta = runs[0][1]["meta"]
-    shared = [n for n in meta["notes"] if all(n in run["meta"]["notes"] for _, run in runs)]
-    lines = [f"## {meta['platform'].upper()}: {meta['device']}, {label}", "",
-             f"- {meta['versions']}"]
-    for name, run in runs:
-        m = run["meta"]
-        own = [n for n in m["notes"] if n not in shared]
+    metas = [run["meta"] for _, run in runs]
+    shared = [n for n in meta["notes"] if all(n in m["notes"] for m in metas)]
+    same_versions = len({m["versions"] for m in metas}) == 1
+    lines = [f"## {meta['platform'].upper()}: {meta['device']}, {label}", ""]
+    if same_versions:
+        lines.append(f"- {meta['versions']}")
+    for (name, _), m in zip(runs, metas, strict=True):
+        own = ([] if same_versions else [m["versions"]]) + [
+            n for n in m["notes"] if n not in shared]
         lines.append(f"- **{name}**: {m['date']}, `{m['command']}`"
                      + "".join(f"; {n}" for n in own))
     lines += [f"- {n}" for n in [*shared, *notes]]
@@ -304,10 +314,14 @@ def main(argv=None):
                    help="comma-separated names, one per run: the runs side by side in one "
                         "table (a column each) instead of merged; needs --label")
     args = p.parse_args(argv)
-    names = args.compare.split(",") if args.compare else []
-    if names and (len(names) != len(args.runs) or not args.label):
-        p.error(f"--compare names {len(names)} runs and needs --label; got {len(args.runs)} "
-                f"runs and label {args.label!r}")
+    names = [n.strip() for n in args.compare.split(",")] if args.compare else []
+    if names and len(names) != len(args.runs):
+        p.error(f"--compare gives {len(names)} names for {len(args.runs)} runs")
+    if names and not args.label:
+        p.error("--compare needs --label (the heading of its table)")
+    if names and (not all(names) or len(set(names)) < len(names)
+                  or any("|" in n for n in names)):
+        p.error(f"--compare names must be non-empty, distinct and without '|': {names}")
     try:  # the table may not overwrite the saved runs it is made from
         cli.check_outputs({"--out": [args.out]}, args.runs)
     except cli.UsageError as e:
@@ -317,11 +331,15 @@ def main(argv=None):
             runs = []
             for name, path in zip(names, args.runs, strict=True):
                 with open(path) as f:
-                    runs.append((name, json.load(f)))
+                    saved = json.load(f)
+                if not (isinstance(saved, dict) and {"meta", "rows"} <= saved.keys()):
+                    raise ValueError(f"{path} is not a saved run (a JSON object with 'meta' "
+                                     "and 'rows')")
+                runs.append((name, saved))
             print(write_compare(args.out, runs, args.label, args.note))
             return
         rows = render(args.runs, args.out, args.note, args.label)
-    except (OSError, ValueError, KeyError) as e:
+    except (OSError, ValueError, KeyError, TypeError) as e:
         p.error(f"{type(e).__name__}: {e}")
     print(format_table(rows))
 

@@ -1,6 +1,6 @@
 """The benchmark's reference camera (MuJoCo C mj_multiRay + shared shading) against the JAX
 camera, and the plumbing of the benchmarks package: config, derived rows, merged runs, tables
-(no timing here)."""
+(timed only where a section's programs must run, at the smallest sizes)."""
 import json
 import types
 
@@ -145,7 +145,7 @@ def test_table_has_a_column_per_batch_and_blocks_are_replaced(tmp_path):
     assert "## CPU: test, 5 substeps" in text
 
 
-def test_bench_config_validates_and_presets():
+def test_bench_config_validates_and_presets(monkeypatch):
     from benchmarks import config
     from benchmarks import run as bench_run
     assert config.preset(quick=True, gpu=False).batches == (1, 16)
@@ -170,6 +170,10 @@ def test_bench_config_validates_and_presets():
         bench_run.notes_for(one))
     assert not any("fused and scale sections" in n
                    for n in bench_run.notes_for(config.BenchConfig()))
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=0")
+    assert "XLA_FLAGS=--xla_gpu_autotune_level=0" in bench_run.notes_for(config.BenchConfig())
+    monkeypatch.delenv("XLA_FLAGS")
+    assert not any(n.startswith("XLA_FLAGS") for n in bench_run.notes_for(config.BenchConfig()))
     for bad in (["--sections", "physics,gpu"], ["--substeps", "0"], ["--batches", "0"],
                 ["--scale-batches", "0"], ["--caster", "warp"], ["--encoder-dtype", "int8"],
                 ["--models", "rnn,lstm"], ["--models", ""]):
@@ -245,38 +249,60 @@ def test_from_json_renders_merged_runs_with_notes(tmp_path):
     assert "| physics (MJX) | physics steps/s | 10 |" not in text
 
 
-def test_compare_puts_runs_side_by_side_each_with_its_own_derived_rows(tmp_path):
+def test_compare_puts_runs_side_by_side_each_with_its_own_derived_rows(tmp_path, capsys):
     """`python -m benchmarks.report A B --compare a,b --label L`: a column per run, blank where
-    a run lacks a row, shares derived within each run, compile seconds of the fused rows."""
+    a run lacks a row, shares derived within each run, compile seconds of the fused rows; bad
+    names, a missing label and a run without rows are refused, the page left as it was."""
     from benchmarks import report
     meta = dict(device="card", platform="gpu", date="d", command="c", versions="v",
                 notes=["shared", "caster mjx"])
-    fast = [dict(r, ms_per_control_step=r["ms_per_control_step"] / 2, compile_s=7.0)
-            for r in _rows()[1:3]]  # no physics row; fused and encoder twice as fast
+    fused_row, enc_row = _rows()[1:3]
+    fast = [dict(fused_row, rate=2, ms_per_control_step=2.0, compile_s=7.0),
+            dict(enc_row, rate=0.75, ms_per_control_step=0.75)]  # no physics row
     paths = [tmp_path / "a.json", tmp_path / "b.json"]
     paths[0].write_text(json.dumps(dict(meta=meta, rows=_rows())))
     paths[1].write_text(json.dumps(dict(meta=dict(meta, notes=["shared", "caster primitives"]),
                                         rows=fast)))
     out = tmp_path / "B.md"
-    report.main([str(p) for p in paths] + ["--compare", "mjx,primitives", "--label", "casters",
-                                           "--out", str(out)])
+    args = [str(p) for p in paths] + ["--out", str(out)]
+    report.main(args + ["--compare", "mjx,primitives", "--label", "casters"])
     text = out.read_text()
     assert "## GPU: card, casters" in text and text.count("<!-- bench:gpu:card:casters -->") == 2
     assert "- **primitives**: d, `c`; caster primitives" in text and "- shared" in text
+    assert "- v" in text  # one versions line where the runs agree
     lines = text.splitlines()
     assert "| section | batch | unit | mjx | primitives |" in lines
     assert "| physics (MJX) | 1 | physics steps/s | 1 |  |" in lines
-    # the encoder's share is 0.5/4 in one run and 0.25/2 in the other: 12% in both
-    enc = next(ln for ln in lines if ln.startswith("| breakdown: encoder (CAE) |"))
-    assert enc.count("(12%)") == 2, enc
+    # the encoder's share of each run's own fused step: 0.5 / 4 and 0.75 / 2
+    assert "| breakdown: encoder (CAE) | 1 | ms/control step | 0.500 (12%) | 0.750 (38%) |" \
+        in lines
+    assert "| control-step latency (srnn) | 1 | ms median | 1.000 (p95 1.500 ms) |  |" in lines
     assert "| ratio: full loop (fsrnn) / physics-only steps/s | 1 | % | 50.0 |  |" in lines
     assert "| fused closed loop (fsrnn): compile | 1 | s | 0.0 | 7.0 |" in lines
-    with pytest.raises(SystemExit):  # a name per run, and a label
-        report.main([str(p) for p in paths] + ["--compare", "one", "--label", "x",
-                                               "--out", str(out)])
+    capsys.readouterr()
+    empty = tmp_path / "empty.json"
+    empty.write_text(json.dumps(dict(meta=meta, rows=[])))
+    for bad, says in (
+            (["--compare", "one", "--label", "x"], "gives 1 names for 2 runs"),
+            (["--compare", "a,b"], "needs --label"),
+            (["--compare", "a,a", "--label", "x"], "non-empty, distinct"),
+            (["--compare", "a,", "--label", "x"], "non-empty, distinct")):
+        with pytest.raises(SystemExit):
+            report.main(args + bad)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert says in err[-1], err
+    with pytest.raises(SystemExit):
+        report.main([str(paths[0]), str(empty), "--out", str(out), "--compare", "a,b",
+                     "--label", "casters"])
+    assert "no rows in the run of column 'b'" in capsys.readouterr().err
+    assert out.read_text() == text  # nothing refused was written
     with pytest.raises(ValueError, match="different devices"):
         report.compare_table([("a", dict(meta=meta, rows=_rows())),
                               ("b", dict(meta=dict(meta, device="other"), rows=_rows()))])
+    two = report.write_compare(str(out), [("a", dict(meta=meta, rows=_rows())),
+                                          ("b", dict(meta=dict(meta, versions="w"),
+                                                     rows=_rows()))], "versions")
+    assert "- **b**: d, `c`; w" in out.read_text() and two.startswith("| section |")
 
 
 def test_profile_step_replay_steps_the_policys_own_episode():
