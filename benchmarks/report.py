@@ -124,18 +124,11 @@ def compare_table(runs: list[tuple[str, dict]]) -> str:
         for key, r in t.items():
             keys.setdefault(key, r["unit"])
 
-    def cell(r):
-        if r is None:
-            return ""
-        note = r["extra"].split(" over")[0] if r["extra"].startswith("p95") else ""
-        note = r["extra"].split(" of")[0] if r["section"].startswith("breakdown:") else note
-        return _rate(r) + (f" ({note})" if note else "")
-
     lines = ["| section | batch | unit | " + " | ".join(n for n, _ in runs) + " |",
              "| --- | ---: | --- |" + " ---: |" * len(runs)]
     for (sec, b), unit in keys.items():
         lines.append(f"| {sec} | {b} | {unit} | "
-                     + " | ".join(cell(t.get((sec, b))) for t in tables) + " |")
+                     + " | ".join(_cell(t.get((sec, b))) for t in tables) + " |")
     for (sec, b) in keys:
         if sec.startswith("fused closed loop"):
             lines.append(f"| {sec}: compile | {b} | s | " + " | ".join(
@@ -155,7 +148,8 @@ def write_compare(path: str, runs: list[tuple[str, dict]], label: str,
     metas = [run["meta"] for _, run in runs]
     shared = [n for n in meta["notes"] if all(n in m["notes"] for m in metas)]
     same_versions = len({m["versions"] for m in metas}) == 1
-    lines = [f"## {meta['platform'].upper()}: {meta['device']}, {label}", ""]
+    title, key = block_title_key(meta, label)
+    lines = [f"## {title}", ""]
     if same_versions:
         lines.append(f"- {meta['versions']}")
     for (name, _), m in zip(runs, metas, strict=True):
@@ -164,7 +158,6 @@ def write_compare(path: str, runs: list[tuple[str, dict]], label: str,
         lines.append(f"- **{name}**: {m['date']}, `{m['command']}`"
                      + "".join(f"; {n}" for n in own))
     lines += [f"- {n}" for n in [*shared, *notes]]
-    key = f"{meta['platform']}:{slug(meta['device'])}:{slug(label)}"
     write_block(path, key, "\n".join(lines + ["", table]))
     return table
 
@@ -196,6 +189,16 @@ def _rate(r: dict) -> str:
     return f"{x:,.0f}"
 
 
+def _cell(r: dict | None) -> str:
+    """A table cell: the rate, with a latency row's p95 or a breakdown row's share in
+    brackets; blank without a row."""
+    if r is None:
+        return ""
+    note = r["extra"].split(" over")[0] if r["extra"].startswith("p95") else ""
+    note = r["extra"].split(" of")[0] if r["section"].startswith("breakdown:") else note
+    return _rate(r) + (f" ({note})" if note else "")
+
+
 def format_row(r: dict) -> str:
     """One row in full (section, batch, rate, unit, detail, compile s): the console's log."""
     return (f"| {r['section']} | {r['batch']} | {_rate(r)} | {r['unit']} | {r['extra']} "
@@ -215,15 +218,7 @@ def format_table(rows: list[dict]) -> str:
              "| --- | --- |" + " ---: |" * len(batches) + " --- | ---: |"]
     for sec, rs in sections.items():
         by = {r["batch"]: r for r in rs}
-        cells = []
-        for b in batches:
-            r = by.get(b)
-            if r is None:
-                cells.append("")
-                continue
-            note = r["extra"].split(" over")[0] if r["extra"].startswith("p95") else ""
-            note = r["extra"].split(" of")[0] if sec.startswith("breakdown:") else note
-            cells.append(_rate(r) + (f" ({note})" if note else ""))
+        cells = [_cell(by.get(b)) for b in batches]
         detail = rs[0]["extra"] if len(rs) == 1 and not rs[0]["extra"].startswith("p95") \
             and not sec.startswith("breakdown:") else ""
         comp = sorted(r["compile_s"] for r in rs)
@@ -261,6 +256,13 @@ def slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
 
+def block_title_key(meta: dict, label: str = "") -> tuple[str, str]:
+    """The heading and the block key of a device's (and label's) table."""
+    title = f"{meta['platform'].upper()}: {meta['device']}" + (f", {label}" if label else "")
+    key = f"{meta['platform']}:{slug(meta['device'])}" + (f":{slug(label)}" if label else "")
+    return title, key
+
+
 def figure_for(rows: list[dict], anchor: str) -> str | None:
     """The scale plot of `rows` written as `<anchor without extension>_scale.png` (anchor: the
     run's JSON, else the Markdown file); None without scale rows."""
@@ -271,7 +273,7 @@ def write_markdown(path: str, rows: list[dict], meta: dict, label: str = "",
                    figure: str | None = None) -> None:
     """This device's (and label's) table with its date, command, versions and notes; the scale
     rows as a second table under their plot `figure` (linked relative to `path`)."""
-    title = f"{meta['platform'].upper()}: {meta['device']}" + (f", {label}" if label else "")
+    title, key = block_title_key(meta, label)
     main = [r for r in rows if not scale.is_scale_row(r)]
     scaled = [r for r in rows if scale.is_scale_row(r)]
     lines = [f"## {title}", "",
@@ -288,17 +290,22 @@ def write_markdown(path: str, rows: list[dict], meta: dict, label: str = "",
             lines += ["", f"![control steps/s and memory per episode against batch]({rel})"]
         lines += ["", format_table(scaled)]
     body = "\n".join(lines)
-    key = f"{meta['platform']}:{slug(meta['device'])}" + (f":{slug(label)}" if label else "")
     write_block(path, key, body)
+
+
+def load_run(path: str) -> dict:
+    """A run saved by `python -m benchmarks --json`: ``{"meta", "rows"}`` (ValueError if the
+    JSON at ``path`` is not one)."""
+    with open(path) as f:
+        saved = json.load(f)
+    if not (isinstance(saved, dict) and {"meta", "rows"} <= saved.keys()):
+        raise ValueError(f"{path} is not a saved run (a JSON object with 'meta' and 'rows')")
+    return saved
 
 
 def render(paths: list[str], out: str, notes: list[str] = (), label: str = "") -> list[dict]:
     """Measure nothing: merge the saved runs at `paths` and write their table into `out`."""
-    saved = []
-    for p in paths:
-        with open(p) as f:
-            saved.append(json.load(f))
-    rows, meta = merge_runs(saved)
+    rows, meta = merge_runs([load_run(p) for p in paths])
     meta["notes"] = list(meta["notes"]) + list(notes)
     write_markdown(out, rows, meta, label, figure_for(rows, paths[-1]))
     return rows
@@ -328,14 +335,7 @@ def main(argv=None):
         p.error(str(e))
     try:
         if names:
-            runs = []
-            for name, path in zip(names, args.runs, strict=True):
-                with open(path) as f:
-                    saved = json.load(f)
-                if not (isinstance(saved, dict) and {"meta", "rows"} <= saved.keys()):
-                    raise ValueError(f"{path} is not a saved run (a JSON object with 'meta' "
-                                     "and 'rows')")
-                runs.append((name, saved))
+            runs = [(n, load_run(p)) for n, p in zip(names, args.runs, strict=True)]
             print(write_compare(args.out, runs, args.label, args.note))
             return
         rows = render(args.runs, args.out, args.note, args.label)
