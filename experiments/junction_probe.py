@@ -41,7 +41,7 @@ from matplotlib.figure import Figure
 from envs import junction_expert, worlds
 from envs.junction import EXIT_DIRECTIONS
 from experiments import reproduce
-from fsrnn_jax import checkpoint, cli, diagnostics, multiseed, results, study, train
+from fsrnn_jax import checkpoint, cli, diagnostics, multiseed, results, study, train, workdir
 from fsrnn_jax import foresight as foresight_lib
 from fsrnn_jax.analysis import events
 from fsrnn_jax.normalize import JointNormalizer
@@ -120,7 +120,7 @@ def probe(cfg: study.StudyConfig, work_dir: str) -> dict:
     """The probe's numbers (module docstring) for every variant of ``PROBED`` in the study."""
     if not os.path.exists(os.path.join(work_dir, "study.json")):
         raise ValueError(f"{work_dir} holds no junction study (no study.json)")
-    work = study.Work(work_dir, cfg, [], progress=False)  # refuses another study's directory
+    work = workdir.Work(work_dir, cfg, [], progress=False)  # refuses another study's directory
     work.close()
     world = worlds.world(cfg.world)
     env = world.env(cfg.door)

@@ -32,7 +32,18 @@ import jax
 from envs import expert, junction_expert, worlds
 from envs.door import DoorConfig
 from envs.junction import JunctionConfig
-from fsrnn_jax import cae, cli, foresight, models, premise, results, study, study_report, train
+from fsrnn_jax import (
+    cae,
+    cli,
+    foresight,
+    models,
+    premise,
+    results,
+    study,
+    study_report,
+    train,
+    workdir,
+)
 from fsrnn_jax.normalize import JointNormalizer
 
 FULL = study.StudyConfig(door=DoorConfig(image_size=64), expert=expert.ExpertConfig())
@@ -119,7 +130,7 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
     w = worlds.world(cfg.world)
     spec = world_spec(w)  # what the library needs to know of the world
     trained_variants = [v for v in cfg.variants if v.params_of is None]
-    work = study.Work(work_dir, cfg, ["demos", "cae"] + [f"train:{v.label}" for v in
+    work = workdir.Work(work_dir, cfg, ["demos", "cae"] + [f"train:{v.label}" for v in
                                                          trained_variants]
                       + ["eval", "analysis", "write"], progress)
     # the phase bar closed on every exit: an error's line starts on a line of its own

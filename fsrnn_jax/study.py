@@ -25,7 +25,7 @@ Design (fixed in code before any run; ``StudyConfig``):
   ``curve`` variants are evaluated at every checkpoint on ``random``, all variants at the
   final epoch on both.
 
-Persistence (``Work``): each stage's output lives in the work directory (demos and
+Persistence (``workdir.Work``): each stage's output lives in the work directory (demos and
 evaluation records as ``.npz``, models as orbax run directories ``models/set<d>/<variant>/``
 with a leading seed axis, readable by ``experiments.evaluate``), so a run cut short
 continues where it stopped; a work directory made with another config is refused.
@@ -33,32 +33,25 @@ continues where it stopped; a work directory made with another config is refused
 from __future__ import annotations
 
 import dataclasses
-import datetime
-import json
 import os
-import sys
-import time
 from collections.abc import Mapping
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
 import jax
 import numpy as np
-from tqdm import tqdm
 
 from fsrnn_jax import cae as cae_lib
 from fsrnn_jax import (
     checkpoint,
     closed_loop,
-    compile_time,
     config_compat,
     dataset,
     diagnostics,
-    jsonl,
     models,
     multiseed,
     pipeline,
+    workdir,
 )
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.normalize import JointNormalizer
@@ -243,87 +236,10 @@ def slug(label: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in label).strip("_")
 
 
-# ----------------------------------------------------------------------------- work directory
-
-class Work:
-    """A study's work directory: timed phases (one tqdm bar), their outputs saved and reused.
-
-    Every finished phase appends ``{"run", "phase", "wall_s", "compile_s"}`` to
-    ``ROOT/phases.jsonl`` (``run``: when this run started), so that a run which resumes the
-    directory can say what its earlier runs spent (``earlier_runs``), also when one was cut
-    off. Without a progress bar each finished phase prints one line to stderr instead.
-    """
-
-    def __init__(self, root: str, cfg: StudyConfig, phases: list[str], progress: bool = True):
-        self.root, self.cfg = root, cfg
-        os.makedirs(root, exist_ok=True)
-        meta = os.path.join(root, "study.json")
-        if os.path.exists(meta):
-            with open(meta) as f:
-                old = json.load(f)
-            if not config_compat.matches(cfg, old.get("config", {})):
-                raise ValueError(f"work directory {root} holds a study with another config; "
-                                 f"use another --work directory or delete it")
-        else:
-            with open(meta + ".tmp", "w") as f:
-                json.dump({"config": cfg.to_json()}, f, indent=1)
-            os.replace(meta + ".tmp", meta)
-        self.wall: dict[str, float] = {}
-        self.compile: dict[str, compile_time.CompileStats] = {}
-        self.progress = progress
-        self.started = datetime.datetime.now().isoformat(timespec="microseconds")
-        self.bar = tqdm(total=len(phases), desc="study", unit="phase", disable=not progress)
-
-    def path(self, *parts: str) -> str:
-        return os.path.join(self.root, *parts)
-
-    @contextmanager
-    def phase(self, name: str):
-        """Times the block as phase ``name``: wall seconds and compiles (`compile_time`)."""
-        self.bar.set_postfix_str(name)
-        t0 = time.perf_counter()
-        with compile_time.measure() as c:
-            yield
-        self.wall[name] = time.perf_counter() - t0
-        self.compile[name] = c
-        self.bar.update()
-        jsonl.append(self.path("phases.jsonl"), {
-            "run": self.started, "phase": name, "wall_s": round(self.wall[name], 3),
-            "compile_s": round(c.seconds, 3)})
-        if not self.progress:
-            print(f"study: {name} done in {self.wall[name]:.1f} s ({c.seconds:.1f} s compiling)",
-                  file=sys.stderr, flush=True)
-
-    def earlier_runs(self) -> list[dict]:
-        """The phases that earlier runs of this work directory finished, in the order run:
-        ``[{"started": iso time, "wall_s": {phase: seconds}, "total": seconds}]``. A torn
-        last line (a run killed while writing it) is left out (``jsonl.read``)."""
-        runs: dict[str, dict] = {}
-        for e in jsonl.read(self.path("phases.jsonl")):
-            if e["run"] != self.started:
-                runs.setdefault(e["run"], {})[e["phase"]] = e["wall_s"]
-        return [{"started": r, "wall_s": w, "total": round(sum(w.values()), 3)}
-                for r, w in runs.items()]
-
-    def cached_arrays(self, name: str, make) -> dict:
-        """``make()`` (a dict of arrays) saved as ``name.npz``, or loaded if already there."""
-        path = self.path(name + ".npz")
-        if os.path.exists(path):
-            with np.load(path) as z:
-                return {k: z[k] for k in z.files}
-        out = {k: np.asarray(v) for k, v in make().items()}
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        np.savez(path[:-4] + ".tmp.npz", **out)
-        os.replace(path[:-4] + ".tmp.npz", path)
-        return out
-
-    def close(self):
-        self.bar.close()
-
-
 # ----------------------------------------------------------------------------- stages
 
-def features(work: Work, demos: list[dict], normalizer: JointNormalizer) -> list[pipeline.Features]:
+def features(work: workdir.Work, demos: list[dict], normalizer: JointNormalizer
+             ) -> list[pipeline.Features]:
     """One CAE per demo set (saved as ``cae/set<d>/``, restored when present); without a CAE
     (``cfg.cae`` None, a world without a camera) the normalised joints
     (``pipeline.joint_features``)."""
@@ -369,7 +285,7 @@ def check_demos(demos: list[dict]) -> None:
                              f"door")
 
 
-def train(work: Work, v: Variant, feats: list[pipeline.Features], demos: list[dict],
+def train(work: workdir.Work, v: Variant, feats: list[pipeline.Features], demos: list[dict],
           fit: dict | None = None):
     """Train variant ``v`` on every member (or restore it from ``models/set<d>/<v>/``);
     ``fit``: the earlier variants' final-epoch metrics (a noise-matched variant reads its
@@ -423,7 +339,7 @@ def analysis_subset(types: np.ndarray, per_type: int) -> np.ndarray:
                            for t in range(int(types.max()) + 1)])
 
 
-def evaluate(work: Work, env, feats: list[pipeline.Features], trained: dict,
+def evaluate(work: workdir.Work, env, feats: list[pipeline.Features], trained: dict,
              demos: list[dict], fit: dict, world: WorldSpec = DOOR_SPEC
              ) -> tuple[list[dict], dict]:
     """Every variant in closed loop (see the module docstring); ``world``: the world's spec

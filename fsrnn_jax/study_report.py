@@ -209,7 +209,7 @@ def results_dict(cfg, rows, report, wall, command, compiles=None,
     {phase: compile_time.CompileStats} of the same phases (absent: no compile columns);
     ``world``: the world's spec (its type names, output groups and motion group are stored,
     for the instruments that read the results back); ``earlier``: the earlier runs of a
-    resumed work directory (``study.Work.earlier_runs``), stored as ``earlier_runs``."""
+    resumed work directory (``workdir.Work.earlier_runs``), stored as ``earlier_runs``."""
     dev = jax.devices()[0]
     design = design_text(cfg, world, report.get("matched_noise", {}))
     res = {"command": command or "experiments.reproduce.run", "mode": cfg.mode,

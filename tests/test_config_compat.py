@@ -5,7 +5,7 @@ import json
 import pytest
 
 from experiments import premise as cli
-from fsrnn_jax import config_compat, study
+from fsrnn_jax import config_compat, workdir
 
 
 def drop(d, path):
@@ -51,12 +51,12 @@ def test_changed_removed_and_unknown_fields_differ():
 
 def test_work_directory_of_an_older_config_resumes(tmp_path):
     cfg = cli.QUICK
-    study.Work(str(tmp_path), cfg, ["a"], progress=False)
+    workdir.Work(str(tmp_path), cfg, ["a"], progress=False)
     meta = tmp_path / "study.json"
     m = json.loads(meta.read_text())
     m["config"] = drop(m["config"], "door.camera.caster")
     m["fingerprint"] = "of the older config"
     meta.write_text(json.dumps(m))
-    study.Work(str(tmp_path), cfg, ["a"], progress=False)               # accepted
+    workdir.Work(str(tmp_path), cfg, ["a"], progress=False)               # accepted
     with pytest.raises(ValueError, match="another config"):
-        study.Work(str(tmp_path), dataclasses.replace(cfg, seeds=(5,)), ["a"], progress=False)
+        workdir.Work(str(tmp_path), dataclasses.replace(cfg, seeds=(5,)), ["a"], progress=False)

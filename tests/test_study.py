@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from fsrnn_jax import checkpoint, results, study, verdicts
+from fsrnn_jax import checkpoint, results, verdicts, workdir
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +107,7 @@ def test_resume_reuses_every_stage_and_refuses_another_config(tiny, tmp_path):
     assert "(resumed; earlier runs finished phases of" in results.wall_text(again)
     other = dataclasses.replace(cfg, seeds=(0, 2))
     with pytest.raises(ValueError, match="another config"):
-        study.Work(work, other, [], progress=False)
+        workdir.Work(work, other, [], progress=False)
 
 
 def test_work_logs_phases_and_reads_earlier_runs_past_a_torn_line(tmp_path, capsys):
@@ -115,20 +115,20 @@ def test_work_logs_phases_and_reads_earlier_runs_past_a_torn_line(tmp_path, caps
     reads the earlier runs' phases, not its own, and skips a half-written last line."""
     from experiments import reproduce
     cfg = reproduce.QUICK
-    first = study.Work(str(tmp_path), cfg, ["a", "b"], progress=False)
+    first = workdir.Work(str(tmp_path), cfg, ["a", "b"], progress=False)
     with first.phase("a"):
         pass
     assert "study: a done in" in capsys.readouterr().err
     with open(tmp_path / "phases.jsonl", "a") as f:
         f.write('{"run": "2026-01-01T00:00:00.000000", "phase": "b", "wa')  # killed mid-write
-    again = study.Work(str(tmp_path), cfg, ["a", "b"], progress=False)
+    again = workdir.Work(str(tmp_path), cfg, ["a", "b"], progress=False)
     with again.phase("b"):
         pass
     (earlier,) = again.earlier_runs()
     assert earlier["started"] == first.started and list(earlier["wall_s"]) == ["a"]
     assert earlier["total"] == pytest.approx(first.wall["a"], abs=1e-3)
     # the run after the torn line logged its phase on a line of its own: a third run sees both
-    third = study.Work(str(tmp_path), cfg, ["a", "b"], progress=False)
+    third = workdir.Work(str(tmp_path), cfg, ["a", "b"], progress=False)
     assert [list(r["wall_s"]) for r in third.earlier_runs()] == [["a"], ["b"]]
     res = {"wall_s": {"total": 12.4}, "earlier_runs": [
         {"started": "2026-12-23T14:05:01.5", "wall_s": {"demos": 1.0, "eval": 539.6},
