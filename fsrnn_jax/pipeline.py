@@ -186,7 +186,8 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
 
     ``closed_loop.run_episodes`` (camera, CAE, model, physics in one scan) with its model step
     replaced by ``lax.switch(which, [models.model_step(., cfg_i, .) ...])``; ``which`` is not
-    batched, so only the selected model runs, and the physics is compiled once for all models.
+    batched, so only the selected model runs, and the physics is compiled once for all models
+    (configs that are equal up to their noise std share one branch).
     The configs' ``hidden_noise_std`` reach the program as an argument, not as constants
     (``params['noise'] [len(cfgs)]`` float32, added by the Evaluator itself): a
     noise-matched variant's std is measured in training (and differs between runs on a GPU,
@@ -200,15 +201,22 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
 
     split = [models.split_noise_std(c) for c in cfgs]
     static, noise = [c for c, _ in split], np.asarray([n for _, n in split], np.float32)
+    # configs equal once their std is an argument (noise_rnn and its noise-matched variant; a
+    # model and an evaluation-only variant of its config) share one branch: each branch is
+    # compiled, whether or not it runs
+    unique = list(dict.fromkeys(static))
+    branch_of = np.asarray([unique.index(c) for c in static], np.int32)
 
     def model_step(rp, carry, x, key):
-        def branch(i, cfg):
+        std = rp["noise"][rp["which"]]
+
+        def branch(cfg):
             def f(p, c, xx, k):
-                c, mean, var, aux = models.model_step(p, cfg, c, xx, k, rp["noise"][i])
+                c, mean, var, aux = models.model_step(p, cfg, c, xx, k, std)
                 return c, mean, var, {k_: v for k_, v in aux.items() if k_ != "cand_var"}
             return f
-        return jax.lax.switch(rp["which"], [branch(i, c) for i, c in enumerate(static)],
-                              rp["rnn"], carry, x, key)
+        return jax.lax.switch(jnp.asarray(branch_of)[rp["which"]],
+                              [branch(c) for c in unique], rp["rnn"], carry, x, key)
 
     def one_episode(which, noise_stds, p, cae, state, carry, k_model, t):
         params = {"rnn": {"which": which, "noise": noise_stds, "rnn": p}, "cae": cae}

@@ -52,7 +52,24 @@ def _member_policy(env, model, seed):
     return cfg, cae_cfg, norm, models.init_params(k1, cfg), cae_lib.init_params(k2, cae_cfg)
 
 
+def _case_branches(lowered) -> list[int]:
+    """The branch count of every ``stablehlo.case`` (a ``lax.switch``) in a lowered program."""
+    counts = []
+
+    def walk(op):
+        if op.operation.name == "stablehlo.case":
+            counts.append(len(op.operation.regions))
+        for region in op.operation.regions:
+            for block in region.blocks:
+                for o in block.operations:
+                    walk(o)
+    walk(lowered.compiler_ir("stablehlo").operation)
+    return counts
+
+
 def test_multi_evaluator_equals_single_policy_evaluator():
+    """Model i of the union program = the single-policy evaluator of model i; a config listed
+    twice (an evaluation-only variant of a model's config) runs the same branch."""
     env = small_env()
     members = [_member_policy(env, "fsrnn", s) for s in (0, 1)]
     cfg_f, cae_cfg, norm = members[0][:3]
@@ -61,8 +78,13 @@ def test_multi_evaluator_equals_single_policy_evaluator():
     stack = lambda i: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[m[i] for m in members])  # noqa
     keys, types = pipeline.random_episode_keys([5, 6], 1, [0, 1])        # [3, 2, 2, 2], [3]
     assert keys.shape == (3, 2, 2, 2)
-    ev = pipeline.make_evaluator(env, spec, [cfg_r, cfg_f], STEPS)
+    ev = pipeline.make_evaluator(env, spec, [cfg_r, cfg_f, cfg_f], STEPS)
+    assert _case_branches(ev.lower(pipeline.eval_params(1, stack(3), stack(4)), keys,
+                                   types)) == [2]
     out = jax.device_get(ev(pipeline.eval_params(1, stack(3), stack(4)), keys, types))
+    again = jax.device_get(ev(pipeline.eval_params(2, stack(3), stack(4)), keys, types))
+    for k in out:
+        np.testing.assert_array_equal(again[k], out[k], err_msg=k)
     single = closed_loop.make_evaluator(env, spec, STEPS)
     for g, m in enumerate(members):
         ref = jax.device_get(single({"rnn": m[3], "cae": m[4]}, keys[:, g], types))
@@ -75,7 +97,9 @@ def test_multi_evaluator_equals_single_policy_evaluator():
 
 def test_noise_std_is_an_argument_of_the_evaluator_not_a_constant():
     """noise_rnn in the multi-model evaluator = the single-policy evaluator with that std in
-    its config; two stds compile to the same program (so it is cached across them)."""
+    its config; two stds compile to the same program (so it is cached across them). Listed
+    after a noise_rnn of another std (the study's noise-matched variant), it shares that
+    one's branch and runs with its own std."""
     env = small_env()
     member = _member_policy(env, "noise_rnn", 0)
     cfg, cae_cfg, norm = member[:3]
@@ -84,16 +108,19 @@ def test_noise_std_is_an_argument_of_the_evaluator_not_a_constant():
     texts, means = [], []
     for std in (0.3, 0.05):
         c = dataclasses.replace(cfg, hidden_noise_std=std)
+        other = dataclasses.replace(c, hidden_noise_std=1.0)
         ev = pipeline.make_evaluator(env, closed_loop.PolicySpec(c, cae_cfg, norm),
-                                     [c], STEPS)
-        params = pipeline.eval_params(0, stack(3), stack(4))
+                                     [other, c], STEPS)
+        params = pipeline.eval_params(1, stack(3), stack(4))
         out = jax.device_get(ev(params, keys, types))
         single = closed_loop.make_evaluator(env, closed_loop.PolicySpec(c, cae_cfg, norm), STEPS)
         ref = jax.device_get(single({"rnn": member[3], "cae": member[4]}, keys[:, 0], types))
         for k in ("mean", "joints"):
             np.testing.assert_allclose(out[k][0], ref[k], rtol=1e-4, atol=1e-5,
                                        err_msg=f"{k} at std {std}")
-        texts.append(ev.lower(params, keys, types).as_text())
+        lowered = ev.lower(params, keys, types)
+        assert _case_branches(lowered) == []  # one branch: lax.switch emits no conditional
+        texts.append(lowered.as_text())
         means.append(out["mean"])
     assert texts[0] == texts[1]
     assert np.abs(means[0] - means[1]).max() > 1e-3         # the std reaches the program
