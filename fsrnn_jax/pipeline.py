@@ -172,6 +172,8 @@ def eval_params(which: int, rnn_params, cae_params) -> dict:
     """The ``params`` argument of ``make_evaluator``'s program: model ``which`` of its list,
     rnn params ``[G, ...]`` (union structure: ``union_params``), CAE params ``[G, ...]`` (None
     for a world without a camera)."""
+    if which < 0:
+        raise ValueError(f"which must be a model's index (>= 0), got {which}")
     return {"which": jnp.int32(which), "rnn": rnn_params, "cae": cae_params}
 
 
@@ -185,9 +187,9 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
             -> dict of [G, B, ...]   (closed_loop.run_episodes' record)
 
     ``closed_loop.run_episodes`` (camera, CAE, model, physics in one scan) with its model step
-    replaced by ``lax.switch(which, [models.model_step(., cfg_i, .) ...])``; ``which`` is not
-    batched, so only the selected model runs, and the physics is compiled once for all models
-    (configs that are equal up to their noise std share one branch).
+    replaced by ``lax.switch(branch_of[which], [models.model_step(., cfg, .) for each distinct
+    cfg])``: configs equal up to their noise std share one branch. ``which`` is not batched,
+    so only the selected model runs, and the physics is compiled once for all models.
     The configs' ``hidden_noise_std`` reach the program as an argument, not as constants
     (``params['noise'] [len(cfgs)]`` float32, added by the Evaluator itself): a
     noise-matched variant's std is measured in training (and differs between runs on a GPU,

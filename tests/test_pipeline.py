@@ -53,7 +53,8 @@ def _member_policy(env, model, seed):
 
 
 def _case_branches(lowered) -> list[int]:
-    """The branch count of every ``stablehlo.case`` (a ``lax.switch``) in a lowered program."""
+    """The branch count of every ``stablehlo.case`` (a ``lax.switch`` or unbatched ``lax.cond``)
+    in a lowered program; the fused loop has no other than the model switch."""
     counts = []
 
     def walk(op):
