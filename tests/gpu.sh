@@ -38,5 +38,6 @@ python3 -m pytest -q -n "$WORKERS" --dist loadfile --junitxml "$OUT/junit.xml" t
   | tee "$OUT/pytest.log"
 rc=${PIPESTATUS[0]}
 python3 tests/suite_record.py --junit "$OUT/junit.xml" --wall "$(( $(date +%s) - start ))" \
-  --commit "$COMMIT" --command "bash tests/gpu.sh $*" --json "$OUT/suite.json"
+  --commit "$COMMIT" --json "$OUT/suite.json" \
+  --command "WORKERS=$WORKERS XLA_PYTHON_CLIENT_MEM_FRACTION=$XLA_PYTHON_CLIENT_MEM_FRACTION bash tests/gpu.sh $*"
 exit "$rc"

@@ -24,7 +24,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RECORDS = os.path.join(ROOT, "results", "bench", "test_suite.json")
 BLOCK = "test-suite"
 INTRO = ("`bash tests/gpu.sh` (README, \"Running on a GPU\"): the whole suite, notebooks "
-         "included, with 8 pytest-xdist workers on one card. The latest run per card, rendered "
+         "included, with pytest-xdist workers sharing one card (the command's WORKERS, default "
+         "8; each worker's share of the card's memory, XLA_PYTHON_CLIENT_MEM_FRACTION, default "
+         "0.08). The latest run per card, rendered "
          "from results/bench/test_suite.json by `python tests/suite_record.py --add "
          "suite.json`:")
 
