@@ -47,7 +47,7 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None], steps: int = 10)
     def named(caster):
         return "" if caster == "mjx" else f", {caster} caster"
 
-    own = camera_lib.resolve_caster(cfg.door.camera.caster)
+    own = cfg.door.camera.caster
     variants = [(f"camera {size}x{size}{named(own)}", _program(env, False, steps, own))]
     variants += [(f"camera {size}x{size}, moving geoms (static cast at reset){named(c)}",
                   _program(env, True, steps, c)) for c in camera_lib.CASTERS]

@@ -3,7 +3,7 @@
     python -m benchmarks [--quick] [--sections physics,camera,mjc,fused,latency,train,ref,
                           breakdown,scale] [--batches 1,64,1024,4096] [--data DIR]
                          [--scale-batches 1,16,...,65536] [--out BENCHMARKS.md]
-                         [--json FILE] [--from-json FILE ...] [--caster auto|mjx|primitives]
+                         [--json FILE] [--from-json FILE ...] [--caster mjx|primitives]
                          [--encoder-dtype float32|bfloat16] [--models rnn,srnn,fsrnn]
 
 Sections (one module each in this package):
@@ -56,7 +56,7 @@ from benchmarks import (
     scale,
 )
 from benchmarks import train as train_section
-from envs.camera import CASTER_CHOICES, CameraConfig, resolve_caster
+from envs.camera import CASTERS, CameraConfig
 from envs.door import DoorConfig
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg
 from fsrnn_jax import cae, cli, precision
@@ -96,9 +96,8 @@ def parse_args(argv):
                    help="'fixed': the solver's convergence loop as a fixed-trip loop")
     p.add_argument("--linalg", default=phys.linalg, choices=LINALG,
                    help="'unrolled': the physics' small factorisations written out")
-    p.add_argument("--caster", default=CameraConfig.caster, choices=CASTER_CHOICES,
-                   help="the camera's ray caster outside the camera section (which times "
-                   "each); auto: primitives on a GPU, mjx on the CPU")
+    p.add_argument("--caster", default=CameraConfig.caster, choices=CASTERS,
+                   help="the camera's ray caster outside the camera section (which times each)")
     p.add_argument("--encoder-dtype", default=config.BenchConfig.encoder_dtype,
                    choices=cae.DTYPES, help="compute dtype of the policies' CAE encoder")
     p.add_argument("--models", default=",".join(config.FUSED_MODELS),
@@ -143,8 +142,7 @@ def notes_for(cfg: config.BenchConfig) -> list[str]:
              f"substep unroll {phys.substep_unroll}, solver loop {phys.solver_loop}, linalg "
              f"{resolve_linalg(phys.linalg)}); median of {cfg.reps} runs after an AOT compile "
              "and a warm-up run",
-             f"camera ray caster {resolve_caster(cfg.door.camera.caster)} (the camera section "
-             "times each); "
+             f"camera ray caster {cfg.door.camera.caster} (the camera section times each); "
              f"CAE encoder in {cfg.encoder_dtype}",
              f"fused closed loop and reference: {cfg.eval_steps}-step episodes; latency: "
              f"{cfg.latency_steps} calls", precision.describe()]

@@ -21,12 +21,10 @@ and keeps the nearer hit (`merge_hits`); the image is the same as one cast again
 the same image through the same `shade` (used by the benchmark's reference loop; equality
 tested in tests/test_bench.py).
 
-`CameraConfig.caster` picks how `cast` finds the hits: "mjx" (one `mjx.ray` per pixel),
+`CameraConfig.caster` picks how `cast` finds the hits: "mjx" (one `mjx.ray` per pixel) or
 "primitives" (envs/raycast.py: all pixels against the scene's plane, sphere, capsule and box
 geoms as dense arithmetic; the same geoms and distances, within float32 rounding, and faster;
-tests/test_raycast.py) or "auto" (the default, `resolve_caster`): "primitives" on a GPU, where
-the fused loop measured faster with it, "mjx" on the CPU, whose fused loop was not measured
-with it (BENCHMARKS.md has the figures).
+tests/test_raycast.py).
 """
 from __future__ import annotations
 
@@ -41,8 +39,7 @@ from mujoco import mjx
 
 from envs import raycast
 
-CASTERS: tuple[str, ...] = ("mjx", "primitives")  # the ray casters
-CASTER_CHOICES: tuple[str, ...] = ("auto", *CASTERS)  # CameraConfig.caster's values
+CASTERS: tuple[str, ...] = ("mjx", "primitives")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,24 +62,12 @@ class CameraConfig:
     fog_far: float = 3.5
     checker_size: float = 0.1  # floor checker period / 2; 0 disables
     checker_contrast: float = 0.12
-    # how `cast` finds the hits, one of CASTER_CHOICES (module docstring); configs saved
-    # before the field existed cast with mjx.ray
-    caster: str = dataclasses.field(default="auto", metadata={"absent": "mjx"})
+    caster: str = "mjx"  # how `cast` finds the hits, one of CASTERS (module docstring)
 
     def __post_init__(self):
-        if self.caster not in CASTER_CHOICES:
-            raise ValueError(f"CameraConfig.caster must be one of {CASTER_CHOICES}, got "
+        if self.caster not in CASTERS:
+            raise ValueError(f"CameraConfig.caster must be one of {CASTERS}, got "
                              f"{self.caster!r}")
-
-
-def resolve_caster(caster: str, backend: str | None = None) -> str:
-    """CameraConfig.caster with "auto" resolved for `backend` (default: JAX's default
-    backend): "mjx" on the CPU, "primitives" elsewhere."""
-    if caster not in CASTER_CHOICES:
-        raise ValueError(f"CameraConfig.caster must be one of {CASTER_CHOICES}, got {caster!r}")
-    if caster != "auto":
-        return caster
-    return "mjx" if (backend or jax.default_backend()) == "cpu" else "primitives"
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -178,8 +163,8 @@ def _hide_plane_sizes(m: mjx.Model, bodies: np.ndarray | None) -> mjx.Model:
 
 def cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig(),
          bodies: np.ndarray | None = None) -> tuple[jax.Array, jax.Array]:
-    """The ray-cast half of `render`: every pixel's ray by `cfg.caster` (`resolve_caster`),
-    one `mjx.ray` per pixel (vmapped) or `raycast.cast` over all pixels at once.
+    """The ray-cast half of `render`: every pixel's ray by `cfg.caster`, one `mjx.ray` per
+    pixel (vmapped) or `raycast.cast` over all pixels at once.
 
     bodies: optional static int array; only geoms of these bodies are tested (the ray cost is
     per geom tested, so casting the episode-static bodies once per episode saves their share).
@@ -202,7 +187,7 @@ def _cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig, bodies: np.ndarray | Non
           ) -> tuple[jax.Array, jax.Array]:
     dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
     origin = jnp.asarray(cfg.pos, jnp.float32)
-    if resolve_caster(cfg.caster) == "primitives":
+    if cfg.caster == "primitives":
         dist, gid = raycast.cast(raycast.primitives(m, bodies), d.geom_xpos, d.geom_xmat,
                                  origin, dirs.reshape(-1, 3))
         return dist.reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)

@@ -105,16 +105,15 @@ class DoorConfig:
         flat layout of files written before the physics knobs were nested is read too."""
         def tup(kv):
             return {k: tuple(v) if isinstance(v, list) else v for k, v in kv.items()}
-        def with_absent(kind, kv):  # fields added since: their behaviour from before
-            return {**{f.name: f.metadata["absent"] for f in dataclasses.fields(kind)
-                       if "absent" in f.metadata}, **kv}
-        d = with_absent(cls, d)
+        d = dict(d)
+        for f in dataclasses.fields(cls):  # fields added since: their behaviour from before
+            if "absent" in f.metadata and f.name not in d:
+                d[f.name] = f.metadata["absent"]
         physics = dict(d.pop("physics", {}))
         for name in (f.name for f in dataclasses.fields(PhysicsConfig)):
             if name in d:
                 physics[name] = d.pop(name)
-        cam = camera_lib.CameraConfig(**tup(with_absent(camera_lib.CameraConfig,
-                                                        d.pop("camera", {}))))
+        cam = camera_lib.CameraConfig(**tup(d.pop("camera", {})))
         return cls(**tup(d), physics=PhysicsConfig(**physics), camera=cam)
 
 

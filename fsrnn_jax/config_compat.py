@@ -2,8 +2,8 @@
 that reproduces the behaviour from before it existed.
 
 Configs are frozen dataclasses saved as JSON (``dataclasses.asdict``). A new field is usually
-added with a default that reproduces the behaviour from before it existed (e.g. the CAE's
-convolution dtype defaulting to float32), so a config saved before the field existed is read
+added with a default that reproduces the behaviour from before it existed (e.g. a camera's ray
+caster defaulting to the one always used), so a config saved before the field existed is read
 as having that default. Where a new field's default is a new behaviour, the field carries the
 old one as ``metadata={"absent": value}``, and a config saved without the field reads as
 ``value``. ``complete(cfg, saved)`` fills, recursively along ``cfg``'s dataclass

@@ -18,12 +18,13 @@ def drop(d, path):
 def test_an_older_config_without_a_new_field_matches():
     cfg = cli.FULL
     saved = cfg.to_json()
-    old = drop(saved, "cae.dtype")
-    assert "dtype" not in old["cae"] and old != saved
+    old = drop(saved, "door.camera.caster")
+    assert "caster" not in old["door"]["camera"] and old != saved
     assert config_compat.matches(cfg, old)
     assert config_compat.complete(cfg, old) == saved
-    # the same old file against a config that uses another dtype: not the same
-    other = dataclasses.replace(cfg, cae=dataclasses.replace(cfg.cae, dtype="bfloat16"))
+    # the same old file against a config that uses another caster: not the same
+    cam = dataclasses.replace(cfg.door.camera, caster="primitives")
+    other = dataclasses.replace(cfg, door=dataclasses.replace(cfg.door, camera=cam))
     assert not config_compat.matches(other, old)
 
 
@@ -38,13 +39,6 @@ def test_a_new_field_with_a_new_behaviour_reads_as_the_old_one():
     fixed = dataclasses.replace(cfg, model=dataclasses.replace(
         cfg.model, foresight=dataclasses.replace(cfg.model.foresight, f_map="fixed")))
     assert config_compat.matches(fixed, old)
-    # the camera's caster is "auto"; a config saved before the field existed cast with mjx.ray
-    old = drop(saved, "door.camera.caster")
-    assert config_compat.complete(cfg, old)["door"]["camera"]["caster"] == "mjx"
-    assert not config_compat.matches(cfg, old)
-    cam = dataclasses.replace(cfg.door.camera, caster="mjx")
-    assert config_compat.matches(
-        dataclasses.replace(cfg, door=dataclasses.replace(cfg.door, camera=cam)), old)
 
 
 def test_changed_removed_and_unknown_fields_differ():
@@ -60,7 +54,7 @@ def test_work_directory_of_an_older_config_resumes(tmp_path):
     workdir.Work(str(tmp_path), cfg, ["a"], progress=False)
     meta = tmp_path / "study.json"
     m = json.loads(meta.read_text())
-    m["config"] = drop(m["config"], "cae.dtype")
+    m["config"] = drop(m["config"], "door.camera.caster")
     m["fingerprint"] = "of the older config"
     meta.write_text(json.dumps(m))
     workdir.Work(str(tmp_path), cfg, ["a"], progress=False)               # accepted

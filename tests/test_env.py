@@ -39,14 +39,6 @@ def test_config_roundtrip_through_json():
     # the flat layout of files written before the physics knobs were nested reads the same
     flat = {k: v for k, v in d.items() if k != "physics"} | d["physics"]
     assert DoorConfig.from_dict(flat) == cfg
-    # fields added since read as the behaviour from before them: a file without the camera's
-    # caster was cast with mjx.ray, one without grasp_on_close grasped with any closed gripper
-    assert cfg.camera.caster == "auto" and cfg.grasp_on_close
-    old = {k: v for k, v in d.items() if k != "grasp_on_close"}
-    old["camera"] = {k: v for k, v in d["camera"].items() if k != "caster"}
-    back = DoorConfig.from_dict(old)
-    assert back.camera.caster == "mjx" and not back.grasp_on_close
-    assert dataclasses.replace(back, camera=cfg.camera, grasp_on_close=True) == cfg
 
 
 @pytest.mark.parametrize("field, bad", [("substeps", 0), ("substep_unroll", 1.5),

@@ -163,13 +163,3 @@ def test_primitives_refuses_other_geom_types():
     assert [i.tolist() for i in prims.ids] == [[0], [], [], [3]] and prims.finite_planes
     with pytest.raises(ValueError, match="caster must be one of"):
         camera_lib.CameraConfig(caster="warp")
-
-
-def test_auto_caster_is_primitives_on_a_gpu_and_mjx_on_the_cpu():
-    assert camera_lib.CameraConfig().caster == "auto"
-    assert camera_lib.resolve_caster("auto", "gpu") == "primitives"
-    assert camera_lib.resolve_caster("auto", "cpu") == "mjx"
-    assert camera_lib.resolve_caster("mjx", "gpu") == "mjx"
-    assert camera_lib.resolve_caster("primitives", "cpu") == "primitives"
-    with pytest.raises(ValueError, match="caster must be one of"):
-        camera_lib.resolve_caster("warp")
