@@ -131,8 +131,8 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
     spec = world_spec(w)  # what the library needs to know of the world
     trained_variants = [v for v in cfg.variants if v.params_of is None]
     work = workdir.Work(work_dir, cfg, ["demos", "cae"] + [f"train:{v.label}" for v in
-                                                         trained_variants]
-                      + ["eval", "analysis", "write"], progress)
+                                                           trained_variants]
+                        + ["eval", "analysis", "write"], progress)
     # the phase bar closed on every exit: an error's line starts on a line of its own
     try:
         env = w.env(cfg.door)

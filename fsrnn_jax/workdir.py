@@ -8,9 +8,8 @@
 
 ``ROOT/study.json`` holds the config the directory was made with; a config that does not
 match it (``config_compat.matches``) is refused, so one directory never mixes two studies.
-Every finished phase appends one line to ``ROOT/phases.jsonl``, so a run that resumes the
-directory can say what its earlier runs spent, also when one was cut off. Arrays are written
-to a temporary file and renamed, so a run killed mid-write leaves no torn ``.npz``.
+Arrays are written to a temporary file and renamed, so a run killed mid-write leaves no torn
+``.npz``; the phase log is described at ``Work``.
 """
 from __future__ import annotations
 
