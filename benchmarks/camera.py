@@ -20,7 +20,10 @@ from envs import camera as camera_lib
 from envs.door import DoorEnv
 
 
-def _program(env: DoorEnv, split: bool, steps: int, caster: str):
+def program(env: DoorEnv, split: bool, steps: int, caster: str):
+    """jitted ``render(data [B], hits [B]) -> int32 [B]``: `steps` frames of every episode by
+    `caster`, the per-step path (`render_split`, `hits` the static geoms' from reset) if
+    `split`, else one cast against every geom; returns a checksum so nothing is dead code."""
     cam = dataclasses.replace(env.config.camera_config, caster=caster)
 
     @jax.jit
@@ -48,17 +51,17 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None], steps: int = 10)
         return "" if caster == "mjx" else f", {caster} caster"
 
     own = cfg.door.camera.caster
-    variants = [(f"camera {size}x{size}{named(own)}", _program(env, False, steps, own))]
+    variants = [(f"camera {size}x{size}{named(own)}", program(env, False, steps, own))]
     variants += [(f"camera {size}x{size}, moving geoms (static cast at reset){named(c)}",
-                  _program(env, True, steps, c)) for c in camera_lib.CASTERS]
+                  program(env, True, steps, c)) for c in camera_lib.CASTERS]
     args = [(st.data, st.info["static_hits"]) for st in states]
     jobs = [lambda fn=fn, a=a: fn.lower(*a).compile() for _, fn in variants for a in args]
     compiled = iter(timing.compile_all(jobs, cfg.compile_threads))
     rows = []
     for label, _ in variants:
         for b, a in zip(cfg.batches, args, strict=True):
-            program, tc = next(compiled)
-            t = timing.time_compiled(program, a, cfg.reps) / steps
+            fn, tc = next(compiled)
+            t = timing.time_compiled(fn, a, cfg.reps) / steps
             rows.append(dict(section=label, batch=b, compile_s=tc, rate=b / t, unit="frames/s",
                              extra=f"{t * 1e3:.3f} ms per batch frame",
                              ms_per_control_step=t * 1e3))

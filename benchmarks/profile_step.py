@@ -13,7 +13,10 @@ Runs one of four programs under the JAX profiler and reads the trace back with
 - `--target stepper`: the same control step called `steps` times from Python through
   `closed_loop.make_stepper` (packed state), each call synchronised: the benchmark's
   "control-step latency, packed state" row. Against `fused` at batch 1 it says whether the
-  per-call step's extra time is kernels or host gaps.
+  per-call step's extra time is kernels or host gaps;
+- `--target camera`: the env's per-step camera alone (`camera.render_split`, the camera
+  section's program), `steps` frames: which kernels a frame's cast and shading take.
+`--caster` picks the camera's ray caster of the fused, stepper and camera targets.
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
 device was busy (union of kernel intervals) and so the time it sat idle between launches. When
@@ -23,7 +26,8 @@ cheaper kernels help.
 
     python -m benchmarks.profile_step [--target physics|replay|fused|stepper] [--model fsrnn]
         [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled] [--substep-unroll N]
-        [--substeps N] [--jsonl FILE] [--trace-dir DIR]
+        [--substeps N] [--caster mjx|primitives|primitives_fold] [--jsonl FILE]
+        [--trace-dir DIR]
     python -m benchmarks.profile_step --table FILE.jsonl [FILE2.jsonl ...] [--out BENCHMARKS.md]
 
 XLA_FLAGS from the environment apply, so the same command A/Bs command-buffer flags. On a CPU
@@ -45,12 +49,14 @@ import time
 import jax
 import numpy as np
 
+from benchmarks import camera as camera_bench
 from benchmarks import report, workloads
+from envs.camera import CASTERS, CameraConfig
 from envs.door import DoorConfig, DoorEnv, batched_rollout_actions
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig
 from fsrnn_jax import closed_loop
 
-TARGETS = ("physics", "replay", "fused", "stepper")
+TARGETS = ("physics", "replay", "fused", "stepper", "camera")
 
 
 def _union_ns(intervals: list[tuple[float, float]]) -> float:
@@ -132,6 +138,13 @@ def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
         states = workloads.reset_batch(env, batch)
         compiled = workloads.physics_rollout(env, steps).lower(states).compile()
         return (lambda: jax.block_until_ready(compiled(states))), time.perf_counter() - t0
+    if target == "camera":
+        states = workloads.reset_batch(env, batch)
+        args = (states.data, states.info["static_hits"])
+        t0 = time.perf_counter()
+        compiled = camera_bench.program(env, True, steps, env.config.camera_config.caster
+                                        ).lower(*args).compile()
+        return (lambda: jax.block_until_ready(compiled(*args))), time.perf_counter() - t0
     spec, params = workloads.random_policy(env, model)
     keys, types = workloads.episode_inputs(batch)
     if target == "replay":
@@ -166,6 +179,8 @@ def markdown_table(results: list[dict]) -> str:
 
     for r in results:
         target = " ".join(filter(None, (r.get("target", "physics"), r.get("model"))))
+        if r.get("caster") not in (None, "mjx"):
+            target += f" ({r['caster']} caster)"
         lines.append(
             f"| {r['device']} | {target} | {r['batch']} | {r.get('substeps', 10)} "
             f"| {r['solver_loop']} | {r.get('linalg', 'library')} | {r['substep_unroll']} "
@@ -189,6 +204,8 @@ def main(argv=None):
     p.add_argument("--linalg", default=phys.linalg, choices=LINALG)
     p.add_argument("--substep-unroll", type=int, default=phys.substep_unroll)
     p.add_argument("--substeps", type=int, default=phys.substeps)
+    p.add_argument("--caster", default=CameraConfig.caster, choices=CASTERS,
+                   help="the camera's ray caster (fused, stepper and camera targets)")
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
     p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
     p.add_argument("--table", nargs="+", default=None, metavar="JSONL", help="only print a "
@@ -214,9 +231,11 @@ def main(argv=None):
     if min(args.batch, args.steps, args.calls) < 1:
         p.error("--batch, --steps and --calls must be >= 1")
     try:
-        cfg = DoorConfig(render=args.target in ("fused", "stepper"), physics=PhysicsConfig(
-            substeps=args.substeps, substep_unroll=args.substep_unroll,
-            solver_loop=args.solver_loop, linalg=args.linalg))
+        cfg = DoorConfig(render=args.target in ("fused", "stepper", "camera"),
+                         physics=PhysicsConfig(
+                             substeps=args.substeps, substep_unroll=args.substep_unroll,
+                             solver_loop=args.solver_loop, linalg=args.linalg),
+                         camera=CameraConfig(caster=args.caster))
     except ValueError as e:
         p.error(str(e))
     env = DoorEnv(cfg)
@@ -239,7 +258,8 @@ def main(argv=None):
     paths = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
     events = device_events(sorted(paths)[-1]) if paths else []
     res = dict(device=str(jax.devices()[0].device_kind), target=args.target,
-               model=args.model if args.target != "physics" else None,
+               model=args.model if args.target not in ("physics", "camera") else None,
+               caster=args.caster if cfg.render else None,
                batch=args.batch, steps=args.steps,
                solver_loop=args.solver_loop, linalg=env.linalg,
                substep_unroll=args.substep_unroll,

@@ -24,7 +24,9 @@ tested in tests/test_bench.py).
 `CameraConfig.caster` picks how `cast` finds the hits: "mjx" (one `mjx.ray` per pixel) or
 "primitives" (envs/raycast.py: all pixels against the scene's plane, sphere, capsule and box
 geoms as dense arithmetic; the same geoms and distances, within float32 rounding, and faster;
-tests/test_raycast.py).
+tests/test_raycast.py), which picks each ray's nearest geom by two reductions over the geoms;
+"primitives_fold" is the same caster picking it in one elementwise pass (`raycast.NEAREST`;
+bitwise the same hits, a different program).
 """
 from __future__ import annotations
 
@@ -39,7 +41,7 @@ from mujoco import mjx
 
 from envs import raycast
 
-CASTERS: tuple[str, ...] = ("mjx", "primitives")
+CASTERS: tuple[str, ...] = ("mjx", "primitives", "primitives_fold")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,9 +189,10 @@ def _cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig, bodies: np.ndarray | Non
           ) -> tuple[jax.Array, jax.Array]:
     dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
     origin = jnp.asarray(cfg.pos, jnp.float32)
-    if cfg.caster == "primitives":
+    if cfg.caster != "mjx":
         dist, gid = raycast.cast(raycast.primitives(m, bodies), d.geom_xpos, d.geom_xmat,
-                                 origin, dirs.reshape(-1, 3))
+                                 origin, dirs.reshape(-1, 3),
+                                 "fold" if cfg.caster == "primitives_fold" else "reduce")
         return dist.reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)
     exclude = [-1] if bodies is None else [int(b) for b in np.setdiff1d(
         np.arange(m.nbody), np.asarray(bodies))]

@@ -32,9 +32,18 @@ keep their digits (mjx.ray's float32 b^2 - a c is off by up to ~1e-4 m there, th
   box's distance is the least hit t_k. mjx tests all six faces; the three left out only ever add
   a farther hit, so the least is the same, from the same formula.
 
-The nearest geom takes two reductions over the [geoms, rays] distances (rays minor: a per-geom
-row is one contiguous vector), in tie-break order: the least distance, then the least rank among
-the geoms at that distance.
+The nearest geom, in tie-break order, by one of `NEAREST`:
+
+* "reduce": two reductions over the [geoms, rays] distances (rays minor: a per-geom row is one
+  contiguous vector), the least distance, then the least rank among the geoms at that distance;
+* "fold": one pass over the geoms in order keeping, per ray, the distance and id so far and
+  replacing them where a geom is strictly nearer: elementwise, so a GPU can run the whole cast
+  as one kernel that never stores the [geoms, rays] distances. Its two outputs pass an
+  optimization barrier so that XLA stores them instead of recomputing the cast in each of their
+  consumers (`camera.shade` reads every pixel's neighbours).
+
+Both give the same distances and ids, bit for bit (the same per-geom formulas, the same first
+of equal distances).
 """
 from __future__ import annotations
 
@@ -49,6 +58,7 @@ _T = mujoco.mjtGeom
 TYPES: tuple[int, ...] = (int(_T.mjGEOM_PLANE), int(_T.mjGEOM_SPHERE), int(_T.mjGEOM_CAPSULE),
                           int(_T.mjGEOM_BOX))  # mjx.ray's order, which decides its ties
 _MINVAL = mujoco.mjMINVAL
+NEAREST: tuple[str, ...] = ("reduce", "fold")  # how `cast` picks each ray's geom (docstring)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,7 +187,7 @@ def _box(size, p, xmat, dT):
 
 
 def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: jax.Array,
-         dirs: jax.Array) -> tuple[jax.Array, jax.Array]:
+         dirs: jax.Array, nearest: str = "reduce") -> tuple[jax.Array, jax.Array]:
     """Nearest hit of every ray o + t d (t >= 0) among `prims`' geoms (module docstring).
 
     Args:
@@ -186,9 +196,12 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
         (mjx.Data fields after kinematics).
       origin: float [3], the rays' common origin.
       dirs: float [N, 3], the ray directions (unit, for distances in metres).
+      nearest: one of `NEAREST` (module docstring; static).
     Returns:
       dist float32 [N], -1 on a miss; geomid int32 [N], -1 on a miss.
     """
+    if nearest not in NEAREST:
+        raise ValueError(f"raycast.cast: nearest must be one of {NEAREST}, got {nearest!r}")
     dT = jnp.asarray(dirs, jnp.float32).T  # [3, N]
     origin = jnp.asarray(origin, jnp.float32)
     n = dT.shape[1]
@@ -211,11 +224,20 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
     if not rows:
         return jnp.full(n, -1.0, jnp.float32), jnp.full(n, -1, jnp.int32)
     t = jnp.concatenate(rows)  # [G, N], geoms in tie-break order
+    ids = np.concatenate(prims.ids)
+    if nearest == "fold":
+        best_t, best_id = t[0], jnp.full(n, ids[0], jnp.int32)
+        for g in range(1, t.shape[0]):
+            nearer = t[g] < best_t  # strictly: the first of equal distances stays
+            best_t = jnp.where(nearer, t[g], best_t)
+            best_id = jnp.where(nearer, ids[g], best_id)
+        miss = jnp.isinf(best_t)
+        return jax.lax.optimization_barrier(
+            (jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, best_id)))
     # Both outputs end in a reduction over geoms: XLA would fuse (recompute) an elementwise
     # tail into every consumer of the hits, e.g. each shifted copy in `camera.shade`.
     best_t = jnp.min(t, axis=0)
     rank = jnp.arange(t.shape[0], dtype=jnp.int32)[:, None]
     first = jnp.min(jnp.where(t == best_t, rank, t.shape[0] - 1), axis=0)  # the first nearest
     miss = jnp.isinf(best_t)
-    ids = jnp.asarray(np.concatenate(prims.ids))
-    return jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, ids[first])
+    return jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, jnp.asarray(ids)[first])

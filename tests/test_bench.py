@@ -214,12 +214,37 @@ def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys
                substep_unroll=1, xla_flags="", compile_s=3.0, wall_ms_per_step=1.0, **res)
     f, g = tmp_path / "p.jsonl", tmp_path / "q.jsonl"
     f.write_text(json.dumps(row) + "\n")
-    g.write_text(json.dumps({**row, "batch": 64}) + "\n")
+    g.write_text(json.dumps({**row, "batch": 64}) + "\n"
+                 + json.dumps({**row, "target": "camera", "caster": "primitives_fold"}) + "\n")
     out = tmp_path / "B.md"
     ps.main(["--table", str(f), str(g), "--out", str(out)])
     table = capsys.readouterr().out.strip().splitlines()
-    assert len(table) == 4 and "| gpu | physics | 64 | 10 | fixed | unrolled |" in table[3]
+    assert len(table) == 5 and "| gpu | physics | 64 | 10 | fixed | unrolled |" in table[3]
+    assert "| gpu | camera (primitives_fold caster) | 1 |" in table[4]
     assert out.read_text().count("<!-- bench:profile -->") == 2
+
+
+def test_profile_step_camera_target_renders_the_per_step_camera():
+    """`--target camera` runs the camera section's per-step program on reset states."""
+    import dataclasses
+
+    from benchmarks import profile_step as ps
+    from benchmarks import workloads
+    from envs.door import DoorEnv
+    cfg = small_env().config
+    env = DoorEnv(dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera,
+                                                                      caster="primitives")))
+    run, compile_s = ps.program("camera", env, 2, 2, "fsrnn")
+    st = workloads.reset_batch(env, 2)
+    want = 0
+    for t in range(2):  # the program's checksum: pixel (0, 0)'s red over the frames
+        d = st.data.replace(geom_xpos=st.data.geom_xpos + 1e-4 * t)
+        img = jax.vmap(lambda dd, h: camera_lib.render_split(env.mjx_model, dd, h,
+                                                             env.config.camera_config))(
+            d, st.info["static_hits"])
+        want = want + np.asarray(img[:, 0, 0, 0], np.int32)
+    np.testing.assert_array_equal(np.asarray(run()), want)
+    assert compile_s > 0
 
 
 def test_profile_step_stepper_target_is_one_episode():

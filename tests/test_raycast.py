@@ -148,6 +148,46 @@ def test_primitives_images_equal_mjx_and_mujoco_c_images():
     assert np.abs(np.asarray(observe(data)).astype(int) - split["primitives"]).max() <= 1
 
 
+@pytest.mark.parametrize("which", ["moving", "static", "all"])
+def test_fold_picks_the_same_geoms_as_the_reductions(which):
+    """`caster="primitives_fold"` (one elementwise pass over the geoms) against "primitives"
+    (two reductions): the same geom on every pixel of every frame, distances within float32
+    rounding (the same formulas; XLA may contract them differently in the two programs)."""
+    rd, rg = _jax_casts("primitives", which)
+    fd, fg = _jax_casts("primitives_fold", which)
+    np.testing.assert_array_equal(fg, rg)
+    np.testing.assert_allclose(fd, rd, rtol=1e-6, atol=0)
+
+
+def test_fold_and_reductions_keep_the_first_of_equal_distances():
+    """Coincident geoms of one type, and a box whose face is at a sphere's distance: both ways
+    of picking the nearest report the lower id (mjx.ray's tie-break) wherever the tied geoms
+    are the nearest; the reference is mjx.ray."""
+    xml = """<mujoco><asset><material name="unused"/></asset><worldbody>
+      <body pos="0 0 0"><joint type="slide"/><geom type="sphere" size="0.2" rgba="1 0 0 1"/>
+      </body>
+      <body pos="0 0 0"><geom type="sphere" size="0.2" rgba="0 1 0 1"/></body>
+      <body pos="0 0.3 0"><geom type="box" size="0.1 0.1 0.1" rgba="0 0 1 1"/></body>
+      <body pos="0 0.3 0"><geom type="box" size="0.1 0.1 0.1" rgba="1 1 0 1"/></body>
+    </worldbody></mujoco>"""
+    mj = mujoco.MjModel.from_xml_string(xml)
+    m = mjx.put_model(mj)
+    d = mjx.kinematics(m, mjx.make_data(m))
+    origin = jnp.array([0.0, 0.1, 2.0], jnp.float32)
+    ys, xs = np.meshgrid(np.linspace(-0.3, 0.3, 9), np.linspace(-0.3, 0.3, 9))
+    dirs = np.stack([xs.ravel(), ys.ravel(), -np.ones(xs.size) * 2.0], -1)
+    dirs = jnp.asarray(dirs / np.linalg.norm(dirs, axis=-1, keepdims=True), jnp.float32)
+    prims = raycast.primitives(m)
+    ref = jax.vmap(lambda v: mjx.ray(m, d, origin, v))(dirs)[1]
+    seen = set(np.unique(np.asarray(ref)).tolist())
+    assert {0, 2} <= seen and not seen & {1, 3}  # both pairs seen, the first of each
+    for nearest in raycast.NEAREST:
+        gid = raycast.cast(prims, d.geom_xpos, d.geom_xmat, origin, dirs, nearest)[1]
+        np.testing.assert_array_equal(np.asarray(gid), np.asarray(ref), err_msg=nearest)
+    with pytest.raises(ValueError, match="nearest must be one of"):
+        raycast.cast(prims, d.geom_xpos, d.geom_xmat, origin, dirs, "sort")
+
+
 def test_primitives_refuses_other_geom_types():
     xml = """<mujoco><worldbody>
       <geom type="plane" size="1 1 0.1"/>
