@@ -35,7 +35,8 @@ def program(env: DoorEnv, split: bool, steps: int, caster: str):
                     env.mjx_model, dd, h, cam))(d, hits)
             else:
                 img = jax.vmap(lambda dd: camera_lib.render(env.mjx_model, dd, cam))(d)
-            return acc + img[:, 0, 0, 0].astype(jnp.int32), ()
+            # every pixel in the checksum: XLA would drop the shading of unread pixels
+            return acc + jnp.sum(img, axis=(1, 2, 3), dtype=jnp.int32), ()
         return jax.lax.scan(body, jnp.zeros(data.qpos.shape[0], jnp.int32),
                             jnp.arange(steps, dtype=jnp.float32))[0]
 

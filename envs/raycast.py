@@ -205,10 +205,13 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
     dT = jnp.asarray(dirs, jnp.float32).T  # [3, N]
     origin = jnp.asarray(origin, jnp.float32)
     n = dT.shape[1]
+    # "fold" tests each geom apart ([1, N] rows): a row computed for several geoms at once
+    # has one consumer per geom, and XLA then stores it rather than fuse it into the fold
+    groups = [(gtype, ids[i:i + 1], size[i:i + 1]) if nearest == "fold" else (gtype, ids, size)
+              for gtype, ids, size in zip(TYPES, prims.ids, prims.sizes, strict=True)
+              for i in (range(ids.size) if nearest == "fold" else range(min(ids.size, 1)))]
     rows = []
-    for gtype, ids, size in zip(TYPES, prims.ids, prims.sizes, strict=True):
-        if ids.size == 0:
-            continue
+    for gtype, ids, size in groups:
         xmat = jnp.asarray(geom_xmat, jnp.float32)[ids]
         q = origin - jnp.asarray(geom_xpos, jnp.float32)[ids]  # [G, 3]
         p = jnp.einsum("gij,gi->gj", xmat, q)  # R^T q, the local origin
@@ -223,17 +226,17 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
             rows.append(_box(size, p, xmat, dT))
     if not rows:
         return jnp.full(n, -1.0, jnp.float32), jnp.full(n, -1, jnp.int32)
-    t = jnp.concatenate(rows)  # [G, N], geoms in tie-break order
-    ids = np.concatenate(prims.ids)
+    ids = np.concatenate(prims.ids)  # geoms in tie-break order
     if nearest == "fold":
-        best_t, best_id = t[0], jnp.full(n, ids[0], jnp.int32)
-        for g in range(1, t.shape[0]):
-            nearer = t[g] < best_t  # strictly: the first of equal distances stays
-            best_t = jnp.where(nearer, t[g], best_t)
+        best_t, best_id = rows[0][0], jnp.full(n, ids[0], jnp.int32)
+        for g in range(1, len(rows)):
+            nearer = rows[g][0] < best_t  # strictly: the first of equal distances stays
+            best_t = jnp.where(nearer, rows[g][0], best_t)
             best_id = jnp.where(nearer, ids[g], best_id)
         miss = jnp.isinf(best_t)
         return jax.lax.optimization_barrier(
             (jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, best_id)))
+    t = jnp.concatenate(rows)  # [G, N]
     # Both outputs end in a reduction over geoms: XLA would fuse (recompute) an elementwise
     # tail into every consumer of the hits, e.g. each shifted copy in `camera.shade`.
     best_t = jnp.min(t, axis=0)

@@ -237,12 +237,12 @@ def test_profile_step_camera_target_renders_the_per_step_camera():
     run, compile_s = ps.program("camera", env, 2, 2, "fsrnn")
     st = workloads.reset_batch(env, 2)
     want = 0
-    for t in range(2):  # the program's checksum: pixel (0, 0)'s red over the frames
+    for t in range(2):  # the program's checksum: the sum of every frame's pixels
         d = st.data.replace(geom_xpos=st.data.geom_xpos + 1e-4 * t)
         img = jax.vmap(lambda dd, h: camera_lib.render_split(env.mjx_model, dd, h,
                                                              env.config.camera_config))(
             d, st.info["static_hits"])
-        want = want + np.asarray(img[:, 0, 0, 0], np.int32)
+        want = want + np.asarray(img, np.int32).sum(axis=(1, 2, 3))
     np.testing.assert_array_equal(np.asarray(run()), want)
     assert compile_s > 0
 
