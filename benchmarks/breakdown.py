@@ -27,7 +27,8 @@ def _stages(spec, steps: int) -> dict[str, Callable]:
     def encoder(params, image, x, carry, key):
         def body(acc, t):
             img = (image.astype(jnp.int32) + t).astype(jnp.uint8)
-            return acc + cae.encode(params["cae"], spec.cae, img)[:, 0], ()
+            # every feature in the sum: XLA would drop the work of unread outputs
+            return acc + jnp.sum(cae.encode(params["cae"], spec.cae, img), axis=-1), ()
         return jax.lax.scan(body, jnp.zeros(image.shape[0]), jnp.arange(steps))[0]
 
     def cell(params, image, x, carry, key):

@@ -15,7 +15,8 @@ into --out under a heading for their device (and label), replacing that block if
 Scale rows get their own table in the block, below the plot `figure_for` writes next to the
 last JSON (`<run>_scale.png`). With ``--compare`` (a name per run) the runs are set side by
 side instead, a column each (`compare_table`): variants of one program measured on one
-machine, e.g. the two ray casters or the encoder's dtypes.
+machine, e.g. the two ray casters or the encoder's dtypes. A column may join runs with '+'
+(`A.json+B.json`): they are merged into it as without ``--compare``.
 """
 from __future__ import annotations
 
@@ -303,6 +304,16 @@ def load_run(path: str) -> dict:
     return saved
 
 
+def load_column(spec: str) -> dict:
+    """A ``--compare`` column: one saved run, or runs joined by '+' merged as `merge_runs`
+    does (their measured rows; the column derives its own)."""
+    paths = spec.split("+")
+    if len(paths) == 1:
+        return load_run(spec)
+    rows, meta = merge_runs([load_run(p) for p in paths])
+    return {"meta": meta, "rows": [r for r in rows if not r["section"].startswith(DERIVED)]}
+
+
 def render(paths: list[str], out: str, notes: list[str] = (), label: str = "") -> list[dict]:
     """Measure nothing: merge the saved runs at `paths` and write their table into `out`."""
     rows, meta = merge_runs([load_run(p) for p in paths])
@@ -319,7 +330,8 @@ def main(argv=None):
     p.add_argument("--label", default="", help="tells this table from another of the device")
     p.add_argument("--compare", default="",
                    help="comma-separated names, one per run: the runs side by side in one "
-                        "table (a column each) instead of merged; needs --label")
+                        "table (a column each) instead of merged; needs --label; a run "
+                        "may be A.json+B.json, merged into its column")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.compare.split(",")] if args.compare else []
     if names and len(names) != len(args.runs):
@@ -330,12 +342,14 @@ def main(argv=None):
                   or any("|" in n for n in names)):
         p.error(f"--compare names must be non-empty, distinct and without '|': {names}")
     try:  # the table may not overwrite the saved runs it is made from
-        cli.check_outputs({"--out": [args.out]}, args.runs)
+        cli.check_outputs({"--out": [args.out]},
+                          [p for spec in args.runs for p in spec.split("+")] if names
+                          else args.runs)
     except cli.UsageError as e:
         p.error(str(e))
     try:
         if names:
-            runs = [(n, load_run(p)) for n, p in zip(names, args.runs, strict=True)]
+            runs = [(n, load_column(p)) for n, p in zip(names, args.runs, strict=True)]
             print(write_compare(args.out, runs, args.label, args.note))
             return
         rows = render(args.runs, args.out, args.note, args.label)

@@ -26,7 +26,7 @@ tested in tests/test_bench.py).
 geoms as dense arithmetic; the same geoms and distances, within float32 rounding, and faster;
 tests/test_raycast.py), which picks each ray's nearest geom by two reductions over the geoms;
 "primitives_fold" is the same caster picking it in one elementwise pass (`raycast.NEAREST`;
-bitwise the same hits, a different program).
+the same geoms, a different program).
 """
 from __future__ import annotations
 

@@ -37,13 +37,13 @@ The nearest geom, in tie-break order, by one of `NEAREST`:
 * "reduce": two reductions over the [geoms, rays] distances (rays minor: a per-geom row is one
   contiguous vector), the least distance, then the least rank among the geoms at that distance;
 * "fold": one pass over the geoms in order keeping, per ray, the distance and id so far and
-  replacing them where a geom is strictly nearer: elementwise, so a GPU can run the whole cast
-  as one kernel that never stores the [geoms, rays] distances. Its two outputs pass an
-  optimization barrier so that XLA stores them instead of recomputing the cast in each of their
-  consumers (`camera.shade` reads every pixel's neighbours).
+  replacing them where a geom is strictly nearer; each geom is tested apart, so no [geoms, rays]
+  array is built. Elementwise; its two outputs pass an optimization barrier so that XLA stores
+  them instead of recomputing the cast in each of their consumers (`camera.shade` reads every
+  pixel's neighbours). Faster in a GPU's fused loop, far slower on a CPU (BENCHMARKS.md).
 
-Both give the same distances and ids, bit for bit (the same per-geom formulas, the same first
-of equal distances).
+Both pick the same geoms (the same first of equal distances); the distances are the same
+formulas, equal within float32 rounding (XLA may contract them differently in two programs).
 """
 from __future__ import annotations
 
@@ -205,11 +205,13 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
     dT = jnp.asarray(dirs, jnp.float32).T  # [3, N]
     origin = jnp.asarray(origin, jnp.float32)
     n = dT.shape[1]
-    # "fold" tests each geom apart ([1, N] rows): a row computed for several geoms at once
-    # has one consumer per geom, and XLA then stores it rather than fuse it into the fold
-    groups = [(gtype, ids[i:i + 1], size[i:i + 1]) if nearest == "fold" else (gtype, ids, size)
-              for gtype, ids, size in zip(TYPES, prims.ids, prims.sizes, strict=True)
-              for i in (range(ids.size) if nearest == "fold" else range(min(ids.size, 1)))]
+    groups = []  # (type, ids [G], sizes [G, 3]) in tie-break order
+    for gtype, ids, size in zip(TYPES, prims.ids, prims.sizes, strict=True):
+        if nearest == "fold":  # one geom per group: a row computed for several geoms at once
+            # has one consumer per geom, and XLA stores all of them before the fold
+            groups += [(gtype, ids[i:i + 1], size[i:i + 1]) for i in range(ids.size)]
+        elif ids.size:
+            groups.append((gtype, ids, size))
     rows = []
     for gtype, ids, size in groups:
         xmat = jnp.asarray(geom_xmat, jnp.float32)[ids]

@@ -31,6 +31,7 @@ import time
 
 import jax
 
+from envs.camera import CameraConfig
 from envs.door import DOOR_TYPES, DoorConfig
 from fsrnn_jax import cae, cli, foresight, models, quickstart, train, video
 
@@ -38,8 +39,9 @@ MODELS = ("rnn", "fsrnn")
 # Sized from the time budget (the whole command in <= 15 min on 2 CPU cores, installation
 # included): the study's quick mode at one demo set and seed, 400 epochs, 100-step episodes;
 # 20 episodes per door type, as the closed loop's compile, not its episodes, sets its cost.
+# The caster named, whatever the camera's default: results/first_run_spread used it.
 FIRST_RUN = quickstart.QuickConfig(
-    door=DoorConfig(image_size=32), per_type=5,
+    door=DoorConfig(image_size=32, camera=CameraConfig(caster="mjx")), per_type=5,
     cae=cae.CAEConfig(feature_dim=12), cae_train=cae.CAETrainConfig(epochs=20),
     model=models.ModelConfig(hidden=64, foresight=foresight.ForesightConfig(n=8, horizon=5)),
     train=train.TrainConfig(epochs=400), episodes_per_type=20, eval_steps=100)

@@ -30,6 +30,7 @@ import sys
 import jax
 
 from envs import expert, junction_expert, worlds
+from envs.camera import CameraConfig
 from envs.door import DoorConfig
 from envs.junction import JunctionConfig
 from fsrnn_jax import (
@@ -46,14 +47,20 @@ from fsrnn_jax import (
 )
 from fsrnn_jax.normalize import JointNormalizer
 
-FULL = study.StudyConfig(door=DoorConfig(image_size=64), expert=expert.ExpertConfig())
+# The caster of every committed door result set, named so that a change of the camera's
+# default leaves these presets (and resuming their work directories) as they are.
+STUDY_CAMERA = CameraConfig(caster="mjx")
+FULL = study.StudyConfig(door=DoorConfig(image_size=64, camera=STUDY_CAMERA),
+                         expert=expert.ExpertConfig())
 QUICK = dataclasses.replace(
-    FULL, mode="quick", door=DoorConfig(image_size=32), demo_sets=2, seeds=(0, 1),
+    FULL, mode="quick", door=DoorConfig(image_size=32, camera=STUDY_CAMERA), demo_sets=2,
+    seeds=(0, 1),
     cae_train=cae.CAETrainConfig(epochs=20), train=train.TrainConfig(epochs=240),
     ckpt_every=60, evaluation=study.EvalConfig(episodes_per_type=6, demo_repeats=2,
                                                 analysis_per_type=3))
 TINY = dataclasses.replace(
-    FULL, mode="tiny", door=DoorConfig(image_size=16), demo_sets=2, per_type=2, seeds=(0, 1),
+    FULL, mode="tiny", door=DoorConfig(image_size=16, camera=STUDY_CAMERA), demo_sets=2,
+    per_type=2, seeds=(0, 1),
     cae=cae.CAEConfig(feature_dim=4, channels=(8, 8)), cae_train=cae.CAETrainConfig(epochs=2),
     model=models.ModelConfig(hidden=16, foresight=foresight.ForesightConfig(n=2, horizon=2)),
     train=train.TrainConfig(epochs=4), ckpt_every=2,

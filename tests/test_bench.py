@@ -304,6 +304,16 @@ def test_compare_puts_runs_side_by_side_each_with_its_own_derived_rows(tmp_path,
     assert "| control-step latency (srnn) | 1 | ms median | 1.000 (p95 1.500 ms) |  |" in lines
     assert "| ratio: full loop (fsrnn) / physics-only steps/s | 1 | % | 50.0 |  |" in lines
     assert "| fused closed loop (fsrnn): compile | 1 | s | 0.0 | 7.0 |" in lines
+    # a column merged from two runs: the second's physics row gives it its own ratio
+    phys = tmp_path / "phys.json"
+    phys.write_text(json.dumps(dict(meta=meta, rows=_rows()[:1])))
+    report.main([str(paths[0]), f"{paths[1]}+{phys}", "--out", str(out),
+                 "--compare", "mjx,primitives", "--label", "casters"])
+    text = out.read_text()
+    lines = text.splitlines()
+    assert "| physics (MJX) | 1 | physics steps/s | 1 | 1 |" in lines
+    assert "| ratio: full loop (fsrnn) / physics-only steps/s | 1 | % | 50.0 | 100.0 |" in lines
+    assert any("merged from 2 runs" in line for line in lines)
     capsys.readouterr()
     empty = tmp_path / "empty.json"
     empty.write_text(json.dumps(dict(meta=meta, rows=[])))
