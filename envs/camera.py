@@ -25,8 +25,9 @@ tested in tests/test_bench.py).
 "primitives" (envs/raycast.py: all pixels against the scene's plane, sphere, capsule and box
 geoms as dense arithmetic; the same geoms and distances, within float32 rounding, and faster;
 tests/test_raycast.py), which picks each ray's nearest geom by two reductions over the geoms;
-"primitives_fold" is the same caster picking it in one elementwise pass (`raycast.NEAREST`;
-the same geoms, a different program).
+"primitives_argmin" and "primitives_fold" are the same caster picking it by one reduction over
+(distance, rank) pairs or in one elementwise pass (`raycast.NEAREST`; the same geoms, other
+programs).
 """
 from __future__ import annotations
 
@@ -41,7 +42,7 @@ from mujoco import mjx
 
 from envs import raycast
 
-CASTERS: tuple[str, ...] = ("mjx", "primitives", "primitives_fold")
+CASTERS: tuple[str, ...] = ("mjx", "primitives", "primitives_argmin", "primitives_fold")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,7 +193,7 @@ def _cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig, bodies: np.ndarray | Non
     if cfg.caster != "mjx":
         dist, gid = raycast.cast(raycast.primitives(m, bodies), d.geom_xpos, d.geom_xmat,
                                  origin, dirs.reshape(-1, 3),
-                                 "fold" if cfg.caster == "primitives_fold" else "reduce")
+                                 cfg.caster.partition("_")[2] or "reduce")
         return dist.reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)
     exclude = [-1] if bodies is None else [int(b) for b in np.setdiff1d(
         np.arange(m.nbody), np.asarray(bodies))]

@@ -36,6 +36,8 @@ The nearest geom, in tie-break order, by one of `NEAREST`:
 
 * "reduce": two reductions over the [geoms, rays] distances (rays minor: a per-geom row is one
   contiguous vector), the least distance, then the least rank among the geoms at that distance;
+* "argmin": one reduction over (distance, rank) pairs, lexicographic: t is read once, so
+  XLA may compute it inside the reduction rather than store it;
 * "fold": one pass over the geoms in order keeping, per ray, the distance and id so far and
   replacing them where a geom is strictly nearer; each geom is tested apart, so no [geoms, rays]
   array is built. Elementwise; its two outputs pass an optimization barrier so that XLA stores
@@ -58,7 +60,7 @@ _T = mujoco.mjtGeom
 TYPES: tuple[int, ...] = (int(_T.mjGEOM_PLANE), int(_T.mjGEOM_SPHERE), int(_T.mjGEOM_CAPSULE),
                           int(_T.mjGEOM_BOX))  # mjx.ray's order, which decides its ties
 _MINVAL = mujoco.mjMINVAL
-NEAREST: tuple[str, ...] = ("reduce", "fold")  # how `cast` picks each ray's geom (docstring)
+NEAREST: tuple[str, ...] = ("reduce", "argmin", "fold")  # how `cast` picks a ray's geom
 
 
 @dataclasses.dataclass(frozen=True)
@@ -241,8 +243,18 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
     t = jnp.concatenate(rows)  # [G, N]
     # Both outputs end in a reduction over geoms: XLA would fuse (recompute) an elementwise
     # tail into every consumer of the hits, e.g. each shifted copy in `camera.shade`.
-    best_t = jnp.min(t, axis=0)
-    rank = jnp.arange(t.shape[0], dtype=jnp.int32)[:, None]
-    first = jnp.min(jnp.where(t == best_t, rank, t.shape[0] - 1), axis=0)  # the first nearest
+    if nearest == "argmin":
+        rank = jax.lax.broadcasted_iota(jnp.int32, t.shape, 0)
+
+        def nearer(a, b):  # (distance, rank) pairs: the lesser distance, then the lesser rank
+            take_b = (b[0] < a[0]) | ((b[0] == a[0]) & (b[1] < a[1]))
+            return jnp.where(take_b, b[0], a[0]), jnp.where(take_b, b[1], a[1])
+
+        last = (jnp.float32(jnp.inf), jnp.int32(t.shape[0]))  # the pairs' identity
+        best_t, first = jax.lax.reduce((t, rank), last, nearer, (0,))
+    else:
+        best_t = jnp.min(t, axis=0)
+        rank = jnp.arange(t.shape[0], dtype=jnp.int32)[:, None]
+        first = jnp.min(jnp.where(t == best_t, rank, t.shape[0] - 1), axis=0)
     miss = jnp.isinf(best_t)
     return jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, jnp.asarray(ids)[first])

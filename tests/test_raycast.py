@@ -149,12 +149,14 @@ def test_primitives_images_equal_mjx_and_mujoco_c_images():
 
 
 @pytest.mark.parametrize("which", ["moving", "static", "all"])
-def test_fold_picks_the_same_geoms_as_the_reductions(which):
-    """`caster="primitives_fold"` (one elementwise pass over the geoms) against "primitives"
-    (two reductions): the same geom on every pixel of every frame, distances within float32
-    rounding (the same formulas; XLA may contract them differently in the two programs)."""
+@pytest.mark.parametrize("caster", ["primitives_argmin", "primitives_fold"])
+def test_other_nearest_picks_the_same_geoms_as_the_reductions(caster, which):
+    """`caster="primitives_argmin"` (one reduction over (distance, rank) pairs) and
+    "primitives_fold" (one elementwise pass over the geoms) against "primitives" (two
+    reductions): the same geom on every pixel of every frame, distances within float32
+    rounding (the same formulas; XLA may contract them differently in two programs)."""
     rd, rg = _jax_casts("primitives", which)
-    fd, fg = _jax_casts("primitives_fold", which)
+    fd, fg = _jax_casts(caster, which)
     np.testing.assert_array_equal(fg, rg)
     np.testing.assert_allclose(fd, rd, rtol=1e-6, atol=0)
 
