@@ -122,24 +122,25 @@ def test_primitives_cast_equals_mjx_ray_and_mujoco_c(which):
 
 def test_primitives_images_equal_mjx_and_mujoco_c_images():
     """The env's per-step image (static hits from reset, moving geoms per frame) through
-    `shade`: within 1 pixel value of mjx.ray's and of MuJoCo C's on every frame; the env's
-    own observation path with `caster="primitives"` gives that image (within 1: another
-    program, other float32 rounding)."""
+    `shade`, by each primitives caster: within 1 pixel value of mjx.ray's and of MuJoCo C's
+    on every frame; the env's own observation path with `caster="primitives"` gives that
+    image (within 1: another program, other float32 rounding)."""
     env = _env()
     cfg = env.config.camera_config
     m = env.mj_model
     shade = jax.jit(jax.vmap(lambda dist, gid: camera_lib.shade(
         dist, gid, camera_lib.geom_colors(m), camera_lib.plane_geoms(m), cfg)))
     split = {}
-    for caster in ("primitives", "mjx"):
+    for caster in camera_lib.CASTERS:
         hits = camera_lib.merge_hits(_jax_casts(caster, "static"),
                                      _jax_casts(caster, "moving"))
         split[caster] = np.asarray(shade(*hits)).astype(int)
     cd, cg = _c_casts("all")
     ref_c = np.asarray(shade(cd.astype(np.float32), cg)).astype(int)
-    for name, ref in (("mjx", split["mjx"]), ("C", ref_c)):
-        diff = np.abs(split["primitives"] - ref).reshape(len(ref), -1).max(axis=1)
-        assert diff.max() <= 1, (name, diff)
+    for caster in set(camera_lib.CASTERS) - {"mjx"}:
+        for name, ref in (("mjx", split["mjx"]), ("C", ref_c)):
+            diff = np.abs(split[caster] - ref).reshape(len(ref), -1).max(axis=1)
+            assert diff.max() <= 1, (caster, name, diff)
 
     env_p = DoorEnv(DoorConfig(camera=dataclasses.replace(env.config.camera,
                                                           caster="primitives")))
