@@ -16,7 +16,8 @@ Runs one of four programs under the JAX profiler and reads the trace back with
   per-call step's extra time is kernels or host gaps;
 - `--target camera`: the env's per-step camera alone (`camera.render_split`, the camera
   section's program), `steps` frames: which kernels a frame's cast and shading take.
-`--caster` picks the camera's ray caster of the fused, stepper and camera targets.
+`--caster` picks the camera's ray caster (`envs.camera.CASTERS`) of the fused, stepper and camera
+targets.
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
 device was busy (union of kernel intervals) and so the time it sat idle between launches. When
@@ -24,10 +25,9 @@ busy << wall the step waits on the host (launch gaps, loop predicates) and the l
 graphs and loops without host round trips; when busy ~ wall (BENCHMARKS.md) only fewer or
 cheaper kernels help.
 
-    python -m benchmarks.profile_step [--target physics|replay|fused|stepper] [--model fsrnn]
-        [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled] [--substep-unroll N]
-        [--substeps N] [--caster mjx|primitives|primitives_fold] [--jsonl FILE]
-        [--trace-dir DIR]
+    python -m benchmarks.profile_step [--target physics|replay|fused|stepper|camera]
+        [--model fsrnn] [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled]
+        [--substep-unroll N] [--substeps N] [--caster CASTER] [--jsonl FILE] [--trace-dir DIR]
     python -m benchmarks.profile_step --table FILE.jsonl [FILE2.jsonl ...] [--out BENCHMARKS.md]
 
 XLA_FLAGS from the environment apply, so the same command A/Bs command-buffer flags. On a CPU

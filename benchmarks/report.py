@@ -305,12 +305,18 @@ def load_run(path: str) -> dict:
 
 
 def load_column(spec: str) -> dict:
-    """A ``--compare`` column: one saved run, or runs joined by '+' merged as `merge_runs`
-    does (their measured rows; the column derives its own)."""
+    """A ``--compare`` column: one saved run, or runs joined by '+', their rows merged as
+    `merge_runs` does (the measured ones; the column derives its own), their commands joined
+    by '; ' and their notes listed once each."""
     paths = spec.split("+")
+    if not all(paths):
+        raise ValueError(f"an empty run path in the column {spec!r}")
     if len(paths) == 1:
         return load_run(spec)
-    rows, meta = merge_runs([load_run(p) for p in paths])
+    saved = [load_run(p) for p in paths]
+    rows, _ = merge_runs(saved)
+    meta = dict(saved[-1]["meta"], command="; ".join(r["meta"]["command"] for r in saved),
+                notes=list(dict.fromkeys(n for r in saved for n in r["meta"]["notes"])))
     return {"meta": meta, "rows": [r for r in rows if not r["section"].startswith(DERIVED)]}
 
 
@@ -331,7 +337,8 @@ def main(argv=None):
     p.add_argument("--compare", default="",
                    help="comma-separated names, one per run: the runs side by side in one "
                         "table (a column each) instead of merged; needs --label; a run "
-                        "may be A.json+B.json, merged into its column")
+                        "may be A.json+B.json, merged into its column (so its paths may "
+                        "not contain '+')")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.compare.split(",")] if args.compare else []
     if names and len(names) != len(args.runs):
@@ -343,7 +350,7 @@ def main(argv=None):
         p.error(f"--compare names must be non-empty, distinct and without '|': {names}")
     try:  # the table may not overwrite the saved runs it is made from
         cli.check_outputs({"--out": [args.out]},
-                          [p for spec in args.runs for p in spec.split("+")] if names
+                          [p for spec in args.runs for p in spec.split("+") if p] if names
                           else args.runs)
     except cli.UsageError as e:
         p.error(str(e))

@@ -3,7 +3,7 @@
     python -m benchmarks [--quick] [--sections physics,camera,mjc,fused,latency,train,ref,
                           breakdown,scale] [--batches 1,64,1024,4096] [--data DIR]
                          [--scale-batches 1,16,...,65536] [--out BENCHMARKS.md]
-                         [--json FILE] [--from-json FILE ...] [--caster mjx|primitives]
+                         [--json FILE] [--from-json FILE ...] [--caster CASTER]
                          [--encoder-dtype float32|bfloat16] [--models rnn,srnn,fsrnn]
 
 Sections (one module each in this package):

@@ -42,7 +42,9 @@ from mujoco import mjx
 
 from envs import raycast
 
-CASTERS: tuple[str, ...] = ("mjx", "primitives", "primitives_argmin", "primitives_fold")
+# the primitives casters' ways of picking each ray's nearest geom (`raycast.NEAREST`)
+NEAREST_OF = {"primitives": "reduce", "primitives_argmin": "argmin", "primitives_fold": "fold"}
+CASTERS: tuple[str, ...] = ("mjx", *NEAREST_OF)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,10 +192,9 @@ def _cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig, bodies: np.ndarray | Non
           ) -> tuple[jax.Array, jax.Array]:
     dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
     origin = jnp.asarray(cfg.pos, jnp.float32)
-    if cfg.caster != "mjx":
+    if cfg.caster in NEAREST_OF:
         dist, gid = raycast.cast(raycast.primitives(m, bodies), d.geom_xpos, d.geom_xmat,
-                                 origin, dirs.reshape(-1, 3),
-                                 cfg.caster.partition("_")[2] or "reduce")
+                                 origin, dirs.reshape(-1, 3), NEAREST_OF[cfg.caster])
         return dist.reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)
     exclude = [-1] if bodies is None else [int(b) for b in np.setdiff1d(
         np.arange(m.nbody), np.asarray(bodies))]

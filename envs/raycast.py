@@ -44,7 +44,7 @@ The nearest geom, in tie-break order, by one of `NEAREST`:
   them instead of recomputing the cast in each of their consumers (`camera.shade` reads every
   pixel's neighbours). Faster in a GPU's fused loop, far slower on a CPU (BENCHMARKS.md).
 
-Both pick the same geoms (the same first of equal distances); the distances are the same
+All three pick the same geoms (the same first of equal distances); the distances are the same
 formulas, equal within float32 rounding (XLA may contract them differently in two programs).
 """
 from __future__ import annotations
@@ -209,8 +209,8 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
     n = dT.shape[1]
     groups = []  # (type, ids [G], sizes [G, 3]) in tie-break order
     for gtype, ids, size in zip(TYPES, prims.ids, prims.sizes, strict=True):
-        if nearest == "fold":  # one geom per group: a row computed for several geoms at once
-            # has one consumer per geom, and XLA stores all of them before the fold
+        if nearest == "fold":  # one geom per group: every row is its own expression, with
+            # the fold as its only consumer
             groups += [(gtype, ids[i:i + 1], size[i:i + 1]) for i in range(ids.size)]
         elif ids.size:
             groups.append((gtype, ids, size))

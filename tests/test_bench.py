@@ -243,7 +243,8 @@ def test_profile_step_camera_target_renders_the_per_step_camera():
                                                              env.config.camera_config))(
             d, st.info["static_hits"])
         want = want + np.asarray(img, np.int32).sum(axis=(1, 2, 3))
-    np.testing.assert_array_equal(np.asarray(run()), want)
+    # two programs may round a pixel apart; one pixel's checksum would miss by ~100x this
+    np.testing.assert_allclose(np.asarray(run()), want, rtol=0, atol=want.min() / 100)
     assert compile_s > 0
 
 
@@ -313,7 +314,12 @@ def test_compare_puts_runs_side_by_side_each_with_its_own_derived_rows(tmp_path,
     lines = text.splitlines()
     assert "| physics (MJX) | 1 | physics steps/s | 1 | 1 |" in lines
     assert "| ratio: full loop (fsrnn) / physics-only steps/s | 1 | % | 50.0 | 100.0 |" in lines
-    assert any("merged from 2 runs" in line for line in lines)
+    assert "- **primitives**: d, `c; c`; caster primitives" in lines  # caster mjx: shared
+    for bad in (f"{paths[1]}+", f"{paths[1]}+{out}"):  # an empty part; the page as an input
+        with pytest.raises(SystemExit):
+            report.main([str(paths[0]), bad, "--out", str(out), "--compare", "a,b",
+                         "--label", "casters"])
+    assert out.read_text() == text
     capsys.readouterr()
     empty = tmp_path / "empty.json"
     empty.write_text(json.dumps(dict(meta=meta, rows=[])))

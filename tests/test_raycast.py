@@ -162,33 +162,62 @@ def test_other_nearest_picks_the_same_geoms_as_the_reductions(caster, which):
     np.testing.assert_allclose(fd, rd, rtol=1e-6, atol=0)
 
 
-def test_fold_and_reductions_keep_the_first_of_equal_distances():
-    """Coincident geoms of one type, and a box whose face is at a sphere's distance: both ways
-    of picking the nearest report the lower id (mjx.ray's tie-break) wherever the tied geoms
-    are the nearest; the reference is mjx.ray."""
-    xml = """<mujoco><asset><material name="unused"/></asset><worldbody>
-      <body pos="0 0 0"><joint type="slide"/><geom type="sphere" size="0.2" rgba="1 0 0 1"/>
-      </body>
-      <body pos="0 0 0"><geom type="sphere" size="0.2" rgba="0 1 0 1"/></body>
-      <body pos="0 0.3 0"><geom type="box" size="0.1 0.1 0.1" rgba="0 0 1 1"/></body>
-      <body pos="0 0.3 0"><geom type="box" size="0.1 0.1 0.1" rgba="1 1 0 1"/></body>
-    </worldbody></mujoco>"""
-    mj = mujoco.MjModel.from_xml_string(xml)
+_TIES = {  # geoms whose nearest point to a ray straight down from (0, 0, 2) is at z = 0.5
+    "plane": '<geom type="plane" pos="0 0 0.5" size="0 0 1" rgba="1 1 1 1"/>',
+    "sphere": '<geom type="sphere" size="0.5" rgba="1 0 0 1"/>',
+    "capsule": '<geom type="capsule" size="0.25 0.25" rgba="0 1 0 1"/>',
+    "box": '<geom type="box" pos="0 0 0.25" size="0.25 0.25 0.25" rgba="0 0 1 1"/>',
+}
+
+
+@pytest.mark.parametrize("kinds", [("box", "capsule", "sphere", "plane"),
+                                   ("box", "capsule", "sphere"), ("box", "capsule"),
+                                   ("sphere", "sphere", "box", "box")])
+def test_nearest_keeps_the_first_of_equal_distances(kinds):
+    """Geoms tied at one distance, exactly (every quantity a small power of two), listed
+    against mjx.ray's order (later types first), and two coincident geoms of one type: every
+    way of picking the nearest geom reports mjx.ray's choice, the earliest type, the lowest
+    id within it, on rays through the tie and around it."""
+    bodies = "".join(f'<body>{"<joint/>" if n == 0 else ""}{_TIES[k]}</body>'
+                     for n, k in enumerate(kinds))
+    mj = mujoco.MjModel.from_xml_string(
+        f"<mujoco><asset><material name='unused'/></asset><worldbody>{bodies}"
+        "</worldbody></mujoco>")
     m = mjx.put_model(mj)
     d = mjx.kinematics(m, mjx.make_data(m))
-    origin = jnp.array([0.0, 0.1, 2.0], jnp.float32)
-    ys, xs = np.meshgrid(np.linspace(-0.3, 0.3, 9), np.linspace(-0.3, 0.3, 9))
-    dirs = np.stack([xs.ravel(), ys.ravel(), -np.ones(xs.size) * 2.0], -1)
+    origin = jnp.array([0.0, 0.0, 2.0], jnp.float32)
+    xy = np.array([[0.0, 0.0], [0.05, 0.0], [0.0, -0.08], [0.1, 0.1], [0.6, 0.0]])
+    dirs = np.concatenate([xy, -np.ones((len(xy), 1))], -1)
     dirs = jnp.asarray(dirs / np.linalg.norm(dirs, axis=-1, keepdims=True), jnp.float32)
+    ref_t, ref = jax.vmap(lambda v: mjx.ray(m, d, origin, v))(dirs)
+    ref_t, ref = np.asarray(ref_t), np.asarray(ref)
+    first = min(range(len(kinds)), key=lambda g: (raycast.TYPES.index(mj.geom_type[g]), g))
+    assert ref[0] == first and ref_t[0] == 1.5  # the tie, resolved as the module says
     prims = raycast.primitives(m)
-    ref = jax.vmap(lambda v: mjx.ray(m, d, origin, v))(dirs)[1]
-    seen = set(np.unique(np.asarray(ref)).tolist())
-    assert {0, 2} <= seen and not seen & {1, 3}  # both pairs seen, the first of each
     for nearest in raycast.NEAREST:
-        gid = raycast.cast(prims, d.geom_xpos, d.geom_xmat, origin, dirs, nearest)[1]
-        np.testing.assert_array_equal(np.asarray(gid), np.asarray(ref), err_msg=nearest)
+        t, gid = raycast.cast(prims, d.geom_xpos, d.geom_xmat, origin, dirs, nearest)
+        np.testing.assert_array_equal(np.asarray(gid), ref, err_msg=nearest)
+        assert np.asarray(t)[0] == 1.5, nearest
     with pytest.raises(ValueError, match="nearest must be one of"):
         raycast.cast(prims, d.geom_xpos, d.geom_xmat, origin, dirs, "sort")
+
+
+@pytest.mark.parametrize("caster", camera_lib.CASTERS)
+def test_camera_cast_hands_each_caster_its_way_of_picking(caster, monkeypatch):
+    """`camera.cast` passes each primitives caster's `nearest` to `raycast.cast` (and mjx's
+    never reaches it)."""
+    seen = []
+    real = raycast.cast
+
+    def spy(*args):
+        seen.append(args[-1])
+        return real(*args)
+
+    monkeypatch.setattr(raycast, "cast", spy)
+    env = _env()
+    cfg = dataclasses.replace(env.config.camera_config, caster=caster)
+    jax.eval_shape(jax.vmap(lambda d: camera_lib.cast(env.mjx_model, d, cfg)), _frames()[0])
+    assert seen == ([] if caster == "mjx" else [camera_lib.NEAREST_OF[caster]])
 
 
 def test_primitives_refuses_other_geom_types():
