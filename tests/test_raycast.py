@@ -137,7 +137,7 @@ def test_primitives_images_equal_mjx_and_mujoco_c_images():
         split[caster] = np.asarray(shade(*hits)).astype(int)
     cd, cg = _c_casts("all")
     ref_c = np.asarray(shade(cd.astype(np.float32), cg)).astype(int)
-    for caster in set(camera_lib.CASTERS) - {"mjx"}:
+    for caster in camera_lib.NEAREST_OF:  # the primitives casters
         for name, ref in (("mjx", split["mjx"]), ("C", ref_c)):
             diff = np.abs(split[caster] - ref).reshape(len(ref), -1).max(axis=1)
             assert diff.max() <= 1, (caster, name, diff)
