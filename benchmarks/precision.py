@@ -60,8 +60,8 @@ ARMS = (("default", False), ("highest", False), ("default", True))
 HELD_OUT_KEY = 1000  # the held-out demo set's expert key (training sets use keys 0, 1, ...)
 EVAL_SEED = 2000     # random placements of the success evaluation (set d: EVAL_SEED + d)
 # Keys whose values are timings or provenance, not results: left out of the repeat comparison.
-VOLATILE = frozenset({"command", "date", "wall_s", "compile", "compile_s", "time", "wall",
-                      "seconds", "figures", "missing_figures"})
+VOLATILE = frozenset({"command", "date", "wall_s", "compile", "compile_ahead", "compile_s",
+                      "time", "wall", "seconds", "figures", "missing_figures"})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -34,6 +34,7 @@ from envs.camera import CameraConfig
 from envs.door import DoorConfig
 from envs.junction import JunctionConfig
 from fsrnn_jax import (
+    ahead,
     cae,
     cli,
     foresight,
@@ -137,8 +138,8 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
     w = worlds.world(cfg.world)
     spec = world_spec(w)  # what the library needs to know of the world
     trained_variants = [v for v in cfg.variants if v.params_of is None]
-    work = workdir.Work(work_dir, cfg, ["demos", "cae"] + [f"train:{v.label}" for v in
-                                                           trained_variants]
+    work = workdir.Work(work_dir, cfg, ["demos", "cae", "compile ahead"]
+                        + [f"train:{v.label}" for v in trained_variants]
                         + ["eval", "analysis", "write"], progress)
     # the phase bar closed on every exit: an error's line starts on a line of its own
     try:
@@ -152,11 +153,18 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
             norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
             feats = study.features(work, demos, norm)
         trained, fit = {}, {}
-        for v in trained_variants:
-            with work.phase(f"train:{v.label}"):
-                trained[v.label], fit[v.label] = study.train(work, v, feats, demos, fit)
-        with work.phase("eval"):
-            rows, records = study.evaluate(work, env, feats, trained, demos, fit, spec)
+        with ahead.Pool(report=work.note) as pool:  # compiling while earlier variants train
+            with work.phase("compile ahead"):
+                ev = study.evaluator(cfg, env, feats)
+                pool.submit_all({**study.training_jobs(work, feats),
+                                 "eval": study.evaluation_job(work, ev, feats, demos, spec)})
+            for v in trained_variants:
+                with work.phase(f"train:{v.label}"):
+                    pool.wait(v.label, missing_ok=True)
+                    trained[v.label], fit[v.label] = study.train(work, v, feats, demos, fit)
+            with work.phase("eval"):
+                pool.wait("eval", missing_ok=True)
+                rows, records = study.evaluate(work, env, feats, trained, demos, fit, spec, ev)
         with work.phase("analysis"):
             report = study_report.analyse(work, env, demos, feats, trained, fit, records, out,
                                           spec)
@@ -166,7 +174,7 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
                 report["figures"]["The demonstrations (set 0)"] = os.path.relpath(path, out)
         with work.phase("write"):
             res = study_report.results_dict(cfg, rows, report, work.wall, command, work.compile,
-                                            spec, work.earlier_runs())
+                                            spec, work.earlier_runs(), pool.stats)
             if previous is not None:
                 res["previous"] = results.previous_summary(previous, CHANGES)
             res = study_report.finalize(res)

@@ -254,7 +254,9 @@ class Evaluator:
         return out if n is None else sharding_lib.unpad(out, n, self._out_axis)
 
     def lower(self, params, keys, door_types):
-        """``jax.jit(...).lower`` on the placed (padded) arguments (AOT compile, HLO dumps)."""
+        """``jax.jit(...).lower`` on the placed (padded) arguments (AOT compile, HLO dumps);
+        on one device the arguments may be ``jax.ShapeDtypeStruct``s, and compiling the result
+        fills the program's own cache (``fsrnn_jax.ahead``)."""
         return self._jit.lower(*self._place(params, keys, door_types)[0])
 
     def compile(self, params, keys, door_types) -> Evaluator:

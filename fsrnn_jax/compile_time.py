@@ -12,14 +12,17 @@ Counted per program that reaches XLA (an in-memory cache hit of `jax.jit` never 
 * ``cache_hits``: of those, read from the persistent compilation cache;
 * ``cache_writes``: programs compiled and written to it (programs below the cache's
   minimum compile time are compiled but not written, so they count in neither);
-* ``lowering_seconds``: jaxpr -> StableHLO lowering of those programs (not XLA's time).
+* ``lowering_seconds``: jaxpr -> StableHLO lowering of those programs (not XLA's time);
+* ``names``: the programs' names (``jit(name)``), in order (not in ``to_dict``).
 
 Listeners are process-wide: a block counts every compile in the process while it is open,
-including other threads'. Blocks nest (each has its own listeners).
+including other threads' (``this_thread=True``: only those of the thread that opened it; JAX
+reports a compile on the thread that compiles). Blocks nest (each has its own listeners).
 """
 from __future__ import annotations
 
 import dataclasses
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -40,34 +43,59 @@ class CompileStats:
     cache_hits: int = 0
     cache_writes: int = 0
     lowering_seconds: float = 0.0
+    names: list[str] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "names"}
 
 
-@contextmanager
-def measure() -> Iterator[CompileStats]:
-    """Sums the compiles of the `with` block into the yielded `CompileStats` (filled in as
-    they happen; complete when the block exits)."""
-    stats = CompileStats()
+# Open blocks, as an immutable tuple replaced under the lock (copy on write): JAX calls its
+# listeners in a loop over a list, and a block that removed its own listener while another
+# thread was inside that loop could make it skip the next one, so this module registers one
+# pair of listeners, once, and they dispatch to a snapshot of the open blocks.
+_blocks: tuple[tuple[CompileStats, int | None], ...] = ()
+_lock = threading.Lock()
+_registered = False
 
-    def on_duration(event: str, seconds: float, **_) -> None:
+
+def _open_blocks():
+    thread = threading.get_ident()
+    return [s for s, only in _blocks if only is None or only == thread]
+
+
+def _on_duration(event: str, seconds: float, fun_name: str = "", **_) -> None:
+    for stats in _open_blocks():
         if event == BACKEND_COMPILE:
             stats.seconds += seconds
             stats.programs += 1
+            stats.names.append(fun_name)
         elif event == LOWERING:
             stats.lowering_seconds += seconds
 
-    def on_event(event: str, **_) -> None:
+
+def _on_event(event: str, **_) -> None:
+    for stats in _open_blocks():
         if event == CACHE_HIT:
             stats.cache_hits += 1
         elif event == CACHE_WRITE:
             stats.cache_writes += 1
 
-    monitoring.register_event_duration_secs_listener(on_duration)
-    monitoring.register_event_listener(on_event)
+
+@contextmanager
+def measure(this_thread: bool = False) -> Iterator[CompileStats]:
+    """Sums the compiles of the `with` block into the yielded `CompileStats` (filled in as
+    they happen; complete when the block exits); ``this_thread``: only the opening thread's."""
+    global _blocks, _registered
+    stats = CompileStats()
+    entry = (stats, threading.get_ident() if this_thread else None)
+    with _lock:
+        if not _registered:
+            monitoring.register_event_duration_secs_listener(_on_duration)
+            monitoring.register_event_listener(_on_event)
+            _registered = True
+        _blocks = _blocks + (entry,)
     try:
         yield stats
     finally:
-        monitoring.unregister_event_duration_listener(on_duration)
-        monitoring.unregister_event_listener(on_event)
+        with _lock:
+            _blocks = tuple(b for b in _blocks if b is not entry)

@@ -87,6 +87,29 @@ def train_chunk(params, opt_state, x, base_keys, first_epoch, cfg: M.ModelConfig
     return params, opt_state, ms
 
 
+def chunks(epochs: int, ckpt_every: int) -> list[tuple[int, int]]:
+    """``(first epoch, epochs)`` of each program call of ``train_seeds``: one per checkpoint
+    interval, the last one shorter when ``ckpt_every`` does not divide ``epochs``."""
+    if ckpt_every < 1:
+        raise ValueError("ckpt_every must be >= 1")
+    return [(e, min(ckpt_every, epochs - e)) for e in range(0, epochs, ckpt_every)]
+
+
+def lower_training(x, cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int],
+                   ckpt_every: int) -> list[jax.stages.Lowered]:
+    """The programs ``train_seeds(x, cfg, tcfg, seeds, ckpt_every)`` runs, lowered and not
+    run: one per distinct chunk length. ``x``: the data or anything with its ``shape``
+    (``jax.ShapeDtypeStruct``). Compiled (``fsrnn_jax.ahead``), they are the executables
+    ``train_seeds`` then calls."""
+    params, opt_state = jax.eval_shape(lambda: init_states(cfg, tcfg, seeds))
+    keys = jax.eval_shape(lambda: train_keys(seeds))
+    static_cfg, noise_std = M.split_noise_std(cfg)
+    xs = jax.ShapeDtypeStruct(tuple(x.shape), jnp.float32)
+    first = jax.ShapeDtypeStruct((), jnp.int32)
+    return [train_chunk.lower(params, opt_state, xs, keys, first, static_cfg, tcfg, k, noise_std)
+            for k in sorted({k for _, k in chunks(tcfg.epochs, ckpt_every)})]
+
+
 def train_seeds(x, cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int],
                 ckpt_every: int,
                 on_checkpoint: Callable[[int, dict, tuple], None] | None = None,
@@ -100,8 +123,7 @@ def train_seeds(x, cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int]
     floats, 'time'}`` per epoch (time: the chunk's wall time divided evenly over its epochs).
     """
     x = jnp.asarray(x, jnp.float32)
-    if ckpt_every < 1:
-        raise ValueError("ckpt_every must be >= 1")
+    schedule = chunks(tcfg.epochs, ckpt_every)
     if x.ndim == 4 and x.shape[0] != len(seeds):
         raise ValueError(f"x has data for {x.shape[0]} members but {len(seeds)} seeds were given")
     if x.ndim not in (3, 4):
@@ -111,9 +133,8 @@ def train_seeds(x, cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int]
     static_cfg, noise_std = M.split_noise_std(cfg)
     if on_checkpoint is not None:
         on_checkpoint(0, params, opt_state)
-    history, done = [], 0
-    while done < tcfg.epochs:
-        k = min(ckpt_every - done % ckpt_every, tcfg.epochs - done)
+    history = []
+    for done, k in schedule:
         t0 = time.perf_counter()
         params, opt_state, ms = train_chunk(params, opt_state, x, keys, jnp.int32(done),
                                             static_cfg, tcfg, k, noise_std)
@@ -128,9 +149,8 @@ def train_seeds(x, cfg: M.ModelConfig, tcfg: T.TrainConfig, seeds: Sequence[int]
                     f"{cfg.model}: non-finite {bad[0][0]} for member {bad[0][1]} (seed "
                     f"{seeds[bad[0][1]]}) at epoch {done + i + 1}")
             history.append({"epoch": done + i + 1, **rec, "time": dt})
-        done += k
         if progress is not None:
-            progress(done)
-        if on_checkpoint is not None and (done % ckpt_every == 0 or done == tcfg.epochs):
-            on_checkpoint(done, params, opt_state)
+            progress(done + k)
+        if on_checkpoint is not None:  # every chunk ends at a checkpoint epoch
+            on_checkpoint(done + k, params, opt_state)
     return params, opt_state, history

@@ -168,13 +168,17 @@ def union_params(p: dict, template: dict) -> dict:
     return out
 
 
-def eval_params(which: int, rnn_params, cae_params) -> dict:
+def eval_params(which: int, rnn_params, cae_params, noise_stds=None) -> dict:
     """The ``params`` argument of ``make_evaluator``'s program: model ``which`` of its list,
     rnn params ``[G, ...]`` (union structure: ``union_params``), CAE params ``[G, ...]`` (None
-    for a world without a camera)."""
+    for a world without a camera); ``noise_stds [len(cfgs)]``: every model's noise std, in
+    place of its config's (None: the configs')."""
     if which < 0:
         raise ValueError(f"which must be a model's index (>= 0), got {which}")
-    return {"which": jnp.int32(which), "rnn": rnn_params, "cae": cae_params}
+    out = {"which": jnp.int32(which), "rnn": rnn_params, "cae": cae_params}
+    if noise_stds is not None:
+        out["noise"] = np.asarray(noise_stds, np.float32)
+    return out
 
 
 def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.ModelConfig],
@@ -191,7 +195,8 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
     cfg])``: configs equal up to their noise std share one branch. ``which`` is not batched,
     so only the selected model runs, and the physics is compiled once for all models.
     The configs' ``hidden_noise_std`` reach the program as an argument, not as constants
-    (``params['noise'] [len(cfgs)]`` float32, added by the Evaluator itself): a
+    (``params['noise'] [len(cfgs)]`` float32, added by the Evaluator itself unless the call
+    passes it, ``eval_params(..., noise_stds)``): a
     noise-matched variant's std is measured in training (and differs between runs on a GPU,
     whose training is not bitwise repeatable), and the compiled program, the same for any
     value, is then read from the persistent compilation cache.
@@ -235,8 +240,18 @@ def make_evaluator(env, spec: closed_loop.PolicySpec, cfgs: Sequence[models.Mode
             start, lambda *c: over_members(params["which"], params["noise"], params["rnn"],
                                            params["cae"], *c), types, num_steps)
 
+    def prepare(params):
+        given = params.get("noise")
+        if given is None and np.isnan(noise).any():
+            raise ValueError("this evaluator's configs leave a noise std undefined (NaN): "
+                             "pass every model's std, eval_params(..., noise_stds)")
+        if given is not None and np.shape(given) != noise.shape:
+            raise ValueError(f"noise_stds must have one std per model ({noise.shape[0]}), got "
+                             f"shape {np.shape(given)}")
+        return {"noise": noise, **params}
+
     return closed_loop.Evaluator(batch, sharding_lib.batch_mesh(devices), out_axis=1,
-                                 prepare=lambda params: {**params, "noise": noise})
+                                 prepare=prepare)
 
 
 def _by_member(per_set: np.ndarray, set_index: Sequence[int]) -> np.ndarray:

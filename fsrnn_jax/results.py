@@ -337,7 +337,11 @@ COMPILE_TEXT = (
     "Compiling: seconds of the phase spent in XLA's compile of its programs (or reading them "
     "from the persistent compilation cache; tracing and lowering not included, results.json "
     "has the lowering seconds); programs: how many programs reached XLA, in brackets those "
-    "read from the cache (`fsrnn_jax.compile_time`).")
+    "read from the cache (`fsrnn_jax.compile_time`). Programs compiled ahead (`fsrnn_jax.ahead`: "
+    "the variants' training programs and the evaluator, submitted in the phase 'compile ahead' "
+    "and compiled in background threads while the variants train) are counted in their own "
+    "row, not in the phase that runs them; its seconds, in brackets (from the first job's start "
+    "to the last one's end), overlap the phases' and are not in the total.")
 
 
 def wall_text(res: Mapping) -> str:
@@ -366,6 +370,11 @@ def wall_md(res: Mapping) -> str:
         c = comp.get(k)
         cells = [f"{c['seconds']:.1f}", f"{c['programs']} ({c['cache_hits']})"] if c else ["", ""]
         body.append([k, f"{v:.1f}"] + cells)
+    a = (res.get("compile_ahead") or {}).get("total")
+    if a:
+        body.append(["compiled ahead, in background threads during the phases",
+                     f"({a['wall_s']:.1f})", f"{a['seconds']:.1f}",
+                     f"{a['programs']} ({a['cache_hits']})"])
     return md_table(["phase", "seconds", "of which compiling", "programs compiled (cache hits)"],
                     body)
 

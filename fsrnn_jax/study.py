@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -294,10 +294,9 @@ def train(work: workdir.Work, v: Variant, feats: list[pipeline.Features], demos:
     cfg = work.cfg
     set_index, seeds = members(cfg)
     mcfg = variant_config(cfg, v, feats[0], fit)
-    dirs = [work.path("models", f"set{d}", slug(v.label)) for d in range(cfg.demo_sets)]
+    dirs = _model_dirs(work, v)
     want = _checkpoint_epochs(cfg)
-    fit_path = work.path("train", slug(v.label) + ".npz")
-    if os.path.exists(fit_path) and all(checkpoint.list_steps(r) == want for r in dirs):
+    if is_trained(work, v):
         ckpts = {e: jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[
             checkpoint.restore(r, e) for r in dirs]) for e in want}
         return ckpts, work.cached_arrays(os.path.join("train", slug(v.label)), dict)
@@ -323,9 +322,44 @@ def train(work: workdir.Work, v: Variant, feats: list[pipeline.Features], demos:
     return ckpts, work.cached_arrays(os.path.join("train", slug(v.label)), lambda: last)
 
 
+def _model_dirs(work: workdir.Work, v: Variant) -> list[str]:
+    return [work.path("models", f"set{d}", slug(v.label)) for d in range(work.cfg.demo_sets)]
+
+
+def is_trained(work: workdir.Work, v: Variant) -> bool:
+    """Whether ``train`` restores variant ``v`` from the work directory (every checkpoint of
+    every set and the final metrics are there) instead of training it."""
+    want = _checkpoint_epochs(work.cfg)
+    return (os.path.exists(work.path("train", slug(v.label) + ".npz"))
+            and all(checkpoint.list_steps(r) == want for r in _model_dirs(work, v)))
+
+
+def training_jobs(work: workdir.Work, feats: list[pipeline.Features]
+                  ) -> dict[str, Callable[[], object]]:
+    """Jobs for ``fsrnn_jax.ahead.Pool``, by variant label: compile the programs ``train``
+    runs for each variant still to train (``multiseed.lower_training``), so that ``train``,
+    run after its job, compiles none of them. A variant whose programs are an earlier one's
+    gets no job: the noise std is an argument of the programs, so a noise-matched variant
+    runs its noise_rnn's (whatever std its training measures)."""
+    cfg = work.cfg
+    _, seeds = members(cfg)
+    x = jax.ShapeDtypeStruct((len(seeds),) + tuple(feats[0].x.shape), np.float32)
+    jobs, seen = {}, set()
+    for v, mcfg in zip(cfg.variants, _program_configs(cfg, feats), strict=True):
+        if v.params_of is not None or is_trained(work, v):
+            continue
+        static = models.split_noise_std(mcfg)[0]
+        if static in seen:
+            continue
+        seen.add(static)
+        jobs[v.label] = lambda mcfg=mcfg: [low.compile() for low in multiseed.lower_training(
+            x, mcfg, cfg.train, [int(s) for s in seeds], cfg.ckpt_every)]
+    return jobs
+
+
 def _checkpoint_epochs(cfg: StudyConfig) -> list[int]:
-    e = list(range(0, cfg.train.epochs, cfg.ckpt_every))
-    return e + [cfg.train.epochs]
+    """The epochs with a checkpoint: 0 and the end of each of ``train_seeds``' chunks."""
+    return [0] + [e + k for e, k in multiseed.chunks(cfg.train.epochs, cfg.ckpt_every)]
 
 
 FULL_FIELDS = ("final_success", "success", "opening", "grasped", "noise_std", "chosen", "var",
@@ -339,22 +373,38 @@ def analysis_subset(types: np.ndarray, per_type: int) -> np.ndarray:
                            for t in range(int(types.max()) + 1)])
 
 
-def evaluate(work: workdir.Work, env, feats: list[pipeline.Features], trained: dict,
-             demos: list[dict], fit: dict, world: WorldSpec = DOOR_SPEC
-             ) -> tuple[list[dict], dict]:
-    """Every variant in closed loop (see the module docstring); ``world``: the world's spec
-    (its type names label the rows). Returns (rows, records):
-    rows of per-member success per (variant, distribution, epoch, door type); records
-    ``{(label, dist): evaluated record}`` at the final epoch (``FULL_FIELDS`` for every
-    episode, ``ANALYSIS_FIELDS`` for ``analysis_subset``, members on axis 0)."""
-    cfg, ecfg = work.cfg, work.cfg.evaluation
-    set_index, seeds = members(cfg)
-    cfgs = [variant_config(cfg, v, feats[0], fit) for v in cfg.variants]
+def _program_configs(cfg: StudyConfig, feats: list[pipeline.Features]
+                     ) -> list[models.ModelConfig]:
+    """The variants' configs as their programs see them, before training: a noise-matched
+    variant's std is an argument of the programs, so any value gives the same program; it is
+    NaN here, the std not being measured yet (an evaluator built on these configs refuses a
+    call without the stds, ``pipeline.make_evaluator``)."""
+    out = []
+    for v in cfg.variants:
+        c = variant_config(cfg, dataclasses.replace(v, noise_of=None), feats[0])
+        out.append(c if v.noise_of is None else dataclasses.replace(c, hidden_noise_std=np.nan))
+    return out
+
+
+def evaluator(cfg: StudyConfig, env, feats: list[pipeline.Features]) -> closed_loop.Evaluator:
+    """The evaluation's program: every variant in one (``pipeline.make_evaluator``). It needs
+    no training metrics: the noise stds are an argument, which ``evaluate`` passes with each
+    call (a noise-matched variant's measured in training), so it can be built, and compiled
+    (``evaluation_job``), before training."""
+    cfgs = _program_configs(cfg, feats)
     spec = closed_loop.PolicySpec(cfgs[-1], feats[0].cae_cfg, feats[0].normalizer)
-    ev = pipeline.make_evaluator(env, spec, cfgs, ecfg.steps, record_state=True)
-    cae = jax.tree_util.tree_map(lambda *a: np.stack(a), *[feats[i].cae_params
-                                                           for i in set_index])
-    fs_cfg = next(c for c in cfgs if c.stochastic)
+    return pipeline.make_evaluator(env, spec, cfgs, cfg.evaluation.steps, record_state=True)
+
+
+def _evaluation_inputs(cfg: StudyConfig, feats: list[pipeline.Features], demos: list[dict],
+                       world: WorldSpec):
+    """(the union parameter template [G, ...], the members' CAE params [G, ...], {dist:
+    (keys [B, G, 2, 2], door types [B])}) of ``evaluate``'s calls."""
+    ecfg = cfg.evaluation
+    set_index, seeds = members(cfg)
+    cae = None if feats[0].cae_params is None else jax.tree_util.tree_map(
+        lambda *a: np.stack(a), *[feats[i].cae_params for i in set_index])
+    fs_cfg = next(c for c in _program_configs(cfg, feats) if c.stochastic)
     template = jax.device_get(multiseed.init_states(fs_cfg, cfg.train, [0] * len(seeds))[0])
     episodes = {
         "random": pipeline.random_episode_keys([ecfg.seed + d for d in range(cfg.demo_sets)],
@@ -363,6 +413,53 @@ def evaluate(work: workdir.Work, env, feats: list[pipeline.Features], trained: d
         "demo": pipeline.demo_episode_keys([dm["reset_keys"] for dm in demos],
                                            ecfg.demo_repeats, ecfg.seed, set_index,
                                            len(world.types))[:2]}
+    return template, cae, episodes
+
+
+def _eval_record_name(v: Variant, dist: str, epoch: int) -> str:
+    return f"eval/{slug(v.label)}_{dist}_e{epoch}"
+
+
+def evaluation_job(work: workdir.Work, ev: closed_loop.Evaluator,
+                   feats: list[pipeline.Features], demos: list[dict],
+                   world: WorldSpec = DOOR_SPEC) -> Callable[[], object] | None:
+    """A job for ``fsrnn_jax.ahead.Pool``: compile ``ev`` (``evaluator``) for both
+    distributions' episodes, so that ``evaluate`` compiles nothing of it. None when every
+    final record is already in the work directory, or when ``ev`` spans several devices
+    (its arguments are then padded and placed at each call)."""
+    cfg = work.cfg
+    final = _checkpoint_epochs(cfg)[-1]
+    done = all(os.path.exists(work.path(_eval_record_name(v, "demo", final) + ".npz"))
+               for v in cfg.variants)
+    if done or ev.num_devices > 1:
+        return None
+    template, cae, episodes = _evaluation_inputs(cfg, feats, demos, world)
+    spec = lambda a: jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype)  # noqa: E731
+    params = jax.tree_util.tree_map(spec, pipeline.eval_params(
+        0, template, cae, np.zeros(len(cfg.variants), np.float32)))
+
+    def job():
+        shapes = {(np.shape(k), np.shape(t)): (k, t) for k, t in episodes.values()}
+        for k, t in shapes.values():
+            ev.lower(params, spec(k), spec(t)).compile()
+    return job
+
+
+def evaluate(work: workdir.Work, env, feats: list[pipeline.Features], trained: dict,
+             demos: list[dict], fit: dict, world: WorldSpec = DOOR_SPEC,
+             ev: closed_loop.Evaluator | None = None) -> tuple[list[dict], dict]:
+    """Every variant in closed loop (see the module docstring); ``world``: the world's spec
+    (its type names label the rows); ``ev``: the program (``evaluator``; built here if None).
+    Returns (rows, records):
+    rows of per-member success per (variant, distribution, epoch, door type); records
+    ``{(label, dist): evaluated record}`` at the final epoch (``FULL_FIELDS`` for every
+    episode, ``ANALYSIS_FIELDS`` for ``analysis_subset``, members on axis 0)."""
+    cfg, ecfg = work.cfg, work.cfg.evaluation
+    set_index, seeds = members(cfg)
+    ev = evaluator(cfg, env, feats) if ev is None else ev
+    noise = np.asarray([models.split_noise_std(variant_config(cfg, v, feats[0], fit))[1]
+                        for v in cfg.variants], np.float32)
+    template, cae, episodes = _evaluation_inputs(cfg, feats, demos, world)
     rows, records = [], {}
     for vi, v in enumerate(cfg.variants):
         ck = trained[v.params_of or v.label]
@@ -370,12 +467,12 @@ def evaluate(work: workdir.Work, env, feats: list[pipeline.Features], trained: d
         jobs = [("random", e) for e in sorted(ck) if e > 0 and (v.curve or e == final)]
         jobs.append(("demo", final))
         for dist, e in jobs:
-            name = f"eval/{slug(v.label)}_{dist}_e{e}"
+            name = _eval_record_name(v, dist, e)
             keys, types = episodes[dist]
 
             def run(vi=vi, p=ck[e], keys=keys, types=types, last=e == final):
-                out = ev(pipeline.eval_params(vi, pipeline.union_params(p, template), cae),
-                         keys, types)
+                out = ev(pipeline.eval_params(vi, pipeline.union_params(p, template), cae,
+                                              noise), keys, types)
                 if not last:
                     return jax.device_get({k: out[k] for k in ("final_success", "grasped",
                                                                "opening")})

@@ -20,6 +20,7 @@ import datetime
 import json
 import os
 import platform
+from collections.abc import Mapping
 from functools import partial
 
 import jax
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from fsrnn_jax import mechanism, models, plots, premise, results, study, verdicts, video
+from fsrnn_jax import ahead, mechanism, models, plots, premise, results, study, verdicts, video
 from fsrnn_jax.analysis import attractors, events
 from fsrnn_jax.analysis import lyapunov as lyapunov_lib
 from fsrnn_jax.analysis import pca as pca_lib
@@ -204,12 +205,16 @@ def design_text(cfg, world: study.WorldSpec, matched_noise: dict) -> str:
 
 
 def results_dict(cfg, rows, report, wall, command, compiles=None,
-                 world: study.WorldSpec = study.DOOR_SPEC, earlier: list | None = None) -> dict:
+                 world: study.WorldSpec = study.DOOR_SPEC, earlier: list | None = None,
+                 ahead_jobs: Mapping | None = None) -> dict:
     """The results dict before ``finalize``. wall: {phase: seconds}; compiles:
     {phase: compile_time.CompileStats} of the same phases (absent: no compile columns);
     ``world``: the world's spec (its type names, output groups and motion group are stored,
     for the instruments that read the results back); ``earlier``: the earlier runs of a
-    resumed work directory (``workdir.Work.earlier_runs``), stored as ``earlier_runs``."""
+    resumed work directory (``workdir.Work.earlier_runs``), stored as ``earlier_runs``;
+    ``ahead_jobs``: {job: ``fsrnn_jax.ahead.Job``}, the programs compiled in background threads
+    while the phases ran (stored as ``compile_ahead``, ``ahead.summary``; not in the phases'
+    compile, nor in the wall total)."""
     dev = jax.devices()[0]
     design = design_text(cfg, world, report.get("matched_noise", {}))
     res = {"command": command or "experiments.reproduce.run", "mode": cfg.mode,
@@ -230,6 +235,8 @@ def results_dict(cfg, rows, report, wall, command, compiles=None,
         res["compile"] = {k: compiles[k].to_dict() for k in wall if k in compiles}
         fields = next(iter(res["compile"].values()), {})
         res["compile"]["total"] = {f: sum(c[f] for c in res["compile"].values()) for f in fields}
+    if ahead_jobs:
+        res["compile_ahead"] = ahead.summary(ahead_jobs)
     return results.jsonable(res)
 
 

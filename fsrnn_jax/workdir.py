@@ -62,10 +62,12 @@ class Work:
 
     @contextmanager
     def phase(self, name: str):
-        """Times the block as phase ``name``: wall seconds and compiles (`compile_time`)."""
+        """Times the block as phase ``name``: wall seconds and the compiles of this thread
+        (`compile_time`; programs compiled ahead in other threads, `fsrnn_jax.ahead`, are
+        their jobs')."""
         self.bar.set_postfix_str(name)
         t0 = time.perf_counter()
-        with compile_time.measure() as c:
+        with compile_time.measure(this_thread=True) as c:
             yield
         self.wall[name] = time.perf_counter() - t0
         self.compile[name] = c
@@ -74,8 +76,15 @@ class Work:
             "run": self.started, "phase": name, "wall_s": round(self.wall[name], 3),
             "compile_s": round(c.seconds, 3)})
         if not self.progress:
-            print(f"study: {name} done in {self.wall[name]:.1f} s ({c.seconds:.1f} s compiling)",
-                  file=sys.stderr, flush=True)
+            self.note(f"{name} done in {self.wall[name]:.1f} s ({c.seconds:.1f} s compiling)")
+
+    def note(self, message: str) -> None:
+        """One line ``study: message`` on stderr, written above the phase bar if it is shown
+        (thread-safe: background jobs report through it)."""
+        if self.progress:
+            tqdm.write(f"study: {message}", file=sys.stderr)
+        else:
+            print(f"study: {message}", file=sys.stderr, flush=True)
 
     def earlier_runs(self) -> list[dict]:
         """The phases that earlier runs of this work directory finished, in the order run:

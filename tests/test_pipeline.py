@@ -125,6 +125,19 @@ def test_noise_std_is_an_argument_of_the_evaluator_not_a_constant():
         means.append(out["mean"])
     assert texts[0] == texts[1]
     assert np.abs(means[0] - means[1]).max() > 1e-3         # the std reaches the program
+    # a std passed with the call wins over the configs': the last evaluator (std 0.05) given
+    # 0.3 runs as the first one did
+    given = pipeline.eval_params(1, stack(3), stack(4), [1.0, 0.3])
+    np.testing.assert_allclose(jax.device_get(ev(given, keys, types))["mean"], means[0],
+                               rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="one std per model"):
+        ev(pipeline.eval_params(1, stack(3), stack(4), [0.3]), keys, types)
+    # a config whose std is not known yet (NaN): every call must pass the stds
+    unknown = dataclasses.replace(cfg, hidden_noise_std=float("nan"))
+    later = pipeline.make_evaluator(env, closed_loop.PolicySpec(cfg, cae_cfg, norm),
+                                    [cfg, unknown], STEPS)
+    with pytest.raises(ValueError, match="noise std undefined"):
+        later(pipeline.eval_params(1, stack(3), stack(4)), keys, types)
 
 
 def test_random_keys_shared_within_a_set():

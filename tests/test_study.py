@@ -40,11 +40,23 @@ def test_tiny_study_outputs(tiny):
     assert "## Design" in md and md.index("two-level bootstrap") < md.index("## Verdicts")
     # compile time per phase (XLA seconds, programs, persistent-cache hits), total included
     assert set(res["compile"]) == set(res["wall_s"])
-    assert res["compile"]["eval"]["programs"] >= 1
+    assert res["compile"]["demos"]["programs"] >= 1
     assert 0 < res["compile"]["total"]["seconds"] <= res["wall_s"]["total"]
     assert res["compile"]["total"]["programs"] == sum(
         c["programs"] for k, c in res["compile"].items() if k != "total")
     assert "| phase | seconds | of which compiling | programs compiled (cache hits) |" in md
+    # training and evaluation programs compiled ahead: a job per distinct training program
+    # (the matched noise_rnn runs noise_rnn's) and one for the evaluator, in a row of their own
+    jobs = [v.label for v in cfg.variants if v.params_of is None and v.noise_of is None]
+    ahead = res["compile_ahead"]
+    assert [k for k in ahead if k != "total"] == jobs + ["eval"]
+    assert all(ahead[k]["programs"] >= 1 for k in jobs + ["eval"])
+    assert "| compiled ahead, in background threads during the phases |" in md
+    # ... and the phases run them: the later training phases and the evaluation compile
+    # nothing (the first training phase compiles the parameter initialisation's small programs)
+    for k in jobs[1:]:
+        assert res["compile"][f"train:{k}"]["programs"] == 0, k
+    assert res["compile"]["eval"]["programs"] == 0
     for k in ("claim1", "claim2", "claim3", "claim4", "ablation", "selection",
               "ablation (demo)", "selection (demo)"):
         assert res["verdicts"][k]["verdict"] in (verdicts.HOLDS, verdicts.PARTLY, verdicts.NOT,
@@ -99,6 +111,7 @@ def test_resume_reuses_every_stage_and_refuses_another_config(tiny, tmp_path):
     out2 = str(tmp_path / "again")
     again = reproduce.run(cfg, out2, work, progress=False)
     assert again["rows"] == res["rows"]
+    assert "compile_ahead" not in again  # every variant restored: nothing to compile ahead
     assert again["wall_s"]["train:fsrnn"] < res["wall_s"]["train:fsrnn"]
     # the resumed run names what the earlier one spent, phase by phase
     first = again["earlier_runs"][0]  # the fixture's run, the first on this work directory
