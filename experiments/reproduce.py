@@ -132,32 +132,37 @@ CHANGES = ("Since the previous version the running noise map leaves each trainin
 
 
 def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
-        progress: bool = True, previous: dict | None = None) -> dict:
+        progress: bool = True, previous: dict | None = None,
+        compile_workers: int | None = None) -> dict:
     """The study's stages in order; returns the results dict written to ``out``.
-    ``previous``: the results dict of the previous version, compared in RESULTS.md."""
+    ``previous``: the results dict of the previous version, compared in RESULTS.md;
+    ``compile_workers``: threads compiling programs ahead (``fsrnn_jax.ahead``; None: by the
+    host's cores, 0: none)."""
     w = worlds.world(cfg.world)
     spec = world_spec(w)  # what the library needs to know of the world
     trained_variants = [v for v in cfg.variants if v.params_of is None]
-    work = workdir.Work(work_dir, cfg, ["demos", "cae", "compile ahead"]
+    work = workdir.Work(work_dir, cfg, ["compile ahead", "demos", "cae"]
                         + [f"train:{v.label}" for v in trained_variants]
                         + ["eval", "analysis", "write"], progress)
     # the phase bar closed on every exit: an error's line starts on a line of its own
     try:
         env = w.env(cfg.door)
-        with work.phase("demos"):
-            demos = [work.cached_arrays(f"demos/set{d}", lambda d=d: w.make_demos(
-                env, study.demo_key(cfg, d), cfg.per_type, cfg.expert))
-                for d in range(cfg.demo_sets)]
-            study.check_demos(demos)
-        with work.phase("cae"):
-            norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
-            feats = study.features(work, demos, norm)
+        norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
         trained, fit = {}, {}
-        with ahead.Pool(report=work.note) as pool:  # compiling while earlier variants train
+        # programs compile in background threads while the main thread works: the evaluator
+        # from the start, each variant's training programs once the CAE is trained
+        with ahead.Pool(compile_workers, report=work.note) as pool:
             with work.phase("compile ahead"):
-                ev = study.evaluator(cfg, env, feats)
-                pool.submit_all({**study.training_jobs(work, feats),
-                                 "eval": study.evaluation_job(work, ev, feats, demos, spec)})
+                ev = study.evaluator(cfg, env, norm)
+                pool.submit_all({"eval": study.evaluation_job(work, ev, norm, spec)})
+            with work.phase("demos"):
+                demos = [work.cached_arrays(f"demos/set{d}", lambda d=d: w.make_demos(
+                    env, study.demo_key(cfg, d), cfg.per_type, cfg.expert))
+                    for d in range(cfg.demo_sets)]
+                study.check_demos(demos)
+            with work.phase("cae"):
+                feats = study.features(work, demos, norm)
+                pool.submit_all(study.training_jobs(work, feats))
             for v in trained_variants:
                 with work.phase(f"train:{v.label}"):
                     pool.wait(v.label, missing_ok=True)
@@ -202,6 +207,10 @@ def main(argv=None) -> int:
     p.add_argument("--cache", default=".jax_cache", help="persistent compilation cache "
                    "directory ('' disables)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--compile-workers", type=int, default=None, metavar="N",
+                   help="threads compiling the evaluator and the training programs ahead, "
+                   "while the study goes on (default: half the cores less one, at most 8; 0: "
+                   "each program compiles at its first call)")
     p.add_argument("--rewrite", action="store_true", help="only regenerate OUT/RESULTS.md, the "
                    "verdicts and the success figures from OUT/results.json")
     p.add_argument("--previous", default=None, help="results.json of the previous version of "
@@ -240,7 +249,9 @@ def main(argv=None) -> int:
                 # (CAE, analysis) that would otherwise be recompiled on every run.
                 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
             cmd = cli.command_line("experiments.reproduce", argv)
-            res = run(cfg, out, work, cmd, not a.no_progress, read_previous())
+            if a.compile_workers is not None and a.compile_workers < 0:
+                raise cli.UsageError(f"--compile-workers must be >= 0, got {a.compile_workers}")
+            res = run(cfg, out, work, cmd, not a.no_progress, read_previous(), a.compile_workers)
         for k, v in res["verdicts"].items():
             print(f"{k}: {v['verdict']}")
         print(f"wrote {out}/RESULTS.md")

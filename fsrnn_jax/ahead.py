@@ -35,9 +35,11 @@ from fsrnn_jax import compile_time
 
 
 def default_workers() -> int:
-    """Half the host's cores, 1 to 8: XLA's own compile also uses threads (on a 2-core CPU one
-    compile keeps both busy)."""
-    return max(1, min(8, (os.cpu_count() or 2) // 2))
+    """Half the host's cores less one, 0 to 8: XLA's own compile also uses threads, and the
+    main thread needs cores of its own. On two cores that is 0, no background compile: there
+    one compile keeps both cores busy, and the tiny study compiling its evaluator from the
+    start beside the main thread took 240 s instead of 196 s."""
+    return max(0, min(8, (os.cpu_count() or 1) // 2 - 1))
 
 
 @dataclasses.dataclass
@@ -59,11 +61,11 @@ class Job:
 
 
 def summary(jobs: Mapping[str, Job]) -> dict:
-    """``{name: Job.to_dict(), ..., "total": ...}``: the total sums the compile fields, and its
+    """``{name: Job.to_dict(), ..., "total": ...}``: the total sums the number fields, and its
     ``wall_s`` is the span from the first job's start to the last one's end (jobs overlap)."""
     out = {k: j.to_dict() for k, j in jobs.items()}
     if jobs:
-        total = {f: sum(d[f] for d in out.values()) for f in next(iter(out.values()))}
+        total = compile_time.totals(out.values())
         total["wall_s"] = round(max(j.ended for j in jobs.values())
                                 - min(j.started for j in jobs.values()), 3)
         out["total"] = total
@@ -71,18 +73,20 @@ def summary(jobs: Mapping[str, Job]) -> dict:
 
 
 class Pool:
-    """Named compile jobs on ``workers`` threads (default ``default_workers()``); see the module
-    docstring. ``report``: called with one line as each job finishes (from its worker).
-    A job's exception is raised by ``wait`` (a failed job fails its caller, though compiling
-    ahead only saves time: it is a bug to find). Closing drops the jobs not yet started and
-    waits for the running ones; leaving the ``with`` on an exception does not wait for them
-    (the error is reported at once; the interpreter still joins them at exit)."""
+    """Named compile jobs on ``workers`` threads (default ``default_workers()``; 0: none, the
+    pool then does nothing); see the module docstring. ``report``: called with one line as
+    each job finishes (from its worker). A job's exception is raised by ``wait`` (a failed job
+    fails its caller, though compiling ahead only saves time: it is a bug to find). Closing
+    drops the jobs not yet started and waits for the running ones; leaving the ``with`` on an
+    exception does not wait for them (the error is reported at once; the interpreter still
+    joins them at exit)."""
 
     def __init__(self, workers: int | None = None, report: Callable[[str], None] | None = None):
         workers = default_workers() if workers is None else workers
-        if workers < 1:
-            raise ValueError(f"workers must be >= 1, got {workers}")
-        self._exec = ThreadPoolExecutor(workers, thread_name_prefix="compile-ahead")
+        if workers < 0:
+            raise ValueError(f"workers must be >= 0, got {workers}")
+        self.workers = workers
+        self._exec = ThreadPoolExecutor(max(workers, 1), thread_name_prefix="compile-ahead")
         self._futures: dict[str, Future] = {}
         self._done: dict[str, Job] = {}
         self._report = report  # called with one line per finished job, from its worker
@@ -93,8 +97,12 @@ class Pool:
         return {n: self._done[n] for n in self._futures if n in self._done}
 
     def submit(self, name: str, job: Callable[[], object]) -> None:
+        """Queue ``job`` as ``name``; with 0 workers nothing is queued (each program then
+        compiles at its first call, as without a pool)."""
         if name in self._futures:
             raise ValueError(f"a job named {name!r} was already submitted")
+        if self.workers == 0:
+            return
 
         def run():
             t0 = time.perf_counter()

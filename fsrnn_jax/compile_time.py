@@ -13,7 +13,7 @@ Counted per program that reaches XLA (an in-memory cache hit of `jax.jit` never 
 * ``cache_writes``: programs compiled and written to it (programs below the cache's
   minimum compile time are compiled but not written, so they count in neither);
 * ``lowering_seconds``: jaxpr -> StableHLO lowering of those programs (not XLA's time);
-* ``names``: the programs' names (``jit(name)``), in order (not in ``to_dict``).
+* ``names``: the programs' names (``jit(name)``), in order (``to_dict``: how many of each).
 
 Listeners are process-wide: a block counts every compile in the process while it is open,
 including other threads' (``this_thread=True``: only those of the thread that opened it; JAX
@@ -21,6 +21,7 @@ reports a compile on the thread that compiles). Blocks nest (each has its own li
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import threading
 from collections.abc import Iterator
@@ -46,7 +47,14 @@ class CompileStats:
     names: list[str] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return {k: v for k, v in dataclasses.asdict(self).items() if k != "names"}
+        return {**dataclasses.asdict(self), "names": dict(collections.Counter(self.names))}
+
+
+def totals(blocks) -> dict:
+    """The number fields of several ``to_dict`` results, summed (``names`` left out)."""
+    blocks = list(blocks)
+    fields = [f for f in (blocks[0] if blocks else {}) if f != "names"]
+    return {f: sum(b[f] for b in blocks) for f in fields}
 
 
 # Open blocks, as an immutable tuple replaced under the lock (copy on write): JAX calls its

@@ -338,8 +338,8 @@ COMPILE_TEXT = (
     "from the persistent compilation cache; tracing and lowering not included, results.json "
     "has the lowering seconds); programs: how many programs reached XLA, in brackets those "
     "read from the cache (`fsrnn_jax.compile_time`). Programs compiled ahead (`fsrnn_jax.ahead`: "
-    "the variants' training programs and the evaluator, submitted in the phase 'compile ahead' "
-    "and compiled in background threads while the variants train) are counted in their own "
+    "the evaluator, from the start, and the variants' training programs, once the CAE is "
+    "trained, compiled in background threads while the study goes on) are counted in their own "
     "row, not in the phase that runs them; its seconds, in brackets (from the first job's start "
     "to the last one's end), overlap the phases' and are not in the total.")
 

@@ -386,61 +386,77 @@ def _program_configs(cfg: StudyConfig, feats: list[pipeline.Features]
     return out
 
 
-def evaluator(cfg: StudyConfig, env, feats: list[pipeline.Features]) -> closed_loop.Evaluator:
+def planned_features(cfg: StudyConfig, normalizer: JointNormalizer) -> pipeline.Features:
+    """The features as the programs see them, before the demos exist: no data (``x [0, 0,
+    D]``, no CAE parameters), each set's CAE config (image size from ``cfg.door``) and the
+    normaliser; what ``evaluator`` needs. ``evaluate`` checks them against the real ones."""
+    cae_cfg = None if cfg.cae is None else dataclasses.replace(
+        cfg.cae, image_size=cfg.door.image_size)
+    dim = normalizer.dim + (0 if cae_cfg is None else cae_cfg.feature_dim)
+    return pipeline.Features(np.zeros((0, 0, dim), np.float32), np.zeros(0, np.int32), cae_cfg,
+                             None, normalizer, [])
+
+
+def evaluator(cfg: StudyConfig, env, normalizer: JointNormalizer) -> closed_loop.Evaluator:
     """The evaluation's program: every variant in one (``pipeline.make_evaluator``). It needs
-    no training metrics: the noise stds are an argument, which ``evaluate`` passes with each
-    call (a noise-matched variant's measured in training), so it can be built, and compiled
-    (``evaluation_job``), before training."""
-    cfgs = _program_configs(cfg, feats)
-    spec = closed_loop.PolicySpec(cfgs[-1], feats[0].cae_cfg, feats[0].normalizer)
+    neither the data nor training metrics: the noise stds are an argument, which ``evaluate``
+    passes with each call (a noise-matched variant's measured in training), so it can be
+    built, and compiled (``evaluation_job``), when the study starts."""
+    planned = planned_features(cfg, normalizer)
+    cfgs = _program_configs(cfg, [planned])
+    spec = closed_loop.PolicySpec(cfgs[-1], planned.cae_cfg, normalizer)
     return pipeline.make_evaluator(env, spec, cfgs, cfg.evaluation.steps, record_state=True)
 
 
-def _evaluation_inputs(cfg: StudyConfig, feats: list[pipeline.Features], demos: list[dict],
-                       world: WorldSpec):
-    """(the union parameter template [G, ...], the members' CAE params [G, ...], {dist:
-    (keys [B, G, 2, 2], door types [B])}) of ``evaluate``'s calls."""
-    ecfg = cfg.evaluation
-    set_index, seeds = members(cfg)
-    cae = None if feats[0].cae_params is None else jax.tree_util.tree_map(
-        lambda *a: np.stack(a), *[feats[i].cae_params for i in set_index])
+def _template(cfg: StudyConfig, feats: list[pipeline.Features]):
+    """The union parameter structure ``[G, ...]`` of the evaluator's calls (a stochastic
+    model's, zeros filling what a model lacks: ``pipeline.union_params``)."""
     fs_cfg = next(c for c in _program_configs(cfg, feats) if c.stochastic)
-    template = jax.device_get(multiseed.init_states(fs_cfg, cfg.train, [0] * len(seeds))[0])
-    episodes = {
-        "random": pipeline.random_episode_keys([ecfg.seed + d for d in range(cfg.demo_sets)],
-                                               ecfg.episodes_per_type, set_index,
-                                               len(world.types))[:2],
-        "demo": pipeline.demo_episode_keys([dm["reset_keys"] for dm in demos],
-                                           ecfg.demo_repeats, ecfg.seed, set_index,
-                                           len(world.types))[:2]}
-    return template, cae, episodes
+    return multiseed.init_states(fs_cfg, cfg.train, [0] * len(members(cfg)[1]))[0]
+
+
+def _episodes(cfg: StudyConfig, reset_keys: list, world: WorldSpec) -> dict:
+    """{dist: (keys [B, G, 2, 2], door types [B])} of ``evaluate``'s calls; ``reset_keys``:
+    each demo set's reset keys."""
+    ecfg, (set_index, _) = cfg.evaluation, members(cfg)
+    return {"random": pipeline.random_episode_keys(
+                [ecfg.seed + d for d in range(cfg.demo_sets)], ecfg.episodes_per_type,
+                set_index, len(world.types))[:2],
+            "demo": pipeline.demo_episode_keys(reset_keys, ecfg.demo_repeats, ecfg.seed,
+                                               set_index, len(world.types))[:2]}
 
 
 def _eval_record_name(v: Variant, dist: str, epoch: int) -> str:
     return f"eval/{slug(v.label)}_{dist}_e{epoch}"
 
 
-def evaluation_job(work: workdir.Work, ev: closed_loop.Evaluator,
-                   feats: list[pipeline.Features], demos: list[dict],
+def evaluation_job(work: workdir.Work, ev: closed_loop.Evaluator, normalizer: JointNormalizer,
                    world: WorldSpec = DOOR_SPEC) -> Callable[[], object] | None:
     """A job for ``fsrnn_jax.ahead.Pool``: compile ``ev`` (``evaluator``) for both
-    distributions' episodes, so that ``evaluate`` compiles nothing of it. None when every
-    final record is already in the work directory, or when ``ev`` spans several devices
-    (its arguments are then padded and placed at each call)."""
+    distributions' episodes, from the config alone (the shapes of the CAE parameters, of the
+    template and of the demos' reset keys), so that ``evaluate`` compiles nothing of it. None
+    when every final record is already in the work directory, or when ``ev`` spans several
+    devices (its arguments are then padded and placed at each call)."""
     cfg = work.cfg
     final = _checkpoint_epochs(cfg)[-1]
     done = all(os.path.exists(work.path(_eval_record_name(v, "demo", final) + ".npz"))
                for v in cfg.variants)
     if done or ev.num_devices > 1:
         return None
-    template, cae, episodes = _evaluation_inputs(cfg, feats, demos, world)
-    spec = lambda a: jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype)  # noqa: E731
-    params = jax.tree_util.tree_map(spec, pipeline.eval_params(
-        0, template, cae, np.zeros(len(cfg.variants), np.float32)))
+    planned, G = planned_features(cfg, normalizer), len(members(cfg)[1])
+    n_demos = cfg.per_type * len(world.types)  # each set's demos, type-major
+    episodes = _episodes(cfg, [np.zeros((n_demos, 2), np.uint32)] * cfg.demo_sets, world)
+    spec = lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype)  # noqa: E731
+    stacked = lambda a: jax.ShapeDtypeStruct((G,) + a.shape, a.dtype)  # noqa: E731
 
     def job():
-        shapes = {(np.shape(k), np.shape(t)): (k, t) for k, t in episodes.values()}
-        for k, t in shapes.values():
+        template = jax.eval_shape(lambda: _template(cfg, [planned]))
+        cae = None if planned.cae_cfg is None else jax.tree_util.tree_map(
+            stacked, jax.eval_shape(lambda: cae_lib.init_params(jax.random.PRNGKey(0),
+                                                                planned.cae_cfg)))
+        params = pipeline.eval_params(0, template, cae, np.zeros(len(cfg.variants), np.float32))
+        params = jax.tree_util.tree_map(spec, params)
+        for k, t in {(k.shape, t.shape): (k, t) for k, t in episodes.values()}.values():
             ev.lower(params, spec(k), spec(t)).compile()
     return job
 
@@ -456,10 +472,18 @@ def evaluate(work: workdir.Work, env, feats: list[pipeline.Features], trained: d
     episode, ``ANALYSIS_FIELDS`` for ``analysis_subset``, members on axis 0)."""
     cfg, ecfg = work.cfg, work.cfg.evaluation
     set_index, seeds = members(cfg)
-    ev = evaluator(cfg, env, feats) if ev is None else ev
+    planned = planned_features(cfg, feats[0].normalizer)
+    if (planned.cae_cfg, planned.x.shape[-1]) != (feats[0].cae_cfg, feats[0].x.shape[-1]):
+        raise ValueError(f"the features (CAE {feats[0].cae_cfg}, D={feats[0].x.shape[-1]}) are "
+                         f"not those the evaluator was built for (CAE {planned.cae_cfg}, "
+                         f"D={planned.x.shape[-1]})")
+    ev = evaluator(cfg, env, feats[0].normalizer) if ev is None else ev
     noise = np.asarray([models.split_noise_std(variant_config(cfg, v, feats[0], fit))[1]
                         for v in cfg.variants], np.float32)
-    template, cae, episodes = _evaluation_inputs(cfg, feats, demos, world)
+    template = jax.device_get(_template(cfg, feats))
+    cae = None if feats[0].cae_params is None else jax.tree_util.tree_map(
+        lambda *a: np.stack(a), *[feats[i].cae_params for i in set_index])
+    episodes = _episodes(cfg, [dm["reset_keys"] for dm in demos], world)
     rows, records = [], {}
     for vi, v in enumerate(cfg.variants):
         ck = trained[v.params_of or v.label]

@@ -28,7 +28,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from fsrnn_jax import ahead, mechanism, models, plots, premise, results, study, verdicts, video
+from fsrnn_jax import (
+    ahead,
+    compile_time,
+    mechanism,
+    models,
+    plots,
+    premise,
+    results,
+    study,
+    verdicts,
+    video,
+)
 from fsrnn_jax.analysis import attractors, events
 from fsrnn_jax.analysis import lyapunov as lyapunov_lib
 from fsrnn_jax.analysis import pca as pca_lib
@@ -233,8 +244,7 @@ def results_dict(cfg, rows, report, wall, command, compiles=None,
         res["earlier_runs"] = list(earlier)
     if compiles is not None:
         res["compile"] = {k: compiles[k].to_dict() for k in wall if k in compiles}
-        fields = next(iter(res["compile"].values()), {})
-        res["compile"]["total"] = {f: sum(c[f] for c in res["compile"].values()) for f in fields}
+        res["compile"]["total"] = compile_time.totals(res["compile"].values())
     if ahead_jobs:
         res["compile_ahead"] = ahead.summary(ahead_jobs)
     return results.jsonable(res)

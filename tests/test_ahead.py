@@ -76,9 +76,16 @@ def test_leaving_on_an_error_does_not_wait_for_running_jobs():
     assert "never" not in pool.stats
 
 
+def test_no_workers_no_jobs():
+    with ahead.Pool(0) as pool:
+        pool.submit("f", lambda: 1 / 0)
+        assert "f" not in pool and pool.wait("f", missing_ok=True) is None
+    assert pool.stats == {} and ahead.default_workers() >= 0
+
+
 def test_pool_errors_reach_the_caller():
     with pytest.raises(ValueError, match="workers"):
-        ahead.Pool(0)
+        ahead.Pool(-1)
     with ahead.Pool(1) as pool:
         pool.submit("bad", lambda: 1 / 0)
         with pytest.raises(ValueError, match="already submitted"):

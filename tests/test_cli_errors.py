@@ -391,6 +391,10 @@ def test_reproduce_refuses_results_inside_its_work_directory(tmp_path, capsys):
                            str(tmp_path / "w"), "--no-progress"]) == 2
     _one_line_error(capsys, "--out", "lies inside", tmp_path / "w")
     assert os.listdir(tmp_path) == []
+    assert reproduce.main(["--tiny", "--out", str(tmp_path / "o"), "--work", str(tmp_path / "k"),
+                           "--compile-workers", "-1", "--no-progress"]) == 2
+    _one_line_error(capsys, "--compile-workers", ">= 0", "-1")
+    assert os.listdir(tmp_path) == []
 
 
 def test_check_outputs_by_hand(tmp_path):

@@ -12,6 +12,7 @@ def test_counts_a_new_program_and_not_an_in_memory_hit():
     with compile_time.measure() as first:
         f(x).block_until_ready()
     assert first.programs == 1 and first.seconds > 0 and first.lowering_seconds > 0
+    assert first.to_dict()["names"] == {"jit(<lambda>)": 1}
     with compile_time.measure() as again:
         f(x).block_until_ready()
     assert again == compile_time.CompileStats()

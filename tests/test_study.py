@@ -17,7 +17,8 @@ def tiny(tmp_path_factory):
     from experiments import reproduce
     out = str(tmp_path_factory.mktemp("study_out"))
     work = str(tmp_path_factory.mktemp("study_work"))
-    res = reproduce.run(reproduce.TINY, out, work, progress=False)
+    # one compile thread, whatever the host (on two cores the default is none)
+    res = reproduce.run(reproduce.TINY, out, work, progress=False, compile_workers=1)
     return reproduce.TINY, out, work, res
 
 
@@ -45,18 +46,20 @@ def test_tiny_study_outputs(tiny):
     assert res["compile"]["total"]["programs"] == sum(
         c["programs"] for k, c in res["compile"].items() if k != "total")
     assert "| phase | seconds | of which compiling | programs compiled (cache hits) |" in md
-    # training and evaluation programs compiled ahead: a job per distinct training program
-    # (the matched noise_rnn runs noise_rnn's) and one for the evaluator, in a row of their own
+    # the evaluator and the training programs compiled ahead: one job for the evaluator, one
+    # per distinct training program (the matched noise_rnn runs noise_rnn's), in a row of their
+    # own
     jobs = [v.label for v in cfg.variants if v.params_of is None and v.noise_of is None]
     ahead = res["compile_ahead"]
-    assert [k for k in ahead if k != "total"] == jobs + ["eval"]
+    assert [k for k in ahead if k != "total"] == ["eval"] + jobs
     assert all(ahead[k]["programs"] >= 1 for k in jobs + ["eval"])
     assert "| compiled ahead, in background threads during the phases |" in md
-    # ... and the phases run them: the later training phases and the evaluation compile
-    # nothing (the first training phase compiles the parameter initialisation's small programs)
-    for k in jobs[1:]:
-        assert res["compile"][f"train:{k}"]["programs"] == 0, k
-    assert res["compile"]["eval"]["programs"] == 0
+    # ... and the phases run them without compiling them (programs named by their function)
+    assert "jit(batch)" in ahead["eval"]["names"] and "jit(batch)" not in res["compile"]["eval"][
+        "names"]
+    for k in jobs:
+        assert ahead[k]["names"] == {"jit(train_chunk)": 1}, k
+        assert "jit(train_chunk)" not in res["compile"][f"train:{k}"]["names"], k
     for k in ("claim1", "claim2", "claim3", "claim4", "ablation", "selection",
               "ablation (demo)", "selection (demo)"):
         assert res["verdicts"][k]["verdict"] in (verdicts.HOLDS, verdicts.PARTLY, verdicts.NOT,
@@ -109,10 +112,15 @@ def test_resume_reuses_every_stage_and_refuses_another_config(tiny, tmp_path):
     from experiments import reproduce
     cfg, out, work, res = tiny
     out2 = str(tmp_path / "again")
-    again = reproduce.run(cfg, out2, work, progress=False)
+    saved = {os.path.join(r, f): os.stat(os.path.join(r, f)).st_mtime_ns
+             for sub in ("train", "models", "eval") for r, _, fs in os.walk(os.path.join(work, sub))
+             for f in fs}
+    again = reproduce.run(cfg, out2, work, progress=False, compile_workers=1)
     assert again["rows"] == res["rows"]
-    assert "compile_ahead" not in again  # every variant restored: nothing to compile ahead
-    assert again["wall_s"]["train:fsrnn"] < res["wall_s"]["train:fsrnn"]
+    # every variant restored and every record read back: nothing trained, evaluated or
+    # written again, and nothing to compile ahead
+    assert {p: os.stat(p).st_mtime_ns for p in saved} == saved
+    assert "compile_ahead" not in again
     # the resumed run names what the earlier one spent, phase by phase
     first = again["earlier_runs"][0]  # the fixture's run, the first on this work directory
     assert first["wall_s"]["train:fsrnn"] == pytest.approx(res["wall_s"]["train:fsrnn"],
