@@ -229,6 +229,8 @@ def main(argv=None) -> int:
             return json.load(f)
 
     def body():
+        cli.check(a.compile_workers is None or a.compile_workers >= 0,
+                  f"--compile-workers must be >= 0, got {a.compile_workers}")
         if a.rewrite:
             prev = read_previous()
             res = study_report.rewrite(out, None if prev is None else
@@ -249,8 +251,6 @@ def main(argv=None) -> int:
                 # (CAE, analysis) that would otherwise be recompiled on every run.
                 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
             cmd = cli.command_line("experiments.reproduce", argv)
-            if a.compile_workers is not None and a.compile_workers < 0:
-                raise cli.UsageError(f"--compile-workers must be >= 0, got {a.compile_workers}")
             res = run(cfg, out, work, cmd, not a.no_progress, read_previous(), a.compile_workers)
         for k, v in res["verdicts"].items():
             print(f"{k}: {v['verdict']}")

@@ -86,7 +86,8 @@ class Pool:
         if workers < 0:
             raise ValueError(f"workers must be >= 0, got {workers}")
         self.workers = workers
-        self._exec = ThreadPoolExecutor(max(workers, 1), thread_name_prefix="compile-ahead")
+        self._exec = ThreadPoolExecutor(workers, thread_name_prefix="compile-ahead") \
+            if workers else None
         self._futures: dict[str, Future] = {}
         self._done: dict[str, Job] = {}
         self._report = report  # called with one line per finished job, from its worker
@@ -101,7 +102,7 @@ class Pool:
         compiles at its first call, as without a pool)."""
         if name in self._futures:
             raise ValueError(f"a job named {name!r} was already submitted")
-        if self.workers == 0:
+        if self._exec is None:
             return
 
         def run():
@@ -135,7 +136,8 @@ class Pool:
         return self._done[name]
 
     def close(self, wait: bool = True) -> None:
-        self._exec.shutdown(wait=wait, cancel_futures=True)
+        if self._exec is not None:
+            self._exec.shutdown(wait=wait, cancel_futures=True)
 
     def __enter__(self) -> Pool:
         return self

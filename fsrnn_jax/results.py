@@ -336,12 +336,14 @@ POOLING_TEXT = (
 COMPILE_TEXT = (
     "Compiling: seconds of the phase spent in XLA's compile of its programs (or reading them "
     "from the persistent compilation cache; tracing and lowering not included, results.json "
-    "has the lowering seconds); programs: how many programs reached XLA, in brackets those "
-    "read from the cache (`fsrnn_jax.compile_time`). Programs compiled ahead (`fsrnn_jax.ahead`: "
-    "the evaluator, from the start, and the variants' training programs, once the CAE is "
-    "trained, compiled in background threads while the study goes on) are counted in their own "
-    "row, not in the phase that runs them; its seconds, in brackets (from the first job's start "
-    "to the last one's end), overlap the phases' and are not in the total.")
+    "has the lowering seconds and each phase's programs by name); programs: how many programs "
+    "reached XLA, in brackets those read from the cache (`fsrnn_jax.compile_time`).")
+COMPILE_AHEAD_TEXT = (
+    "Programs compiled ahead (`fsrnn_jax.ahead`: the evaluator, from the start, and the "
+    "variants' training programs, once the CAE is trained, compiled in background threads "
+    "while the study goes on) are counted in their own row, not in the phase that runs them; "
+    "its seconds, in brackets (from the first job's start to the last one's end), overlap the "
+    "phases' and are not in the total.")
 
 
 def wall_text(res: Mapping) -> str:
@@ -460,8 +462,9 @@ def write_results_md(path: str, res: Mapping) -> str:
     L += ["", "## Diagnostics", "", "Measured by the same run (no tuning of evaluation, seeds "
           "or thresholds):", ""]
     L += [f"- **{d['name']}**: {d['text']}" for d in res["diagnostics"]]
-    L += ["", "## Wall times", "", wall_md(res)] + (["", COMPILE_TEXT] if res.get("compile")
-                                                     else [])
+    L += ["", "## Wall times", "", wall_md(res)]
+    L += ["", COMPILE_TEXT + (" " + COMPILE_AHEAD_TEXT if res.get("compile_ahead") else "")] \
+        if res.get("compile") else []
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path + ".tmp", "w") as f:
         f.write("\n".join(L) + "\n")

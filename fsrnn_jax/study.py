@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -430,34 +431,47 @@ def _eval_record_name(v: Variant, dist: str, epoch: int) -> str:
     return f"eval/{slug(v.label)}_{dist}_e{epoch}"
 
 
+def _spec(a) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(np.shape(a), a.dtype)
+
+
+def evaluation_specs(cfg: StudyConfig, normalizer: JointNormalizer, world: WorldSpec = DOOR_SPEC
+                     ) -> tuple[dict, dict]:
+    """The shapes of ``evaluate``'s calls of the evaluator, from the config alone: (params,
+    {dist: (keys, door types)}), as ``jax.ShapeDtypeStruct``s (params: ``pipeline.eval_params``
+    of the union template and the members' CAE parameters, noise stds given). The demos'
+    reset keys are planned by their layout: ``per_type`` placements per set, the door types of
+    one demo index sharing one (``pipeline.demo_episode_keys``)."""
+    planned, G = planned_features(cfg, normalizer), len(members(cfg)[1])
+    template = jax.eval_shape(lambda: _template(cfg, [planned]))
+    cae = None if planned.cae_cfg is None else jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct((G,) + a.shape, a.dtype),
+        jax.eval_shape(lambda: cae_lib.init_params(jax.random.PRNGKey(0), planned.cae_cfg)))
+    params = pipeline.eval_params(0, template, cae, np.zeros(len(cfg.variants), np.float32))
+    place = np.tile(np.arange(cfg.per_type, dtype=np.uint32), len(world.types))
+    reset_keys = [np.stack([np.zeros_like(place), place], -1)] * cfg.demo_sets
+    episodes = _episodes(cfg, reset_keys, world)
+    return (jax.tree_util.tree_map(_spec, params),
+            {d: (_spec(k), _spec(t)) for d, (k, t) in episodes.items()})
+
+
 def evaluation_job(work: workdir.Work, ev: closed_loop.Evaluator, normalizer: JointNormalizer,
                    world: WorldSpec = DOOR_SPEC) -> Callable[[], object] | None:
     """A job for ``fsrnn_jax.ahead.Pool``: compile ``ev`` (``evaluator``) for both
-    distributions' episodes, from the config alone (the shapes of the CAE parameters, of the
-    template and of the demos' reset keys), so that ``evaluate`` compiles nothing of it. None
-    when every final record is already in the work directory, or when ``ev`` spans several
-    devices (its arguments are then padded and placed at each call)."""
+    distributions' calls (``evaluation_specs``), so that ``evaluate`` compiles nothing of it.
+    None when every final record is already in the work directory, or when ``ev`` spans
+    several devices (its arguments are then padded and placed at each call)."""
     cfg = work.cfg
     final = _checkpoint_epochs(cfg)[-1]
     done = all(os.path.exists(work.path(_eval_record_name(v, "demo", final) + ".npz"))
                for v in cfg.variants)
     if done or ev.num_devices > 1:
         return None
-    planned, G = planned_features(cfg, normalizer), len(members(cfg)[1])
-    n_demos = cfg.per_type * len(world.types)  # each set's demos, type-major
-    episodes = _episodes(cfg, [np.zeros((n_demos, 2), np.uint32)] * cfg.demo_sets, world)
-    spec = lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype)  # noqa: E731
-    stacked = lambda a: jax.ShapeDtypeStruct((G,) + a.shape, a.dtype)  # noqa: E731
 
     def job():
-        template = jax.eval_shape(lambda: _template(cfg, [planned]))
-        cae = None if planned.cae_cfg is None else jax.tree_util.tree_map(
-            stacked, jax.eval_shape(lambda: cae_lib.init_params(jax.random.PRNGKey(0),
-                                                                planned.cae_cfg)))
-        params = pipeline.eval_params(0, template, cae, np.zeros(len(cfg.variants), np.float32))
-        params = jax.tree_util.tree_map(spec, params)
+        params, episodes = evaluation_specs(cfg, normalizer, world)
         for k, t in {(k.shape, t.shape): (k, t) for k, t in episodes.values()}.values():
-            ev.lower(params, spec(k), spec(t)).compile()
+            ev.lower(params, k, t).compile()
     return job
 
 
@@ -477,13 +491,20 @@ def evaluate(work: workdir.Work, env, feats: list[pipeline.Features], trained: d
         raise ValueError(f"the features (CAE {feats[0].cae_cfg}, D={feats[0].x.shape[-1]}) are "
                          f"not those the evaluator was built for (CAE {planned.cae_cfg}, "
                          f"D={planned.x.shape[-1]})")
-    ev = evaluator(cfg, env, feats[0].normalizer) if ev is None else ev
     noise = np.asarray([models.split_noise_std(variant_config(cfg, v, feats[0], fit))[1]
                         for v in cfg.variants], np.float32)
     template = jax.device_get(_template(cfg, feats))
     cae = None if feats[0].cae_params is None else jax.tree_util.tree_map(
         lambda *a: np.stack(a), *[feats[i].cae_params for i in set_index])
     episodes = _episodes(cfg, [dm["reset_keys"] for dm in demos], world)
+    if ev is None:
+        ev = evaluator(cfg, env, feats[0].normalizer)
+    else:  # built, and maybe compiled, ahead: say so if these calls are not what it planned
+        real = (jax.tree_util.tree_map(_spec, pipeline.eval_params(0, template, cae, noise)),
+                {d: (_spec(k), _spec(t)) for d, (k, t) in episodes.items()})
+        if real != evaluation_specs(cfg, feats[0].normalizer, world):
+            warnings.warn("the evaluation's calls differ in shape from study.evaluation_specs: "
+                          "an evaluator compiled ahead compiles again", stacklevel=2)
     rows, records = [], {}
     for vi, v in enumerate(cfg.variants):
         ck = trained[v.params_of or v.label]

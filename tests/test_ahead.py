@@ -80,7 +80,14 @@ def test_no_workers_no_jobs():
     with ahead.Pool(0) as pool:
         pool.submit("f", lambda: 1 / 0)
         assert "f" not in pool and pool.wait("f", missing_ok=True) is None
-    assert pool.stats == {} and ahead.default_workers() >= 0
+    assert pool.stats == {}
+
+
+@pytest.mark.parametrize("cores,workers", [(None, 0), (1, 0), (2, 0), (4, 1), (16, 7),
+                                           (64, 8)])
+def test_default_workers_leave_the_main_thread_cores(monkeypatch, cores, workers):
+    monkeypatch.setattr(ahead.os, "cpu_count", lambda: cores)
+    assert ahead.default_workers() == workers
 
 
 def test_pool_errors_reach_the_caller():

@@ -5,6 +5,7 @@ import dataclasses
 import functools
 import json
 import os
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -223,8 +224,12 @@ def test_camera_free_policy_dataset_and_make_demos(tmp_path, capsys):
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("junction_out")
     work = tmp_path_factory.mktemp("junction_work")
-    assert reproduce.main(["--world", "junction", "--quick", "--out", str(out), "--work",
-                           str(work), "--cache", "", "--no-progress"]) == 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert reproduce.main(["--world", "junction", "--quick", "--out", str(out), "--work",
+                               str(work), "--cache", "", "--no-progress"]) == 0
+    # the evaluation's calls are those planned from the config (study.evaluation_specs)
+    assert not [w for w in caught if "evaluation_specs" in str(w.message)]
     return out, work, json.loads((out / "results.json").read_text())
 
 

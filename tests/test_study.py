@@ -5,6 +5,7 @@ import dataclasses
 import json
 import os
 import shutil
+import warnings
 
 import numpy as np
 import pytest
@@ -18,7 +19,11 @@ def tiny(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("study_out"))
     work = str(tmp_path_factory.mktemp("study_work"))
     # one compile thread, whatever the host (on two cores the default is none)
-    res = reproduce.run(reproduce.TINY, out, work, progress=False, compile_workers=1)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = reproduce.run(reproduce.TINY, out, work, progress=False, compile_workers=1)
+    # the evaluation's calls are those compiled ahead (study.evaluation_specs)
+    assert not [w for w in caught if "evaluation_specs" in str(w.message)]
     return reproduce.TINY, out, work, res
 
 
@@ -55,8 +60,9 @@ def test_tiny_study_outputs(tiny):
     assert all(ahead[k]["programs"] >= 1 for k in jobs + ["eval"])
     assert "| compiled ahead, in background threads during the phases |" in md
     # ... and the phases run them without compiling them (programs named by their function)
-    assert "jit(batch)" in ahead["eval"]["names"] and "jit(batch)" not in res["compile"]["eval"][
-        "names"]
+    # (the tiny config's two distributions have one shape: one evaluation program)
+    assert ahead["eval"]["names"]["jit(batch)"] == 1
+    assert "jit(batch)" not in res["compile"]["eval"]["names"]
     for k in jobs:
         assert ahead[k]["names"] == {"jit(train_chunk)": 1}, k
         assert "jit(train_chunk)" not in res["compile"][f"train:{k}"]["names"], k
