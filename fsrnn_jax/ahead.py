@@ -37,8 +37,8 @@ from fsrnn_jax import compile_time
 def default_workers() -> int:
     """Half the host's cores less one, 0 to 8: XLA's own compile also uses threads, and the
     main thread needs cores of its own. On two cores that is 0, no background compile: there
-    one compile keeps both cores busy, and the tiny study compiling its evaluator from the
-    start beside the main thread took 240 s instead of 196 s."""
+    one compile keeps both cores busy, and compiling ahead did not make the tiny study faster
+    (BENCHMARKS.md, "Compile time of the study")."""
     return max(0, min(8, (os.cpu_count() or 1) // 2 - 1))
 
 

@@ -25,6 +25,11 @@ Design (fixed in code before any run; ``StudyConfig``):
   ``curve`` variants are evaluated at every checkpoint on ``random``, all variants at the
   final epoch on both.
 
+Compiled ahead (``fsrnn_jax.ahead``): the evaluator's calls have shapes the config fixes
+(``evaluation_specs``; a noise-matched variant's std is an argument), so it can compile from the
+study's start (``evaluation_job``); each variant's training programs once the features exist
+(``training_jobs``).
+
 Persistence (``workdir.Work``): each stage's output lives in the work directory (demos and
 evaluation records as ``.npz``, models as orbax run directories ``models/set<d>/<variant>/``
 with a leading seed axis, readable by ``experiments.evaluate``), so a run cut short
