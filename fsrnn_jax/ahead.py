@@ -85,7 +85,6 @@ class Pool:
         workers = default_workers() if workers is None else workers
         if workers < 0:
             raise ValueError(f"workers must be >= 0, got {workers}")
-        self.workers = workers
         self._exec = ThreadPoolExecutor(workers, thread_name_prefix="compile-ahead") \
             if workers else None
         self._futures: dict[str, Future] = {}
