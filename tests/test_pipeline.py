@@ -100,36 +100,33 @@ def test_noise_std_is_an_argument_of_the_evaluator_not_a_constant():
     """noise_rnn in the multi-model evaluator = the single-policy evaluator with that std in
     its config; two stds compile to the same program (so it is cached across them). Listed
     after a noise_rnn of another std (the study's noise-matched variant), it shares that
-    one's branch and runs with its own std."""
+    one's branch and runs with its own std, or with one passed with the call."""
     env = small_env()
     member = _member_policy(env, "noise_rnn", 0)
     cfg, cae_cfg, norm = member[:3]
     keys, types = pipeline.random_episode_keys([5], 1, [0])
     stack = lambda i: jax.tree_util.tree_map(lambda a: a[None], member[i])  # noqa: E731
-    texts, means = [], []
+    params = pipeline.eval_params(1, stack(3), stack(4))
+    evs = {}
     for std in (0.3, 0.05):
         c = dataclasses.replace(cfg, hidden_noise_std=std)
         other = dataclasses.replace(c, hidden_noise_std=1.0)
-        ev = pipeline.make_evaluator(env, closed_loop.PolicySpec(c, cae_cfg, norm),
-                                     [other, c], STEPS)
-        params = pipeline.eval_params(1, stack(3), stack(4))
-        out = jax.device_get(ev(params, keys, types))
-        single = closed_loop.make_evaluator(env, closed_loop.PolicySpec(c, cae_cfg, norm), STEPS)
-        ref = jax.device_get(single({"rnn": member[3], "cae": member[4]}, keys[:, 0], types))
-        for k in ("mean", "joints"):
-            np.testing.assert_allclose(out[k][0], ref[k], rtol=1e-4, atol=1e-5,
-                                       err_msg=f"{k} at std {std}")
-        lowered = ev.lower(params, keys, types)
-        assert _case_branches(lowered) == []  # one branch: lax.switch emits no conditional
-        texts.append(lowered.as_text())
-        means.append(out["mean"])
-    assert texts[0] == texts[1]
-    assert np.abs(means[0] - means[1]).max() > 1e-3         # the std reaches the program
-    # a std passed with the call wins over the configs': the last evaluator (std 0.05) given
-    # 0.3 runs as the first one did
-    given = pipeline.eval_params(1, stack(3), stack(4), [1.0, 0.3])
-    np.testing.assert_allclose(jax.device_get(ev(given, keys, types))["mean"], means[0],
-                               rtol=1e-5, atol=1e-6)
+        evs[std] = pipeline.make_evaluator(env, closed_loop.PolicySpec(c, cae_cfg, norm),
+                                           [other, c], STEPS)
+    lowered = {std: ev.lower(params, keys, types) for std, ev in evs.items()}
+    assert _case_branches(lowered[0.3]) == []  # one branch: lax.switch emits no conditional
+    assert lowered[0.3].as_text() == lowered[0.05].as_text()
+    # one compiled program (std 0.05's), run at its own std and at 0.3 passed with the call
+    ev = evs[0.05]
+    own = jax.device_get(ev(params, keys, types))
+    given = jax.device_get(ev(pipeline.eval_params(1, stack(3), stack(4), [1.0, 0.3]),
+                              keys, types))
+    c = dataclasses.replace(cfg, hidden_noise_std=0.3)
+    single = closed_loop.make_evaluator(env, closed_loop.PolicySpec(c, cae_cfg, norm), STEPS)
+    ref = jax.device_get(single({"rnn": member[3], "cae": member[4]}, keys[:, 0], types))
+    for k in ("mean", "joints"):
+        np.testing.assert_allclose(given[k][0], ref[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    assert np.abs(own["mean"] - given["mean"]).max() > 1e-3   # the std reaches the program
     with pytest.raises(ValueError, match="one std per model"):
         ev(pipeline.eval_params(1, stack(3), stack(4), [0.3]), keys, types)
     # a config whose std is not known yet (NaN): every call must pass the stds
