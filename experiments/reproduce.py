@@ -149,18 +149,20 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
         env = w.env(cfg.door)
         norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
         trained, fit = {}, {}
-        # programs compile in background threads while the main thread works: the evaluator
-        # from the start, each variant's training programs once the CAE is trained
+        # programs compile in background threads while the main thread works: the CAE's and
+        # the evaluator from the start, each variant's training programs once the CAE is trained
         with ahead.Pool(compile_workers, report=work.note) as pool:
             with work.phase("compile ahead"):
                 ev = study.evaluator(cfg, env, norm)
-                pool.submit_all({"eval": study.evaluation_job(work, ev, norm, spec)})
+                pool.submit_all({"cae": study.cae_job(work, spec),
+                                 "eval": study.evaluation_job(work, ev, norm, spec)})
             with work.phase("demos"):
                 demos = [work.cached_arrays(f"demos/set{d}", lambda d=d: w.make_demos(
                     env, study.demo_key(cfg, d), cfg.per_type, cfg.expert))
                     for d in range(cfg.demo_sets)]
                 study.check_demos(demos)
             with work.phase("cae"):
+                pool.wait("cae", missing_ok=True)
                 feats = study.features(work, demos, norm)
                 pool.submit_all(study.training_jobs(work, feats))
             for v in trained_variants:

@@ -27,8 +27,8 @@ Design (fixed in code before any run; ``StudyConfig``):
 
 Compiled ahead (``fsrnn_jax.ahead``): the evaluator's calls have shapes the config fixes
 (``evaluation_specs``; a noise-matched variant's std is an argument), so it can compile from the
-study's start (``evaluation_job``); each variant's training programs once the features exist
-(``training_jobs``).
+study's start (``evaluation_job``), as can the CAE's training (``cae_job``); each variant's
+training programs once the features exist (``training_jobs``).
 
 Persistence (``workdir.Work``): each stage's output lives in the work directory (demos and
 evaluation records as ``.npz``, models as orbax run directories ``models/set<d>/<variant>/``
@@ -258,8 +258,7 @@ def features(work: workdir.Work, demos: list[dict], normalizer: JointNormalizer
                              f"(a world without a camera needs cae=None)")
         run_dir = work.path("cae", f"set{d}")
         cae_cfg = dataclasses.replace(work.cfg.cae, image_size=demo["images"].shape[2])
-        params = checkpoint.restore_cae(run_dir, cae_cfg) if os.path.isdir(
-            os.path.join(run_dir, "cae")) else None
+        params = checkpoint.restore_cae(run_dir, cae_cfg) if _has_cae(work, d) else None
         f = pipeline.make_features(demo["images"], demo["joints"], demo["door_type"],
                                    normalizer, work.cfg.cae, work.cfg.cae_train,
                                    cae_params=params)
@@ -267,6 +266,24 @@ def features(work: workdir.Work, demos: list[dict], normalizer: JointNormalizer
             checkpoint.save_cae(run_dir, f.cae_params)
         out.append(f)
     return out
+
+
+def _has_cae(work: workdir.Work, d: int) -> bool:
+    return os.path.isdir(work.path("cae", f"set{d}", "cae"))
+
+
+def cae_job(work: workdir.Work, world: WorldSpec = DOOR_SPEC) -> Callable[[], object] | None:
+    """A job for ``fsrnn_jax.ahead.Pool``: compile the CAE's initialisation and training step
+    (``cae.lower_training``) for the demos the config plans (``per_type`` per type of
+    ``door.demo_steps`` frames), so that ``features`` compiles neither. None without a CAE, or
+    when every set's CAE is already in the work directory."""
+    cfg = work.cfg
+    if cfg.cae is None or all(_has_cae(work, d) for d in range(cfg.demo_sets)):
+        return None
+    cae_cfg = dataclasses.replace(cfg.cae, image_size=cfg.door.image_size)
+    frames = cfg.per_type * len(world.types) * cfg.door.demo_steps
+    return lambda: [low.compile() for low in cae_lib.lower_training(cae_cfg, cfg.cae_train,
+                                                                     frames)]
 
 
 def _run_config(cfg: StudyConfig, mcfg, feats: pipeline.Features, demo: dict, d: int):

@@ -51,18 +51,20 @@ def test_tiny_study_outputs(tiny):
     assert res["compile"]["total"]["programs"] == sum(
         c["programs"] for k, c in res["compile"].items() if k != "total")
     assert "| phase | seconds | of which compiling | programs compiled (cache hits) |" in md
-    # the evaluator and the training programs compiled ahead: one job for the evaluator, one
-    # per distinct training program (the matched noise_rnn runs noise_rnn's), in a row of their
-    # own
+    # the CAE's, the evaluator's and the training programs compiled ahead: one job for the
+    # CAE, one for the evaluator, one per distinct training program (the matched noise_rnn runs
+    # noise_rnn's), in a row of their own
     jobs = [v.label for v in cfg.variants if v.params_of is None and v.noise_of is None]
     ahead = res["compile_ahead"]
-    assert [k for k in ahead if k != "total"] == ["eval"] + jobs
-    assert all(ahead[k]["programs"] >= 1 for k in jobs + ["eval"])
+    assert [k for k in ahead if k != "total"] == ["cae", "eval"] + jobs
+    assert all(ahead[k]["programs"] >= 1 for k in jobs + ["cae", "eval"])
     assert "| compiled ahead, in background threads during the phases |" in md
     # ... and the phases run them without compiling them (programs named by their function)
     # (the tiny config's two distributions have one shape: one evaluation program)
     assert ahead["eval"]["names"]["jit(batch)"] == 1
     assert "jit(batch)" not in res["compile"]["eval"]["names"]
+    assert ahead["cae"]["names"] == {"jit(init_params)": 1, "jit(train_step)": 1}
+    assert not {"jit(init_params)", "jit(train_step)"} & set(res["compile"]["cae"]["names"])
     for k in jobs:
         assert ahead[k]["names"] == {"jit(train_chunk)": 1}, k
         assert "jit(train_chunk)" not in res["compile"][f"train:{k}"]["names"], k
