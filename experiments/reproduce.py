@@ -38,6 +38,7 @@ from fsrnn_jax import (
     cae,
     cli,
     foresight,
+    mechanism,
     models,
     premise,
     results,
@@ -150,7 +151,8 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
         norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
         trained, fit = {}, {}
         # programs compile in background threads while the main thread works: the CAE's and
-        # the evaluator from the start, each variant's training programs once the CAE is trained
+        # the evaluator from the start, each variant's training programs once the CAE is
+        # trained, the analysis's during the evaluation
         with ahead.Pool(compile_workers, report=work.note) as pool:
             with work.phase("compile ahead"):
                 ev = study.evaluator(cfg, env, norm)
@@ -171,14 +173,16 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
                     trained[v.label], fit[v.label] = study.train(work, v, feats, demos, fit)
             with work.phase("eval"):
                 pool.wait("eval", missing_ok=True)
+                pool.submit("analysis", mechanism.compile_job(cfg, norm, spec))
                 rows, records = study.evaluate(work, env, feats, trained, demos, fit, spec, ev)
-        with work.phase("analysis"):
-            report = study_report.analyse(work, env, demos, feats, trained, fit, records, out,
-                                          spec)
-            if w.demo_figure is not None:  # the world's own picture of its demonstrations
-                path = w.demo_figure(env, demos[0], os.path.join(out, "figures", "demos.png"),
-                                     cfg.expert)
-                report["figures"]["The demonstrations (set 0)"] = os.path.relpath(path, out)
+            with work.phase("analysis"):
+                pool.wait("analysis", missing_ok=True)
+                report = study_report.analyse(work, env, demos, feats, trained, fit, records,
+                                              out, spec)
+                if w.demo_figure is not None:  # the world's own picture of its demonstrations
+                    path = w.demo_figure(env, demos[0], os.path.join(out, "figures",
+                                                                     "demos.png"), cfg.expert)
+                    report["figures"]["The demonstrations (set 0)"] = os.path.relpath(path, out)
         with work.phase("write"):
             res = study_report.results_dict(cfg, rows, report, work.wall, command, work.compile,
                                             spec, work.earlier_runs(), pool.stats)

@@ -23,10 +23,11 @@ member (set d, seed s) and averaged over members (``mean_dicts``), or pooled ove
   the imagination of the unperturbed state against the data's future per phase, and which
   door type's future each candidate's imagination comes nearest to at the branch.
 
-The world's output groups, type names and motion group come from a ``study.WorldSpec`` (the
-door world's by default). Shapes follow ``fsrnn_jax.diagnostics``: demos ``x [N, T, D]``
-type-major, demo i of each type sharing its placement (so ``x[k * P + i]`` is demo i's future
-under door type k).
+``compile_job`` compiles the two large programs (``open_loop``, ``search_on_demos``) ahead,
+for the shapes the study's config plans. The world's output groups, type names and motion
+group come from a ``study.WorldSpec`` (the door world's by default). Shapes follow
+``fsrnn_jax.diagnostics``: demos ``x [N, T, D]`` type-major, demo i of each type sharing its
+placement (so ``x[k * P + i]`` is demo i's future under door type k).
 """
 from __future__ import annotations
 
@@ -93,6 +94,37 @@ def search_on_demos(params, cfg: models.ModelConfig, x, key):
 
     keys = jax.random.split(key, x.shape[0])
     return jax.vmap(one)(x, keys)
+
+
+def compile_job(cfg: study.StudyConfig, normalizer, world: study.WorldSpec = study.DOOR_SPEC):
+    """A job for ``fsrnn_jax.ahead.Pool``: compile the analysis's large programs for the
+    shapes the config plans (``study.demo_shape``, ``study.planned_features``), so that
+    ``diagnostics_list`` and the claims' analysis compile none of them: ``open_loop`` (one
+    program per variant trained, noise_rnn's std an argument) and ``search_on_demos`` (one
+    per fsrnn variant's config), on one member's parameters and one demo set ``[N, T, D]``.
+    The rest of the analysis compiles small programs at their first call."""
+    planned = study.planned_features(cfg, normalizer)
+    x = jax.ShapeDtypeStruct(study.demo_shape(cfg, world) + (planned.x.shape[-1],), np.float32)
+    configs = dict(zip([v.label for v in cfg.variants], study.program_configs(cfg, [planned]),
+                       strict=True))
+
+    def params(label):
+        return jax.eval_shape(lambda: models.init_params(jax.random.PRNGKey(0), configs[label]))
+
+    def job():
+        lowered = {}
+        for v in cfg.variants:
+            c = configs[v.label]
+            if v.params_of is None:
+                lowered.setdefault(("open_loop", models.split_noise_std(c)[0]),
+                                   lambda v=v, c=c: train_lib.lower_predict(params(v.label), c,
+                                                                            x, "open"))
+            if v.model == "fsrnn":
+                lowered.setdefault(("search", c), lambda v=v, c=c: search_on_demos.lower(
+                    params(v.params_of or v.label), c, x, jax.random.PRNGKey(0)))
+        for low in lowered.values():
+            low().compile()
+    return job
 
 
 def mean_dicts(ds: Sequence):

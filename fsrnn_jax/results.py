@@ -340,8 +340,8 @@ COMPILE_TEXT = (
     "reached XLA, in brackets those read from the cache (`fsrnn_jax.compile_time`).")
 COMPILE_AHEAD_TEXT = (
     "Programs compiled ahead (`fsrnn_jax.ahead`: the CAE's training and the evaluator, from "
-    "the start, and the variants' training programs, once the CAE is trained, compiled in "
-    "background threads "
+    "the start, the variants' training programs, once the CAE is trained, and the analysis's "
+    "open-loop predictions and searches, during the evaluation, compiled in background threads "
     "while the study goes on) are counted in their own row, not in the phase that runs them; "
     "its seconds, in brackets (from the first job's start to the last one's end), overlap the "
     "phases' and are not in the total.")

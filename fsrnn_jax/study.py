@@ -28,7 +28,8 @@ Design (fixed in code before any run; ``StudyConfig``):
 Compiled ahead (``fsrnn_jax.ahead``): the evaluator's calls have shapes the config fixes
 (``evaluation_specs``; a noise-matched variant's std is an argument), so it can compile from the
 study's start (``evaluation_job``), as can the CAE's training (``cae_job``); each variant's
-training programs once the features exist (``training_jobs``).
+training programs once the features exist (``training_jobs``); the analysis's large programs
+during the evaluation (``mechanism.compile_job``, by ``experiments.reproduce``).
 
 Persistence (``workdir.Work``): each stage's output lives in the work directory (demos and
 evaluation records as ``.npz``, models as orbax run directories ``models/set<d>/<variant>/``
@@ -272,18 +273,24 @@ def _has_cae(work: workdir.Work, d: int) -> bool:
     return os.path.isdir(work.path("cae", f"set{d}", "cae"))
 
 
+def demo_shape(cfg: StudyConfig, world: WorldSpec = DOOR_SPEC) -> tuple[int, int]:
+    """``(N, T)`` of each demo set as the config plans it: ``per_type`` demos of each of the
+    world's types, ``door.demo_steps`` steps each."""
+    return cfg.per_type * len(world.types), cfg.door.demo_steps
+
+
 def cae_job(work: workdir.Work, world: WorldSpec = DOOR_SPEC) -> Callable[[], object] | None:
     """A job for ``fsrnn_jax.ahead.Pool``: compile the CAE's initialisation and training step
-    (``cae.lower_training``) for the demos the config plans (``per_type`` per type of
-    ``door.demo_steps`` frames), so that ``features`` compiles neither. None without a CAE, or
+    (``cae.lower_training``) for the demos the config plans (``demo_shape``), so that
+    ``features`` compiles neither. None without a CAE, or
     when every set's CAE is already in the work directory."""
     cfg = work.cfg
     if cfg.cae is None or all(_has_cae(work, d) for d in range(cfg.demo_sets)):
         return None
     cae_cfg = dataclasses.replace(cfg.cae, image_size=cfg.door.image_size)
-    frames = cfg.per_type * len(world.types) * cfg.door.demo_steps
+    n, t = demo_shape(cfg, world)
     return lambda: [low.compile() for low in cae_lib.lower_training(cae_cfg, cfg.cae_train,
-                                                                     frames)]
+                                                                     n * t)]
 
 
 def _run_config(cfg: StudyConfig, mcfg, feats: pipeline.Features, demo: dict, d: int):
@@ -368,7 +375,7 @@ def training_jobs(work: workdir.Work, feats: list[pipeline.Features]
     _, seeds = members(cfg)
     x = jax.ShapeDtypeStruct((len(seeds),) + tuple(feats[0].x.shape), np.float32)
     jobs, seen = {}, set()
-    for v, mcfg in zip(cfg.variants, _program_configs(cfg, feats), strict=True):
+    for v, mcfg in zip(cfg.variants, program_configs(cfg, feats), strict=True):
         if v.params_of is not None or is_trained(work, v):
             continue
         static = models.split_noise_std(mcfg)[0]
@@ -396,8 +403,8 @@ def analysis_subset(types: np.ndarray, per_type: int) -> np.ndarray:
                            for t in range(int(types.max()) + 1)])
 
 
-def _program_configs(cfg: StudyConfig, feats: list[pipeline.Features]
-                     ) -> list[models.ModelConfig]:
+def program_configs(cfg: StudyConfig, feats: list[pipeline.Features]
+                    ) -> list[models.ModelConfig]:
     """The variants' configs as their programs see them, before training: a noise-matched
     variant's std is an argument of the programs, so any value gives the same program; it is
     NaN here, the std not being measured yet (an evaluator built on these configs refuses a
@@ -426,7 +433,7 @@ def evaluator(cfg: StudyConfig, env, normalizer: JointNormalizer) -> closed_loop
     passes with each call (a noise-matched variant's measured in training), so it can be
     built, and compiled (``evaluation_job``), when the study starts."""
     planned = planned_features(cfg, normalizer)
-    cfgs = _program_configs(cfg, [planned])
+    cfgs = program_configs(cfg, [planned])
     spec = closed_loop.PolicySpec(cfgs[-1], planned.cae_cfg, normalizer)
     return pipeline.make_evaluator(env, spec, cfgs, cfg.evaluation.steps, record_state=True)
 
@@ -434,7 +441,7 @@ def evaluator(cfg: StudyConfig, env, normalizer: JointNormalizer) -> closed_loop
 def _template(cfg: StudyConfig, feats: list[pipeline.Features]):
     """The union parameter structure ``[G, ...]`` of the evaluator's calls (a stochastic
     model's, zeros filling what a model lacks: ``pipeline.union_params``)."""
-    fs_cfg = next(c for c in _program_configs(cfg, feats) if c.stochastic)
+    fs_cfg = next(c for c in program_configs(cfg, feats) if c.stochastic)
     return multiseed.init_states(fs_cfg, cfg.train, [0] * len(members(cfg)[1]))[0]
 
 

@@ -331,9 +331,21 @@ def predict(params, cfg: M.ModelConfig, x, mode: str = "open", key=None, context
     (defaults to PRNGKey(0)). Returns ``(mean [N,T,D], var [N,T,D], hidden [N,T,Hsum])``,
     hidden = concatenated LSTM ``h`` after each step.
     """
+    return _predict(*_predict_args(params, cfg, jnp.asarray(x, jnp.float32), mode, key,
+                                   context))
+
+
+def lower_predict(params, cfg: M.ModelConfig, x, mode: str = "open", key=None,
+                  context: int = 1) -> jax.stages.Lowered:
+    """The program ``predict`` runs for these arguments, lowered and not run; ``params`` and
+    ``x`` may be ``jax.ShapeDtypeStruct``s (x float32). Compiled (``fsrnn_jax.ahead``), it is
+    the executable ``predict`` then calls."""
+    return _predict.lower(*_predict_args(params, cfg, x, mode, key, context))
+
+
+def _predict_args(params, cfg, x, mode, key, context) -> tuple:
     if mode not in ("open", "closed"):
         raise ValueError(f"mode must be 'open' or 'closed', got {mode!r}")
     key = jax.random.PRNGKey(0) if key is None else key
     static_cfg, noise_std = M.split_noise_std(cfg)  # one program for every noise_rnn std
-    return _predict(params, static_cfg, jnp.asarray(x, jnp.float32), key, mode, context,
-                    noise_std)
+    return params, static_cfg, x, key, mode, context, noise_std

@@ -181,3 +181,37 @@ def test_cae_job_leaves_the_cae_phase_its_two_large_programs_compiled(tmp_path):
     assert study.cae_job(work) is None
     assert study.cae_job(workdir.Work(str(tmp_path / "j"), reproduce.JUNCTION_QUICK, [],
                                       progress=False)) is None
+
+
+def test_analysis_job_leaves_the_analysis_its_large_programs_compiled():
+    from experiments import reproduce
+    from fsrnn_jax import mechanism
+    # the junction world (no camera); a model size of its own: no other test in this process
+    # has compiled these programs
+    cfg = dataclasses.replace(reproduce.JUNCTION_QUICK, model=dataclasses.replace(
+        reproduce.JUNCTION_QUICK.model, hidden=12))
+    world = reproduce.JUNCTION_SPEC
+    norm = JointNormalizer.from_bounds(-np.ones(4), np.ones(4))
+    with ahead.Pool(1) as pool:
+        pool.submit("analysis", mechanism.compile_job(cfg, norm, world))
+        names = pool.wait("analysis").compile.names
+    trained = [v for v in cfg.variants if v.params_of is None]
+    searched = [v for v in cfg.variants if v.model == "fsrnn"]
+    assert names.count("jit(_predict)") == len(trained) - 1  # the matched noise_rnn shares
+    assert names.count("jit(search_on_demos)") >= 1
+    # the analysis's calls, on data of the planned shape and a matched std measured later
+    x = np.zeros(study.demo_shape(cfg, world) + (4,), np.float32)
+    feats = pipeline.Features(x, np.zeros(len(x), np.int32), None, None, norm, [])
+    fit = {v.noise_of: {"noise_std": np.asarray([0.3, 0.2])} for v in cfg.variants
+           if v.noise_of}
+    with compile_time.measure() as c:
+        for v in trained + searched:
+            mcfg = study.variant_config(cfg, v, feats, fit)
+            p = M.init_params(jax.random.PRNGKey(1), study.variant_config(
+                cfg, next(u for u in cfg.variants if u.label == (v.params_of or v.label)),
+                feats, fit))
+            if v.params_of is None:
+                mechanism.open_loop(p, mcfg, x)
+            if v.model == "fsrnn":
+                mechanism.search_on_demos(p, mcfg, x, jax.random.PRNGKey(3))
+    assert not {"jit(_predict)", "jit(search_on_demos)"} & set(c.names), c.names

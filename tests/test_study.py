@@ -51,13 +51,13 @@ def test_tiny_study_outputs(tiny):
     assert res["compile"]["total"]["programs"] == sum(
         c["programs"] for k, c in res["compile"].items() if k != "total")
     assert "| phase | seconds | of which compiling | programs compiled (cache hits) |" in md
-    # the CAE's, the evaluator's and the training programs compiled ahead: one job for the
-    # CAE, one for the evaluator, one per distinct training program (the matched noise_rnn runs
-    # noise_rnn's), in a row of their own
+    # programs compiled ahead, in a row of their own: one job for the CAE, one for the
+    # evaluator, one per distinct training program (the matched noise_rnn runs noise_rnn's),
+    # one for the analysis
     jobs = [v.label for v in cfg.variants if v.params_of is None and v.noise_of is None]
     ahead = res["compile_ahead"]
-    assert [k for k in ahead if k != "total"] == ["cae", "eval"] + jobs
-    assert all(ahead[k]["programs"] >= 1 for k in jobs + ["cae", "eval"])
+    assert [k for k in ahead if k != "total"] == ["cae", "eval"] + jobs + ["analysis"]
+    assert all(ahead[k]["programs"] >= 1 for k in jobs + ["cae", "eval", "analysis"])
     assert "| compiled ahead, in background threads during the phases |" in md
     # ... and the phases run them without compiling them (programs named by their function)
     # (the tiny config's two distributions have one shape: one evaluation program)
@@ -65,6 +65,10 @@ def test_tiny_study_outputs(tiny):
     assert "jit(batch)" not in res["compile"]["eval"]["names"]
     assert ahead["cae"]["names"] == {"jit(init_params)": 1, "jit(train_step)": 1}
     assert not {"jit(init_params)", "jit(train_step)"} & set(res["compile"]["cae"]["names"])
+    assert ahead["analysis"]["names"] == {"jit(_predict)": len(jobs),
+                                          "jit(search_on_demos)": 5}
+    assert not {"jit(_predict)", "jit(search_on_demos)"} & set(
+        res["compile"]["analysis"]["names"])
     for k in jobs:
         assert ahead[k]["names"] == {"jit(train_chunk)": 1}, k
         assert "jit(train_chunk)" not in res["compile"][f"train:{k}"]["names"], k
@@ -126,9 +130,9 @@ def test_resume_reuses_every_stage_and_refuses_another_config(tiny, tmp_path):
     again = reproduce.run(cfg, out2, work, progress=False, compile_workers=1)
     assert again["rows"] == res["rows"]
     # every variant restored and every record read back: nothing trained, evaluated or
-    # written again, and nothing to compile ahead
+    # written again, and nothing to compile ahead but the analysis, which runs again
     assert {p: os.stat(p).st_mtime_ns for p in saved} == saved
-    assert "compile_ahead" not in again
+    assert [k for k in again["compile_ahead"] if k != "total"] == ["analysis"]
     # the resumed run names what the earlier one spent, phase by phase
     first = again["earlier_runs"][0]  # the fixture's run, the first on this work directory
     assert first["wall_s"]["train:fsrnn"] == pytest.approx(res["wall_s"]["train:fsrnn"],
