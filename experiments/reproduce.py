@@ -173,10 +173,12 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
                     trained[v.label], fit[v.label] = study.train(work, v, feats, demos, fit)
             with work.phase("eval"):
                 pool.wait("eval", missing_ok=True)
-                pool.submit("analysis", mechanism.compile_job(cfg, norm, spec))
+                analysis_jobs = mechanism.compile_jobs(cfg, norm, spec)
+                pool.submit_all(analysis_jobs)
                 rows, records = study.evaluate(work, env, feats, trained, demos, fit, spec, ev)
             with work.phase("analysis"):
-                pool.wait("analysis", missing_ok=True)
+                for name in analysis_jobs:
+                    pool.wait(name, missing_ok=True)
                 report = study_report.analyse(work, env, demos, feats, trained, fit, records,
                                               out, spec)
                 if w.demo_figure is not None:  # the world's own picture of its demonstrations

@@ -162,7 +162,7 @@ def lower_training(cfg: CAEConfig, tcfg: CAETrainConfig, num_images: int
     ``min(tcfg.batch_size, num_images)``). Compiled (``fsrnn_jax.ahead``), they are the
     executables ``train_cae`` then calls; its small programs (the epoch's permutation, the mean
     loss) still compile at their first call."""
-    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
     params = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg))
     opt_state = jax.eval_shape(optax.adam(tcfg.lr).init, params)
     s = cfg.image_size

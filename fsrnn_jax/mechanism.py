@@ -23,7 +23,7 @@ member (set d, seed s) and averaged over members (``mean_dicts``), or pooled ove
   the imagination of the unperturbed state against the data's future per phase, and which
   door type's future each candidate's imagination comes nearest to at the branch.
 
-``compile_job`` compiles the two large programs (``open_loop``, ``search_on_demos``) ahead,
+``compile_jobs`` compiles the two large programs (``open_loop``, ``search_on_demos``) ahead,
 for the shapes the study's config plans. The world's output groups, type names and motion
 group come from a ``study.WorldSpec`` (the door world's by default). Shapes follow
 ``fsrnn_jax.diagnostics``: demos ``x [N, T, D]`` type-major, demo i of each type sharing its
@@ -32,7 +32,7 @@ placement (so ``x[k * P + i]`` is demo i's future under door type k).
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 
 import jax
@@ -42,6 +42,7 @@ from fsrnn_jax import diagnostics, models, multiseed, pipeline, plots, study
 from fsrnn_jax import foresight as foresight_lib
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.analysis import events, prediction
+from fsrnn_jax.normalize import JointNormalizer
 
 SEARCHED = ("fsrnn", "srnn + foresight at evaluation")  # the search taken apart for these
 NAMES = {"trigger": "trigger (stalled vs moving steps, closed loop): ",
@@ -96,35 +97,37 @@ def search_on_demos(params, cfg: models.ModelConfig, x, key):
     return jax.vmap(one)(x, keys)
 
 
-def compile_job(cfg: study.StudyConfig, normalizer, world: study.WorldSpec = study.DOOR_SPEC):
-    """A job for ``fsrnn_jax.ahead.Pool``: compile the analysis's large programs for the
-    shapes the config plans (``study.demo_shape``, ``study.planned_features``), so that
-    ``diagnostics_list`` and the claims' analysis compile none of them: ``open_loop`` (one
-    program per variant trained, noise_rnn's std an argument) and ``search_on_demos`` (one
-    per fsrnn variant's config), on one member's parameters and one demo set ``[N, T, D]``.
-    The rest of the analysis compiles small programs at their first call."""
+def compile_jobs(cfg: study.StudyConfig, normalizer: JointNormalizer,
+                 world: study.WorldSpec = study.DOOR_SPEC) -> dict[str, Callable[[], object]]:
+    """Jobs for ``fsrnn_jax.ahead.Pool``, one per program: compile the analysis's large
+    programs for the shapes the config plans (``study.demo_shape``, ``study.planned_features``),
+    so that ``diagnostics_list`` and the claims' analysis compile none of them. They are
+    ``open_loop`` (``"analysis: predict <label>"``, one per trained variant; noise_rnn's std is
+    an argument, so a noise-matched variant runs its noise_rnn's) and ``search_on_demos``
+    (``"analysis: search <label>"``, one per distinct fsrnn config), on one member's
+    parameters and one demo set ``[N, T, D]``. The rest of the analysis compiles small
+    programs at their first call."""
     planned = study.planned_features(cfg, normalizer)
     x = jax.ShapeDtypeStruct(study.demo_shape(cfg, world) + (planned.x.shape[-1],), np.float32)
+    key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
     configs = dict(zip([v.label for v in cfg.variants], study.program_configs(cfg, [planned]),
                        strict=True))
 
     def params(label):
         return jax.eval_shape(lambda: models.init_params(jax.random.PRNGKey(0), configs[label]))
 
-    def job():
-        lowered = {}
-        for v in cfg.variants:
-            c = configs[v.label]
-            if v.params_of is None:
-                lowered.setdefault(("open_loop", models.split_noise_std(c)[0]),
-                                   lambda v=v, c=c: train_lib.lower_predict(params(v.label), c,
-                                                                            x, "open"))
-            if v.model == "fsrnn":
-                lowered.setdefault(("search", c), lambda v=v, c=c: search_on_demos.lower(
-                    params(v.params_of or v.label), c, x, jax.random.PRNGKey(0)))
-        for low in lowered.values():
-            low().compile()
-    return job
+    jobs, seen = {}, set()
+    for v in cfg.variants:
+        c = configs[v.label]
+        if v.params_of is None and ("predict", models.split_noise_std(c)[0]) not in seen:
+            seen.add(("predict", models.split_noise_std(c)[0]))
+            jobs[f"analysis: predict {v.label}"] = lambda v=v, c=c: train_lib.lower_predict(
+                params(v.label), c, x, "open", key).compile()
+        if v.model == "fsrnn" and ("search", c) not in seen:
+            seen.add(("search", c))
+            jobs[f"analysis: search {v.label}"] = lambda v=v, c=c: search_on_demos.lower(
+                params(v.params_of or v.label), c, x, key).compile()
+    return jobs
 
 
 def mean_dicts(ds: Sequence):

@@ -45,6 +45,10 @@ from fsrnn_jax.normalize import JointNormalizer
 # ----------------------------------------------------------------------------- features
 
 
+# one program per CAE config and chunk shape, whatever the parameters (each demo set's own)
+_encode = jax.jit(cae_lib.encode, static_argnames="cfg")
+
+
 def encode_sequences(cae_params, cae_cfg: cae_lib.CAEConfig | None, normalizer: JointNormalizer,
                      images, joints, chunk: int = 256):
     """Dataset arrays (uint8 ``[N, T, H, W, 3]``, robot joints ``[N, T, J]``) -> model inputs
@@ -57,8 +61,7 @@ def encode_sequences(cae_params, cae_cfg: cae_lib.CAEConfig | None, normalizer: 
     images = np.asarray(images)
     N, T = images.shape[:2]
     flat = images.reshape((-1,) + images.shape[2:])
-    enc = jax.jit(lambda p, im: cae_lib.encode(p, cae_cfg, im))
-    feats = np.concatenate([np.asarray(enc(cae_params, flat[i:i + chunk]))
+    feats = np.concatenate([np.asarray(_encode(cae_params, cae_cfg, flat[i:i + chunk]))
                             for i in range(0, len(flat), chunk)])
     feats = feats.reshape(N, T, cae_cfg.feature_dim)
     return jnp.concatenate([joints, feats], -1)

@@ -29,7 +29,7 @@ Compiled ahead (``fsrnn_jax.ahead``): the evaluator's calls have shapes the conf
 (``evaluation_specs``; a noise-matched variant's std is an argument), so it can compile from the
 study's start (``evaluation_job``), as can the CAE's training (``cae_job``); each variant's
 training programs once the features exist (``training_jobs``); the analysis's large programs
-during the evaluation (``mechanism.compile_job``, by ``experiments.reproduce``).
+during the evaluation (``mechanism.compile_jobs``, by ``experiments.reproduce``).
 
 Persistence (``workdir.Work``): each stage's output lives in the work directory (demos and
 evaluation records as ``.npz``, models as orbax run directories ``models/set<d>/<variant>/``
@@ -282,8 +282,8 @@ def demo_shape(cfg: StudyConfig, world: WorldSpec = DOOR_SPEC) -> tuple[int, int
 def cae_job(work: workdir.Work, world: WorldSpec = DOOR_SPEC) -> Callable[[], object] | None:
     """A job for ``fsrnn_jax.ahead.Pool``: compile the CAE's initialisation and training step
     (``cae.lower_training``) for the demos the config plans (``demo_shape``), so that
-    ``features`` compiles neither. None without a CAE, or
-    when every set's CAE is already in the work directory."""
+    ``features`` compiles neither. None without a CAE, or when every set's CAE is already in
+    the work directory."""
     cfg = work.cfg
     if cfg.cae is None or all(_has_cae(work, d) for d in range(cfg.demo_sets)):
         return None

@@ -192,13 +192,20 @@ def test_analysis_job_leaves_the_analysis_its_large_programs_compiled():
         reproduce.JUNCTION_QUICK.model, hidden=12))
     world = reproduce.JUNCTION_SPEC
     norm = JointNormalizer.from_bounds(-np.ones(4), np.ones(4))
-    with ahead.Pool(1) as pool:
-        pool.submit("analysis", mechanism.compile_job(cfg, norm, world))
-        names = pool.wait("analysis").compile.names
+    jobs = mechanism.compile_jobs(cfg, norm, world)
     trained = [v for v in cfg.variants if v.params_of is None]
     searched = [v for v in cfg.variants if v.model == "fsrnn"]
-    assert names.count("jit(_predict)") == len(trained) - 1  # the matched noise_rnn shares
-    assert names.count("jit(search_on_demos)") >= 1
+    # one job per program: the matched noise_rnn runs noise_rnn's prediction, and the srnn
+    # with the foresight at evaluation fsrnn's search (the same config)
+    assert sorted(jobs) == sorted([f"analysis: predict {v.label}" for v in trained
+                                   if v.noise_of is None]
+                                  + [f"analysis: search {v.label}" for v in searched
+                                     if v.params_of is None])
+    with ahead.Pool(2) as pool:
+        pool.submit_all(jobs)
+        for name in jobs:
+            assert pool.wait(name).compile.names == [
+                "jit(_predict)" if "predict" in name else "jit(search_on_demos)"], name
     # the analysis's calls, on data of the planned shape and a matched std measured later
     x = np.zeros(study.demo_shape(cfg, world) + (4,), np.float32)
     feats = pipeline.Features(x, np.zeros(len(x), np.int32), None, None, norm, [])

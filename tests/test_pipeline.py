@@ -10,7 +10,7 @@ import pytest
 import tolerances
 
 from fsrnn_jax import cae as cae_lib
-from fsrnn_jax import closed_loop, models, pipeline
+from fsrnn_jax import closed_loop, compile_time, models, pipeline
 from fsrnn_jax import foresight as foresight_lib
 from fsrnn_jax import train as train_lib
 from fsrnn_jax.normalize import JointNormalizer
@@ -127,6 +127,10 @@ def test_noise_std_is_an_argument_of_the_evaluator_not_a_constant():
     for k in ("mean", "joints"):
         np.testing.assert_allclose(given[k][0], ref[k], rtol=1e-4, atol=1e-5, err_msg=k)
     assert np.abs(own["mean"] - given["mean"]).max() > 1e-3   # the std reaches the program
+    # without stds passed, each model runs at its config's: the shared branch's second
+    # noise_rnn at 0.05, not at the first one's 1.0
+    np.testing.assert_allclose(own["mean"], jax.device_get(ev(pipeline.eval_params(
+        1, stack(3), stack(4), [1.0, 0.05]), keys, types))["mean"], rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="one std per model"):
         ev(pipeline.eval_params(1, stack(3), stack(4), [0.3]), keys, types)
     # a config whose std is not known yet (NaN): every call must pass the stds
@@ -182,3 +186,21 @@ def test_demo_episodes_start_from_the_demos_reset_states():
     # the repeats differ only in the model key
     np.testing.assert_array_equal(keys[0, 0, 0], keys[1, 0, 0])
     assert not np.array_equal(keys[0, 0, 1], keys[1, 0, 1])
+
+
+def test_encoding_another_sets_images_compiles_nothing():
+    """The encoder compiles once per CAE config and chunk shape: a second demo set, with its
+    own CAE parameters, runs the first one's programs; the features are the encoder's."""
+    cfg = cae_lib.CAEConfig(image_size=16, feature_dim=3, channels=(4, 4))
+    p1, p2 = (cae_lib.init_params(jax.random.PRNGKey(k), cfg) for k in (0, 1))
+    images = np.random.default_rng(0).integers(0, 256, (2, 5, 16, 16, 3), np.uint8)
+    joints = np.zeros((2, 5, 2), np.float32)
+    norm = JointNormalizer.from_bounds(-np.ones(2), np.ones(2))
+    x1 = pipeline.encode_sequences(p1, cfg, norm, images, joints, chunk=4)  # chunks 4, 4, 2
+    with compile_time.measure() as c:
+        x2 = pipeline.encode_sequences(p2, cfg, norm, images, joints, chunk=4)
+    assert c.programs == 0, c.names
+    for p, x in ((p1, x1), (p2, x2)):
+        np.testing.assert_allclose(np.asarray(x)[..., 2:], np.asarray(
+            cae_lib.encode(p, cfg, images)), rtol=1e-5, atol=1e-6)
+    assert np.abs(np.asarray(x1) - np.asarray(x2)).max() > 1e-3

@@ -55,9 +55,13 @@ def test_tiny_study_outputs(tiny):
     # evaluator, one per distinct training program (the matched noise_rnn runs noise_rnn's),
     # one for the analysis
     jobs = [v.label for v in cfg.variants if v.params_of is None and v.noise_of is None]
+    analysis = [f"analysis: predict {k}" for k in jobs] + [
+        f"analysis: search {v.label}" for v in cfg.variants
+        if v.model == "fsrnn" and v.params_of is None]
     ahead = res["compile_ahead"]
-    assert [k for k in ahead if k != "total"] == ["cae", "eval"] + jobs + ["analysis"]
-    assert all(ahead[k]["programs"] >= 1 for k in jobs + ["cae", "eval", "analysis"])
+    assert [k for k in ahead if k != "total" and k not in analysis] == ["cae", "eval"] + jobs
+    assert sorted(k for k in ahead if k in analysis) == sorted(analysis)
+    assert all(ahead[k]["programs"] >= 1 for k in jobs + analysis + ["cae", "eval"])
     assert "| compiled ahead, in background threads during the phases |" in md
     # ... and the phases run them without compiling them (programs named by their function)
     # (the tiny config's two distributions have one shape: one evaluation program)
@@ -65,8 +69,9 @@ def test_tiny_study_outputs(tiny):
     assert "jit(batch)" not in res["compile"]["eval"]["names"]
     assert ahead["cae"]["names"] == {"jit(init_params)": 1, "jit(train_step)": 1}
     assert not {"jit(init_params)", "jit(train_step)"} & set(res["compile"]["cae"]["names"])
-    assert ahead["analysis"]["names"] == {"jit(_predict)": len(jobs),
-                                          "jit(search_on_demos)": 5}
+    for k in analysis:
+        assert ahead[k]["names"] == {"jit(_predict)" if "predict" in k
+                                     else "jit(search_on_demos)": 1}, k
     assert not {"jit(_predict)", "jit(search_on_demos)"} & set(
         res["compile"]["analysis"]["names"])
     for k in jobs:
@@ -132,7 +137,7 @@ def test_resume_reuses_every_stage_and_refuses_another_config(tiny, tmp_path):
     # every variant restored and every record read back: nothing trained, evaluated or
     # written again, and nothing to compile ahead but the analysis, which runs again
     assert {p: os.stat(p).st_mtime_ns for p in saved} == saved
-    assert [k for k in again["compile_ahead"] if k != "total"] == ["analysis"]
+    assert all(k.startswith("analysis: ") for k in again["compile_ahead"] if k != "total")
     # the resumed run names what the earlier one spent, phase by phase
     first = again["earlier_runs"][0]  # the fixture's run, the first on this work directory
     assert first["wall_s"]["train:fsrnn"] == pytest.approx(res["wall_s"]["train:fsrnn"],
