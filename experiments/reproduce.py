@@ -216,9 +216,10 @@ def main(argv=None) -> int:
                    "directory ('' disables)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--compile-workers", type=int, default=None, metavar="N",
-                   help="threads compiling the evaluator and the training programs ahead, "
-                   "while the study goes on (default: half the cores less one, at most 8; 0: "
-                   "each program compiles at its first call)")
+                   help="threads compiling the study's large programs (the CAE's, the "
+                   "evaluator, the training programs, the analysis's) ahead, while the study "
+                   "goes on (default: half the cores less one, at most 8; 0: each program "
+                   "compiles at its first call)")
     p.add_argument("--rewrite", action="store_true", help="only regenerate OUT/RESULTS.md, the "
                    "verdicts and the success figures from OUT/results.json")
     p.add_argument("--previous", default=None, help="results.json of the previous version of "

@@ -119,8 +119,9 @@ def compile_jobs(cfg: study.StudyConfig, normalizer: JointNormalizer,
     jobs, seen = {}, set()
     for v in cfg.variants:
         c = configs[v.label]
-        if v.params_of is None and ("predict", models.split_noise_std(c)[0]) not in seen:
-            seen.add(("predict", models.split_noise_std(c)[0]))
+        predict = ("predict", models.split_noise_std(c)[0])  # noise_rnn's std an argument
+        if v.params_of is None and predict not in seen:
+            seen.add(predict)
             jobs[f"analysis: predict {v.label}"] = lambda v=v, c=c: train_lib.lower_predict(
                 params(v.label), c, x, "open", key).compile()
         if v.model == "fsrnn" and ("search", c) not in seen:

@@ -287,10 +287,9 @@ def cae_job(work: workdir.Work, world: WorldSpec = DOOR_SPEC) -> Callable[[], ob
     cfg = work.cfg
     if cfg.cae is None or all(_has_cae(work, d) for d in range(cfg.demo_sets)):
         return None
-    cae_cfg = dataclasses.replace(cfg.cae, image_size=cfg.door.image_size)
     n, t = demo_shape(cfg, world)
-    return lambda: [low.compile() for low in cae_lib.lower_training(cae_cfg, cfg.cae_train,
-                                                                     n * t)]
+    return lambda: [low.compile() for low in cae_lib.lower_training(
+        _planned_cae(cfg), cfg.cae_train, n * t)]
 
 
 def _run_config(cfg: StudyConfig, mcfg, feats: pipeline.Features, demo: dict, d: int):
@@ -416,12 +415,17 @@ def program_configs(cfg: StudyConfig, feats: list[pipeline.Features]
     return out
 
 
+def _planned_cae(cfg: StudyConfig) -> cae_lib.CAEConfig | None:
+    """Each set's CAE config before the demos exist: the image size from ``cfg.door``."""
+    return None if cfg.cae is None else dataclasses.replace(cfg.cae,
+                                                            image_size=cfg.door.image_size)
+
+
 def planned_features(cfg: StudyConfig, normalizer: JointNormalizer) -> pipeline.Features:
     """The features as the programs see them, before the demos exist: no data (``x [0, 0,
     D]``, no CAE parameters), each set's CAE config (image size from ``cfg.door``) and the
     normaliser; what ``evaluator`` needs. ``evaluate`` checks them against the real ones."""
-    cae_cfg = None if cfg.cae is None else dataclasses.replace(
-        cfg.cae, image_size=cfg.door.image_size)
+    cae_cfg = _planned_cae(cfg)
     dim = normalizer.dim + (0 if cae_cfg is None else cae_cfg.feature_dim)
     return pipeline.Features(np.zeros((0, 0, dim), np.float32), np.zeros(0, np.int32), cae_cfg,
                              None, normalizer, [])
