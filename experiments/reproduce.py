@@ -150,14 +150,15 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
         env = w.env(cfg.door)
         norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
         trained, fit = {}, {}
-        # programs compile in background threads while the main thread works: the CAE's and
-        # the evaluator from the start, each variant's training programs once the CAE is
-        # trained, the analysis's during the evaluation
+        # programs compile in background threads while the main thread works: the CAE's, the
+        # evaluator and the models' initialisation from the start, each variant's training
+        # programs once the CAE is trained, the analysis's during the evaluation
         with ahead.Pool(compile_workers, report=work.note) as pool:
             with work.phase("compile ahead"):
                 ev = study.evaluator(cfg, env, norm)
                 pool.submit_all({"cae": study.cae_job(work, spec),
-                                 "eval": study.evaluation_job(work, ev, norm, spec)})
+                                 "eval": study.evaluation_job(work, ev, norm, spec),
+                                 "init": study.init_job(work, norm)})
             with work.phase("demos"):
                 demos = [work.cached_arrays(f"demos/set{d}", lambda d=d: w.make_demos(
                     env, study.demo_key(cfg, d), cfg.per_type, cfg.expert))
@@ -169,6 +170,7 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
                 pool.submit_all(study.training_jobs(work, feats))
             for v in trained_variants:
                 with work.phase(f"train:{v.label}"):
+                    pool.wait("init", missing_ok=True)
                     pool.wait(v.label, missing_ok=True)
                     trained[v.label], fit[v.label] = study.train(work, v, feats, demos, fit)
             with work.phase("eval"):
@@ -216,10 +218,10 @@ def main(argv=None) -> int:
                    "directory ('' disables)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--compile-workers", type=int, default=None, metavar="N",
-                   help="threads compiling the study's large programs (the CAE's, the "
-                   "evaluator, the training programs, the analysis's) ahead, while the study "
-                   "goes on (default: half the cores less one, at most 8; 0: each program "
-                   "compiles at its first call)")
+                   help="threads compiling the study's programs (the CAE's, the "
+                   "evaluator, the models' initialisation, the training programs, the "
+                   "analysis's) ahead, while the study goes on (default: half the cores less "
+                   "one, at most 8; 0: each program compiles at its first call)")
     p.add_argument("--rewrite", action="store_true", help="only regenerate OUT/RESULTS.md, the "
                    "verdicts and the success figures from OUT/results.json")
     p.add_argument("--previous", default=None, help="results.json of the previous version of "

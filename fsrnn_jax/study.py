@@ -386,6 +386,30 @@ def training_jobs(work: workdir.Work, feats: list[pipeline.Features]
     return jobs
 
 
+def init_job(work: workdir.Work, normalizer: JointNormalizer) -> Callable[[], object] | None:
+    """A job for ``fsrnn_jax.ahead.Pool``: run the models' initialisation
+    (``multiseed.init_states``, ``train_keys``) of every variant still to train, on the
+    planned features, so that ``train`` compiles none of its small programs. It runs them
+    rather than lowering a program: the initialisation is eager, each operation compiling once
+    per process for its shapes (jitted, XLA would fold the variance bias
+    ``log(expm1(var_init))`` at compile time and its last bit differs from the eager one's).
+    None when every variant is trained."""
+    cfg = work.cfg
+    seeds = [int(s) for s in members(cfg)[1]]
+    planned = [planned_features(cfg, normalizer)]
+    todo = {models.split_noise_std(mcfg)[0]: None for v, mcfg in zip(
+        cfg.variants, program_configs(cfg, planned), strict=True)
+        if v.params_of is None and not is_trained(work, v)}
+    if not todo:
+        return None
+
+    def job():
+        multiseed.train_keys(seeds)
+        for mcfg in todo:
+            jax.block_until_ready(multiseed.init_states(mcfg, cfg.train, seeds))
+    return job
+
+
 def _checkpoint_epochs(cfg: StudyConfig) -> list[int]:
     """The epochs with a checkpoint: 0 and the end of each of ``train_seeds``' chunks."""
     return [0] + [e + k for e, k in multiseed.chunks(cfg.train.epochs, cfg.ckpt_every)]

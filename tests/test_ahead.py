@@ -127,6 +127,33 @@ def test_training_compiled_ahead_leaves_train_seeds_nothing_to_compile():
     assert "jit(train_chunk)" not in c.names and len(history) == 3
 
 
+def test_init_job_leaves_train_the_initialisation_compiled(tmp_path):
+    from experiments import reproduce
+    # a hidden size of its own: no other test in this process has run these shapes eagerly
+    labels = ("rnn", "srnn", "fsrnn n=1", "noise_rnn matched",
+              "srnn + foresight at evaluation")
+    cfg = dataclasses.replace(reproduce.TINY, model=dataclasses.replace(
+        reproduce.TINY.model, hidden=11), variants=tuple(
+        v for v in study.VARIANTS if v.label in labels))
+    work = workdir.Work(str(tmp_path), cfg, [], progress=False)
+    norm = JointNormalizer.from_bounds(-np.ones(2), np.ones(2))
+    with ahead.Pool(1) as pool:
+        pool.submit("init", study.init_job(work, norm))
+        assert "jit(_uniform)" in pool.wait("init").compile.names
+    # what study.train initialises, on features of the planned shape
+    feats = study.planned_features(cfg, norm)
+    _, seeds = study.members(cfg)
+    seeds = [int(s) for s in seeds]
+    fit = {"fsrnn n=1": {"noise_std": np.asarray([0.3])}}
+    for v in cfg.variants:
+        if v.params_of is None:
+            mcfg = study.variant_config(cfg, v, feats, fit)
+            with compile_time.measure() as c:
+                multiseed.train_keys(seeds)
+                multiseed.init_states(mcfg, cfg.train, seeds)
+            assert c.programs == 0, (v.label, c.names)
+
+
 def _features(n=2, t=5, d=3):
     return pipeline.Features(np.zeros((n, t, d), np.float32), np.zeros(n, np.int32), None, None,
                              JointNormalizer.from_bounds(-np.ones(1), np.ones(1)), [])

@@ -52,14 +52,15 @@ def test_tiny_study_outputs(tiny):
         c["programs"] for k, c in res["compile"].items() if k != "total")
     assert "| phase | seconds | of which compiling | programs compiled (cache hits) |" in md
     # programs compiled ahead, in a row of their own: one job for the CAE, one for the
-    # evaluator, one per distinct training program (the matched noise_rnn runs noise_rnn's),
-    # one for the analysis
+    # evaluator, one for the models' initialisation, one per distinct training program (the
+    # matched noise_rnn runs noise_rnn's), one per analysis program
     jobs = [v.label for v in cfg.variants if v.params_of is None and v.noise_of is None]
     analysis = [f"analysis: predict {k}" for k in jobs] + [
         f"analysis: search {v.label}" for v in cfg.variants
         if v.model == "fsrnn" and v.params_of is None]
     ahead = res["compile_ahead"]
-    assert [k for k in ahead if k != "total" and k not in analysis] == ["cae", "eval"] + jobs
+    assert [k for k in ahead if k != "total" and k not in analysis] == ["cae", "eval",
+                                                                        "init"] + jobs
     assert sorted(k for k in ahead if k in analysis) == sorted(analysis)
     assert all(ahead[k]["programs"] >= 1 for k in jobs + analysis + ["cae", "eval"])
     assert "| compiled ahead, in background threads during the phases |" in md
@@ -77,6 +78,9 @@ def test_tiny_study_outputs(tiny):
     for k in jobs:
         assert ahead[k]["names"] == {"jit(train_chunk)": 1}, k
         assert "jit(train_chunk)" not in res["compile"][f"train:{k}"]["names"], k
+    for v in cfg.variants:  # the initialisation's eager draws ran in the "init" job
+        if v.params_of is None:
+            assert "jit(_uniform)" not in res["compile"][f"train:{v.label}"]["names"], v.label
     for k in ("claim1", "claim2", "claim3", "claim4", "ablation", "selection",
               "ablation (demo)", "selection (demo)"):
         assert res["verdicts"][k]["verdict"] in (verdicts.HOLDS, verdicts.PARTLY, verdicts.NOT,
