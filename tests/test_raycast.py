@@ -149,6 +149,56 @@ def test_primitives_images_equal_mjx_and_mujoco_c_images():
     assert np.abs(np.asarray(observe(data)).astype(int) - split["primitives"]).max() <= 1
 
 
+def _shade_reference(dist, gid, colors, planes, cfg) -> np.ndarray:
+    """`camera.shade` as its module docstring states it, in NumPy float64, pixel by pixel
+    (neighbours by index, no shifted arrays). uint8 [H, W, 3]."""
+    dirs = camera_lib.ray_directions(cfg).astype(np.float64)
+    H, W = gid.shape
+    depth = np.where(gid >= 0, dist, 1e3).astype(np.float64)
+    pts = np.asarray(cfg.pos, np.float64) + dirs * depth[..., None]
+    light = np.asarray(cfg.light_dir, np.float64) / np.linalg.norm(cfg.light_dir)
+    out = np.empty((H, W, 3))
+    for i in range(H):
+        for j in range(W):
+            if gid[i, j] < 0:
+                out[i, j] = cfg.background
+                continue
+            diffs = []  # along the image's columns, then its rows
+            for k, n, nxt, prv in ((j, W, (i, j + 1), (i, j - 1)),
+                                   (i, H, (i + 1, j), (i - 1, j))):
+                fwd = k == 0 or (k != n - 1 and abs(depth[nxt] - depth[i, j])
+                                 <= abs(depth[i, j] - depth[prv]))
+                diffs.append(pts[nxt] - pts[i, j] if fwd else pts[i, j] - pts[prv])
+            normal = np.cross(*diffs)
+            normal /= np.linalg.norm(normal) + 1e-12
+            if normal @ dirs[i, j] > 0:
+                normal = -normal
+            rgb = colors[gid[i, j]] * (cfg.ambient + (1 - cfg.ambient)
+                                       * np.clip(normal @ light, 0, 1))
+            if cfg.checker_size > 0 and gid[i, j] in planes:
+                cell = (np.floor(pts[i, j, 0] / cfg.checker_size)
+                        + np.floor(pts[i, j, 1] / cfg.checker_size))
+                rgb = rgb * (1 + (1 if cell % 2 == 0 else -1) * cfg.checker_contrast)
+            fog = np.clip((depth[i, j] - cfg.fog_near) / (cfg.fog_far - cfg.fog_near), 0, 1)
+            out[i, j] = rgb * (1 - fog) + np.asarray(cfg.background) * fog
+    return np.clip(np.round(out * 255), 0, 255).astype(np.uint8)
+
+
+def test_shade_equals_a_pixel_by_pixel_reference():
+    """`shade` (its neighbours' points built from shifted depths) against the shading
+    computed one pixel at a time in float64: within 1 pixel value on demo and random frames."""
+    env = _env()
+    m, cfg = env.mj_model, env.config.camera_config
+    colors, planes = camera_lib.geom_colors(m), camera_lib.plane_geoms(m)
+    dist, gid = _jax_casts("primitives", "all")
+    frames = np.arange(0, len(gid), 7)  # every door type, reset to opened, and random poses
+    images = np.asarray(jax.jit(jax.vmap(lambda d, g: camera_lib.shade(
+        d, g, colors, planes, cfg)))(dist[frames], gid[frames])).astype(int)
+    for f, image in zip(frames, images, strict=True):
+        ref = _shade_reference(dist[f], gid[f], colors.astype(np.float64), planes, cfg)
+        assert np.abs(image - ref).max() <= 1, f
+
+
 @pytest.mark.parametrize("which", ["moving", "static", "all"])
 @pytest.mark.parametrize("caster", ["primitives_argmin", "primitives_fold"])
 def test_other_nearest_picks_the_same_geoms_as_the_reductions(caster, which):
