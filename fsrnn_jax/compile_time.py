@@ -13,7 +13,9 @@ Counted per program that reaches XLA (an in-memory cache hit of `jax.jit` never 
 * ``cache_writes``: programs compiled and written to it (programs below the cache's
   minimum compile time are compiled but not written, so they count in neither);
 * ``lowering_seconds``: jaxpr -> StableHLO lowering of those programs (not XLA's time);
-* ``names``: the programs' names (``jit(name)``), in order (``to_dict``: how many of each).
+* ``names``: the programs' names (``jit(name)``), in order (``to_dict``: how many of each),
+  and ``durations``: each one's backend seconds (``to_dict``: ``name_seconds``, summed per
+  name, so a phase's compile can be read program by program).
 
 Listeners are process-wide: a block counts every compile in the process while it is open,
 including other threads' (``this_thread=True``: only those of the thread that opened it; JAX
@@ -45,15 +47,22 @@ class CompileStats:
     cache_writes: int = 0
     lowering_seconds: float = 0.0
     names: list[str] = dataclasses.field(default_factory=list)
+    durations: list[float] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return {**dataclasses.asdict(self), "names": dict(collections.Counter(self.names))}
+        per_name: dict[str, float] = collections.defaultdict(float)
+        for name, seconds in zip(self.names, self.durations, strict=True):
+            per_name[name] += seconds
+        out = {k: v for k, v in dataclasses.asdict(self).items() if k != "durations"}
+        return {**out, "names": dict(collections.Counter(self.names)),
+                "name_seconds": {k: round(v, 3) for k, v in per_name.items()}}
 
 
 def totals(blocks) -> dict:
-    """The number fields of several ``to_dict`` results, summed (``names`` left out)."""
+    """The number fields of several ``to_dict`` results, summed (the per-name dicts left
+    out)."""
     blocks = list(blocks)
-    fields = [f for f in (blocks[0] if blocks else {}) if f != "names"]
+    fields = [f for f, v in (blocks[0] if blocks else {}).items() if not isinstance(v, dict)]
     return {f: sum(b[f] for b in blocks) for f in fields}
 
 
@@ -77,6 +86,7 @@ def _on_duration(event: str, seconds: float, fun_name: str = "", **_) -> None:
             stats.seconds += seconds
             stats.programs += 1
             stats.names.append(fun_name)
+            stats.durations.append(seconds)
         elif event == LOWERING:
             stats.lowering_seconds += seconds
 

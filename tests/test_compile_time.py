@@ -12,7 +12,9 @@ def test_counts_a_new_program_and_not_an_in_memory_hit():
     with compile_time.measure() as first:
         f(x).block_until_ready()
     assert first.programs == 1 and first.seconds > 0 and first.lowering_seconds > 0
-    assert first.to_dict()["names"] == {"jit(<lambda>)": 1}
+    d = first.to_dict()
+    assert d["names"] == {"jit(<lambda>)": 1} and "durations" not in d
+    assert d["name_seconds"] == {"jit(<lambda>)": round(first.seconds, 3)}
     with compile_time.measure() as again:
         f(x).block_until_ready()
     assert again == compile_time.CompileStats()
@@ -27,6 +29,11 @@ def test_nested_blocks_both_count_and_the_listeners_go():
         f(x6).block_until_ready()                 # another shape: another program
     assert (inner.programs, outer.programs) == (1, 2)
     assert outer.seconds >= inner.seconds > 0
+    # per name: both programs of f summed; totals leave the per-name dicts out
+    assert outer.to_dict()["name_seconds"] == {"jit(<lambda>)": round(outer.seconds, 3)}
+    assert compile_time.totals([inner.to_dict(), outer.to_dict()])["programs"] == 3
+    assert set(compile_time.totals([inner.to_dict()])) == {
+        "seconds", "programs", "cache_hits", "cache_writes", "lowering_seconds"}
     f(x9).block_until_ready()
     assert outer.programs == 2                    # closed blocks count nothing more
 
