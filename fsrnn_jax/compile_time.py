@@ -83,10 +83,11 @@ def _open_blocks():
 def _on_duration(event: str, seconds: float, fun_name: str = "", **_) -> None:
     for stats in _open_blocks():
         if event == BACKEND_COMPILE:
-            stats.seconds += seconds
-            stats.programs += 1
-            stats.names.append(fun_name)
-            stats.durations.append(seconds)
+            with _lock:  # a name and its seconds stay paired when threads compile at once
+                stats.seconds += seconds
+                stats.programs += 1
+                stats.names.append(fun_name)
+                stats.durations.append(seconds)
         elif event == LOWERING:
             stats.lowering_seconds += seconds
 
