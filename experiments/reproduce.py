@@ -156,7 +156,7 @@ def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
         with ahead.Pool(compile_workers, report=work.note) as pool:
             with work.phase("compile ahead"):
                 ev = study.evaluator(cfg, env, norm)
-                pool.submit_all({"cae": study.cae_job(work, spec),
+                pool.submit_all({"cae": study.cae_job(work, norm, spec),
                                  "eval": study.evaluation_job(work, ev, norm, spec),
                                  "init": study.init_job(work, norm)})
             with work.phase("demos"):

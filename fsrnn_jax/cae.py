@@ -155,24 +155,11 @@ def train_epoch(params, opt_state, images, key, cfg: CAEConfig, tcfg: CAETrainCo
     return params, opt_state, jnp.mean(jnp.stack(losses))
 
 
-def lower_training(cfg: CAEConfig, tcfg: CAETrainConfig, num_images: int
-                   ) -> list[jax.stages.Lowered]:
-    """The two large programs ``train_cae`` runs on ``num_images`` images of ``cfg``'s size,
-    lowered and not run: ``init_params`` and ``train_step`` (minibatches of
-    ``min(tcfg.batch_size, num_images)``). Compiled (``fsrnn_jax.ahead``), they are the
-    executables ``train_cae`` then calls; its small programs (the epoch's permutation, the mean
-    loss) still compile at their first call."""
-    key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
-    params = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg))
-    opt_state = jax.eval_shape(optax.adam(tcfg.lr).init, params)
-    s = cfg.image_size
-    images = jax.ShapeDtypeStruct((min(tcfg.batch_size, num_images), s, s, 3), jnp.uint8)
-    return [init_params.lower(key, cfg), train_step.lower(params, opt_state, images, cfg, tcfg)]
-
-
 def train_cae(images, cfg: CAEConfig, tcfg: CAETrainConfig,
-              on_epoch: Callable[[dict], None] | None = None, progress: bool = True):
-    """Pre-train the CAE on uint8 images ``[M, H, W, 3]``.
+              on_epoch: Callable[[dict], None] | None = None, progress: bool = True,
+              epochs: int | None = None):
+    """Pre-train the CAE on uint8 images ``[M, H, W, 3]``; ``epochs``: stop after the first
+    that many of ``tcfg.epochs`` (the same programs, ``tcfg`` being static in them).
 
     Returns ``(params, history)``; history is a list of ``{'epoch', 'recon_mse', 'time'}``.
     Deterministic given ``tcfg.seed``.
@@ -186,7 +173,8 @@ def train_cae(images, cfg: CAEConfig, tcfg: CAETrainConfig,
     opt_state = optax.adam(tcfg.lr).init(params)
     history = []
     # a context manager: an error closes the bar first, so its line ends before the error's
-    with tqdm(range(tcfg.epochs), desc="cae", disable=not progress) as bar:
+    with tqdm(range(tcfg.epochs if epochs is None else epochs), desc="cae",
+              disable=not progress) as bar:
         for e in bar:
             t0 = time.perf_counter()
             params, opt_state, loss = train_epoch(params, opt_state, images,

@@ -27,9 +27,11 @@ Design (fixed in code before any run; ``StudyConfig``):
 
 Compiled ahead (``fsrnn_jax.ahead``): the evaluator's calls have shapes the config fixes
 (``evaluation_specs``; a noise-matched variant's std is an argument), so it can compile from the
-study's start (``evaluation_job``), as can the CAE's training (``cae_job``); each variant's
-training programs once the features exist (``training_jobs``); the analysis's large programs
-during the evaluation (``mechanism.compile_jobs``, by ``experiments.reproduce``).
+study's start (``evaluation_job``), as can the CAE's training (``cae_job``) and the models'
+initialisation (``init_job``, both run on blanks of the planned shapes: their small eager
+programs compile once per process); each variant's training programs once the features exist
+(``training_jobs``); the analysis's large programs during the evaluation
+(``mechanism.compile_jobs``, by ``experiments.reproduce``).
 
 Persistence (``workdir.Work``): each stage's output lives in the work directory (demos and
 evaluation records as ``.npz``, models as orbax run directories ``models/set<d>/<variant>/``
@@ -279,17 +281,27 @@ def demo_shape(cfg: StudyConfig, world: WorldSpec = DOOR_SPEC) -> tuple[int, int
     return cfg.per_type * len(world.types), cfg.door.demo_steps
 
 
-def cae_job(work: workdir.Work, world: WorldSpec = DOOR_SPEC) -> Callable[[], object] | None:
-    """A job for ``fsrnn_jax.ahead.Pool``: compile the CAE's initialisation and training step
-    (``cae.lower_training``) for the demos the config plans (``demo_shape``), so that
-    ``features`` compiles neither. None without a CAE, or when every set's CAE is already in
-    the work directory."""
+def cae_job(work: workdir.Work, normalizer: JointNormalizer, world: WorldSpec = DOOR_SPEC
+            ) -> Callable[[], object] | None:
+    """A job for ``fsrnn_jax.ahead.Pool``: one epoch of the CAE's training and the encoding,
+    on blank demos of the shape the config plans (``demo_shape``), so that ``features``
+    compiles none of its programs: the CAE's initialisation and training step, and the small
+    eager operations around them, which compile once per process for their shapes. Its
+    parameters are dropped. None without a CAE, or when every set's CAE is already in the
+    work directory."""
     cfg = work.cfg
     if cfg.cae is None or all(_has_cae(work, d) for d in range(cfg.demo_sets)):
         return None
     n, t = demo_shape(cfg, world)
-    return lambda: [low.compile() for low in cae_lib.lower_training(
-        _planned_cae(cfg), cfg.cae_train, n * t)]
+    cae_cfg, s = _planned_cae(cfg), cfg.door.image_size
+
+    def job():
+        images = np.zeros((n, t, s, s, 3), np.uint8)
+        params, _ = cae_lib.train_cae(images.reshape(n * t, s, s, 3), cae_cfg, cfg.cae_train,
+                                      progress=False, epochs=1)
+        jax.block_until_ready(pipeline.encode_sequences(
+            params, cae_cfg, normalizer, images, np.zeros((n, t, normalizer.dim), np.float32)))
+    return job
 
 
 def _run_config(cfg: StudyConfig, mcfg, feats: pipeline.Features, demo: dict, d: int):

@@ -185,29 +185,34 @@ def test_training_jobs_compile_what_the_study_trains(tmp_path):
         assert "jit(train_chunk)" not in c.names, label
 
 
-def test_cae_job_leaves_the_cae_phase_its_two_large_programs_compiled(tmp_path):
+def test_cae_job_leaves_the_cae_phase_nothing_to_compile(tmp_path):
     from experiments import reproduce
     # a CAE of its own: no other test in this process has compiled its programs
     cfg = dataclasses.replace(reproduce.TINY, cae=dataclasses.replace(reproduce.TINY.cae,
                                                                       feature_dim=3))
     work = workdir.Work(str(tmp_path), cfg, [], progress=False)
+    norm = JointNormalizer.from_bounds(-np.ones(2), np.ones(2))
     with ahead.Pool(1) as pool:
-        pool.submit("cae", study.cae_job(work))
-        assert sorted(pool.wait("cae").compile.names) == ["jit(init_params)", "jit(train_step)"]
+        pool.submit("cae", study.cae_job(work, norm))
+        names = pool.wait("cae").compile.names
+    assert {"jit(init_params)", "jit(train_step)", "jit(encode)"} <= set(names), names
     # demos of the planned shape: per_type per type, door.demo_steps frames each
     n, t, s = cfg.per_type * 3, cfg.door.demo_steps, cfg.door.image_size
     rng = np.random.default_rng(0)
     demos = [{"images": rng.integers(0, 256, (n, t, s, s, 3), np.uint8),
               "joints": rng.uniform(-1, 1, (n, t, 2)).astype(np.float32),
               "door_type": np.repeat(np.arange(3), cfg.per_type)}] * cfg.demo_sets
-    norm = JointNormalizer.from_bounds(-np.ones(2), np.ones(2))
     with compile_time.measure() as c:
-        study.features(work, demos, norm)
-    assert "jit(init_params)" not in c.names and "jit(train_step)" not in c.names, c.names
+        feats = study.features(work, demos, norm)
+    assert c.programs == 0, c.names
+    # the job's blank training left the sets' own CAEs as a run without it trains them
+    ref = pipeline.make_features(demos[0]["images"], demos[0]["joints"], demos[0]["door_type"],
+                                 norm, cfg.cae, cfg.cae_train)
+    assert np.array_equal(feats[0].x, ref.x)
     # every set's CAE saved: nothing left to compile; nor in a world without a camera
-    assert study.cae_job(work) is None
+    assert study.cae_job(work, norm) is None
     assert study.cae_job(workdir.Work(str(tmp_path / "j"), reproduce.JUNCTION_QUICK, [],
-                                      progress=False)) is None
+                                      progress=False), norm) is None
 
 
 def test_analysis_job_leaves_the_analysis_its_large_programs_compiled():

@@ -68,8 +68,8 @@ def test_tiny_study_outputs(tiny):
     # (the tiny config's two distributions have one shape: one evaluation program)
     assert ahead["eval"]["names"]["jit(batch)"] == 1
     assert "jit(batch)" not in res["compile"]["eval"]["names"]
-    assert ahead["cae"]["names"] == {"jit(init_params)": 1, "jit(train_step)": 1}
-    assert not {"jit(init_params)", "jit(train_step)"} & set(res["compile"]["cae"]["names"])
+    assert {"jit(init_params)", "jit(train_step)", "jit(encode)"} <= set(ahead["cae"]["names"])
+    assert res["compile"]["cae"]["programs"] == 0, res["compile"]["cae"]["names"]
     for k in analysis:
         assert ahead[k]["names"] == {"jit(_predict)" if "predict" in k
                                      else "jit(search_on_demos)": 1}, k
