@@ -18,7 +18,11 @@ from envs.door import DoorEnv
 from fsrnn_jax import cae, foresight, models
 
 
-def _stages(spec, steps: int) -> dict[str, Callable]:
+def stages(spec, steps: int) -> dict[str, Callable]:
+    """The policy's stages alone, by row name: each ``fn(params, image, x, carry, key)`` runs
+    ``steps`` dependent iterations of its stage (``params``: ``{'rnn', 'cae'}``; image uint8
+    ``[B, H, W, 3]``, x ``[B, D]``, carry ``models.init_carry``) and returns what they
+    computed, so that none of it is dead code."""
     mcfg = spec.model
 
     def cell_fn(p, s, inp):
@@ -55,13 +59,13 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None], steps: int = 10)
     env = DoorEnv(cfg.door)
     spec, params = workloads.random_policy(env, "fsrnn", encoder_dtype=cfg.encoder_dtype)
     mcfg = spec.model
-    stages = _stages(spec, steps)
+    programs = stages(spec, steps)
     jobs, meta = [], []
     for b in sorted({min(cfg.batches), max(cfg.batches)}):
         state = workloads.reset_batch(env, b)
         args = (params, state.obs["image"], jnp.zeros((b, mcfg.input_dim)),
                 models.init_carry(mcfg, (b,)), jax.random.PRNGKey(0))
-        for name, fn in stages.items():
+        for name, fn in programs.items():
             jobs.append(lambda fn=fn, a=args: jax.jit(fn).lower(*a).compile())
             meta.append((name, b, args))
     compiled = timing.compile_all(jobs, cfg.compile_threads)

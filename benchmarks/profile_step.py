@@ -1,6 +1,6 @@
 """Where a control step's wall time goes on the device: kernels, host round trips, gaps.
 
-Runs one of four programs under the JAX profiler and reads the trace back with
+Runs one of these programs under the JAX profiler and reads the trace back with
 `jax.profiler.ProfileData`:
 - `--target physics` (default): the benchmark's physics rollout, `steps` control steps of the
   door scene in one jitted scan, camera off;
@@ -15,7 +15,9 @@ Runs one of four programs under the JAX profiler and reads the trace back with
   "control-step latency, packed state" row. Against `fused` at batch 1 it says whether the
   per-call step's extra time is kernels or host gaps;
 - `--target camera`: the env's per-step camera alone (`camera.render_split`, the camera
-  section's program), `steps` frames: which kernels a frame's cast and shading take.
+  section's program), `steps` frames: which kernels a frame's cast and shading take;
+- `--target encoder`: the CAE encoder alone on the reset batch's images (the breakdown
+  section's encoder stage), `steps` frames: which kernels its convolutions take.
 `--caster` picks the camera's ray caster (`envs.camera.CASTERS`) of the fused, stepper and camera
 targets.
 Per control step it reports the wall time, the number of device kernels and of device-to-host
@@ -25,7 +27,7 @@ busy << wall the step waits on the host (launch gaps, loop predicates) and the l
 graphs and loops without host round trips; when busy ~ wall (BENCHMARKS.md) only fewer or
 cheaper kernels help.
 
-    python -m benchmarks.profile_step [--target physics|replay|fused|stepper|camera]
+    python -m benchmarks.profile_step [--target physics|replay|fused|stepper|camera|encoder]
         [--model fsrnn] [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled]
         [--substep-unroll N] [--substeps N] [--caster CASTER] [--jsonl FILE] [--trace-dir DIR]
     python -m benchmarks.profile_step --table FILE.jsonl [FILE2.jsonl ...] [--out BENCHMARKS.md]
@@ -47,16 +49,17 @@ import tempfile
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import breakdown, report, workloads
 from benchmarks import camera as camera_bench
-from benchmarks import report, workloads
 from envs.camera import CASTERS, CameraConfig
 from envs.door import DoorConfig, DoorEnv, batched_rollout_actions
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig
-from fsrnn_jax import closed_loop
+from fsrnn_jax import closed_loop, models
 
-TARGETS = ("physics", "replay", "fused", "stepper", "camera")
+TARGETS = ("physics", "replay", "fused", "stepper", "camera", "encoder")
 
 
 def _union_ns(intervals: list[tuple[float, float]]) -> float:
@@ -131,8 +134,8 @@ def replay_rollout(env: DoorEnv):
 def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
     """(run, compile_s): ``run()`` executes ``steps`` control steps of ``target`` (module
     docstring) and blocks until the device is done; compile_s is the AOT compile (physics,
-    fused, replay: the latter after running the fused loop once for its actions) or the first
-    call (stepper)."""
+    camera, encoder, fused, replay: the latter after running the fused loop once for its
+    actions) or the first call (stepper)."""
     t0 = time.perf_counter()
     if target == "physics":
         states = workloads.reset_batch(env, batch)
@@ -146,6 +149,13 @@ def program(target: str, env: DoorEnv, batch: int, steps: int, model: str):
                                         ).lower(*args).compile()
         return (lambda: jax.block_until_ready(compiled(*args))), time.perf_counter() - t0
     spec, params = workloads.random_policy(env, model)
+    if target == "encoder":
+        images = workloads.reset_batch(env, batch).obs["image"]
+        args = (params, images, jnp.zeros((batch, spec.model.input_dim)),
+                models.init_carry(spec.model, (batch,)), jax.random.PRNGKey(0))
+        t0 = time.perf_counter()
+        compiled = jax.jit(breakdown.stages(spec, steps)["encoder (CAE)"]).lower(*args).compile()
+        return (lambda: jax.block_until_ready(compiled(*args))), time.perf_counter() - t0
     keys, types = workloads.episode_inputs(batch)
     if target == "replay":
         args = (keys, types, policy_actions(env, spec, params, keys, types, steps))

@@ -248,6 +248,23 @@ def test_profile_step_camera_target_renders_the_per_step_camera():
     assert compile_s > 0
 
 
+def test_profile_step_encoder_target_encodes_the_reset_images():
+    """`--target encoder` runs the breakdown's encoder stage: per episode, the sum of the
+    features of the reset image brightened by t = 0, 1 (the stage's dependent frames)."""
+    from benchmarks import profile_step as ps
+    from benchmarks import workloads
+    from envs.door import DoorEnv
+    from fsrnn_jax import cae
+    env = DoorEnv(small_env().config)
+    run, compile_s = ps.program("encoder", env, 2, 2, "fsrnn")
+    spec, params = workloads.random_policy(env, "fsrnn")
+    image = np.asarray(workloads.reset_batch(env, 2).obs["image"], np.int32)
+    want = sum(np.asarray(cae.encode(params["cae"], spec.cae, (image + t).astype(np.uint8)))
+               .sum(-1) for t in range(2))
+    np.testing.assert_allclose(np.asarray(run()), want, rtol=1e-5, atol=1e-5)
+    assert compile_s > 0
+
+
 def test_profile_step_stepper_target_is_one_episode():
     """The stepper target replays the latency row's per-call loop, which has no batch axis."""
     from benchmarks import profile_step as ps
