@@ -218,7 +218,9 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
     for gtype, ids, size in groups:
         xmat = jnp.asarray(geom_xmat, jnp.float32)[ids]
         q = origin - jnp.asarray(geom_xpos, jnp.float32)[ids]  # [G, 3]
-        p = jnp.einsum("gij,gi->gj", xmat, q)  # R^T q, the local origin
+        # R^T q, the local origin, as multiply-adds: a dot would be a kernel of its own per
+        # group (XLA fuses no dot into the elementwise cast), a few microseconds each
+        p = xmat[:, 0] * q[:, 0, None] + xmat[:, 1] * q[:, 1, None] + xmat[:, 2] * q[:, 2, None]
         size = jnp.asarray(size)
         if gtype == TYPES[0]:
             rows.append(_plane(size, p, xmat, dT, prims.finite_planes))
