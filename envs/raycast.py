@@ -219,7 +219,7 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
         xmat = jnp.asarray(geom_xmat, jnp.float32)[ids]
         q = origin - jnp.asarray(geom_xpos, jnp.float32)[ids]  # [G, 3]
         # R^T q, the local origin, as multiply-adds: a dot would be a kernel of its own per
-        # group (XLA fuses no dot into the elementwise cast), a few microseconds each
+        # group (XLA fuses no dot into the elementwise cast)
         p = xmat[:, 0] * q[:, 0, None] + xmat[:, 1] * q[:, 1, None] + xmat[:, 2] * q[:, 2, None]
         size = jnp.asarray(size)
         if gtype == TYPES[0]:
