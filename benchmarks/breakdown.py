@@ -20,9 +20,10 @@ from fsrnn_jax import cae, foresight, models
 
 def stages(spec, steps: int) -> dict[str, Callable]:
     """The policy's stages alone, by row name: each ``fn(params, image, x, carry, key)`` runs
-    ``steps`` dependent iterations of its stage (``params``: ``{'rnn', 'cae'}``; image uint8
-    ``[B, H, W, 3]``, x ``[B, D]``, carry ``models.init_carry``) and returns what they
-    computed, so that none of it is dead code."""
+    ``steps`` iterations of its stage (the encoder's on distinct frames, the others'
+    dependent; ``params``: ``{'rnn', 'cae'}``, image uint8 ``[B, H, W, 3]``, x ``[B, D]``,
+    carry ``models.init_carry``) and returns what they computed, so that none of it is dead
+    code."""
     mcfg = spec.model
 
     def cell_fn(p, s, inp):

@@ -18,8 +18,8 @@ Runs one of these programs under the JAX profiler and reads the trace back with
   section's program), `steps` frames: which kernels a frame's cast and shading take;
 - `--target encoder`: the CAE encoder alone on the reset batch's images (the breakdown
   section's encoder stage), `steps` frames: which kernels its convolutions take.
-`--caster` picks the camera's ray caster (`envs.camera.CASTERS`) of the fused, stepper and camera
-targets.
+`--caster` picks the camera's ray caster (`envs.camera.CASTERS`) of the targets that render
+(`RENDERING`).
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
 device was busy (union of kernel intervals) and so the time it sat idle between launches. When
@@ -60,6 +60,7 @@ from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig
 from fsrnn_jax import closed_loop, models
 
 TARGETS = ("physics", "replay", "fused", "stepper", "camera", "encoder")
+RENDERING = ("fused", "stepper", "camera", "encoder")  # the targets that need camera images
 
 
 def _union_ns(intervals: list[tuple[float, float]]) -> float:
@@ -215,7 +216,8 @@ def main(argv=None):
     p.add_argument("--substep-unroll", type=int, default=phys.substep_unroll)
     p.add_argument("--substeps", type=int, default=phys.substeps)
     p.add_argument("--caster", default=CameraConfig.caster, choices=CASTERS,
-                   help="the camera's ray caster (fused, stepper and camera targets)")
+                   help="the camera's ray caster (fused, stepper, camera and encoder "
+                   "targets)")
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
     p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
     p.add_argument("--table", nargs="+", default=None, metavar="JSONL", help="only print a "
@@ -241,7 +243,7 @@ def main(argv=None):
     if min(args.batch, args.steps, args.calls) < 1:
         p.error("--batch, --steps and --calls must be >= 1")
     try:
-        cfg = DoorConfig(render=args.target in ("fused", "stepper", "camera"),
+        cfg = DoorConfig(render=args.target in RENDERING,
                          physics=PhysicsConfig(
                              substeps=args.substeps, substep_unroll=args.substep_unroll,
                              solver_loop=args.solver_loop, linalg=args.linalg),

@@ -14,6 +14,9 @@ executable lands in that function's own cache (and in the persistent compilation
 is set), so the later call with arguments of those shapes, dtypes and shardings runs it. A call
 that does not match compiles as usual: a mismatched job costs time, not correctness, so the
 tests of each function that builds jobs check that the call after its job compiles nothing.
+Eager code (operations outside any ``jax.jit``) cannot be lowered: a job for it runs the same
+code on blank inputs of the planned shapes, and each operation's program lands in JAX's cache
+for those shapes; such a job drops its results and shares no state with the run.
 (That ``Lowered.compile`` fills the function's own cache is JAX's behaviour, not its promise:
 tests/test_ahead.py checks it.)
 

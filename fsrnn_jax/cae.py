@@ -164,6 +164,8 @@ def train_cae(images, cfg: CAEConfig, tcfg: CAETrainConfig,
     Returns ``(params, history)``; history is a list of ``{'epoch', 'recon_mse', 'time'}``.
     Deterministic given ``tcfg.seed``.
     """
+    if epochs is not None and not 0 <= epochs <= tcfg.epochs:
+        raise ValueError(f"epochs must be in 0..{tcfg.epochs} (tcfg.epochs), got {epochs}")
     if images.shape[-3:] != (cfg.image_size, cfg.image_size, 3):
         raise ValueError(f"images are {images.shape[-3:]}, CAE expects "
                          f"{(cfg.image_size, cfg.image_size, 3)}")

@@ -89,15 +89,17 @@ def _on_duration(event: str, seconds: float, fun_name: str = "", **_) -> None:
                 stats.names.append(fun_name)
                 stats.durations.append(seconds)
         elif event == LOWERING:
-            stats.lowering_seconds += seconds
+            with _lock:
+                stats.lowering_seconds += seconds
 
 
 def _on_event(event: str, **_) -> None:
     for stats in _open_blocks():
-        if event == CACHE_HIT:
-            stats.cache_hits += 1
-        elif event == CACHE_WRITE:
-            stats.cache_writes += 1
+        with _lock:  # blocks open to every thread take events from several at once
+            if event == CACHE_HIT:
+                stats.cache_hits += 1
+            elif event == CACHE_WRITE:
+                stats.cache_writes += 1
 
 
 @contextmanager

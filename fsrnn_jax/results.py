@@ -339,12 +339,12 @@ COMPILE_TEXT = (
     "has the lowering seconds and each phase's programs by name); programs: how many programs "
     "reached XLA, in brackets those read from the cache (`fsrnn_jax.compile_time`).")
 COMPILE_AHEAD_TEXT = (
-    "Programs compiled ahead (`fsrnn_jax.ahead`: the CAE's training and the evaluator, from "
-    "the start, the variants' training programs, once the CAE is trained, and the analysis's "
-    "open-loop predictions and searches, during the evaluation, compiled in background threads "
-    "while the study goes on) are counted in their own row, not in the phase that runs them; "
-    "its seconds, in brackets (from the first job's start to the last one's end), overlap the "
-    "phases' and are not in the total.")
+    "Programs compiled ahead (`fsrnn_jax.ahead`: the CAE's training and the evaluator, and "
+    "the models' initialisation, from the start, the variants' training programs, once the "
+    "CAE is trained, and the analysis's open-loop predictions and searches, during the "
+    "evaluation, compiled in background threads while the study goes on) are counted in their "
+    "own row, not in the phase that runs them; its seconds, in brackets (from the first job's "
+    "start to the last one's end), overlap the phases' and are not in the total.")
 
 
 def wall_text(res: Mapping) -> str:

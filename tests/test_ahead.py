@@ -205,7 +205,8 @@ def test_cae_job_leaves_the_cae_phase_nothing_to_compile(tmp_path):
     with compile_time.measure() as c:
         feats = study.features(work, demos, norm)
     assert c.programs == 0, c.names
-    # the job's blank training left the sets' own CAEs as a run without it trains them
+    # and they are the features make_features gives (that the job changes no result, the tiny
+    # study run with and without jobs: docs/performance_log.md, entry 34)
     ref = pipeline.make_features(demos[0]["images"], demos[0]["joints"], demos[0]["door_type"],
                                  norm, cfg.cae, cfg.cae_train)
     assert np.array_equal(feats[0].x, ref.x)

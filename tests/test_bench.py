@@ -249,16 +249,20 @@ def test_profile_step_camera_target_renders_the_per_step_camera():
 
 
 def test_profile_step_encoder_target_encodes_the_reset_images():
-    """`--target encoder` runs the breakdown's encoder stage: per episode, the sum of the
-    features of the reset image brightened by t = 0, 1 (the stage's dependent frames)."""
+    """`--target encoder` runs the breakdown's encoder stage on rendered reset images: per
+    episode, the sum of the features of the reset image brightened by t = 0, 1."""
+    import dataclasses
+
     from benchmarks import profile_step as ps
     from benchmarks import workloads
     from envs.door import DoorEnv
     from fsrnn_jax import cae
-    env = DoorEnv(small_env().config)
+    # the env as the command builds it for this target
+    env = DoorEnv(dataclasses.replace(small_env().config, render="encoder" in ps.RENDERING))
     run, compile_s = ps.program("encoder", env, 2, 2, "fsrnn")
     spec, params = workloads.random_policy(env, "fsrnn")
     image = np.asarray(workloads.reset_batch(env, 2).obs["image"], np.int32)
+    assert image.max() > 0  # a camera image, not the blank of an env that does not render
     want = sum(np.asarray(cae.encode(params["cae"], spec.cae, (image + t).astype(np.uint8)))
                .sum(-1) for t in range(2))
     np.testing.assert_allclose(np.asarray(run()), want, rtol=1e-5, atol=1e-5)

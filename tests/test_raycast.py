@@ -190,13 +190,15 @@ def test_shade_equals_a_pixel_by_pixel_reference():
     env = _env()
     m, cfg = env.mj_model, env.config.camera_config
     colors, planes = camera_lib.geom_colors(m), camera_lib.plane_geoms(m)
-    dist, gid = _jax_casts("primitives", "all")
-    frames = np.arange(0, len(gid), 7)  # every door type, reset to opened, and random poses
-    images = np.asarray(jax.jit(jax.vmap(lambda d, g: camera_lib.shade(
-        d, g, colors, planes, cfg)))(dist[frames], gid[frames])).astype(int)
-    for f, image in zip(frames, images, strict=True):
-        ref = _shade_reference(dist[f], gid[f], colors.astype(np.float64), planes, cfg)
-        assert np.abs(image - ref).max() <= 1, f
+    shade = jax.jit(jax.vmap(lambda d, g: camera_lib.shade(d, g, colors, planes, cfg)))
+    frames = np.arange(0, len(_frames()[1]), 7)  # every door type, reset to opened, random poses
+    # all geoms; the moving ones alone: misses, the image border among them
+    for which in ("all", "moving"):
+        dist, gid = _jax_casts("primitives", which)
+        images = np.asarray(shade(dist[frames], gid[frames])).astype(int)
+        for f, image in zip(frames, images, strict=True):
+            ref = _shade_reference(dist[f], gid[f], colors.astype(np.float64), planes, cfg)
+            assert np.abs(image - ref).max() <= 1, (which, f)
 
 
 @pytest.mark.parametrize("which", ["moving", "static", "all"])
