@@ -105,7 +105,9 @@ def _dot_precisions(jaxpr) -> list:
 def test_camera_casts_in_full_float32_whatever_the_policy(caster):
     """envs/camera.py pins its rays' changes of frame to HIGHEST even under the default
     precision (at TF32 the same state rendered differently in a batched and an unbatched
-    program); a matmul outside it keeps the precision in force."""
+    program); a matmul outside it keeps the precision in force. The primitives caster has no
+    dot at all: its changes of frame are multiply-adds, which XLA fuses into the cast
+    (envs/raycast.py), and which no matmul precision rounds."""
     import dataclasses
 
     from conftest_env import small_env
@@ -119,7 +121,8 @@ def test_camera_casts_in_full_float32_whatever_the_policy(caster):
         plain = jax.make_jaxpr(lambda a: a @ a)(jnp.ones((2, 2))).jaxpr
     highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
     found = _dot_precisions(jaxpr)
-    assert found and all(p == highest for p in found), set(map(str, found))
+    assert all(p == highest for p in found), set(map(str, found))
+    assert bool(found) == (caster == "mjx"), set(map(str, found))
     assert _dot_precisions(plain) == [None]
 
 
