@@ -104,9 +104,9 @@ def _geom_colors(m: mjx.Model) -> np.ndarray:
     return np.where((matid >= 0)[:, None], mat_rgb[np.maximum(matid, 0)], geom_rgb)
 
 
-def _one_sided_diff(depth: jax.Array, dirs: np.ndarray, origin: jax.Array, axis: int
-                    ) -> jax.Array:
-    """Finite difference of the hit points ``origin + dirs * depth`` along an image axis,
+def _one_sided_diff(p: jax.Array, depth: jax.Array, dirs: np.ndarray, origin: jax.Array,
+                    axis: int) -> jax.Array:
+    """Finite difference of the hit points ``p = origin + dirs * depth`` along an image axis,
     choosing per pixel the forward or backward difference whose depth jump is smaller (avoids
     smearing across silhouettes).
 
@@ -114,13 +114,12 @@ def _one_sided_diff(depth: jax.Array, dirs: np.ndarray, origin: jax.Array, axis:
     (constants): the same operations on the same values as shifting the points, so the same
     bits, with a third of the data shifted.
 
-    depth: [H, W]; dirs: [H, W, 3] (static); origin: [3]. Returns [H, W, 3].
+    p: [H, W, 3]; depth: [H, W]; dirs: [H, W, 3] (static); origin: [3]. Returns [H, W, 3].
     """
     def point(k):  # the hit point k pixels further along the axis (wrapping)
         return origin + jnp.asarray(np.roll(dirs, -k, axis=axis)) * jnp.roll(
             depth, -k, axis=axis)[..., None]
 
-    p = point(0)
     fwd_p, bwd_p = point(1) - p, p - point(-1)
     fwd_d = jnp.abs(jnp.roll(depth, -1, axis=axis) - depth)
     bwd_d = jnp.abs(depth - jnp.roll(depth, 1, axis=axis))
@@ -261,8 +260,8 @@ def shade(dist: jax.Array, geomid: jax.Array, colors: jax.Array, planes: np.ndar
     # Misses are placed far away so they never win the one-sided difference test.
     depth = jnp.where(hit, dist, 1e3)
     points = origin + dirs * depth[..., None]  # [H, W, 3]
-    du = _one_sided_diff(depth, dirs_np, origin, axis=1)
-    dv = _one_sided_diff(depth, dirs_np, origin, axis=0)
+    du = _one_sided_diff(points, depth, dirs_np, origin, axis=1)
+    dv = _one_sided_diff(points, depth, dirs_np, origin, axis=0)
     normal = jnp.cross(du, dv)
     normal = normal / (jnp.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12)
     # Face the camera (the sign of the cross product depends on the image axes).

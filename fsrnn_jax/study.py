@@ -293,7 +293,8 @@ def cae_job(work: workdir.Work, normalizer: JointNormalizer, world: WorldSpec = 
     if cfg.cae is None or all(_has_cae(work, d) for d in range(cfg.demo_sets)):
         return None
     n, t = demo_shape(cfg, world)
-    cae_cfg, s = _planned_cae(cfg), cfg.door.image_size
+    cae_cfg = _planned_cae(cfg)
+    s = cae_cfg.image_size
 
     def job():
         images = np.zeros((n, t, s, s, 3), np.uint8)
@@ -385,17 +386,22 @@ def training_jobs(work: workdir.Work, feats: list[pipeline.Features]
     cfg = work.cfg
     _, seeds = members(cfg)
     x = jax.ShapeDtypeStruct((len(seeds),) + tuple(feats[0].x.shape), np.float32)
-    jobs, seen = {}, set()
-    for v, mcfg in zip(cfg.variants, program_configs(cfg, feats), strict=True):
-        if v.params_of is not None or is_trained(work, v):
-            continue
+    return {label: lambda mcfg=mcfg: [low.compile() for low in multiseed.lower_training(
+        x, mcfg, cfg.train, [int(s) for s in seeds], cfg.ckpt_every)]
+        for label, mcfg in _programs_to_train(work, feats).items()}
+
+
+def _programs_to_train(work: workdir.Work, feats: list[pipeline.Features]
+                       ) -> dict[str, models.ModelConfig]:
+    """The variants still to train whose programs no earlier one's are (configs equal up to
+    their noise std, an argument of the programs, share them): {label: program config}."""
+    out, seen = {}, set()
+    for v, mcfg in zip(work.cfg.variants, program_configs(work.cfg, feats), strict=True):
         static = models.split_noise_std(mcfg)[0]
-        if static in seen:
-            continue
-        seen.add(static)
-        jobs[v.label] = lambda mcfg=mcfg: [low.compile() for low in multiseed.lower_training(
-            x, mcfg, cfg.train, [int(s) for s in seeds], cfg.ckpt_every)]
-    return jobs
+        if v.params_of is None and not is_trained(work, v) and static not in seen:
+            seen.add(static)
+            out[v.label] = mcfg
+    return out
 
 
 def init_job(work: workdir.Work, normalizer: JointNormalizer) -> Callable[[], object] | None:
@@ -408,10 +414,8 @@ def init_job(work: workdir.Work, normalizer: JointNormalizer) -> Callable[[], ob
     None when every variant is trained."""
     cfg = work.cfg
     seeds = [int(s) for s in members(cfg)[1]]
-    planned = [planned_features(cfg, normalizer)]
-    todo = {models.split_noise_std(mcfg)[0]: None for v, mcfg in zip(
-        cfg.variants, program_configs(cfg, planned), strict=True)
-        if v.params_of is None and not is_trained(work, v)}
+    todo = [models.split_noise_std(mcfg)[0] for mcfg in _programs_to_train(
+        work, [planned_features(cfg, normalizer)]).values()]
     if not todo:
         return None
 
