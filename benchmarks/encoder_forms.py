@@ -1,0 +1,176 @@
+"""The CAE encoder's convolutions written other ways, timed on one batch: which to adopt.
+
+`fsrnn_jax.cae`'s encoder is ``len(channels)`` stride-2 4x4 SAME convolutions (ReLU) and a
+dense layer. The same parameters give the same features when the convolutions are written as
+
+* ``xla``: `cae.encode` itself (XLA's convolution, NHWC);
+* ``nchw``: the same convolution with the channels before the pixels;
+* ``space_to_depth``: each stride-2 4x4 convolution as a stride-1 2x2 VALID one on 2x2 pixel
+  blocks. With SAME padding an even side n pads one pixel each side (n/2 outputs, (n/2 - 1) 2
+  + 4 - n = 2 padded); output i reads padded rows 2i..2i+3, i.e. blocks i and i+1. The
+  kernel K[4, 4, C, O] becomes K'[2, 2, 4C, O] with K'[bi, bj, (di, dj, c)] = K[2 bi + di,
+  2 bj + dj, c]; the products are the same, summed in another order;
+* ``patches``: each convolution as its 4x4 patches [.., 16 C] times the kernel as a matrix.
+
+Each in the CAE's float32, or with the convolutions in bfloat16 (``--dtype``; `CAEConfig.dtype`'s
+meaning: parameters, the dense layer and the features stay float32). Each form runs as the
+breakdown's encoder stage does: ``steps`` distinct frames (the images plus the step index) in
+one scan, every feature summed so that XLA drops none of the work. Reported per form: ms per
+batch frame (median of ``reps`` runs after an AOT compile and a warm-up run), compile seconds,
+and the features' largest difference from `cae.encode` in float32 on the first frame.
+
+    python -m benchmarks.encoder_forms [--batch 4096] [--steps 10] [--reps 20]
+        [--forms xla,nchw,space_to_depth,patches] [--dtype float32,bfloat16] [--jsonl FILE]
+
+The images are the door env's reset frames (`benchmarks.workloads.reset_batch`); the weights
+are a random initialisation (they cost what trained ones do).
+"""
+from __future__ import annotations
+
+from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/precision.py)
+
+# isort: split
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import report, timing, workloads
+from envs.door import DoorConfig, DoorEnv
+from fsrnn_jax import cae
+
+NHWC = ("NHWC", "HWIO", "NHWC")
+
+
+def _conv_xla(x, k, b):
+    return jax.lax.conv_general_dilated(x, k, (2, 2), "SAME", dimension_numbers=NHWC) + b
+
+
+def _conv_nchw(x, k, b):
+    y = jax.lax.conv_general_dilated(x.transpose(0, 3, 1, 2), k, (2, 2), "SAME",
+                                     dimension_numbers=("NCHW", "HWIO", "NCHW"))
+    return y.transpose(0, 2, 3, 1) + b
+
+
+def _conv_space_to_depth(x, k, b):
+    n, h, w, c = x.shape
+    x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    hb, wb = h // 2 + 1, w // 2 + 1
+    x = x.reshape(n, hb, 2, wb, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hb, wb, 4 * c)
+    o = k.shape[-1]
+    k = k.reshape(2, 2, 2, 2, c, o).transpose(0, 2, 1, 3, 4, 5).reshape(2, 2, 4 * c, o)
+    return jax.lax.conv_general_dilated(x, k, (1, 1), "VALID", dimension_numbers=NHWC) + b
+
+
+def _conv_patches(x, k, b):
+    # the patches' features are channel-major: (c, ki, kj)
+    p = jax.lax.conv_general_dilated_patches(x, (4, 4), (2, 2), "SAME", dimension_numbers=NHWC)
+    return p @ k.transpose(2, 0, 1, 3).reshape(-1, k.shape[-1]) + b
+
+
+CONVS: dict[str, Callable] = {"nchw": _conv_nchw, "space_to_depth": _conv_space_to_depth,
+                              "patches": _conv_patches, "xla": _conv_xla}
+FORMS: tuple[str, ...] = ("xla", "nchw", "space_to_depth", "patches")
+
+
+def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Array:
+    """The encoder of ``cfg`` with its convolutions written as ``form`` (module docstring):
+    uint8 images ``[B, H, W, 3]`` -> features ``[B, F]``, ``params`` those of
+    `cae.init_params`. ``"xla"`` is `cae.encode` itself."""
+    if form not in FORMS:
+        raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+    if form == "xla":
+        return cae.encode(params, cfg, images)
+    p, dt = params["encoder"], jnp.dtype(cfg.dtype)
+    x = images.astype(jnp.float32) / 255.0
+    for i in range(len(cfg.channels)):
+        conv = p[f"Conv_{i}"]
+        x = jax.nn.relu(CONVS[form](x.astype(dt), conv["kernel"].astype(dt),
+                                    conv["bias"].astype(dt)))
+    x = x.reshape(x.shape[0], -1).astype(jnp.float32)
+    return jnp.tanh(x @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"])
+
+
+def frames(form: str, cfg: cae.CAEConfig, steps: int) -> Callable:
+    """``fn(params, images) -> [B]``: ``steps`` distinct frames (images + step) encoded in one
+    scan, every feature summed (the breakdown's encoder stage, with ``form``)."""
+    def fn(params, images):
+        def body(acc, t):
+            img = (images.astype(jnp.int32) + t).astype(jnp.uint8)
+            return acc + jnp.sum(encode(form, params, cfg, img), axis=-1), ()
+        return jax.lax.scan(body, jnp.zeros(images.shape[0]), jnp.arange(steps))[0]
+    return fn
+
+
+def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
+            reps: int = 20, seed: int = 0) -> list[dict]:
+    """One row per (form, dtype): ``{'form', 'dtype', 'batch', 'ms_per_frame', 'compile_s',
+    'max_abs_diff'}``; images uint8 ``[B, H, W, 3]``."""
+    base = cae.CAEConfig(image_size=images.shape[-2])
+    params = cae.init_params(jax.random.PRNGKey(seed), base)
+    ref = np.asarray(jax.jit(lambda p, im: cae.encode(p, base, im))(params, images))
+    rows = []
+    for dtype in dtypes:
+        cfg = dataclasses.replace(base, dtype=dtype)
+        for form in forms:
+            t0 = time.perf_counter()
+            program = jax.jit(frames(form, cfg, steps)).lower(params, images).compile()
+            compile_s = time.perf_counter() - t0
+            _, sec = timing.median_time(lambda p=program: p(params, images), reps)
+            feats = jax.jit(lambda p, im, f=form, c=cfg: encode(f, p, c, im))(params, images)
+            rows.append({"form": form, "dtype": dtype, "batch": int(images.shape[0]),
+                         "ms_per_frame": 1e3 * sec / steps, "compile_s": compile_s,
+                         "max_abs_diff": float(np.abs(np.asarray(feats) - ref).max())})
+    return rows
+
+
+def markdown_table(rows: list[dict]) -> str:
+    head = ("| form | dtype | batch | ms per batch frame | compile s | max abs diff |\n"
+            "| --- | --- | ---: | ---: | ---: | ---: |")
+    return "\n".join([head] + [
+        f"| {r['form']} | {r['dtype']} | {r['batch']} | {r['ms_per_frame']:.3f} | "
+        f"{r['compile_s']:.1f} | {r['max_abs_diff']:.1e} |" for r in rows])
+
+
+def _names(text: str, allowed: tuple[str, ...], flag: str) -> list[str]:
+    names = [n for n in text.split(",") if n]
+    bad = [n for n in names if n not in allowed]
+    if bad or not names:
+        raise cli.UsageError(f"{flag}: {', '.join(bad) or 'none given'}; choose from "
+                             f"{', '.join(allowed)}")
+    return names
+
+
+def main(argv=None):
+    p = cli.parser(__doc__, prog="python -m benchmarks.encoder_forms")
+    p.add_argument("--batch", type=int, default=4096)
+    p.add_argument("--steps", type=int, default=10, help="frames per timed program")
+    p.add_argument("--reps", type=int, default=20)
+    p.add_argument("--forms", default=",".join(FORMS))
+    p.add_argument("--dtype", default=",".join(cae.DTYPES))
+    p.add_argument("--jsonl", default=None, help="append the rows here, one JSON line each")
+    args = p.parse_args(argv)
+    try:
+        forms = _names(args.forms, FORMS, "--forms")
+        dtypes = _names(args.dtype, cae.DTYPES, "--dtype")
+    except cli.UsageError as e:
+        p.error(str(e))
+    if min(args.batch, args.steps, args.reps) < 1:
+        p.error("--batch, --steps and --reps must be >= 1")
+    images = workloads.reset_batch(DoorEnv(DoorConfig()), args.batch).obs["image"]
+    rows = measure(images, forms, dtypes, args.steps, args.reps)
+    meta = {"device": report.device_description(), "date": time.strftime("%Y-%m-%d"),
+            "jax": jax.__version__}
+    print(markdown_table(rows))
+    if args.jsonl:
+        with open(args.jsonl, "a") as f:
+            for r in rows:
+                f.write(json.dumps({**r, **meta}) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,94 @@
+"""benchmarks.encoder_forms: each way of writing the encoder's convolutions computes the CAE's
+features (against a float64 loop over output pixels and against `cae.encode`), and the
+command measures and writes its rows."""
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from benchmarks import encoder_forms, workloads
+from fsrnn_jax import cae
+from tests.conftest_env import small_env
+
+CONVS = [encoder_forms.CONVS[f] for f in ("nchw", "space_to_depth", "patches", "xla")]
+
+
+def reference_conv(x, k, b):
+    """Stride-2 4x4 SAME convolution by a loop over output pixels, float64: x [N, H, W, C]
+    (H, W even: one pixel of zeros each side), k [4, 4, C, O], b [O]."""
+    x = np.pad(np.asarray(x, np.float64), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    k = np.asarray(k, np.float64)
+    n, h, w = x.shape[0], (x.shape[1] - 2) // 2, (x.shape[2] - 2) // 2
+    out = np.empty((n, h, w, k.shape[-1]))
+    for i in range(h):
+        for j in range(w):
+            out[:, i, j] = np.einsum("nabc,abco->no", x[:, 2 * i:2 * i + 4, 2 * j:2 * j + 4], k)
+    return out + np.asarray(b, np.float64)
+
+
+@pytest.mark.parametrize("conv", CONVS, ids=lambda c: c.__name__)
+@pytest.mark.parametrize("shape", [(2, 8, 8, 3, 5), (1, 6, 10, 4, 2)])
+def test_each_convolution_is_the_stride_2_4x4_same_convolution(conv, shape):
+    n, h, w, c, o = shape
+    kx, kk, kb = jax.random.split(jax.random.PRNGKey(0), 3)
+    x = jax.random.normal(kx, (n, h, w, c))
+    k, b = jax.random.normal(kk, (4, 4, c, o)), jax.random.normal(kb, (o,))
+    np.testing.assert_allclose(np.asarray(conv(x, k, b)), reference_conv(x, k, b),
+                               atol=2e-5, rtol=0)
+
+
+def test_a_wrong_block_order_is_caught():
+    """The reference catches a space-to-depth whose kernel blocks are not laid out as the
+    input's (the transposition the formula needs)."""
+    x = jax.random.normal(jax.random.PRNGKey(1), (1, 8, 8, 3))
+    k = jax.random.normal(jax.random.PRNGKey(2), (4, 4, 3, 2))
+    wrong = encoder_forms.CONVS["space_to_depth"](x, k.transpose(1, 0, 2, 3), 0.0)
+    assert np.abs(np.asarray(wrong) - reference_conv(x, k, np.zeros(2))).max() > 0.1
+
+
+@pytest.mark.parametrize("cfg", [cae.CAEConfig(image_size=16),
+                                 cae.CAEConfig(image_size=16, feature_dim=4, channels=(8, 8))])
+def test_every_form_gives_the_encoders_features_on_rendered_frames(cfg):
+    images = workloads.reset_batch(small_env(), 6).obs["image"]
+    params = cae.init_params(jax.random.PRNGKey(3), cfg)
+    ref = np.asarray(cae.encode(params, cfg, images))
+    assert np.abs(ref).max() > 0.05  # the features are not all ~0
+    bf = dataclasses.replace(cfg, dtype="bfloat16")
+    for form in encoder_forms.FORMS:
+        np.testing.assert_allclose(np.asarray(encoder_forms.encode(form, params, cfg, images)),
+                                   ref, atol=1e-5, rtol=0, err_msg=form)
+        err = np.abs(np.asarray(encoder_forms.encode(form, params, bf, images)) - ref).max()
+        assert 0 < err <= 0.02, (form, err)
+    with pytest.raises(ValueError, match="form must be one of"):
+        encoder_forms.encode("winograd", params, cfg, images)
+
+
+def test_measure_times_each_form_and_dtype():
+    images = workloads.reset_batch(small_env(), 2).obs["image"]
+    rows = encoder_forms.measure(images, ("xla", "space_to_depth"), ("float32", "bfloat16"),
+                                 steps=2, reps=1)
+    assert [(r["form"], r["dtype"]) for r in rows] == [
+        ("xla", "float32"), ("space_to_depth", "float32"), ("xla", "bfloat16"),
+        ("space_to_depth", "bfloat16")]
+    assert all(r["ms_per_frame"] > 0 and r["compile_s"] > 0 and r["batch"] == 2 for r in rows)
+    assert rows[0]["max_abs_diff"] == 0 and rows[1]["max_abs_diff"] < 1e-5
+    assert 0 < rows[2]["max_abs_diff"] <= 0.02
+    table = encoder_forms.markdown_table(rows)
+    assert table.count("\n") == 5 and "| space_to_depth | bfloat16 | 2 |" in table
+
+
+def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
+    out = tmp_path / "forms.jsonl"
+    encoder_forms.main(["--batch", "1", "--steps", "1", "--reps", "1", "--forms", "patches",
+                        "--dtype", "float32", "--jsonl", str(out)])
+    (row,) = [json.loads(line) for line in out.read_text().splitlines()]
+    assert row["form"] == "patches" and row["max_abs_diff"] < 1e-5 and "device" in row
+    assert "| patches | float32 | 1 |" in capsys.readouterr().out
+    for bad, msg in ((["--forms", "xla,fft"], "--forms: fft; choose from"),
+                     (["--dtype", ""], "--dtype: none given"),
+                     (["--batch", "0"], "must be >= 1")):
+        with pytest.raises(SystemExit):
+            encoder_forms.main(bad)
+        assert msg in capsys.readouterr().err
