@@ -1,6 +1,8 @@
 """benchmarks.encoder_forms: each way of writing the encoder's convolutions computes the CAE's
 features (against a float64 loop over output pixels and against `cae.encode`), and the
-command measures and writes its rows."""
+command measures and writes its rows. The float32 comparisons run inside
+``tolerances.full_float32``: on a GPU at the default policy the convolutions are TF32, and two
+ways of writing one differ at that precision."""
 import dataclasses
 import json
 
@@ -10,6 +12,7 @@ import pytest
 
 from benchmarks import encoder_forms, workloads
 from fsrnn_jax import cae
+from tests import tolerances
 from tests.conftest_env import small_env
 
 CONVS = [encoder_forms.CONVS[f] for f in ("nchw", "space_to_depth", "patches", "xla")]
@@ -35,8 +38,9 @@ def test_each_convolution_is_the_stride_2_4x4_same_convolution(conv, shape):
     kx, kk, kb = jax.random.split(jax.random.PRNGKey(0), 3)
     x = jax.random.normal(kx, (n, h, w, c))
     k, b = jax.random.normal(kk, (4, 4, c, o)), jax.random.normal(kb, (o,))
-    np.testing.assert_allclose(np.asarray(conv(x, k, b)), reference_conv(x, k, b),
-                               atol=2e-5, rtol=0)
+    with tolerances.full_float32():
+        got = np.asarray(conv(x, k, b))
+    np.testing.assert_allclose(got, reference_conv(x, k, b), **tolerances.tol(atol=2e-5))
 
 
 def test_a_wrong_block_order_is_caught():
@@ -53,13 +57,17 @@ def test_a_wrong_block_order_is_caught():
 def test_every_form_gives_the_encoders_features_on_rendered_frames(cfg):
     images = workloads.reset_batch(small_env(), 6).obs["image"]
     params = cae.init_params(jax.random.PRNGKey(3), cfg)
-    ref = np.asarray(cae.encode(params, cfg, images))
-    assert np.abs(ref).max() > 0.05  # the features are not all ~0
     bf = dataclasses.replace(cfg, dtype="bfloat16")
+    with tolerances.full_float32():
+        ref = np.asarray(cae.encode(params, cfg, images))
+        got = {f: np.asarray(encoder_forms.encode(f, params, cfg, images))
+               for f in encoder_forms.FORMS}
+        got_bf = {f: np.asarray(encoder_forms.encode(f, params, bf, images))
+                  for f in encoder_forms.FORMS}
+    assert np.abs(ref).max() > 0.05  # the features are not all ~0
     for form in encoder_forms.FORMS:
-        np.testing.assert_allclose(np.asarray(encoder_forms.encode(form, params, cfg, images)),
-                                   ref, atol=1e-5, rtol=0, err_msg=form)
-        err = np.abs(np.asarray(encoder_forms.encode(form, params, bf, images)) - ref).max()
+        np.testing.assert_allclose(got[form], ref, **tolerances.tol(atol=1e-5), err_msg=form)
+        err = np.abs(got_bf[form] - ref).max()
         assert 0 < err <= 0.02, (form, err)
     with pytest.raises(ValueError, match="form must be one of"):
         encoder_forms.encode("winograd", params, cfg, images)
@@ -67,8 +75,9 @@ def test_every_form_gives_the_encoders_features_on_rendered_frames(cfg):
 
 def test_measure_times_each_form_and_dtype():
     images = workloads.reset_batch(small_env(), 2).obs["image"]
-    rows = encoder_forms.measure(images, ("xla", "space_to_depth"), ("float32", "bfloat16"),
-                                 steps=2, reps=1)
+    with tolerances.full_float32():
+        rows = encoder_forms.measure(images, ("xla", "space_to_depth"),
+                                     ("float32", "bfloat16"), steps=2, reps=1)
     assert [(r["form"], r["dtype"]) for r in rows] == [
         ("xla", "float32"), ("space_to_depth", "float32"), ("xla", "bfloat16"),
         ("space_to_depth", "bfloat16")]
@@ -81,8 +90,9 @@ def test_measure_times_each_form_and_dtype():
 
 def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
     out = tmp_path / "forms.jsonl"
-    encoder_forms.main(["--batch", "1", "--steps", "1", "--reps", "1", "--forms", "patches",
-                        "--dtype", "float32", "--jsonl", str(out)])
+    with tolerances.full_float32():
+        encoder_forms.main(["--batch", "1", "--steps", "1", "--reps", "1", "--forms",
+                            "patches", "--dtype", "float32", "--jsonl", str(out)])
     (row,) = [json.loads(line) for line in out.read_text().splitlines()]
     assert row["form"] == "patches" and row["max_abs_diff"] < 1e-5 and "device" in row
     assert "| patches | float32 | 1 |" in capsys.readouterr().out
