@@ -21,6 +21,7 @@ and the features' largest difference from `cae.encode` in float32 on the first f
 
     python -m benchmarks.encoder_forms [--batch 4096] [--steps 10] [--reps 20]
         [--forms xla,nchw,space_to_depth,patches] [--dtype float32,bfloat16] [--jsonl FILE]
+    python -m benchmarks.encoder_forms --table FILE.jsonl [...] [--out BENCHMARKS.md] [--note L]
 
 The images are the door env's reset frames (`benchmarks.workloads.reset_batch`); the weights
 are a random initialisation (they cost what trained ones do).
@@ -129,11 +130,13 @@ def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
 
 
 def markdown_table(rows: list[dict]) -> str:
-    head = ("| form | dtype | batch | ms per batch frame | compile s | max abs diff |\n"
-            "| --- | --- | ---: | ---: | ---: | ---: |")
+    """One line per row; the device column where the rows say which (those of ``--jsonl``)."""
+    head = ("| device | form | dtype | batch | ms per batch frame | compile s | max abs diff |\n"
+            "| --- | --- | --- | ---: | ---: | ---: | ---: |")
     return "\n".join([head] + [
-        f"| {r['form']} | {r['dtype']} | {r['batch']} | {r['ms_per_frame']:.3f} | "
-        f"{r['compile_s']:.1f} | {r['max_abs_diff']:.1e} |" for r in rows])
+        f"| {r.get('device', '')} | {r['form']} | {r['dtype']} | {r['batch']} | "
+        f"{r['ms_per_frame']:.3f} | {r['compile_s']:.1f} | {r['max_abs_diff']:.1e} |"
+        for r in rows])
 
 
 def _names(text: str, allowed: tuple[str, ...], flag: str) -> list[str]:
@@ -153,7 +156,26 @@ def main(argv=None):
     p.add_argument("--forms", default=",".join(FORMS))
     p.add_argument("--dtype", default=",".join(cae.DTYPES))
     p.add_argument("--jsonl", default=None, help="append the rows here, one JSON line each")
+    p.add_argument("--table", nargs="+", default=None, metavar="JSONL", help="only print a "
+                   "markdown table of the rows in these files (written by --jsonl), measuring "
+                   "nothing")
+    p.add_argument("--out", default=None, help="with --table: also write the table into this "
+                   "Markdown file (its encoder-forms block, replaced if present)")
+    p.add_argument("--note", action="append", default=[], help="with --out: a line under the "
+                   "table's heading (card, date, commit)")
     args = p.parse_args(argv)
+    try:  # the table may not overwrite the rows it is made from
+        cli.check_outputs({"--out": [args.out] if args.out else []}, args.table or [])
+    except cli.UsageError as e:
+        p.error(str(e))
+    if args.table:
+        rows = []
+        for path in args.table:
+            with open(path) as f:
+                rows += [json.loads(line) for line in f if line.strip()]
+        report.write_saved_table(args, "encoder-forms", "The encoder's convolutions written "
+                                 "other ways", "benchmarks.encoder_forms", markdown_table(rows))
+        return
     try:
         forms = _names(args.forms, FORMS, "--forms")
         dtypes = _names(args.dtype, cae.DTYPES, "--dtype")

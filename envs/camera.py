@@ -104,26 +104,22 @@ def _geom_colors(m: mjx.Model) -> np.ndarray:
     return np.where((matid >= 0)[:, None], mat_rgb[np.maximum(matid, 0)], geom_rgb)
 
 
-def _one_sided_diff(p: jax.Array, depth: jax.Array, dirs: np.ndarray, origin: jax.Array,
-                    axis: int) -> jax.Array:
-    """Finite difference of the hit points ``p = origin + dirs * depth`` along an image axis,
-    choosing per pixel the forward or backward difference whose depth jump is smaller (avoids
-    smearing across silhouettes).
+def _one_sided_diff(p: jax.Array, depth: jax.Array, axis: int) -> jax.Array:
+    """Finite difference of hit points along an image axis, choosing per pixel the forward or
+    backward difference whose depth jump is smaller (avoids smearing across silhouettes).
 
-    The neighbours' points are built from the shifted depth and the shifted ray directions
-    (constants): the same operations on the same values as shifting the points, so the same
-    bits, with a third of the data shifted.
+    p: [H, W, 3], depth: [H, W]. Returns [H, W, 3].
 
-    p: [H, W, 3]; depth: [H, W]; dirs: [H, W, 3] (static); origin: [3]. Returns [H, W, 3].
+    The points themselves are shifted: building the neighbours' points from shifted depths and
+    ray directions gives the same bits, faster on a CPU but slower on a GPU (performance log,
+    entry 32).
     """
-    def point(k):  # the hit point k pixels further along the axis (wrapping)
-        return origin + jnp.asarray(np.roll(dirs, -k, axis=axis)) * jnp.roll(
-            depth, -k, axis=axis)[..., None]
+    def shift(x, k):
+        return jnp.roll(x, k, axis=axis)
 
-    fwd_p, bwd_p = point(1) - p, p - point(-1)
-    fwd_d = jnp.abs(jnp.roll(depth, -1, axis=axis) - depth)
-    bwd_d = jnp.abs(depth - jnp.roll(depth, 1, axis=axis))
-    n = depth.shape[axis]
+    fwd_p, bwd_p = shift(p, -1) - p, p - shift(p, 1)
+    fwd_d, bwd_d = jnp.abs(shift(depth, -1) - depth), jnp.abs(depth - shift(depth, 1))
+    n = p.shape[axis]
     idx = jnp.arange(n)
     shape = [1, 1]
     shape[axis] = n
@@ -250,8 +246,7 @@ def shade(dist: jax.Array, geomid: jax.Array, colors: jax.Array, planes: np.ndar
     Returns:
       uint8 image [H, W, 3].
     """
-    dirs_np = ray_directions(cfg)  # [H, W, 3]
-    dirs = jnp.asarray(dirs_np)
+    dirs = jnp.asarray(ray_directions(cfg))  # [H, W, 3]
     origin = jnp.asarray(cfg.pos, jnp.float32)
     dist = jnp.asarray(dist, jnp.float32)
     gid = jnp.asarray(geomid, jnp.int32)
@@ -260,8 +255,8 @@ def shade(dist: jax.Array, geomid: jax.Array, colors: jax.Array, planes: np.ndar
     # Misses are placed far away so they never win the one-sided difference test.
     depth = jnp.where(hit, dist, 1e3)
     points = origin + dirs * depth[..., None]  # [H, W, 3]
-    du = _one_sided_diff(points, depth, dirs_np, origin, axis=1)
-    dv = _one_sided_diff(points, depth, dirs_np, origin, axis=0)
+    du = _one_sided_diff(points, depth, axis=1)
+    dv = _one_sided_diff(points, depth, axis=0)
     normal = jnp.cross(du, dv)
     normal = normal / (jnp.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12)
     # Face the camera (the sign of the cross product depends on the image axes).

@@ -85,7 +85,7 @@ def test_measure_times_each_form_and_dtype():
     assert rows[0]["max_abs_diff"] == 0 and rows[1]["max_abs_diff"] < 1e-5
     assert 0 < rows[2]["max_abs_diff"] <= 0.02
     table = encoder_forms.markdown_table(rows)
-    assert table.count("\n") == 5 and "| space_to_depth | bfloat16 | 2 |" in table
+    assert table.count("\n") == 5 and "|  | space_to_depth | bfloat16 | 2 |" in table
 
 
 def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
@@ -96,9 +96,19 @@ def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
     (row,) = [json.loads(line) for line in out.read_text().splitlines()]
     assert row["form"] == "patches" and row["max_abs_diff"] < 1e-5 and "device" in row
     assert "| patches | float32 | 1 |" in capsys.readouterr().out
+    # the table from the saved rows, into a Markdown file's block (twice: replaced, not added)
+    md = tmp_path / "B.md"
+    md.write_text("# Benchmarks\n\nkept\n")
+    for _ in range(2):
+        encoder_forms.main(["--table", str(out), "--out", str(md), "--note", "card, date"])
+    text = md.read_text()
+    assert text.count("<!-- bench:encoder-forms -->") == 2 and "kept" in text
+    assert f"| {row['device']} | patches | float32 | 1 |" in text and "- card, date" in text
+    capsys.readouterr()
     for bad, msg in ((["--forms", "xla,fft"], "--forms: fft; choose from"),
                      (["--dtype", ""], "--dtype: none given"),
-                     (["--batch", "0"], "must be >= 1")):
+                     (["--batch", "0"], "must be >= 1"),
+                     (["--table", str(out), "--out", str(out)], "is an input of this command")):
         with pytest.raises(SystemExit):
             encoder_forms.main(bad)
         assert msg in capsys.readouterr().err

@@ -185,8 +185,8 @@ def _shade_reference(dist, gid, colors, planes, cfg) -> np.ndarray:
 
 
 def test_shade_equals_a_pixel_by_pixel_reference():
-    """`shade` (its neighbours' points built from shifted depths) against the shading
-    computed one pixel at a time in float64: within 1 pixel value on demo and random frames."""
+    """`shade` against the shading computed one pixel at a time in float64: within 1 pixel
+    value on demo and random frames."""
     env = _env()
     m, cfg = env.mj_model, env.config.camera_config
     colors, planes = camera_lib.geom_colors(m), camera_lib.plane_geoms(m)
