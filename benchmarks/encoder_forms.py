@@ -10,7 +10,11 @@ dense layer. The same parameters give the same features when the convolutions ar
   + 4 - n = 2 padded); output i reads padded rows 2i..2i+3, i.e. blocks i and i+1. The
   kernel K[4, 4, C, O] becomes K'[2, 2, 4C, O] with K'[bi, bj, (di, dj, c)] = K[2 bi + di,
   2 bj + dj, c]; the products are the same, summed in another order;
-* ``patches``: each convolution as its 4x4 patches [.., 16 C] times the kernel as a matrix.
+* ``patches``: each convolution as its 4x4 patches [.., 16 C] times the kernel as a matrix;
+* ``pad_channels``: each convolution's input channels padded with zeros (and the kernel with
+  zero rows) to a multiple of 8, so the first one reads 8 channels instead of the image's 3;
+* ``space_to_depth_first``: the first convolution as space-to-depth (12 channels), the others
+  XLA's.
 
 Each in the CAE's float32, or with the convolutions in bfloat16 (``--dtype``; `CAEConfig.dtype`'s
 meaning: parameters, the dense layer and the features stay float32). Each form runs as the
@@ -20,7 +24,7 @@ batch frame (median of ``reps`` runs after an AOT compile and a warm-up run), co
 and the features' largest difference from `cae.encode` in float32 on the first frame.
 
     python -m benchmarks.encoder_forms [--batch 4096] [--steps 10] [--reps 20]
-        [--forms xla,nchw,space_to_depth,patches] [--dtype float32,bfloat16] [--jsonl FILE]
+        [--forms xla,nchw,...] [--dtype float32,bfloat16] [--jsonl FILE]
     python -m benchmarks.encoder_forms --table FILE.jsonl [...] [--out BENCHMARKS.md] [--note L]
 
 The images are the door env's reset frames (`benchmarks.workloads.reset_batch`); the weights
@@ -73,9 +77,22 @@ def _conv_patches(x, k, b):
     return p @ k.transpose(2, 0, 1, 3).reshape(-1, k.shape[-1]) + b
 
 
-CONVS: dict[str, Callable] = {"nchw": _conv_nchw, "space_to_depth": _conv_space_to_depth,
-                              "patches": _conv_patches, "xla": _conv_xla}
-FORMS: tuple[str, ...] = ("xla", "nchw", "space_to_depth", "patches")
+def _conv_pad_channels(x, k, b):
+    pad = -x.shape[-1] % 8
+    x = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, pad)))
+    return _conv_xla(x, jnp.pad(k, ((0, 0), (0, 0), (0, pad), (0, 0))), b)
+
+
+# the stride-2 4x4 SAME convolution x [N, H, W, C], k [4, 4, C, O], b [O] -> [N, H/2, W/2, O]
+CONVS: dict[str, Callable] = {"xla": _conv_xla, "nchw": _conv_nchw,
+                              "space_to_depth": _conv_space_to_depth, "patches": _conv_patches,
+                              "pad_channels": _conv_pad_channels}
+# form -> (the first convolution's, the others'), by CONVS name
+FORMS: dict[str, tuple[str, str]] = {
+    "xla": ("xla", "xla"), "nchw": ("nchw", "nchw"),
+    "space_to_depth": ("space_to_depth", "space_to_depth"), "patches": ("patches", "patches"),
+    "pad_channels": ("pad_channels", "pad_channels"),
+    "space_to_depth_first": ("space_to_depth", "xla")}
 
 
 def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Array:
@@ -83,15 +100,14 @@ def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Arra
     uint8 images ``[B, H, W, 3]`` -> features ``[B, F]``, ``params`` those of
     `cae.init_params`. ``"xla"`` is `cae.encode` itself."""
     if form not in FORMS:
-        raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+        raise ValueError(f"form must be one of {tuple(FORMS)}, got {form!r}")
     if form == "xla":
         return cae.encode(params, cfg, images)
     p, dt = params["encoder"], jnp.dtype(cfg.dtype)
     x = images.astype(jnp.float32) / 255.0
     for i in range(len(cfg.channels)):
-        conv = p[f"Conv_{i}"]
-        x = jax.nn.relu(CONVS[form](x.astype(dt), conv["kernel"].astype(dt),
-                                    conv["bias"].astype(dt)))
+        conv, fn = p[f"Conv_{i}"], CONVS[FORMS[form][min(i, 1)]]
+        x = jax.nn.relu(fn(x.astype(dt), conv["kernel"].astype(dt), conv["bias"].astype(dt)))
     x = x.reshape(x.shape[0], -1).astype(jnp.float32)
     return jnp.tanh(x @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"])
 
@@ -177,21 +193,21 @@ def main(argv=None):
                                  "other ways", "benchmarks.encoder_forms", markdown_table(rows))
         return
     try:
-        forms = _names(args.forms, FORMS, "--forms")
+        forms = _names(args.forms, tuple(FORMS), "--forms")
         dtypes = _names(args.dtype, cae.DTYPES, "--dtype")
     except cli.UsageError as e:
         p.error(str(e))
     if min(args.batch, args.steps, args.reps) < 1:
         p.error("--batch, --steps and --reps must be >= 1")
     images = workloads.reset_batch(DoorEnv(DoorConfig()), args.batch).obs["image"]
-    rows = measure(images, forms, dtypes, args.steps, args.reps)
     meta = {"device": report.device_description(), "date": time.strftime("%Y-%m-%d"),
             "jax": jax.__version__}
+    rows = [{**r, **meta} for r in measure(images, forms, dtypes, args.steps, args.reps)]
     print(markdown_table(rows))
     if args.jsonl:
         with open(args.jsonl, "a") as f:
             for r in rows:
-                f.write(json.dumps({**r, **meta}) + "\n")
+                f.write(json.dumps(r) + "\n")
 
 
 if __name__ == "__main__":

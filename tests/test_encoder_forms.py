@@ -15,7 +15,7 @@ from fsrnn_jax import cae
 from tests import tolerances
 from tests.conftest_env import small_env
 
-CONVS = [encoder_forms.CONVS[f] for f in ("nchw", "space_to_depth", "patches", "xla")]
+CONVS = list(encoder_forms.CONVS.values())
 
 
 def reference_conv(x, k, b):
