@@ -83,7 +83,8 @@ def _conv_pad_channels(x, k, b):
     return _conv_xla(x, jnp.pad(k, ((0, 0), (0, 0), (0, pad), (0, 0))), b)
 
 
-# the stride-2 4x4 SAME convolution x [N, H, W, C], k [4, 4, C, O], b [O] -> [N, H/2, W/2, O]
+# the stride-2 4x4 SAME convolution x [N, H, W, C], k [4, 4, C, O], b [O] -> [N, H/2, W/2, O],
+# H and W even (as the CAE's are: `CAEConfig` wants sides divisible by 2 ** len(channels))
 CONVS: dict[str, Callable] = {"xla": _conv_xla, "nchw": _conv_nchw,
                               "space_to_depth": _conv_space_to_depth, "patches": _conv_patches,
                               "pad_channels": _conv_pad_channels}

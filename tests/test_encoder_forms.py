@@ -7,6 +7,7 @@ import dataclasses
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -44,12 +45,20 @@ def test_each_convolution_is_the_stride_2_4x4_same_convolution(conv, shape):
 
 
 def test_a_wrong_block_order_is_caught():
-    """The reference catches a space-to-depth whose kernel blocks are not laid out as the
-    input's (the transposition the formula needs)."""
+    """The reference catches a space-to-depth whose kernel is reshaped without the
+    transposition that lays its blocks out as the input's (K'[bi, bj, (di, dj, c)] =
+    K[2 bi + di, 2 bj + dj, c])."""
     x = jax.random.normal(jax.random.PRNGKey(1), (1, 8, 8, 3))
     k = jax.random.normal(jax.random.PRNGKey(2), (4, 4, 3, 2))
-    wrong = encoder_forms.CONVS["space_to_depth"](x, k.transpose(1, 0, 2, 3), 0.0)
-    assert np.abs(np.asarray(wrong) - reference_conv(x, k, np.zeros(2))).max() > 0.1
+    xb = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    xb = xb.reshape(1, 5, 2, 5, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(1, 5, 5, 12)
+    wrong = jax.lax.conv_general_dilated(xb, k.reshape(2, 2, 12, 2), (1, 1), "VALID",
+                                         dimension_numbers=encoder_forms.NHWC)
+    with tolerances.full_float32():
+        right = encoder_forms.CONVS["space_to_depth"](x, k, 0.0)
+    ref = reference_conv(x, k, np.zeros(2))
+    assert np.abs(np.asarray(right) - ref).max() < 1e-3
+    assert np.abs(np.asarray(wrong) - ref).max() > 0.1
 
 
 @pytest.mark.parametrize("cfg", [cae.CAEConfig(image_size=16),
