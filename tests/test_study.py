@@ -7,6 +7,7 @@ import os
 import shutil
 import warnings
 
+import jax
 import numpy as np
 import pytest
 
@@ -18,6 +19,9 @@ def tiny(tmp_path_factory):
     from experiments import reproduce
     out = str(tmp_path_factory.mktemp("study_out"))
     work = str(tmp_path_factory.mktemp("study_work"))
+    # the compile records below assume a process that has run none of the study's programs;
+    # another test file on this worker may have (e.g. the tiny CAE config's init_params)
+    jax.clear_caches()
     # one compile thread, whatever the host (on two cores the default is none)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
