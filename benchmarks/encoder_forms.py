@@ -173,25 +173,10 @@ def main(argv=None):
     p.add_argument("--forms", default=",".join(FORMS))
     p.add_argument("--dtype", default=",".join(cae.DTYPES))
     p.add_argument("--jsonl", default=None, help="append the rows here, one JSON line each")
-    p.add_argument("--table", nargs="+", default=None, metavar="JSONL", help="only print a "
-                   "markdown table of the rows in these files (written by --jsonl), measuring "
-                   "nothing")
-    p.add_argument("--out", default=None, help="with --table: also write the table into this "
-                   "Markdown file (its encoder-forms block, replaced if present)")
-    p.add_argument("--note", action="append", default=[], help="with --out: a line under the "
-                   "table's heading (card, date, commit)")
+    report.add_table_args(p, "encoder-forms", "--jsonl")
     args = p.parse_args(argv)
-    try:  # the table may not overwrite the rows it is made from
-        cli.check_outputs({"--out": [args.out] if args.out else []}, args.table or [])
-    except cli.UsageError as e:
-        p.error(str(e))
-    if args.table:
-        rows = []
-        for path in args.table:
-            with open(path) as f:
-                rows += [json.loads(line) for line in f if line.strip()]
-        report.write_saved_table(args, "encoder-forms", "The encoder's convolutions written "
-                                 "other ways", "benchmarks.encoder_forms", markdown_table(rows))
+    if report.saved_table(p, args, "encoder-forms", "The encoder's convolutions written other "
+                          "ways", "benchmarks.encoder_forms", markdown_table):
         return
     try:
         forms = _names(args.forms, tuple(FORMS), "--forms")

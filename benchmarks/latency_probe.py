@@ -108,6 +108,11 @@ def markdown_table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _read_json(path: str) -> list[dict]:
+    with open(path) as f:
+        return json.load(f)
+
+
 def main(argv=None):
     p = cli.parser(__doc__, prog="python -m benchmarks.latency_probe")
     p.add_argument("--variants", default="default,unrolled_linalg,fixed_solver+unrolled_linalg")
@@ -116,24 +121,10 @@ def main(argv=None):
     p.add_argument("--sections", default="physics,latency",
                    help="bench sections per variant (physics alone compiles in a fraction of "
                    "the time)")
-    p.add_argument("--table", nargs="+", default=None, metavar="JSON", help="only print a "
-                   "markdown table of probe results saved by --json, measuring nothing")
-    p.add_argument("--out", default=None, help="with --table: also write it into this Markdown "
-                   "file (its latency-probe block, replaced if present)")
-    p.add_argument("--note", action="append", default=[], help="with --out: a line under the "
-                   "table's heading (card, date)")
+    report.add_table_args(p, "latency-probe", "--json", metavar="JSON")
     args = p.parse_args(argv)
-    try:  # the table may not overwrite the results it is made from
-        cli.check_outputs({"--out": [args.out] if args.out else []}, args.table or [])
-    except cli.UsageError as e:
-        p.error(str(e))
-    if args.table:
-        results = []
-        for path in args.table:
-            with open(path) as f:
-                results += json.load(f)
-        report.write_saved_table(args, "latency-probe", "Batch-1 build variants",
-                                 "benchmarks.latency_probe", markdown_table(results))
+    if report.saved_table(p, args, "latency-probe", "Batch-1 build variants",
+                          "benchmarks.latency_probe", markdown_table, read=_read_json):
         return
     names = args.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]

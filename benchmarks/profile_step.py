@@ -220,25 +220,10 @@ def main(argv=None):
                    "targets)")
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
     p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
-    p.add_argument("--table", nargs="+", default=None, metavar="JSONL", help="only print a "
-                   "markdown table of the results in these files (written by --jsonl), "
-                   "measuring nothing")
-    p.add_argument("--out", default=None, help="with --table: also write the table into this "
-                   "Markdown file (its profile block, replaced if present)")
-    p.add_argument("--note", action="append", default=[], help="with --out: a line under the "
-                   "table's heading (card, date)")
+    report.add_table_args(p, "profile", "--jsonl")
     args = p.parse_args(argv)
-    try:  # the table may not overwrite the results it is made from
-        cli.check_outputs({"--out": [args.out] if args.out else []}, args.table or [])
-    except cli.UsageError as e:
-        p.error(str(e))
-    if args.table:
-        results = []
-        for path in args.table:
-            with open(path) as f:
-                results += [json.loads(line) for line in f if line.strip()]
-        report.write_saved_table(args, "profile", "Profile of one control step",
-                                 "benchmarks.profile_step", markdown_table(results))
+    if report.saved_table(p, args, "profile", "Profile of one control step",
+                          "benchmarks.profile_step", markdown_table):
         return
     if min(args.batch, args.steps, args.calls) < 1:
         p.error("--batch, --steps and --calls must be >= 1")

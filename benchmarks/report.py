@@ -26,6 +26,7 @@ import os
 import platform
 import re
 import sys
+from collections.abc import Callable
 
 import jax
 import mujoco
@@ -241,6 +242,41 @@ def write_block(path: str, key: str, body: str) -> None:
     with open(path + ".tmp", "w") as f:
         f.write(text)
     os.replace(path + ".tmp", path)
+
+
+def add_table_args(p, block: str, saved_by: str, metavar: str = "JSONL") -> None:
+    """A command's ``--table FILE ...`` (print a table of saved results, measuring nothing),
+    ``--out`` (also write it as the Markdown file's ``block`` block) and ``--note``."""
+    p.add_argument("--table", nargs="+", default=None, metavar=metavar, help="only print a "
+                   f"markdown table of the results in these files (written by {saved_by}), "
+                   "measuring nothing")
+    p.add_argument("--out", default=None, help="with --table: also write the table into this "
+                   f"Markdown file (its {block} block, replaced if present)")
+    p.add_argument("--note", action="append", default=[], help="with --out: a line under the "
+                   "table's heading (card, date, commit)")
+
+
+def read_jsonl(path: str) -> list[dict]:
+    """The rows of a JSON-lines file (blank lines skipped)."""
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def saved_table(p, args, key: str, heading: str, module: str, table: Callable[[list], str],
+                read: Callable[[str], list] = read_jsonl) -> bool:
+    """The ``add_table_args`` mode: refuses (``p.error``) an ``--out`` that is one of the
+    ``--table`` inputs; with ``--table``, reads each file with ``read``, prints
+    ``table(rows)`` and writes it with ``write_saved_table``, and returns True (the command
+    then measures nothing)."""
+    try:  # the table may not overwrite the results it is made from
+        cli.check_outputs({"--out": [args.out] if args.out else []}, args.table or [])
+    except cli.UsageError as e:
+        p.error(str(e))
+    if not args.table:
+        return False
+    rows = [r for path in args.table for r in read(path)]
+    write_saved_table(args, key, heading, module, table(rows))
+    return True
 
 
 def write_saved_table(args, key: str, heading: str, module: str, table: str) -> None:
