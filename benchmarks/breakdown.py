@@ -18,6 +18,16 @@ from envs.door import DoorEnv
 from fsrnn_jax import cae, foresight, models
 
 
+def encoded_frames(encode: Callable, images: jax.Array, steps: int) -> jax.Array:
+    """``steps`` distinct frames (uint8 ``images`` [B, H, W, 3] plus the step index) through
+    ``encode(images) -> [B, F]`` in one scan, every feature summed: [B]."""
+    def body(acc, t):
+        img = (images.astype(jnp.int32) + t).astype(jnp.uint8)
+        # every feature in the sum: XLA would drop the work of unread outputs
+        return acc + jnp.sum(encode(img), axis=-1), ()
+    return jax.lax.scan(body, jnp.zeros(images.shape[0]), jnp.arange(steps))[0]
+
+
 def stages(spec, steps: int) -> dict[str, Callable]:
     """The policy's stages alone, by row name: each ``fn(params, image, x, carry, key)`` runs
     ``steps`` iterations of its stage (the encoder's on distinct frames, the others'
@@ -30,11 +40,8 @@ def stages(spec, steps: int) -> dict[str, Callable]:
         return models.cell(p, mcfg, s, inp)
 
     def encoder(params, image, x, carry, key):
-        def body(acc, t):
-            img = (image.astype(jnp.int32) + t).astype(jnp.uint8)
-            # every feature in the sum: XLA would drop the work of unread outputs
-            return acc + jnp.sum(cae.encode(params["cae"], spec.cae, img), axis=-1), ()
-        return jax.lax.scan(body, jnp.zeros(image.shape[0]), jnp.arange(steps))[0]
+        return encoded_frames(lambda img: cae.encode(params["cae"], spec.cae, img), image,
+                              steps)
 
     def cell(params, image, x, carry, key):
         def body(c, t):

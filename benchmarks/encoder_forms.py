@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks import report, timing, workloads
+from benchmarks import breakdown, report, timing, workloads
 from envs.door import DoorConfig, DoorEnv
 from fsrnn_jax import cae
 
@@ -114,13 +114,11 @@ def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Arra
 
 
 def frames(form: str, cfg: cae.CAEConfig, steps: int) -> Callable:
-    """``fn(params, images) -> [B]``: ``steps`` distinct frames (images + step) encoded in one
-    scan, every feature summed (the breakdown's encoder stage, with ``form``)."""
+    """``fn(params, images) -> [B]``: the breakdown's encoder stage
+    (`breakdown.encoded_frames`) with ``form``."""
     def fn(params, images):
-        def body(acc, t):
-            img = (images.astype(jnp.int32) + t).astype(jnp.uint8)
-            return acc + jnp.sum(encode(form, params, cfg, img), axis=-1), ()
-        return jax.lax.scan(body, jnp.zeros(images.shape[0]), jnp.arange(steps))[0]
+        return breakdown.encoded_frames(lambda img: encode(form, params, cfg, img), images,
+                                        steps)
     return fn
 
 
