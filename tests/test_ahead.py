@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tolerances
 
 from fsrnn_jax import ahead, compile_time, multiseed, pipeline, study, workdir
 from fsrnn_jax import models as M
@@ -209,7 +210,7 @@ def test_cae_job_leaves_the_cae_phase_nothing_to_compile(tmp_path):
     # study run with and without jobs: docs/performance_log.md, entry 34)
     ref = pipeline.make_features(demos[0]["images"], demos[0]["joints"], demos[0]["door_type"],
                                  norm, cfg.cae, cfg.cae_train)
-    assert np.array_equal(feats[0].x, ref.x)
+    tolerances.assert_retrained_equal(feats[0].x, ref.x)
     # every set's CAE saved: nothing left to compile; nor in a world without a camera
     assert study.cae_job(work, norm) is None
     assert study.cae_job(workdir.Work(str(tmp_path / "j"), reproduce.JUNCTION_QUICK, [],

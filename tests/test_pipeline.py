@@ -190,17 +190,19 @@ def test_demo_episodes_start_from_the_demos_reset_states():
 
 def test_encoding_another_sets_images_compiles_nothing():
     """The encoder compiles once per CAE config and chunk shape: a second demo set, with its
-    own CAE parameters, runs the first one's programs; the features are the encoder's."""
+    own CAE parameters, runs the first one's programs; the features are the encoder's (both
+    computed in full float32: chunked and whole, TF32 convolutions differ by ~1e-4 on a GPU)."""
     cfg = cae_lib.CAEConfig(image_size=16, feature_dim=3, channels=(4, 4))
     p1, p2 = (cae_lib.init_params(jax.random.PRNGKey(k), cfg) for k in (0, 1))
     images = np.random.default_rng(0).integers(0, 256, (2, 5, 16, 16, 3), np.uint8)
     joints = np.zeros((2, 5, 2), np.float32)
     norm = JointNormalizer.from_bounds(-np.ones(2), np.ones(2))
-    x1 = pipeline.encode_sequences(p1, cfg, norm, images, joints, chunk=4)  # chunks 4, 4, 2
-    with compile_time.measure() as c:
-        x2 = pipeline.encode_sequences(p2, cfg, norm, images, joints, chunk=4)
-    assert c.programs == 0, c.names
-    for p, x in ((p1, x1), (p2, x2)):
-        np.testing.assert_allclose(np.asarray(x)[..., 2:], np.asarray(
-            cae_lib.encode(p, cfg, images)), rtol=1e-5, atol=1e-6)
+    with tolerances.full_float32():
+        x1 = pipeline.encode_sequences(p1, cfg, norm, images, joints, chunk=4)  # chunks 4, 4, 2
+        with compile_time.measure() as c:
+            x2 = pipeline.encode_sequences(p2, cfg, norm, images, joints, chunk=4)
+        assert c.programs == 0, c.names
+        for p, x in ((p1, x1), (p2, x2)):
+            np.testing.assert_allclose(np.asarray(x)[..., 2:], np.asarray(
+                cae_lib.encode(p, cfg, images)), **tolerances.tol(rtol=1e-5, atol=1e-6))
     assert np.abs(np.asarray(x1) - np.asarray(x2)).max() > 1e-3

@@ -13,6 +13,9 @@ by up to 1.8e-4 on an H100. Two helpers keep the tests' meaning there:
   on a GPU both are full float32 ("highest") and the comparison tests the algorithm, not the
   precision; on the CPU it changes nothing (not even a retrace). ``tol`` then gives the CPU's
   tolerance with a floor for a GPU's other kernels and summation orders.
+- ``assert_retrained_equal``: the results of one training run twice, bitwise on the CPU; on a
+  GPU the convolution gradients' summation order varies between runs (README,
+  "Reproducibility"), so two trainings end close, not equal.
 - ``assert_images_match``: rendered frames, exact (or within the CPU's bound) except, on a GPU
   only, a stated small number of edge pixels, whose ray meets another geom (or crosses a
   checker edge) after a float32 rounding difference in the geometry: every other value is held
@@ -34,6 +37,9 @@ GPU_FLOAT32_RTOL = 1e-5
 # GPU_EDGE_PIXELS_MIN (an H100 at TF32 showed "a few" per demo).
 GPU_EDGE_FRACTION = 1e-3
 GPU_EDGE_PIXELS_MIN = 8
+# Two trainings of one CAE on a GPU (2 epochs, the tiny study's) gave features a median 1.2e-5
+# apart (H200); a CAE trained on other images, or not at all, is ~0.1 off.
+GPU_RETRAINED_ATOL = 1e-3
 
 
 def full_float32():
@@ -47,6 +53,15 @@ def tol(rtol: float = 0.0, atol: float = 0.0) -> dict:
     if ON_CPU:
         return {"rtol": rtol, "atol": atol}
     return {"rtol": max(rtol, GPU_FLOAT32_RTOL), "atol": atol}
+
+
+def assert_retrained_equal(got, want) -> None:
+    """Arrays computed by two runs of one training: equal on the CPU, within
+    ``GPU_RETRAINED_ATOL`` on a GPU."""
+    if ON_CPU:
+        np.testing.assert_array_equal(got, want)
+    else:
+        np.testing.assert_allclose(got, want, rtol=0, atol=GPU_RETRAINED_ATOL)
 
 
 def edge_allowance(n_pixels: int) -> int:
