@@ -26,8 +26,8 @@ tested in tests/test_bench.py).
 geoms as dense arithmetic; the same geoms and distances, within float32 rounding, and faster;
 tests/test_raycast.py), which picks each ray's nearest geom by two reductions over the geoms;
 "primitives_argmin" and "primitives_fold" are the same caster picking it by one reduction over
-(distance, rank) pairs or in one elementwise pass (`raycast.NEAREST`; the same geoms, other
-programs).
+(distance, rank) pairs or in one elementwise pass, and "primitives_kernel" the pass as one
+Pallas kernel (`raycast.NEAREST`; the same geoms, other programs).
 """
 from __future__ import annotations
 
@@ -43,7 +43,8 @@ from mujoco import mjx
 from envs import raycast
 
 # the primitives casters' ways of picking each ray's nearest geom (`raycast.NEAREST`)
-NEAREST_OF = {"primitives": "reduce", "primitives_argmin": "argmin", "primitives_fold": "fold"}
+NEAREST_OF = {"primitives": "reduce", "primitives_argmin": "argmin", "primitives_fold": "fold",
+              "primitives_kernel": "fold_kernel"}
 CASTERS: tuple[str, ...] = ("mjx", *NEAREST_OF)
 
 

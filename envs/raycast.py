@@ -42,9 +42,14 @@ The nearest geom, in tie-break order, by one of `NEAREST`:
   replacing them where a geom is strictly nearer; each geom is tested apart, so no [geoms, rays]
   array is built. Elementwise; its two outputs pass an optimization barrier so that XLA stores
   them instead of recomputing the cast in each of their consumers (`camera.shade` reads every
-  pixel's neighbours). Faster in a GPU's fused loop, far slower on a CPU (BENCHMARKS.md).
+  pixel's neighbours). Faster in a GPU's fused loop, far slower on a CPU (BENCHMARKS.md);
+* "fold_kernel": the fold written as one Pallas kernel (Triton on a GPU, Pallas's interpreter on
+  the CPU): XLA runs the fold as many kernels (per-geom setup among them), this is one launch
+  whose programs each cast a block of rays against every geom, the geoms' poses read as
+  scalars. The distance formulas are the same functions (`geom_t`), on scalars instead of
+  per-type columns.
 
-All three pick the same geoms (the same first of equal distances); the distances are the same
+All four pick the same geoms (the same first of equal distances); the distances are the same
 formulas, equal within float32 rounding (XLA may contract them differently in two programs).
 """
 from __future__ import annotations
@@ -55,12 +60,15 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
 
 _T = mujoco.mjtGeom
 TYPES: tuple[int, ...] = (int(_T.mjGEOM_PLANE), int(_T.mjGEOM_SPHERE), int(_T.mjGEOM_CAPSULE),
                           int(_T.mjGEOM_BOX))  # mjx.ray's order, which decides its ties
 _MINVAL = mujoco.mjMINVAL
-NEAREST: tuple[str, ...] = ("reduce", "argmin", "fold")  # how `cast` picks a ray's geom
+# how `cast` picks a ray's geom
+NEAREST: tuple[str, ...] = ("reduce", "argmin", "fold", "fold_kernel")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,39 +127,42 @@ def _roots(a: jax.Array, b: jax.Array, det: jax.Array) -> tuple[jax.Array, jax.A
     return jnp.where(no | (t0 < 0), jnp.inf, t0), jnp.where(no | (t1 < 0), jnp.inf, t1)
 
 
-def _local_dir(xmat: jax.Array, dT: jax.Array, axis: int) -> jax.Array:
-    """v_axis = R[:, axis] . d per geom and ray: xmat [G, 3, 3], dT [3, N] -> [G, N]."""
-    col = xmat[:, :, axis, None]  # [G, 3, 1]
-    return col[:, 0] * dT[0] + col[:, 1] * dT[1] + col[:, 2] * dT[2]
+def _local_dir(R, d, axis: int):
+    """v_axis = R[:, axis] . d: the local direction's component along one of the geom's axes."""
+    return R[0][axis] * d[0] + R[1][axis] * d[1] + R[2][axis] * d[2]
 
 
-def _plane(size, p, xmat, dT, finite: bool):
-    vz = _local_dir(xmat, dT, 2)
-    pz = p[:, 2, None]
-    t = -_safe_div(pz, vz)
+# The per-geom distances below take every quantity as components that broadcast against the
+# rays: R[i][j], p[k], q[k] and size[k] are [G, 1] columns in `cast` (G geoms of one type) or
+# scalars in `fold_kernel` (one geom); d[k] is the rays' [N]. Each returns t [G, N] or [N],
+# inf where the ray misses.
+
+def plane_t(size, p, R, d, finite: bool):
+    vz = _local_dir(R, d, 2)
+    t = -_safe_div(p[2], vz)
     hit = (vz <= -_MINVAL) & (t >= 0)
     if finite:
         for k in (0, 1):
-            s = size[:, k, None]
-            hit &= (s <= 0) | (jnp.abs(p[:, k, None] + t * _local_dir(xmat, dT, k)) <= s)
+            hit &= (size[k] <= 0) | (jnp.abs(p[k] + t * _local_dir(R, d, k)) <= size[k])
     return jnp.where(hit, t, jnp.inf)
 
 
-def _sphere(size, q, dT):
-    a = jnp.sum(dT * dT, axis=0)  # [N]
-    qx, qy, qz = (q[:, k, None] for k in range(3))
-    b = qx * dT[0] + qy * dT[1] + qz * dT[2]
-    r = size[:, 0, None]
-    cross2 = (jnp.square(qy * dT[2] - qz * dT[1]) + jnp.square(qz * dT[0] - qx * dT[2])
-              + jnp.square(qx * dT[1] - qy * dT[0]))
+def sphere_t(size, q, d):
+    a = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    qx, qy, qz = q
+    b = qx * d[0] + qy * d[1] + qz * d[2]
+    r = size[0]
+    cross2 = (jnp.square(qy * d[2] - qz * d[1]) + jnp.square(qz * d[0] - qx * d[2])
+              + jnp.square(qx * d[1] - qy * d[0]))
     t0, t1 = _roots(a, b, a * (r * r) - cross2)
     return jnp.where(jnp.isinf(t0), t1, t0)
 
 
-def _capsule(size, p, xmat, dT):
-    vx, vy, vz = (_local_dir(xmat, dT, k) for k in range(3))
-    px, py, pz = (p[:, k, None] for k in range(3))
-    r2, h = jnp.square(size[:, 0, None]), size[:, 1, None]
+def capsule_t(size, p, R, d):
+    vx, vy, vz = (_local_dir(R, d, k) for k in range(3))
+    px, py, pz = p
+    r2, h = size[0] * size[0], size[1]  # not jnp.square: in the kernel these are constants,
+    # multiplied at trace time (Triton's lowering takes no operation on constants alone)
     a = vx * vx + vy * vy
     b = vx * px + vy * py
     cross_z = px * vy - py * vx
@@ -171,21 +182,114 @@ def _capsule(size, p, xmat, dT):
     return t
 
 
-def _box(size, p, xmat, dT):
-    v = [_local_dir(xmat, dT, k) for k in range(3)]
+def box_t(size, p, R, d):
+    v = [_local_dir(R, d, k) for k in range(3)]
     best = None
     for k in range(3):
-        pk, sk = p[:, k, None], size[:, k, None]
+        pk, sk = p[k], size[k]
         toward = jnp.where(pk >= 0, sk - pk, -sk - pk)  # numerator of the face facing o
         ahead = jnp.where(v[k] >= 0, sk - pk, -sk - pk)  # ... of the face ahead of the ray
         t = _safe_div(jnp.where(jnp.abs(pk) >= sk, toward, ahead), v[k])
         hit = t >= 0
         for j in (0, 1, 2):
             if j != k:
-                hit &= jnp.abs(p[:, j, None] + t * v[j]) <= size[:, j, None]
+                hit &= jnp.abs(p[j] + t * v[j]) <= size[j]
         t = jnp.where(hit, t, jnp.inf)
         best = t if best is None else jnp.minimum(best, t)
     return best
+
+
+def _columns(x: jax.Array) -> tuple[jax.Array, ...]:
+    """x [G, 3] -> its three [G, 1] columns."""
+    return tuple(x[:, k, None] for k in range(3))
+
+
+def geom_t(gtype: int, size, q, p, R, d, finite_planes: bool):
+    """The distance to one group of geoms of type `gtype` (components as above)."""
+    if gtype == TYPES[0]:
+        return plane_t(size, p, R, d, finite_planes)
+    if gtype == TYPES[1]:
+        return sphere_t(size, q, d)
+    if gtype == TYPES[2]:
+        return capsule_t(size, p, R, d)
+    return box_t(size, p, R, d)
+
+
+def _local_origins(ids: np.ndarray, geom_xpos: jax.Array, geom_xmat: jax.Array,
+                   origin: jax.Array):
+    """The rotations R [G, 3, 3], q = o - x [G, 3] and p = R^T q [G, 3] of geoms `ids`."""
+    xmat = jnp.asarray(geom_xmat, jnp.float32)[ids]
+    q = origin - jnp.asarray(geom_xpos, jnp.float32)[ids]
+    # R^T q as multiply-adds: a dot would be a kernel of its own per group (XLA fuses no dot
+    # into the elementwise cast)
+    p = xmat[:, 0] * q[:, 0, None] + xmat[:, 1] * q[:, 1, None] + xmat[:, 2] * q[:, 2, None]
+    return xmat, q, p
+
+
+def _fold(ts: list, ids: np.ndarray) -> tuple[jax.Array, jax.Array]:
+    """Per ray the nearest of the distances ``ts`` (one per geom, in tie-break order, inf on a
+    miss) and its id: a geom replaces the best so far only when strictly nearer, so the first
+    of equal distances stays. (dist, id), -1 and -1 on a miss."""
+    best_t, best_id = ts[0], jnp.full(ts[0].shape, ids[0], jnp.int32)
+    for t, gid in zip(ts[1:], ids[1:], strict=True):
+        nearer = t < best_t
+        best_t = jnp.where(nearer, t, best_t)
+        best_id = jnp.where(nearer, gid, best_id)
+    miss = jnp.isinf(best_t)
+    return jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, best_id)
+
+
+_KERNEL_RAYS = 256  # rays per program of the fold kernel (a power of two, as Triton's blocks)
+_KERNEL_PARAMS = 15  # per geom: q [3], p [3], R row-major [9]
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(0, int(n) - 1).bit_length()
+
+
+def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
+                 ) -> tuple[jax.Array, jax.Array]:
+    """The fold as one Pallas kernel: each program casts a block of rays against every geom in
+    turn, its per-geom quantities scalars read from one packed vector, and keeps the nearest.
+    dT [3, N]. On the CPU it runs in Pallas's interpreter (the same body, for the tests)."""
+    n = dT.shape[1]
+    ids = np.concatenate(prims.ids)
+    geoms = [(gtype, size) for gtype, sizes in zip(TYPES, prims.sizes, strict=True)
+             for size in sizes]
+    xmat, q, p = _local_origins(ids, geom_xpos, geom_xmat, origin)
+    packed = jnp.concatenate([q, p, xmat.reshape(-1, 9)], axis=1).reshape(-1)  # [G * 15]
+    packed = jnp.pad(packed, (0, _pow2(packed.size) - packed.size))
+    block = min(_KERNEL_RAYS, _pow2(n))
+    n_pad = -(-n // block) * block
+    rays = jnp.pad(dT, ((0, 1), (0, n_pad - n)))  # [4, n_pad]: zero rays hit nothing
+
+    def body(packed_ref, rays_ref, dist_ref, id_ref):
+        d = tuple(rays_ref[k, :] for k in range(3))
+        ts = []
+        for g, (gtype, size) in enumerate(geoms):
+            x = [packed_ref[_KERNEL_PARAMS * g + k] for k in range(_KERNEL_PARAMS)]
+            R = (tuple(x[6:9]), tuple(x[9:12]), tuple(x[12:15]))
+            ts.append(geom_t(gtype, tuple(np.float32(v) for v in size), tuple(x[0:3]),
+                             tuple(x[3:6]), R, d, prims.finite_planes))
+        dist_ref[...], id_ref[...] = _fold(ts, ids)
+
+    def call(interpret: bool):
+        return pl.pallas_call(
+            body, grid=(n_pad // block,),
+            in_specs=[pl.BlockSpec((packed.size,), lambda i: (0,)),
+                      pl.BlockSpec((4, block), lambda i: (0, i))],
+            out_specs=[pl.BlockSpec((block,), lambda i: (i,))] * 2,
+            out_shape=[jax.ShapeDtypeStruct((n_pad,), jnp.float32),
+                       jax.ShapeDtypeStruct((n_pad,), jnp.int32)],
+            interpret=interpret,
+            compiler_params=None if interpret else pl_triton.CompilerParams(num_warps=4,
+                                                                            num_stages=1),
+            name="raycast_fold")(packed, rays)
+
+    # chosen by the platform the program is lowered for, not the default backend. (JAX
+    # deprecates Pallas's Triton backend for Mosaic GPU, and warns when lowering it.)
+    dist, gid = jax.lax.platform_dependent(cpu=lambda: call(True), default=lambda: call(False))
+    return dist[:n], gid[:n]
 
 
 def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: jax.Array,
@@ -214,34 +318,20 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
             groups += [(gtype, ids[i:i + 1], size[i:i + 1]) for i in range(ids.size)]
         elif ids.size:
             groups.append((gtype, ids, size))
+    if nearest == "fold_kernel":
+        return _fold_kernel(prims, geom_xpos, geom_xmat, origin, dT)
+    d = (dT[0], dT[1], dT[2])
     rows = []
     for gtype, ids, size in groups:
-        xmat = jnp.asarray(geom_xmat, jnp.float32)[ids]
-        q = origin - jnp.asarray(geom_xpos, jnp.float32)[ids]  # [G, 3]
-        # R^T q, the local origin, as multiply-adds: a dot would be a kernel of its own per
-        # group (XLA fuses no dot into the elementwise cast)
-        p = xmat[:, 0] * q[:, 0, None] + xmat[:, 1] * q[:, 1, None] + xmat[:, 2] * q[:, 2, None]
-        size = jnp.asarray(size)
-        if gtype == TYPES[0]:
-            rows.append(_plane(size, p, xmat, dT, prims.finite_planes))
-        elif gtype == TYPES[1]:
-            rows.append(_sphere(size, q, dT))
-        elif gtype == TYPES[2]:
-            rows.append(_capsule(size, p, xmat, dT))
-        else:
-            rows.append(_box(size, p, xmat, dT))
+        xmat, q, p = _local_origins(ids, geom_xpos, geom_xmat, origin)
+        rows.append(geom_t(gtype, _columns(jnp.asarray(size)), _columns(q), _columns(p),
+                           tuple(_columns(xmat[:, i]) for i in range(3)), d,
+                           prims.finite_planes))
     if not rows:
         return jnp.full(n, -1.0, jnp.float32), jnp.full(n, -1, jnp.int32)
     ids = np.concatenate(prims.ids)  # geoms in tie-break order
     if nearest == "fold":
-        best_t, best_id = rows[0][0], jnp.full(n, ids[0], jnp.int32)
-        for g in range(1, len(rows)):
-            nearer = rows[g][0] < best_t  # strictly: the first of equal distances stays
-            best_t = jnp.where(nearer, rows[g][0], best_t)
-            best_id = jnp.where(nearer, ids[g], best_id)
-        miss = jnp.isinf(best_t)
-        return jax.lax.optimization_barrier(
-            (jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, best_id)))
+        return jax.lax.optimization_barrier(_fold([row[0] for row in rows], ids))
     t = jnp.concatenate(rows)  # [G, N]
     # Both outputs end in a reduction over geoms: XLA would fuse (recompute) an elementwise
     # tail into every consumer of the hits, e.g. each shifted copy in `camera.shade`.

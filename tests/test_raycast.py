@@ -202,16 +202,22 @@ def test_shade_equals_a_pixel_by_pixel_reference():
 
 
 @pytest.mark.parametrize("which", ["moving", "static", "all"])
-@pytest.mark.parametrize("caster", ["primitives_argmin", "primitives_fold"])
+@pytest.mark.parametrize("caster", ["primitives_argmin", "primitives_fold",
+                                    "primitives_kernel"])
 def test_other_nearest_picks_the_same_geoms_as_the_reductions(caster, which):
-    """`caster="primitives_argmin"` (one reduction over (distance, rank) pairs) and
-    "primitives_fold" (one elementwise pass over the geoms) against "primitives" (two
-    reductions): the same geom on every pixel of every frame, distances within float32
-    rounding (the same formulas; XLA may contract them differently in two programs)."""
+    """`caster="primitives_argmin"` (one reduction over (distance, rank) pairs),
+    "primitives_fold" (one elementwise pass over the geoms) and "primitives_kernel" (that pass
+    as one Pallas kernel) against "primitives" (two reductions): the same geom on every pixel
+    of every frame, distances within float32 rounding (the same formulas; XLA may contract
+    them differently in two programs)."""
     rd, rg = _jax_casts("primitives", which)
     fd, fg = _jax_casts(caster, which)
     np.testing.assert_array_equal(fg, rg)
-    np.testing.assert_allclose(fd, rd, rtol=1e-6, atol=0)
+    # the kernel computes each geom's quantities as scalars, not per-type columns: a few
+    # near-grazing rays (3 of 172,032) move by up to 1.6e-6 m; 1e-5 m is the casters' bound
+    # against C's float64
+    np.testing.assert_allclose(fd, rd, **({"rtol": 0, "atol": 1e-5} if caster ==
+                                          "primitives_kernel" else {"rtol": 1e-6, "atol": 0}))
 
 
 _TIES = {  # geoms whose nearest point to a ray straight down from (0, 0, 2) is at z = 0.5
@@ -287,3 +293,56 @@ def test_primitives_refuses_other_geom_types():
     assert [i.tolist() for i in prims.ids] == [[0], [], [], [3]] and prims.finite_planes
     with pytest.raises(ValueError, match="caster must be one of"):
         camera_lib.CameraConfig(caster="warp")
+
+
+def test_fold_kernel_equals_the_fold_on_a_random_scene():
+    """The Pallas fold against XLA's on scenes of two geoms of every cast type, finite planes
+    among them, in random poses, with 1500 rays (more than one program's block and not a
+    multiple of it, so the padded rays are cut off): the same geom on every ray, distances
+    within 1e-5 m."""
+    shapes = ('type="plane" size="0.6 0.4 0.1"', 'type="sphere" size="0.15"',
+              'type="capsule" size="0.08 0.2"', 'type="box" size="0.1 0.2 0.05"')
+    rng = np.random.default_rng(0)
+    origin = jnp.array([0.0, -1.5, 1.0], jnp.float32)
+    dirs = rng.normal(size=(1500, 3)) * [0.4, 0.0, 0.3] + [0.0, 1.0, -0.6]
+    dirs = jnp.asarray(dirs / np.linalg.norm(dirs, axis=-1, keepdims=True), jnp.float32)
+    seen = set()
+    for _ in range(3):
+        geoms = "".join(
+            f'<geom {shape} rgba="1 1 1 1" pos="{" ".join(map(str, rng.uniform(-0.5, 0.5, 3)))}"'
+            f' quat="{" ".join(map(str, rng.normal(size=4)))}"/>' for shape in shapes * 2)
+        m = mjx.put_model(mujoco.MjModel.from_xml_string(
+            f"<mujoco><worldbody>{geoms}<body><joint/>"  # mjx needs a degree of freedom
+            '<geom size="0.1" rgba="0 0 0 0"/></body></worldbody></mujoco>'))  # unseen
+        d = mjx.kinematics(m, mjx.make_data(m))
+        prims = raycast.primitives(m)
+        assert prims.finite_planes and [i.size for i in prims.ids] == [2, 2, 2, 2]
+        ft, fg = (np.asarray(x) for x in raycast.cast(prims, d.geom_xpos, d.geom_xmat, origin,
+                                                      dirs, "fold"))
+        kt, kg = (np.asarray(x) for x in raycast.cast(prims, d.geom_xpos, d.geom_xmat, origin,
+                                                      dirs, "fold_kernel"))
+        assert kt.shape == (1500,) and kg.dtype == np.int32
+        np.testing.assert_array_equal(kg, fg)
+        # 1e-5 m, the casters' bound against C's float64: random poses give near-grazing rays,
+        # whose distances two programs' float32 roundings move by a few 1e-6
+        np.testing.assert_allclose(kt, ft, rtol=0, atol=1e-5)
+        seen |= set(fg.tolist())
+    assert seen == set(range(-1, 8)), seen  # every geom, and misses, were cast
+
+
+def test_fold_kernel_lowers_to_one_triton_kernel_for_a_gpu():
+    """The GPU's path, checked on any host: the camera's per-step cast with
+    `caster="primitives_kernel"`, vmapped, lowered for CUDA (no GPU needed; the kernel's body
+    goes through Pallas's Triton lowering, which refuses what Triton cannot express) is one
+    Triton kernel, and no interpreter loop."""
+    env = _env()
+    cfg = dataclasses.replace(env.config.camera_config, caster="primitives_kernel")
+    bodies = camera_lib.moving_bodies(env.mj_model)
+    cast = jax.jit(jax.vmap(lambda d: camera_lib.cast(env.mjx_model, d, cfg, bodies)))
+    triton = "__gpu$xla.gpu.triton"
+    exported = jax.export.export(cast, platforms=["cuda"], disabled_checks=[
+        jax.export.DisabledSafetyCheck.custom_call(triton)])(_frames()[0])
+    text = exported.mlir_module()
+    assert text.count(f"custom_call @{triton}") == 1
+    assert "stablehlo.while" not in text
+    assert [o.shape for o in exported.out_avals] == [(len(_frames()[1]), 64, 64)] * 2
