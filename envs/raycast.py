@@ -138,6 +138,7 @@ def _local_dir(R, d, axis: int):
 # inf where the ray misses.
 
 def plane_t(size, p, R, d, finite: bool):
+    """The distance to planes (their front face; within their extent when `finite`)."""
     vz = _local_dir(R, d, 2)
     t = -_safe_div(p[2], vz)
     hit = (vz <= -_MINVAL) & (t >= 0)
@@ -148,6 +149,7 @@ def plane_t(size, p, R, d, finite: bool):
 
 
 def sphere_t(size, q, d):
+    """The distance to spheres (radius size[0]), in the world frame."""
     a = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
     qx, qy, qz = q
     b = qx * d[0] + qy * d[1] + qz * d[2]
@@ -159,6 +161,7 @@ def sphere_t(size, q, d):
 
 
 def capsule_t(size, p, R, d):
+    """The distance to capsules (radius size[0], half-length size[1]): side, then caps."""
     vx, vy, vz = (_local_dir(R, d, k) for k in range(3))
     px, py, pz = p
     r2, h = size[0] * size[0], size[1]  # not jnp.square: in the kernel these are constants,
@@ -183,6 +186,7 @@ def capsule_t(size, p, R, d):
 
 
 def box_t(size, p, R, d):
+    """The distance to boxes (half-sizes size): the one face per axis a ray can enter."""
     v = [_local_dir(R, d, k) for k in range(3)]
     best = None
     for k in range(3):
@@ -239,8 +243,23 @@ def _fold(ts: list, ids: np.ndarray) -> tuple[jax.Array, jax.Array]:
     return jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, best_id)
 
 
-_KERNEL_RAYS = 256  # rays per program of the fold kernel (a power of two, as Triton's blocks)
-_KERNEL_PARAMS = 15  # per geom: q [3], p [3], R row-major [9]
+# The fold kernel's rays per program (a power of two, as Triton's blocks) and warps, chosen
+# together: on an H100 256 rays on 4 warps cast 2.1x faster than 1024 (BENCHMARKS.md)
+_KERNEL_RAYS = 256
+_KERNEL_WARPS = 4
+
+
+def _pack(q: jax.Array, p: jax.Array, xmat: jax.Array) -> jax.Array:
+    """Per geom q [3], p [3], R row-major [9] -> one vector [G * 15]; `_unpack` reads a geom's."""
+    return jnp.concatenate([q, p, xmat.reshape(-1, 9)], axis=1).reshape(-1)
+
+
+def _unpack(x: list) -> tuple:
+    """One geom's 15 packed scalars -> (q, p, R) as components."""
+    return tuple(x[0:3]), tuple(x[3:6]), (tuple(x[6:9]), tuple(x[9:12]), tuple(x[12:15]))
+
+
+_PACKED = 15  # scalars per geom in `_pack`
 
 
 def _pow2(n: int) -> int:
@@ -257,20 +276,22 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
     geoms = [(gtype, size) for gtype, sizes in zip(TYPES, prims.sizes, strict=True)
              for size in sizes]
     xmat, q, p = _local_origins(ids, geom_xpos, geom_xmat, origin)
-    packed = jnp.concatenate([q, p, xmat.reshape(-1, 9)], axis=1).reshape(-1)  # [G * 15]
+    packed = _pack(q, p, xmat)  # [G * 15]
+    # Both inputs sized as powers of two, as Triton's blocks are (the scalar and row loads'
+    # lowering does not ask for it; the GPU's measured kernel had it). The padded rays are
+    # cut off below.
     packed = jnp.pad(packed, (0, _pow2(packed.size) - packed.size))
     block = min(_KERNEL_RAYS, _pow2(n))
     n_pad = -(-n // block) * block
-    rays = jnp.pad(dT, ((0, 1), (0, n_pad - n)))  # [4, n_pad]: zero rays hit nothing
+    rays = jnp.pad(dT, ((0, 1), (0, n_pad - n)))  # [4, n_pad]
 
     def body(packed_ref, rays_ref, dist_ref, id_ref):
         d = tuple(rays_ref[k, :] for k in range(3))
         ts = []
         for g, (gtype, size) in enumerate(geoms):
-            x = [packed_ref[_KERNEL_PARAMS * g + k] for k in range(_KERNEL_PARAMS)]
-            R = (tuple(x[6:9]), tuple(x[9:12]), tuple(x[12:15]))
-            ts.append(geom_t(gtype, tuple(np.float32(v) for v in size), tuple(x[0:3]),
-                             tuple(x[3:6]), R, d, prims.finite_planes))
+            q, p, R = _unpack([packed_ref[_PACKED * g + k] for k in range(_PACKED)])
+            ts.append(geom_t(gtype, tuple(np.float32(v) for v in size), q, p, R, d,
+                             prims.finite_planes))
         dist_ref[...], id_ref[...] = _fold(ts, ids)
 
     def call(interpret: bool):
@@ -282,13 +303,13 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
             out_shape=[jax.ShapeDtypeStruct((n_pad,), jnp.float32),
                        jax.ShapeDtypeStruct((n_pad,), jnp.int32)],
             interpret=interpret,
-            compiler_params=None if interpret else pl_triton.CompilerParams(num_warps=4,
-                                                                            num_stages=1),
+            compiler_params=None if interpret else pl_triton.CompilerParams(
+                num_warps=_KERNEL_WARPS, num_stages=1),
             name="raycast_fold")(packed, rays)
 
     # chosen by the platform the program is lowered for, not the default backend. (JAX
     # deprecates Pallas's Triton backend for Mosaic GPU, and warns when lowering it.)
-    dist, gid = jax.lax.platform_dependent(cpu=lambda: call(True), default=lambda: call(False))
+    dist, gid = jax.lax.platform_dependent(cpu=lambda: call(True), cuda=lambda: call(False))
     return dist[:n], gid[:n]
 
 
@@ -311,6 +332,10 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
     dT = jnp.asarray(dirs, jnp.float32).T  # [3, N]
     origin = jnp.asarray(origin, jnp.float32)
     n = dT.shape[1]
+    if n == 0 or not any(ids.size for ids in prims.ids):
+        return jnp.full(n, -1.0, jnp.float32), jnp.full(n, -1, jnp.int32)
+    if nearest == "fold_kernel":
+        return _fold_kernel(prims, geom_xpos, geom_xmat, origin, dT)
     groups = []  # (type, ids [G], sizes [G, 3]) in tie-break order
     for gtype, ids, size in zip(TYPES, prims.ids, prims.sizes, strict=True):
         if nearest == "fold":  # one geom per group: every row is its own expression, with
@@ -318,8 +343,6 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
             groups += [(gtype, ids[i:i + 1], size[i:i + 1]) for i in range(ids.size)]
         elif ids.size:
             groups.append((gtype, ids, size))
-    if nearest == "fold_kernel":
-        return _fold_kernel(prims, geom_xpos, geom_xmat, origin, dT)
     d = (dT[0], dT[1], dT[2])
     rows = []
     for gtype, ids, size in groups:
@@ -327,8 +350,6 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
         rows.append(geom_t(gtype, _columns(jnp.asarray(size)), _columns(q), _columns(p),
                            tuple(_columns(xmat[:, i]) for i in range(3)), d,
                            prims.finite_planes))
-    if not rows:
-        return jnp.full(n, -1.0, jnp.float32), jnp.full(n, -1, jnp.int32)
     ids = np.concatenate(prims.ids)  # geoms in tie-break order
     if nearest == "fold":
         return jax.lax.optimization_barrier(_fold([row[0] for row in rows], ids))

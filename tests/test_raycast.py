@@ -213,11 +213,10 @@ def test_other_nearest_picks_the_same_geoms_as_the_reductions(caster, which):
     rd, rg = _jax_casts("primitives", which)
     fd, fg = _jax_casts(caster, which)
     np.testing.assert_array_equal(fg, rg)
-    # the kernel computes each geom's quantities as scalars, not per-type columns: a few
-    # near-grazing rays (3 of 172,032) move by up to 1.6e-6 m; 1e-5 m is the casters' bound
-    # against C's float64
-    np.testing.assert_allclose(fd, rd, **({"rtol": 0, "atol": 1e-5} if caster ==
-                                          "primitives_kernel" else {"rtol": 1e-6, "atol": 0}))
+    # the kernel's program computes each geom's quantities as scalars, not per-type columns,
+    # and contracts them otherwise: on the 2-core CPU 3 of 172,032 distances 1.7e-6 apart
+    np.testing.assert_allclose(fd, rd, rtol=1e-5 if caster == "primitives_kernel" else 1e-6,
+                               atol=0)
 
 
 _TIES = {  # geoms whose nearest point to a ray straight down from (0, 0, 2) is at z = 0.5
@@ -278,6 +277,24 @@ def test_camera_cast_hands_each_caster_its_way_of_picking(caster, monkeypatch):
     assert seen == ([] if caster == "mjx" else [camera_lib.NEAREST_OF[caster]])
 
 
+def test_nothing_to_cast_is_all_misses():
+    """No visible geom to test, or no ray: every way of picking the nearest geom reports
+    misses, -1 and -1, of the rays' shape."""
+    mj = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body><joint/><geom size="0.1" rgba="0 0 0 0"/></body>'
+        "</worldbody></mujoco>")
+    m = mjx.put_model(mj)
+    d = mjx.kinematics(m, mjx.make_data(m))
+    origin = jnp.array([0.0, 0.0, 1.0], jnp.float32)
+    down = jnp.array([[0.0, 0.0, -1.0]] * 3, jnp.float32)
+    for nearest in raycast.NEAREST:
+        for prims, dirs in ((raycast.primitives(m), down),
+                            (raycast.primitives(m, np.array([0, 1])), down[:0])):
+            t, gid = raycast.cast(prims, d.geom_xpos, d.geom_xmat, origin, dirs, nearest)
+            np.testing.assert_array_equal(np.asarray(t), -np.ones(len(dirs)), err_msg=nearest)
+            np.testing.assert_array_equal(np.asarray(gid), -np.ones(len(dirs)), err_msg=nearest)
+
+
 def test_primitives_refuses_other_geom_types():
     xml = """<mujoco><worldbody>
       <geom type="plane" size="1 1 0.1"/>
@@ -333,16 +350,18 @@ def test_fold_kernel_equals_the_fold_on_a_random_scene():
 def test_fold_kernel_lowers_to_one_triton_kernel_for_a_gpu():
     """The GPU's path, checked on any host: the camera's per-step cast with
     `caster="primitives_kernel"`, vmapped, lowered for CUDA (no GPU needed; the kernel's body
-    goes through Pallas's Triton lowering, which refuses what Triton cannot express) is one
-    Triton kernel, and no interpreter loop."""
+    goes through Pallas's Triton lowering, which refuses an operation it cannot express; the
+    compile to GPU code is not reached) is one Triton kernel, and no interpreter loop."""
     env = _env()
     cfg = dataclasses.replace(env.config.camera_config, caster="primitives_kernel")
     bodies = camera_lib.moving_bodies(env.mj_model)
     cast = jax.jit(jax.vmap(lambda d: camera_lib.cast(env.mjx_model, d, cfg, bodies)))
-    triton = "__gpu$xla.gpu.triton"
+    blank = mjx.make_data(env.mjx_model)
+    data = jax.tree.map(lambda x: jnp.stack([x] * 3), mjx.kinematics(env.mjx_model, blank))
+    triton = "__gpu$xla.gpu.triton"  # XLA's custom call for a Pallas Triton kernel
     exported = jax.export.export(cast, platforms=["cuda"], disabled_checks=[
-        jax.export.DisabledSafetyCheck.custom_call(triton)])(_frames()[0])
+        jax.export.DisabledSafetyCheck.custom_call(triton)])(data)
     text = exported.mlir_module()
     assert text.count(f"custom_call @{triton}") == 1
     assert "stablehlo.while" not in text
-    assert [o.shape for o in exported.out_avals] == [(len(_frames()[1]), 64, 64)] * 2
+    assert [o.shape for o in exported.out_avals] == [(3, 64, 64)] * 2

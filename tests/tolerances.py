@@ -6,7 +6,7 @@ GPU at the project's default matmul precision (fsrnn_jax/precision.py) XLA compu
 matmuls and convolutions with TF32 (~1e-3 relative error per product), and a batched and an
 unbatched program can differ at that level (XLA may lower one small product to float32
 multiply-adds in one and to a TF32 GEMM in the other): a function computed two ways differed
-by up to 1.8e-4 on an H100. Two helpers keep the tests' meaning there:
+by up to 1.8e-4 on an H100. Three helpers keep the tests' meaning there:
 
 - ``full_float32()``: a test that compares two computations of one function (a vectorised one
   and a Python-loop reference, a fused program and a stepped one) runs both inside it, so that
@@ -38,7 +38,8 @@ GPU_FLOAT32_RTOL = 1e-5
 GPU_EDGE_FRACTION = 1e-3
 GPU_EDGE_PIXELS_MIN = 8
 # Two trainings of one CAE on a GPU (2 epochs, the tiny study's) gave features a median 1.2e-5
-# apart (H200); a CAE trained on other images, or not at all, is ~0.1 off.
+# apart over the values its failing comparison printed (H200; the largest was not printed); a
+# CAE trained on other images, or not at all, is ~0.1 off.
 GPU_RETRAINED_ATOL = 1e-3
 
 
