@@ -244,7 +244,7 @@ def _fold(ts: list, ids: np.ndarray) -> tuple[jax.Array, jax.Array]:
 
 
 # The fold kernel's rays per program (a power of two, as Triton's blocks) and warps, chosen
-# together: on an H100 256 rays on 4 warps cast 2.1x faster than 1024 (BENCHMARKS.md)
+# together by a sweep on a GPU (performance log, entry 38)
 _KERNEL_RAYS = 256
 _KERNEL_WARPS = 4
 
