@@ -36,7 +36,6 @@ from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/
 
 # isort: split
 import dataclasses
-import json
 import time
 from collections.abc import Callable
 
@@ -46,7 +45,7 @@ import numpy as np
 
 from benchmarks import breakdown, report, timing, workloads
 from envs.door import DoorConfig, DoorEnv
-from fsrnn_jax import cae
+from fsrnn_jax import cae, jsonl
 
 NHWC = ("NHWC", "HWIO", "NHWC")
 
@@ -189,9 +188,8 @@ def main(argv=None):
     rows = [{**r, **meta} for r in measure(images, forms, dtypes, args.steps, args.reps)]
     print(markdown_table(rows))
     if args.jsonl:
-        with open(args.jsonl, "a") as f:
-            for r in rows:
-                f.write(json.dumps(r) + "\n")
+        for r in rows:
+            jsonl.append(args.jsonl, r)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,6 @@ from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/
 import collections
 import dataclasses
 import glob
-import json
 import os
 import tempfile
 import time
@@ -57,7 +56,7 @@ from benchmarks import camera as camera_bench
 from envs.camera import CASTERS, CameraConfig
 from envs.door import DoorConfig, DoorEnv, batched_rollout_actions
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig
-from fsrnn_jax import closed_loop, models
+from fsrnn_jax import closed_loop, jsonl, models
 
 TARGETS = ("physics", "replay", "fused", "stepper", "camera", "encoder")
 RENDERING = ("fused", "stepper", "camera", "encoder")  # the targets that need camera images
@@ -280,8 +279,7 @@ def main(argv=None):
     else:
         print("  " + res["note"])
     if args.jsonl:
-        with open(args.jsonl, "a") as f:
-            f.write(json.dumps(res) + "\n")
+        jsonl.append(args.jsonl, res)
 
 
 if __name__ == "__main__":
