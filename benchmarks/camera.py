@@ -4,7 +4,8 @@
 hoisted), amortising dispatch like the fused loop. Rows per batch: one cast against every
 geom (`camera.render`, the configured caster), and the env's per-step path
 (`camera.render_split`: the episode-static geoms' hits come from reset) once per caster in
-`camera.CASTERS` (labelled by the caster unless it is mjx.ray).
+`camera.CASTERS` (labelled by the caster unless it is mjx.ray), all by the configured shading
+(labelled unless it is XLA's).
 """
 from __future__ import annotations
 
@@ -48,8 +49,10 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None], steps: int = 10)
     size = cfg.door.image_size
     states = [workloads.reset_batch(env, b) for b in cfg.batches]
 
+    shader = "" if cfg.door.camera.shader == "xla" else f", {cfg.door.camera.shader} shader"
+
     def named(caster):
-        return "" if caster == "mjx" else f", {caster} caster"
+        return ("" if caster == "mjx" else f", {caster} caster") + shader
 
     own = cfg.door.camera.caster
     variants = [(f"camera {size}x{size}{named(own)}", program(env, False, steps, own))]

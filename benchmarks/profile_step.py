@@ -18,8 +18,8 @@ Runs one of these programs under the JAX profiler and reads the trace back with
   section's program), `steps` frames: which kernels a frame's cast and shading take;
 - `--target encoder`: the CAE encoder alone on the reset batch's images (the breakdown
   section's encoder stage), `steps` frames: which kernels its convolutions take.
-`--caster` picks the camera's ray caster (`envs.camera.CASTERS`) of the targets that render
-(`RENDERING`).
+`--caster` and `--shader` pick the camera's ray caster (`envs.camera.CASTERS`) and shading
+(`envs.camera.SHADERS`) of the targets that render (`RENDERING`).
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
 device was busy (union of kernel intervals) and so the time it sat idle between launches. When
@@ -29,7 +29,8 @@ cheaper kernels help.
 
     python -m benchmarks.profile_step [--target physics|replay|fused|stepper|camera|encoder]
         [--model fsrnn] [--batch 1] [--steps 20] [--solver-loop fixed] [--linalg unrolled]
-        [--substep-unroll N] [--substeps N] [--caster CASTER] [--jsonl FILE] [--trace-dir DIR]
+        [--substep-unroll N] [--substeps N] [--caster CASTER] [--shader SHADER]
+        [--jsonl FILE] [--trace-dir DIR]
     python -m benchmarks.profile_step --table FILE.jsonl [FILE2.jsonl ...] [--out BENCHMARKS.md]
 
 XLA_FLAGS from the environment apply, so the same command A/Bs command-buffer flags. On a CPU
@@ -53,7 +54,7 @@ import numpy as np
 
 from benchmarks import breakdown, report, workloads
 from benchmarks import camera as camera_bench
-from envs.camera import CASTERS, CameraConfig
+from envs.camera import CASTERS, SHADERS, CameraConfig
 from envs.door import DoorConfig, DoorEnv, batched_rollout_actions
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig
 from fsrnn_jax import closed_loop, jsonl, models
@@ -191,6 +192,8 @@ def markdown_table(results: list[dict]) -> str:
         target = " ".join(filter(None, (r.get("target", "physics"), r.get("model"))))
         if r.get("caster") not in (None, "mjx"):
             target += f" ({r['caster']} caster)"
+        if r.get("shader") not in (None, "xla"):
+            target += f" ({r['shader']} shader)"
         lines.append(
             f"| {r['device']} | {target} | {r['batch']} | {r.get('substeps', 10)} "
             f"| {r['solver_loop']} | {r.get('linalg', 'library')} | {r['substep_unroll']} "
@@ -217,6 +220,8 @@ def main(argv=None):
     p.add_argument("--caster", default=CameraConfig.caster, choices=CASTERS,
                    help="the camera's ray caster (fused, stepper, camera and encoder "
                    "targets)")
+    p.add_argument("--shader", default=CameraConfig.shader, choices=SHADERS,
+                   help="the camera's shading (the same targets)")
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
     p.add_argument("--trace-dir", default=None, help="keep the trace here (default: a temp dir)")
     report.add_table_args(p, "profile", "--jsonl")
@@ -231,7 +236,7 @@ def main(argv=None):
                          physics=PhysicsConfig(
                              substeps=args.substeps, substep_unroll=args.substep_unroll,
                              solver_loop=args.solver_loop, linalg=args.linalg),
-                         camera=CameraConfig(caster=args.caster))
+                         camera=CameraConfig(caster=args.caster, shader=args.shader))
     except ValueError as e:
         p.error(str(e))
     env = DoorEnv(cfg)
@@ -256,6 +261,7 @@ def main(argv=None):
     res = dict(device=str(jax.devices()[0].device_kind), target=args.target,
                model=args.model if args.target not in ("physics", "camera") else None,
                caster=args.caster if cfg.render else None,
+               shader=args.shader if cfg.render else None,
                batch=args.batch, steps=args.steps,
                solver_loop=args.solver_loop, linalg=env.linalg,
                substep_unroll=args.substep_unroll,

@@ -3,7 +3,7 @@
     python -m benchmarks [--quick] [--sections physics,camera,mjc,fused,latency,train,ref,
                           breakdown,scale] [--batches 1,64,1024,4096] [--data DIR]
                          [--scale-batches 1,16,...,65536] [--out BENCHMARKS.md]
-                         [--json FILE] [--from-json FILE ...] [--caster CASTER]
+                         [--json FILE] [--from-json FILE ...] [--caster CASTER] [--shader SHADER]
                          [--encoder-dtype float32|bfloat16] [--models rnn,srnn,fsrnn]
 
 Sections (one module each in this package):
@@ -56,7 +56,7 @@ from benchmarks import (
     scale,
 )
 from benchmarks import train as train_section
-from envs.camera import CASTERS, CameraConfig
+from envs.camera import CASTERS, SHADERS, CameraConfig
 from envs.door import DoorConfig
 from envs.physics import LINALG, SOLVER_LOOPS, PhysicsConfig, resolve_linalg
 from fsrnn_jax import cae, cli, precision
@@ -98,6 +98,8 @@ def parse_args(argv):
                    help="'unrolled': the physics' small factorisations written out")
     p.add_argument("--caster", default=CameraConfig.caster, choices=CASTERS,
                    help="the camera's ray caster outside the camera section (which times each)")
+    p.add_argument("--shader", default=CameraConfig.shader, choices=SHADERS,
+                   help="the camera's shading, in every section")
     p.add_argument("--encoder-dtype", default=config.BenchConfig.encoder_dtype,
                    choices=cae.DTYPES, help="compute dtype of the policies' CAE encoder")
     p.add_argument("--models", default=",".join(config.FUSED_MODELS),
@@ -123,7 +125,7 @@ def build_config(p, args) -> config.BenchConfig:
         door = DoorConfig(image_size=args.image_size, physics=PhysicsConfig(
             substeps=args.substeps, substep_unroll=args.substep_unroll,
             solver_loop=args.solver_loop, linalg=args.linalg),
-            camera=CameraConfig(caster=args.caster))
+            camera=CameraConfig(caster=args.caster, shader=args.shader))
         changes = dict(compile_threads=args.compile_threads, data_dir=args.data,
                        encoder_dtype=args.encoder_dtype, models=tuple(args.models.split(",")))
         for name in ("batches", "scale_batches"):
@@ -136,13 +138,14 @@ def build_config(p, args) -> config.BenchConfig:
 
 def notes_for(cfg: config.BenchConfig) -> list[str]:
     """What a table's rows depend on beyond the device (the method is BENCHMARKS.md's)."""
-    phys = cfg.door.physics
+    phys, cam = cfg.door.physics, cfg.door.camera
+    shader = "" if cam.shader == "xla" else f", {cam.shader} shader"
     notes = [f"physics rollouts: {cfg.steps} control steps x {phys.substeps} substeps (solver "
              f"iterations {phys.solver_iterations}, ls_iterations {phys.ls_iterations}, "
              f"substep unroll {phys.substep_unroll}, solver loop {phys.solver_loop}, linalg "
              f"{resolve_linalg(phys.linalg)}); median of {cfg.reps} runs after an AOT compile "
              "and a warm-up run",
-             f"camera ray caster {cfg.door.camera.caster} (the camera section times each); "
+             f"camera ray caster {cam.caster} (the camera section times each){shader}; "
              f"CAE encoder in {cfg.encoder_dtype}",
              f"fused closed loop and reference: {cfg.eval_steps}-step episodes; latency: "
              f"{cfg.latency_steps} calls", precision.describe()]

@@ -28,16 +28,25 @@ tests/test_raycast.py), which picks each ray's nearest geom by two reductions ov
 "primitives_argmin" and "primitives_fold" are the same caster picking it by one reduction over
 (distance, rank) pairs or in one elementwise pass, and "primitives_kernel" the pass as one
 Pallas kernel (`raycast.NEAREST`; the same geoms, other programs).
+
+`CameraConfig.shader` picks how `shade_hits` turns one or more casts into the image: "xla"
+(`merge_hits`, then `shade` on whole frames, the neighbours by shifting) or "kernel" (both in
+one Pallas kernel, Triton on a GPU and Pallas's interpreter on the CPU, each pixel's neighbours
+read by index: the merged hits, points and normals are never stored). Both run the same
+per-pixel formulas (`_shade_pixels`); images equal within 1 pixel value (float32 rounding).
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
 from mujoco import mjx
 
 from envs import raycast
@@ -46,6 +55,8 @@ from envs import raycast
 NEAREST_OF = {"primitives": "reduce", "primitives_argmin": "argmin", "primitives_fold": "fold",
               "primitives_kernel": "fold_kernel"}
 CASTERS: tuple[str, ...] = ("mjx", *NEAREST_OF)
+# how `shade_hits` turns the hits into the image (module docstring)
+SHADERS: tuple[str, ...] = ("xla", "kernel")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,11 +80,15 @@ class CameraConfig:
     checker_size: float = 0.1  # floor checker period / 2; 0 disables
     checker_contrast: float = 0.12
     caster: str = "mjx"  # how `cast` finds the hits, one of CASTERS (module docstring)
+    shader: str = "xla"  # how `shade_hits` shades them, one of SHADERS (module docstring)
 
     def __post_init__(self):
         if self.caster not in CASTERS:
             raise ValueError(f"CameraConfig.caster must be one of {CASTERS}, got "
                              f"{self.caster!r}")
+        if self.shader not in SHADERS:
+            raise ValueError(f"CameraConfig.shader must be one of {SHADERS}, got "
+                             f"{self.shader!r}")
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -105,11 +120,26 @@ def _geom_colors(m: mjx.Model) -> np.ndarray:
     return np.where((matid >= 0)[:, None], mat_rgb[np.maximum(matid, 0)], geom_rgb)
 
 
-def _one_sided_diff(p: jax.Array, depth: jax.Array, axis: int) -> jax.Array:
-    """Finite difference of hit points along an image axis, choosing per pixel the forward or
-    backward difference whose depth jump is smaller (avoids smearing across silhouettes).
+def _one_sided(p, p_next, p_prev, depth, depth_next, depth_prev, first, last) -> tuple:
+    """Per pixel the forward or backward difference of hit points along one image axis, the
+    one whose depth jump is smaller (no smearing across silhouettes); at the image's first and
+    last pixel the inward one, the only one there. Points are 3-tuples of components; every
+    argument is an array of one shape (or broadcasts to it). Returns the difference's
+    components."""
+    fwd_d, bwd_d = jnp.abs(depth_next - depth), jnp.abs(depth - depth_prev)
+    use_fwd = ((fwd_d <= bwd_d) | first) & ~last
+    return tuple(jnp.where(use_fwd, n - c, c - b) for c, n, b in zip(p, p_next, p_prev,
+                                                                        strict=True))
 
-    p: [H, W, 3], depth: [H, W]. Returns [H, W, 3].
+
+def _components(x: jax.Array) -> tuple[jax.Array, ...]:
+    return tuple(x[..., k] for k in range(x.shape[-1]))
+
+
+def _one_sided_diff(p: jax.Array, depth: jax.Array, axis: int) -> tuple[jax.Array, ...]:
+    """`_one_sided` along an image axis of whole frames, the neighbours by shifting.
+
+    p: [H, W, 3], depth: [H, W]. Returns the difference's components, [H, W] each.
 
     The points themselves are shifted: building the neighbours' points from shifted depths and
     ray directions gives the same bits, faster on a CPU but slower on a GPU (performance log,
@@ -118,16 +148,61 @@ def _one_sided_diff(p: jax.Array, depth: jax.Array, axis: int) -> jax.Array:
     def shift(x, k):
         return jnp.roll(x, k, axis=axis)
 
-    fwd_p, bwd_p = shift(p, -1) - p, p - shift(p, 1)
-    fwd_d, bwd_d = jnp.abs(shift(depth, -1) - depth), jnp.abs(depth - shift(depth, 1))
     n = p.shape[axis]
-    idx = jnp.arange(n)
     shape = [1, 1]
     shape[axis] = n
-    idx = idx.reshape(shape)
-    # At the image border only the inward difference exists.
-    use_fwd = ((fwd_d <= bwd_d) | (idx == 0)) & (idx != n - 1)
-    return jnp.where(use_fwd[..., None], fwd_p, bwd_p)
+    idx = jnp.arange(n).reshape(shape)
+    return _one_sided(_components(p), _components(shift(p, -1)), _components(shift(p, 1)),
+                      depth, shift(depth, -1), shift(depth, 1), idx == 0, idx == n - 1)
+
+
+def _round_half_even(x: jax.Array) -> jax.Array:
+    """`jnp.round` (halves to even) from floor, for the shading kernel, which has no round:
+    x - floor(x) is exact in float."""
+    r = jnp.floor(x)
+    frac = x - r
+    odd = r - 2.0 * jnp.floor(0.5 * r)
+    return r + jnp.where((frac > 0.5) | ((frac == 0.5) & (odd == 1.0)), 1.0, 0.0)
+
+
+def _on_planes(gid: jax.Array, planes: np.ndarray) -> jax.Array:
+    """Whether each pixel's geom is one of the (static) `planes`."""
+    on = jnp.zeros(gid.shape, bool)
+    for p in np.asarray(planes).tolist():
+        on = on | (gid == p)
+    return on
+
+
+def _shade_pixels(p, du, dv, d, depth, hit, rgb, on_plane, cfg: CameraConfig) -> tuple:
+    """The pixels' colour from their hit points, the points' differences along the image's
+    columns and rows, ray directions, depths, whether hit, their geoms' RGB and whether those
+    are planes (module docstring): the uint8 channels. Vectors are 3-tuples of components, all
+    arrays of one shape; shared by `shade` and the shading kernel."""
+    normal = (du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2],
+              du[0] * dv[1] - du[1] * dv[0])
+    norm = jnp.sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2])
+    normal = tuple(c / (norm + 1e-12) for c in normal)
+    # Face the camera (the sign of the cross product depends on the image axes).
+    away = normal[0] * d[0] + normal[1] * d[1] + normal[2] * d[2] > 0
+    normal = tuple(jnp.where(away, -c, c) for c in normal)
+
+    light = _normalize(np.asarray(cfg.light_dir, np.float64)).astype(np.float32)
+    lambert = jnp.clip(normal[0] * light[0] + normal[1] * light[1] + normal[2] * light[2],
+                       0.0, 1.0)
+    shading = cfg.ambient + (1.0 - cfg.ambient) * lambert
+    rgb = tuple(c * shading for c in rgb)
+
+    if cfg.checker_size > 0:
+        cell = jnp.floor(p[0] / cfg.checker_size) + jnp.floor(p[1] / cfg.checker_size)
+        sign = jnp.where(jnp.mod(cell, 2) == 0, 1.0, -1.0)
+        checker = 1.0 + jnp.where(on_plane, sign * cfg.checker_contrast, 0.0)
+        rgb = tuple(c * checker for c in rgb)
+
+    fog = jnp.clip((depth - cfg.fog_near) / (cfg.fog_far - cfg.fog_near), 0.0, 1.0)
+    background = np.asarray(cfg.background, np.float32)
+    rgb = tuple(jnp.where(hit, c * (1 - fog) + b * fog, b)
+                for c, b in zip(rgb, background, strict=True))
+    return tuple(jnp.clip(_round_half_even(c * 255.0), 0, 255).astype(jnp.uint8) for c in rgb)
 
 
 def geom_colors(m) -> np.ndarray:
@@ -258,35 +333,99 @@ def shade(dist: jax.Array, geomid: jax.Array, colors: jax.Array, planes: np.ndar
     points = origin + dirs * depth[..., None]  # [H, W, 3]
     du = _one_sided_diff(points, depth, axis=1)
     dv = _one_sided_diff(points, depth, axis=0)
-    normal = jnp.cross(du, dv)
-    normal = normal / (jnp.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12)
-    # Face the camera (the sign of the cross product depends on the image axes).
-    normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
+    rgb = _components(jnp.asarray(colors, jnp.float32)[jnp.maximum(gid, 0)])
+    return jnp.stack(_shade_pixels(_components(points), du, dv, _components(dirs), depth, hit,
+                                   rgb, _on_planes(gid, planes), cfg), axis=-1)
 
-    light = jnp.asarray(_normalize(np.asarray(cfg.light_dir, np.float64)), jnp.float32)
-    lambert = jnp.clip(jnp.sum(normal * light, -1), 0.0, 1.0)
-    shading = cfg.ambient + (1.0 - cfg.ambient) * lambert  # [H, W]
 
-    colors = jnp.asarray(colors, jnp.float32)
-    rgb = colors[jnp.maximum(gid, 0)] * shading[..., None]  # [H, W, 3]
+# The shading kernel's pixels per program (a power of two, as Triton's blocks) and warps: the
+# cast kernel's block (envs/raycast.py), not swept for this kernel
+_KERNEL_PIXELS = 256
+_KERNEL_WARPS = 4
 
-    planes = np.asarray(planes)
-    if cfg.checker_size > 0:
-        on_plane = jnp.isin(gid, jnp.asarray(planes)) if planes.size else jnp.zeros_like(hit)
-        cell = jnp.floor(points[..., 0] / cfg.checker_size) + jnp.floor(
-            points[..., 1] / cfg.checker_size)
-        sign = jnp.where(jnp.mod(cell, 2) == 0, 1.0, -1.0)
-        rgb = rgb * (1.0 + jnp.where(on_plane, sign * cfg.checker_contrast, 0.0))[..., None]
 
-    background = jnp.asarray(cfg.background, jnp.float32)
-    fog = jnp.clip((depth - cfg.fog_near) / (cfg.fog_far - cfg.fog_near), 0.0, 1.0)
-    rgb = rgb * (1 - fog[..., None]) + background * fog[..., None]
-    rgb = jnp.where(hit[..., None], rgb, background)
-    return jnp.clip(jnp.round(rgb * 255.0), 0, 255).astype(jnp.uint8)
+def _pow2(n: int) -> int:
+    return 1 << max(0, int(n) - 1).bit_length()
+
+
+def _shade_kernel(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array,
+                  planes: np.ndarray, cfg: CameraConfig) -> jax.Array:
+    """`shade` of the merged `hits` as one Pallas kernel: each program shades a block of
+    pixels, reading every hit set at each pixel and its four neighbours by index (the merge
+    done per read), so the merged hits, points and normals are never stored. On the CPU it runs
+    in Pallas's interpreter (the same body, for the tests). uint8 [H, W, 3]."""
+    H, W = cfg.height, cfg.width
+    n = H * W
+    n_pad = _pow2(n)  # every input a power of two, as the cast kernel's
+    block = min(_KERNEL_PIXELS, n_pad)
+    flat = []
+    for dist, gid in hits:
+        flat += [jnp.pad(jnp.asarray(dist, jnp.float32).reshape(-1), (0, n_pad - n)),
+                 jnp.pad(jnp.asarray(gid, jnp.int32).reshape(-1), (0, n_pad - n),
+                         constant_values=-1)]
+    dirs = np.zeros((4, n_pad), np.float32)  # [4 * n_pad]: component k of pixel i at k n_pad + i
+    dirs[:3, :n] = ray_directions(cfg).reshape(-1, 3).T
+    rgb = jnp.asarray(colors, jnp.float32).reshape(-1)  # geom g's channel c at 3 g + c
+    rgb = jnp.pad(rgb, (0, _pow2(rgb.size) - rgb.size))
+    origin = np.asarray(cfg.pos, np.float32)
+
+    def body(*refs):
+        hit_refs, (dirs_ref, rgb_ref), out_refs = refs[:len(flat)], refs[len(flat):-3], refs[-3:]
+        pix = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
+        row, col = pix // W, pix % W
+
+        def at(idx):  # the merged hit at pixels idx: (depth, geom, ray direction, point)
+            dist, gid = functools.reduce(merge_hits, [
+                (hit_refs[2 * j][idx], hit_refs[2 * j + 1][idx]) for j in range(len(hits))])
+            depth = jnp.where(gid >= 0, dist, 1e3)  # as in `shade`
+            d = tuple(dirs_ref[k * n_pad + idx] for k in range(3))
+            return depth, gid, d, tuple(o + dk * depth for o, dk in zip(origin, d, strict=True))
+
+        def step(ok, k):  # the neighbour k pixels on where it is in the frame, else the pixel
+            return at(jnp.minimum(jnp.where(ok, pix + k, pix), n_pad - 1))
+
+        depth, gid, d, p = at(pix)
+        left, right = step(col > 0, -1), step(col < W - 1, 1)
+        up, down = step(row > 0, -W), step(row < H - 1, W)
+        du = _one_sided(p, right[3], left[3], depth, right[0], left[0], col == 0, col == W - 1)
+        dv = _one_sided(p, down[3], up[3], depth, down[0], up[0], row == 0, row == H - 1)
+        g = jnp.maximum(gid, 0)
+        rgb = tuple(rgb_ref[3 * g + c] for c in range(3))
+        out = _shade_pixels(p, du, dv, d, depth, gid >= 0, rgb, _on_planes(gid, planes), cfg)
+        for ref, channel in zip(out_refs, out, strict=True):
+            ref[...] = channel
+
+    def call(interpret: bool):
+        whole = [pl.BlockSpec((x.size,), lambda i: (0,)) for x in (*flat, dirs.reshape(-1), rgb)]
+        return pl.pallas_call(
+            body, grid=(n_pad // block,), in_specs=whole,
+            out_specs=[pl.BlockSpec((block,), lambda i: (i,))] * 3,
+            out_shape=[jax.ShapeDtypeStruct((n_pad,), jnp.uint8)] * 3,
+            interpret=interpret,
+            compiler_params=None if interpret else pl_triton.CompilerParams(
+                num_warps=_KERNEL_WARPS, num_stages=1),
+            name="camera_shade")(*flat, jnp.asarray(dirs.reshape(-1)), rgb)
+
+    channels = jax.lax.platform_dependent(cpu=lambda: call(True), cuda=lambda: call(False))
+    return jnp.stack([c[:n] for c in channels], axis=-1).reshape(H, W, 3)
+
+
+def shade_hits(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array,
+               planes: np.ndarray, cfg: CameraConfig = CameraConfig()) -> jax.Array:
+    """The image of the union of casts over disjoint geom sets, by `cfg.shader`: "xla" merges
+    them (`merge_hits`) and calls `shade`; "kernel" does both in one Pallas kernel (Triton on a
+    GPU), the same formulas (`_shade_pixels`), within float32 rounding.
+
+    hits: (dist, geomid) [H, W] per cast, -1 on a miss; colors, planes, cfg: as `shade`'s.
+    Returns uint8 [H, W, 3].
+    """
+    if cfg.shader == "kernel":
+        return _shade_kernel(hits, colors, planes, cfg)
+    return shade(*functools.reduce(merge_hits, hits), colors, planes, cfg)
 
 
 def render(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()) -> jax.Array:
-    """Renders the scene from the fixed camera: `shade(*cast(m, d, cfg), ...)`.
+    """Renders the scene from the fixed camera: `shade_hits([cast(m, d, cfg)], ...)`.
 
     Args:
       m: MJX model (static geometry and colours).
@@ -297,12 +436,12 @@ def render(m: mjx.Model, d: mjx.Data, cfg: CameraConfig = CameraConfig()) -> jax
     Returns:
       uint8 image [H, W, 3].
     """
-    return shade(*cast(m, d, cfg), geom_colors(m), plane_geoms(m), cfg)
+    return shade_hits([cast(m, d, cfg)], geom_colors(m), plane_geoms(m), cfg)
 
 
 def render_split(m: mjx.Model, d: mjx.Data, static_hits: tuple[jax.Array, jax.Array],
                  cfg: CameraConfig = CameraConfig()) -> jax.Array:
     """`render` with the episode-static geoms' hits given (``cast(m, d0, cfg,
     static_bodies(m))`` at reset): casts only the moving bodies. uint8 [H, W, 3]."""
-    hits = merge_hits(static_hits, cast(m, d, cfg, moving_bodies(m)))
-    return shade(*hits, geom_colors(m), plane_geoms(m), cfg)
+    hits = [static_hits, cast(m, d, cfg, moving_bodies(m))]
+    return shade_hits(hits, geom_colors(m), plane_geoms(m), cfg)

@@ -184,13 +184,15 @@ def _shade_reference(dist, gid, colors, planes, cfg) -> np.ndarray:
     return np.clip(np.round(out * 255), 0, 255).astype(np.uint8)
 
 
-def test_shade_equals_a_pixel_by_pixel_reference():
-    """`shade` against the shading computed one pixel at a time in float64: within 1 pixel
-    value on demo and random frames."""
+@pytest.mark.parametrize("shader", camera_lib.SHADERS)
+def test_shade_equals_a_pixel_by_pixel_reference(shader):
+    """`shade`, and the shading kernel, against the shading computed one pixel at a time in
+    float64: within 1 pixel value on demo and random frames."""
     env = _env()
-    m, cfg = env.mj_model, env.config.camera_config
+    m = env.mj_model
+    cfg = dataclasses.replace(env.config.camera_config, shader=shader)
     colors, planes = camera_lib.geom_colors(m), camera_lib.plane_geoms(m)
-    shade = jax.jit(jax.vmap(lambda d, g: camera_lib.shade(d, g, colors, planes, cfg)))
+    shade = jax.jit(jax.vmap(lambda d, g: camera_lib.shade_hits([(d, g)], colors, planes, cfg)))
     frames = np.arange(0, len(_frames()[1]), 7)  # every door type, reset to opened, random poses
     # all geoms; the moving ones alone: misses, the image border among them
     for which in ("all", "moving"):
@@ -199,6 +201,46 @@ def test_shade_equals_a_pixel_by_pixel_reference():
         for f, image in zip(frames, images, strict=True):
             ref = _shade_reference(dist[f], gid[f], colors.astype(np.float64), planes, cfg)
             assert np.abs(image - ref).max() <= 1, (which, f)
+
+
+def test_shading_kernel_equals_shade_on_merged_hits():
+    """The env's per-step image (static hits from reset, moving geoms per frame) by the
+    shading kernel, which merges the two casts itself, against `merge_hits` then `shade`:
+    within 1 pixel value on every frame, at the env's 64x64 camera and at a 20x28 one
+    (neither side a power of two, rows and columns unequal: the kernel pads the frame and
+    finds each pixel's neighbours by index), by mjx.ray's and by the primitives' hits."""
+    env = _env()
+    m = env.mj_model
+    colors, planes = camera_lib.geom_colors(m), camera_lib.plane_geoms(m)
+    small = dataclasses.replace(env.config.camera_config, height=20, width=28)
+    for cfg in (env.config.camera_config, small):
+        for caster in ("mjx", "primitives"):
+            cfg = dataclasses.replace(cfg, caster=caster)
+            cast = jax.jit(jax.vmap(lambda d, cfg=cfg: (
+                camera_lib.cast(env.mjx_model, d, cfg, _bodies("static")),
+                camera_lib.cast(env.mjx_model, d, cfg, _bodies("moving")))))
+            hits = cast(_frames()[0])
+            images = {}
+            for shader in camera_lib.SHADERS:
+                c = dataclasses.replace(cfg, shader=shader)
+                shade = jax.jit(jax.vmap(lambda s, v, c=c: camera_lib.shade_hits(
+                    [s, v], colors, planes, c)))
+                images[shader] = np.asarray(shade(*hits)).astype(int)
+            assert images["kernel"].shape == (len(_frames()[1]), cfg.height, cfg.width, 3)
+            diff = np.abs(images["kernel"] - images["xla"])
+            assert diff.max() <= 1, (cfg.height, caster, diff.max())
+            assert (diff > 0).mean() < 1e-3, (cfg.height, caster, (diff > 0).mean())
+
+
+def test_round_half_even_is_jnp_round():
+    """The shading kernel's rounding (no round in Triton) against `jnp.round` on halves, their
+    neighbouring floats and random values over the shading's range."""
+    halves = np.arange(0, 600, dtype=np.float32) / 2
+    x = np.concatenate([halves, np.nextafter(halves, np.float32(-1)),
+                        np.nextafter(halves, np.float32(300)),
+                        np.random.default_rng(0).uniform(-2, 300, 10_000).astype(np.float32)])
+    np.testing.assert_array_equal(np.asarray(camera_lib._round_half_even(jnp.asarray(x))),
+                                  np.asarray(jnp.round(jnp.asarray(x))))
 
 
 @pytest.mark.parametrize("which", ["moving", "static", "all"])
@@ -310,6 +352,8 @@ def test_primitives_refuses_other_geom_types():
     assert [i.tolist() for i in prims.ids] == [[0], [], [], [3]] and prims.finite_planes
     with pytest.raises(ValueError, match="caster must be one of"):
         camera_lib.CameraConfig(caster="warp")
+    with pytest.raises(ValueError, match="shader must be one of"):
+        camera_lib.CameraConfig(shader="gl")
 
 
 def test_fold_kernel_equals_the_fold_on_a_random_scene():
@@ -345,6 +389,26 @@ def test_fold_kernel_equals_the_fold_on_a_random_scene():
         np.testing.assert_allclose(kt, ft, rtol=0, atol=1e-5)
         seen |= set(fg.tolist())
     assert seen == set(range(-1, 8)), seen  # every geom, and misses, were cast
+
+
+def test_camera_kernels_lower_to_two_triton_kernels_for_a_gpu():
+    """The env's per-step camera with both kernels (`caster="primitives_kernel"`,
+    `shader="kernel"`), vmapped, lowered for CUDA on any host (as the fold kernel's test): a
+    cast kernel and a shading kernel, no interpreter loop, the image's shape and dtype."""
+    env = _env()
+    cfg = dataclasses.replace(env.config.camera_config, caster="primitives_kernel",
+                              shader="kernel")
+    blank = mjx.make_data(env.mjx_model)
+    data = jax.tree.map(lambda x: jnp.stack([x] * 3), mjx.kinematics(env.mjx_model, blank))
+    hits = jax.vmap(env.static_hits)(data)
+    render = jax.jit(jax.vmap(lambda d, h: camera_lib.render_split(env.mjx_model, d, h, cfg)))
+    triton = "__gpu$xla.gpu.triton"
+    exported = jax.export.export(render, platforms=["cuda"], disabled_checks=[
+        jax.export.DisabledSafetyCheck.custom_call(triton)])(data, hits)
+    text = exported.mlir_module()
+    assert text.count(f"custom_call @{triton}") == 2
+    assert "stablehlo.while" not in text
+    assert [(o.shape, o.dtype) for o in exported.out_avals] == [((3, 64, 64, 3), jnp.uint8)]
 
 
 def test_fold_kernel_lowers_to_one_triton_kernel_for_a_gpu():
