@@ -4,12 +4,13 @@
                                  [--json suite.json]              # what tests/gpu.sh calls
     python tests/suite_record.py --add suite.json [--commit C] [--records FILE] [--out FILE]
 
-The first reads pytest's JUnit XML, prints the counts (and the failed tests) and writes one
-record: card, date, commit, jax, the precision in force, passed / failed / errors / skipped,
-wall time, command. The second merges records into ``--records`` (default
-results/bench/test_suite.json; a record replaces the earlier one of the same card) and renders
-them as the block ``test-suite`` of ``--out`` (default BENCHMARKS.md), so the table is never
-edited by hand. Not a test module (pytest collects ``test_*.py`` only).
+The first reads pytest's JUnit XML, prints the counts (and the failed and skipped tests) and
+writes one record: card, date, commit, jax, the precision in force, passed / failed / errors /
+skipped (the failed and skipped tests named, the skips with their reason), wall time, command.
+The second merges records into ``--records`` (default results/bench/test_suite.json; a record
+replaces the earlier one of the same card) and renders them as the block ``test-suite`` of
+``--out`` (default BENCHMARKS.md), so the table is never edited by hand. Not a test module
+(pytest collects ``test_*.py`` only).
 """
 from __future__ import annotations
 
@@ -24,21 +25,32 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RECORDS = os.path.join(ROOT, "results", "bench", "test_suite.json")
 BLOCK = "test-suite"
 INTRO = ("`bash tests/gpu.sh` (README, \"Running on a GPU\"): the whole suite, notebooks "
-         "included, with pytest-xdist workers sharing one card (the command's WORKERS, default "
-         "8; each worker's share of the card's memory, XLA_PYTHON_CLIENT_MEM_FRACTION, default "
-         "0.08). The latest run per card, rendered "
+         "included where the host has their packages (else they are skipped, and listed with "
+         "their reason under the table), with pytest-xdist workers sharing one card (the "
+         "command's WORKERS, default 8; each worker's share of the card's memory, "
+         "XLA_PYTHON_CLIENT_MEM_FRACTION, default 0.08). The latest run per card, rendered "
          "from results/bench/test_suite.json by `python tests/suite_record.py --add "
          "suite.json`:")
 
 
+def _skip_reason(skipped: ET.Element) -> str:
+    """pytest's reason for a skip: its message, or for a module skipped at collection (message
+    "collection skipped") the reason inside the element's text."""
+    text = (skipped.text or "").strip()
+    if "Skipped: " in text:  # the repr of (path, line, "Skipped: reason")
+        reason = text.split("Skipped: ", 1)[1]
+        return reason[:-2] if reason[-2:] in ("')", '")') else reason
+    return skipped.get("message", "")
+
+
 def counts(junit: str) -> dict:
-    """{'tests', 'passed', 'failed', 'errors', 'skipped', 'failures': [test ids]} of a JUnit
-    XML file (pytest's, xdist workers merged)."""
+    """{'tests', 'passed', 'failed', 'errors', 'skipped', 'failures': [test ids],
+    'skips': ["test id: reason"]} of a JUnit XML file (pytest's, xdist workers merged)."""
     root = ET.parse(junit).getroot()
-    out = {"tests": 0, "failed": 0, "errors": 0, "skipped": 0, "failures": []}
+    out = {"tests": 0, "failed": 0, "errors": 0, "skipped": 0, "failures": [], "skips": []}
     for case in root.iter("testcase"):
         out["tests"] += 1
-        name = f"{case.get('classname', '')}::{case.get('name', '')}"
+        name = "::".join(filter(None, (case.get("classname"), case.get("name"))))
         if case.find("failure") is not None:
             out["failed"] += 1
             out["failures"].append(name)
@@ -47,6 +59,7 @@ def counts(junit: str) -> dict:
             out["failures"].append(name)
         elif case.find("skipped") is not None:
             out["skipped"] += 1
+            out["skips"].append(f"{name}: {_skip_reason(case.find('skipped'))}")
     out["passed"] = out["tests"] - out["failed"] - out["errors"] - out["skipped"]
     return out
 
@@ -87,8 +100,10 @@ def table(records: list[dict]) -> str:
             r["card"], r["date"], f"`{r['commit']}`", r["jax"], r["precision"],
             *(str(r[k]) for k in ("passed", "failed", "errors", "skipped")),
             _wall(r.get("wall_s")), f"`{r['command']}`"]) + " |")
-    failed = [f"- {r['card']}: {', '.join(r['failures'])}" for r in records if r["failures"]]
-    return "\n".join(lines + ([""] + ["Failed tests:"] + failed if failed else []))
+    for title, key in (("Failed tests", "failures"), ("Skipped tests", "skips")):
+        listed = [f"- {r['card']}: {', '.join(r[key])}" for r in records if r.get(key)]
+        lines += ["", f"{title}:", *listed] if listed else []
+    return "\n".join(lines)
 
 
 def add(paths: list[str], records_path: str, out: str, commit: str | None) -> str:
@@ -137,6 +152,8 @@ def main(argv=None) -> int:
           f"errors, {rec['skipped']} skipped in {_wall(rec['wall_s'])} ({rec['precision']})")
     for name in rec["failures"]:
         print(f"  FAILED {name}")
+    for skip in rec["skips"]:
+        print(f"  SKIPPED {skip}")
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rec, f, indent=1)

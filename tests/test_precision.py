@@ -251,19 +251,28 @@ def test_suite_record_counts_and_table(tmp_path):
         '<testcase classname="tests.test_a" name="test_ok" time="1"/>'
         '<testcase classname="tests.test_a" name="test_bad" time="1"><failure message="x"/>'
         '</testcase><testcase classname="tests.test_b" name="test_err"><error message="e"/>'
-        '</testcase><testcase classname="tests.test_b" name="test_skip"><skipped/></testcase>'
+        '</testcase><testcase classname="tests.test_b" name="test_skip">'
+        '<skipped type="pytest.skip" message="no GPU"/></testcase>'
+        '<testcase classname="" name="tests.test_nb"><skipped message="collection skipped">'
+        "('tests/test_nb.py', 20, \"Skipped: could not import 'nbformat'\")</skipped></testcase>"
         '</testsuite></testsuites>')
     c = suite_record.counts(str(junit))
-    assert (c["tests"], c["passed"], c["failed"], c["errors"], c["skipped"]) == (4, 1, 1, 1, 1)
+    assert (c["tests"], c["passed"], c["failed"], c["errors"], c["skipped"]) == (5, 1, 1, 1, 2)
     assert c["failures"] == ["tests.test_a::test_bad", "tests.test_b::test_err"]
+    assert c["skips"] == ["tests.test_b::test_skip: no GPU",
+                          "tests.test_nb: could not import 'nbformat'"]
     rec = {"card": "NVIDIA H100 x1", "date": "d", "commit": "abc", "jax": "0.11.2",
            "precision": "p", "wall_s": 305, "command": "bash tests/gpu.sh", **c}
     path = tmp_path / "suite.json"
     path.write_text(json.dumps(rec))
     out, records = tmp_path / "B.md", tmp_path / "r.json"
     text = suite_record.add([str(path)], str(records), str(out), "def")
-    assert "| NVIDIA H100 x1 | d | `def` | 0.11.2 | p | 1 | 1 | 1 | 1 | 5:05 |" in text
-    assert "tests.test_a::test_bad" in text
+    assert "| NVIDIA H100 x1 | d | `def` | 0.11.2 | p | 1 | 1 | 1 | 2 | 5:05 |" in text
+    assert "Failed tests:\n- NVIDIA H100 x1: tests.test_a::test_bad, tests.test_b::test_err" in text
+    assert "Skipped tests:\n- NVIDIA H100 x1: tests.test_b::test_skip: no GPU, " in text
+    # a record written before skips were kept renders without them
+    del rec["skips"]
+    assert "Skipped" not in suite_record.table([rec])
     suite_record.add([str(path)], str(records), str(out), None)  # same card: replaced
     assert len(json.loads(records.read_text())) == 1
     assert out.read_text().count("<!-- bench:test-suite -->") == 2
