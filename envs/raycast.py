@@ -46,8 +46,10 @@ The nearest geom, in tie-break order, by one of `NEAREST`:
 * "fold_kernel": the fold written as one Pallas kernel (Triton on a GPU, Pallas's interpreter on
   the CPU): XLA runs the fold as many kernels (per-geom setup among them), this is one launch
   whose programs each cast a block of rays against every geom, the geoms' poses read as
-  scalars. The distance formulas are the same functions (`geom_t`), on scalars instead of
-  per-type columns.
+  scalars, skipping a geom when no ray of the block passes within its bounding radius
+  (`bounding_radius`; a line's distance from the geom's centre, |q x d|^2 <= r^2 |d|^2: the
+  block's rays then all miss it). The distance formulas are the same functions (`geom_t`), on
+  scalars instead of per-type columns.
 
 All four pick the same geoms (the same first of equal distances); the distances are the same
 formulas, equal within float32 rounding (XLA may contract them differently in two programs).
@@ -230,17 +232,53 @@ def _local_origins(ids: np.ndarray, geom_xpos: jax.Array, geom_xmat: jax.Array,
     return xmat, q, p
 
 
+def _fold_in(best: tuple[jax.Array, jax.Array], t: jax.Array, gid: int
+             ) -> tuple[jax.Array, jax.Array]:
+    """The (distance, id) so far with one more geom's distances `t`: it replaces them only where
+    strictly nearer, so the first of equal distances stays."""
+    nearer = t < best[0]
+    return jnp.where(nearer, t, best[0]), jnp.where(nearer, gid, best[1])
+
+
+def _misses(best: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
+    """A fold's (distance, id) with -1 and -1 where every distance was inf."""
+    miss = jnp.isinf(best[0])
+    return jnp.where(miss, -1.0, best[0]), jnp.where(miss, -1, best[1])
+
+
 def _fold(ts: list, ids: np.ndarray) -> tuple[jax.Array, jax.Array]:
     """Per ray the nearest of the distances ``ts`` (one per geom, in tie-break order, inf on a
-    miss) and its id: a geom replaces the best so far only when strictly nearer, so the first
-    of equal distances stays. (dist, id), -1 and -1 on a miss."""
-    best_t, best_id = ts[0], jnp.full(ts[0].shape, ids[0], jnp.int32)
+    miss) and its id. (dist, id), -1 and -1 on a miss."""
+    best = ts[0], jnp.full(ts[0].shape, ids[0], jnp.int32)
     for t, gid in zip(ts[1:], ids[1:], strict=True):
-        nearer = t < best_t
-        best_t = jnp.where(nearer, t, best_t)
-        best_id = jnp.where(nearer, gid, best_id)
-    miss = jnp.isinf(best_t)
-    return jnp.where(miss, -1.0, best_t), jnp.where(miss, -1, best_id)
+        best = _fold_in(best, t, gid)
+    return _misses(best)
+
+
+def bounding_radius(gtype: int, size) -> float:
+    """The radius of a sphere about a geom's centre that holds the geom (inf for a plane):
+    a sphere's radius, a capsule's radius plus half-length, a box's half-diagonal."""
+    size = np.asarray(size, np.float64)
+    if gtype == TYPES[0]:
+        return np.inf
+    if gtype == TYPES[1]:
+        return float(size[0])
+    if gtype == TYPES[2]:
+        return float(size[0] + size[1])
+    return float(np.linalg.norm(size))
+
+
+def _passes_near(q, d, radius: float) -> jax.Array:
+    """Whether any of the rays d (components [N]) from o passes within `radius` of a geom's
+    centre (q = o - x, scalars): |q x d|^2 <= r^2 |d|^2 for some ray, the line's distance, so
+    a geom of that bounding radius that no ray passes near is hit by none. The radius is
+    widened by 1e-3 relative and 1e-6 m, over float32 rounding: the test may only err towards
+    casting."""
+    r2 = np.float32((radius * (1 + 1e-3) + 1e-6) ** 2)
+    qx, qy, qz = q
+    cross2 = (jnp.square(qy * d[2] - qz * d[1]) + jnp.square(qz * d[0] - qx * d[2])
+              + jnp.square(qx * d[1] - qy * d[0]))
+    return jnp.min(cross2 - r2 * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2])) <= 0
 
 
 # The fold kernel's rays per program (a power of two, as Triton's blocks) and warps, chosen
@@ -269,8 +307,9 @@ def _pow2(n: int) -> int:
 def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
                  ) -> tuple[jax.Array, jax.Array]:
     """The fold as one Pallas kernel: each program casts a block of rays against every geom in
-    turn, its per-geom quantities scalars read from one packed vector, and keeps the nearest.
-    dT [3, N]. On the CPU it runs in Pallas's interpreter (the same body, for the tests)."""
+    turn that a ray of the block passes near, its per-geom quantities scalars read from one
+    packed vector, and keeps the nearest. dT [3, N]. On the CPU it runs in Pallas's interpreter
+    (the same body, for the tests)."""
     n = dT.shape[1]
     ids = np.concatenate(prims.ids)
     geoms = [(gtype, size) for gtype, sizes in zip(TYPES, prims.sizes, strict=True)
@@ -287,12 +326,21 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
 
     def body(packed_ref, rays_ref, dist_ref, id_ref):
         d = tuple(rays_ref[k, :] for k in range(3))
-        ts = []
+        best = jnp.full(d[0].shape, jnp.inf), jnp.full(d[0].shape, ids[0], jnp.int32)
         for g, (gtype, size) in enumerate(geoms):
             q, p, R = _unpack([packed_ref[_PACKED * g + k] for k in range(_PACKED)])
-            ts.append(geom_t(gtype, tuple(np.float32(v) for v in size), q, p, R, d,
-                             prims.finite_planes))
-        dist_ref[...], id_ref[...] = _fold(ts, ids)
+
+            def fold_in(best, gtype=gtype, size=size, q=q, p=p, R=R, g=g):
+                t = geom_t(gtype, tuple(np.float32(v) for v in size), q, p, R, d,
+                           prims.finite_planes)
+                return _fold_in(best, t, ids[g])
+
+            radius = bounding_radius(gtype, size)
+            # a geom that none of the block's rays passes near is skipped: the block's rays
+            # all miss it (screen-space culling; most geoms cover few blocks)
+            best = fold_in(best) if np.isinf(radius) else jax.lax.cond(
+                _passes_near(q, d, radius), fold_in, lambda best: best, best)
+        dist_ref[...], id_ref[...] = _misses(best)
 
     def call(interpret: bool):
         return pl.pallas_call(

@@ -356,6 +356,53 @@ def test_primitives_refuses_other_geom_types():
         camera_lib.CameraConfig(shader="gl")
 
 
+def test_bounding_radius_holds_each_geom():
+    """A sphere's radius, a capsule's radius plus half-length, a box's half-diagonal (by hand),
+    a plane's inf; and no point of a geom lies outside: box corners, capsule cap tips."""
+    T = raycast.TYPES
+    assert raycast.bounding_radius(T[1], [0.25, 0, 0]) == 0.25
+    assert raycast.bounding_radius(T[2], [0.5, 2.0, 0]) == 2.5
+    assert raycast.bounding_radius(T[3], [1.0, 2.0, 2.0]) == 3.0
+    assert np.isinf(raycast.bounding_radius(T[0], [1.0, 1.0, 0.1]))
+    rng = np.random.default_rng(0)
+    for s in rng.uniform(0.01, 1.0, (100, 3)):
+        corners = np.stack(np.meshgrid(*[[-x, x] for x in s]), -1).reshape(-1, 3)
+        assert np.linalg.norm(corners, axis=1).max() <= raycast.bounding_radius(T[3], s) + 1e-12
+        assert s[0] + s[1] <= raycast.bounding_radius(T[2], s)  # the tip: h + r along the axis
+
+
+def test_kernel_culling_skips_only_geoms_no_ray_of_its_block_hits():
+    """The cast kernel skips a geom for a block of rays when none passes within its bounding
+    radius (`raycast._passes_near`). On the door's frames, every (block, moving geom) pair it
+    would skip is one where XLA's distances miss on every ray of the block; and it skips most
+    pairs (what it saves)."""
+    env = _env()
+    cfg = env.config.camera_config
+    prims = raycast.primitives(env.mjx_model, _bodies("moving"))
+    data = _frames()[0]
+    dirs = jnp.asarray(camera_lib.ray_directions(cfg).reshape(-1, 3))
+    block = 256  # the kernel's rays per program
+    blocks = tuple(dirs[:, k].reshape(-1, block) for k in range(3))  # [blocks, block] each
+    origin = jnp.asarray(cfg.pos, jnp.float32)
+    skipped = pairs = 0
+    for f in range(0, len(_frames()[1]), 3):
+        for gtype, ids, sizes in zip(raycast.TYPES, prims.ids, prims.sizes, strict=True):
+            for gid, size in zip(ids, sizes, strict=True):
+                R, q, p = (x[0] for x in raycast._local_origins(
+                    np.array([gid]), data.geom_xpos[f], data.geom_xmat[f], origin))
+                t = raycast.geom_t(gtype, tuple(size), tuple(q), tuple(p),
+                                   tuple(tuple(row) for row in R), tuple(b.ravel() for b in blocks),
+                                   prims.finite_planes)
+                hit = np.isfinite(np.asarray(t)).reshape(-1, block).any(axis=1)
+                near = np.asarray(jax.vmap(lambda *d, q=q, gtype=gtype, size=size: (
+                    raycast._passes_near(tuple(q), d, raycast.bounding_radius(gtype, size))))(
+                    *blocks))
+                assert not (hit & ~near).any(), (f, gid)
+                skipped += int((~near).sum())
+                pairs += near.size
+    assert skipped / pairs > 0.5, skipped / pairs
+
+
 def test_fold_kernel_equals_the_fold_on_a_random_scene():
     """The Pallas fold against XLA's on scenes of two geoms of every cast type, finite planes
     among them, in random poses, with 1500 rays (more than one program's block and not a
