@@ -120,6 +120,10 @@ def _geom_colors(m: mjx.Model) -> np.ndarray:
     return np.where((matid >= 0)[:, None], mat_rgb[np.maximum(matid, 0)], geom_rgb)
 
 
+# a miss's depth: far away, so that it never wins the one-sided difference test
+_MISS_DEPTH = 1e3
+
+
 def _one_sided(p, p_next, p_prev, depth, depth_next, depth_prev, first, last) -> tuple:
     """Per pixel the forward or backward difference of hit points along one image axis, the
     one whose depth jump is smaller (no smearing across silhouettes); at the image's first and
@@ -133,6 +137,7 @@ def _one_sided(p, p_next, p_prev, depth, depth_next, depth_prev, first, last) ->
 
 
 def _components(x: jax.Array) -> tuple[jax.Array, ...]:
+    """x [..., k] -> its k components [...]."""
     return tuple(x[..., k] for k in range(x.shape[-1]))
 
 
@@ -158,7 +163,8 @@ def _one_sided_diff(p: jax.Array, depth: jax.Array, axis: int) -> tuple[jax.Arra
 
 def _round_half_even(x: jax.Array) -> jax.Array:
     """`jnp.round` (halves to even) from floor, for the shading kernel, which has no round:
-    x - floor(x) is exact in float."""
+    x - floor(x) is exact for x >= 0 (the shading's values; on (-1, 0) only the sign of a zero
+    result can differ, which the uint8 conversion removes)."""
     r = jnp.floor(x)
     frac = x - r
     odd = r - 2.0 * jnp.floor(0.5 * r)
@@ -328,8 +334,7 @@ def shade(dist: jax.Array, geomid: jax.Array, colors: jax.Array, planes: np.ndar
     gid = jnp.asarray(geomid, jnp.int32)
     hit = gid >= 0
 
-    # Misses are placed far away so they never win the one-sided difference test.
-    depth = jnp.where(hit, dist, 1e3)
+    depth = jnp.where(hit, dist, _MISS_DEPTH)
     points = origin + dirs * depth[..., None]  # [H, W, 3]
     du = _one_sided_diff(points, depth, axis=1)
     dv = _one_sided_diff(points, depth, axis=0)
@@ -344,10 +349,6 @@ _KERNEL_PIXELS = 256
 _KERNEL_WARPS = 4
 
 
-def _pow2(n: int) -> int:
-    return 1 << max(0, int(n) - 1).bit_length()
-
-
 def _shade_kernel(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array,
                   planes: np.ndarray, cfg: CameraConfig) -> jax.Array:
     """`shade` of the merged `hits` as one Pallas kernel: each program shades a block of
@@ -356,7 +357,7 @@ def _shade_kernel(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array
     in Pallas's interpreter (the same body, for the tests). uint8 [H, W, 3]."""
     H, W = cfg.height, cfg.width
     n = H * W
-    n_pad = _pow2(n)  # every input a power of two, as the cast kernel's
+    n_pad = raycast.pow2(n)  # every input a power of two, as the cast kernel's
     block = min(_KERNEL_PIXELS, n_pad)
     flat = []
     for dist, gid in hits:
@@ -366,7 +367,7 @@ def _shade_kernel(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array
     dirs = np.zeros((4, n_pad), np.float32)  # [4 * n_pad]: component k of pixel i at k n_pad + i
     dirs[:3, :n] = ray_directions(cfg).reshape(-1, 3).T
     rgb = jnp.asarray(colors, jnp.float32).reshape(-1)  # geom g's channel c at 3 g + c
-    rgb = jnp.pad(rgb, (0, _pow2(rgb.size) - rgb.size))
+    rgb = jnp.pad(rgb, (0, raycast.pow2(rgb.size) - rgb.size))
     origin = np.asarray(cfg.pos, np.float32)
 
     def body(*refs):
@@ -377,11 +378,13 @@ def _shade_kernel(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array
         def at(idx):  # the merged hit at pixels idx: (depth, geom, ray direction, point)
             dist, gid = functools.reduce(merge_hits, [
                 (hit_refs[2 * j][idx], hit_refs[2 * j + 1][idx]) for j in range(len(hits))])
-            depth = jnp.where(gid >= 0, dist, 1e3)  # as in `shade`
+            depth = jnp.where(gid >= 0, dist, _MISS_DEPTH)
             d = tuple(dirs_ref[k * n_pad + idx] for k in range(3))
             return depth, gid, d, tuple(o + dk * depth for o, dk in zip(origin, d, strict=True))
 
-        def step(ok, k):  # the neighbour k pixels on where it is in the frame, else the pixel
+        def step(ok, k):  # the neighbour k pixels on where it is in the frame, else the pixel;
+            # clipped for the padding's pixels, whose right neighbour may be past the end (the
+            # interpreter would not say so; a GPU would read out of bounds)
             return at(jnp.minimum(jnp.where(ok, pix + k, pix), n_pad - 1))
 
         depth, gid, d, p = at(pix)
@@ -419,6 +422,12 @@ def shade_hits(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array,
     hits: (dist, geomid) [H, W] per cast, -1 on a miss; colors, planes, cfg: as `shade`'s.
     Returns uint8 [H, W, 3].
     """
+    if not hits:
+        raise ValueError("camera.shade_hits: no hits to shade (give at least one cast)")
+    shapes = {tuple(np.shape(x)) for hit in hits for x in hit}
+    if shapes != {(cfg.height, cfg.width)}:
+        raise ValueError(f"camera.shade_hits: hits must be [H, W] = {(cfg.height, cfg.width)} "
+                         f"each (the camera's), got shapes {sorted(shapes)}")
     if cfg.shader == "kernel":
         return _shade_kernel(hits, colors, planes, cfg)
     return shade(*functools.reduce(merge_hits, hits), colors, planes, cfg)

@@ -150,15 +150,19 @@ def plane_t(size, p, R, d, finite: bool):
     return jnp.where(hit, t, jnp.inf)
 
 
+def _cross2(q, d):
+    """|q x d|^2 (components)."""
+    qx, qy, qz = q
+    return (jnp.square(qy * d[2] - qz * d[1]) + jnp.square(qz * d[0] - qx * d[2])
+            + jnp.square(qx * d[1] - qy * d[0]))
+
+
 def sphere_t(size, q, d):
     """The distance to spheres (radius size[0]), in the world frame."""
     a = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-    qx, qy, qz = q
-    b = qx * d[0] + qy * d[1] + qz * d[2]
+    b = q[0] * d[0] + q[1] * d[1] + q[2] * d[2]
     r = size[0]
-    cross2 = (jnp.square(qy * d[2] - qz * d[1]) + jnp.square(qz * d[0] - qx * d[2])
-              + jnp.square(qx * d[1] - qy * d[0]))
-    t0, t1 = _roots(a, b, a * (r * r) - cross2)
+    t0, t1 = _roots(a, b, a * (r * r) - _cross2(q, d))
     return jnp.where(jnp.isinf(t0), t1, t0)
 
 
@@ -265,7 +269,9 @@ def bounding_radius(gtype: int, size) -> float:
         return float(size[0])
     if gtype == TYPES[2]:
         return float(size[0] + size[1])
-    return float(np.linalg.norm(size))
+    if gtype == TYPES[3]:
+        return float(np.linalg.norm(size))
+    raise ValueError(f"raycast.bounding_radius: geom type {gtype} is not one of {TYPES}")
 
 
 def _passes_near(q, d, radius: float) -> jax.Array:
@@ -275,10 +281,7 @@ def _passes_near(q, d, radius: float) -> jax.Array:
     widened by 1e-3 relative and 1e-6 m, over float32 rounding: the test may only err towards
     casting."""
     r2 = np.float32((radius * (1 + 1e-3) + 1e-6) ** 2)
-    qx, qy, qz = q
-    cross2 = (jnp.square(qy * d[2] - qz * d[1]) + jnp.square(qz * d[0] - qx * d[2])
-              + jnp.square(qx * d[1] - qy * d[0]))
-    return jnp.min(cross2 - r2 * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2])) <= 0
+    return jnp.min(_cross2(q, d) - r2 * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2])) <= 0
 
 
 # The fold kernel's rays per program (a power of two, as Triton's blocks) and warps, chosen
@@ -300,7 +303,8 @@ def _unpack(x: list) -> tuple:
 _PACKED = 15  # scalars per geom in `_pack`
 
 
-def _pow2(n: int) -> int:
+def pow2(n: int) -> int:
+    """The least power of two >= n (1 for n <= 1): the size of a Triton block."""
     return 1 << max(0, int(n) - 1).bit_length()
 
 
@@ -319,8 +323,8 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
     # Both inputs sized as powers of two, as Triton's blocks are (the scalar and row loads'
     # lowering does not ask for it; the GPU's measured kernel had it). The padded rays are
     # cut off below.
-    packed = jnp.pad(packed, (0, _pow2(packed.size) - packed.size))
-    block = min(_KERNEL_RAYS, _pow2(n))
+    packed = jnp.pad(packed, (0, pow2(packed.size) - packed.size))
+    block = min(_KERNEL_RAYS, pow2(n))
     n_pad = -(-n // block) * block
     rays = jnp.pad(dT, ((0, 1), (0, n_pad - n)))  # [4, n_pad]
 

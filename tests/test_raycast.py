@@ -232,6 +232,23 @@ def test_shading_kernel_equals_shade_on_merged_hits():
             assert (diff > 0).mean() < 1e-3, (cfg.height, caster, (diff > 0).mean())
 
 
+@pytest.mark.parametrize("shader", camera_lib.SHADERS)
+def test_merging_keeps_the_first_cast_on_equal_distances(shader):
+    """Two casts hitting every pixel at the same distance with different geoms: the image is
+    the first cast's (`merge_hits`: the second replaces a hit only when strictly nearer), and
+    where the first misses, the second's."""
+    cfg = camera_lib.CameraConfig(height=6, width=10, shader=shader, checker_size=0.0)
+    colors = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.float32)
+    dist = np.full((6, 10), 1.5, np.float32)
+    first = np.zeros((6, 10), np.int32)
+    first[:, 7:] = -1  # misses on the right
+    shade = jax.jit(lambda hits: camera_lib.shade_hits(hits, colors, np.array([], np.int32), cfg))
+    image = np.asarray(shade([(dist, first), (dist, np.ones_like(first))]))
+    expected = np.asarray(shade([(dist, np.where(first >= 0, 0, 1).astype(np.int32))]))
+    np.testing.assert_array_equal(image, expected)
+    assert (image[:, :7] != image[:, 7:8]).any(axis=-1).all()  # the two geoms' colours differ
+
+
 def test_round_half_even_is_jnp_round():
     """The shading kernel's rounding (no round in Triton) against `jnp.round` on halves, their
     neighbouring floats and random values over the shading's range."""
@@ -354,6 +371,14 @@ def test_primitives_refuses_other_geom_types():
         camera_lib.CameraConfig(caster="warp")
     with pytest.raises(ValueError, match="shader must be one of"):
         camera_lib.CameraConfig(shader="gl")
+    with pytest.raises(ValueError, match="geom type 5 is not one of"):
+        raycast.bounding_radius(5, [0.1, 0.1, 0.1])
+    cfg = camera_lib.CameraConfig(height=4, width=6)
+    with pytest.raises(ValueError, match="no hits to shade"):
+        camera_lib.shade_hits([], np.ones((1, 3)), np.array([], np.int32), cfg)
+    with pytest.raises(ValueError, match=r"hits must be \[H, W\] = \(4, 6\) each"):
+        camera_lib.shade_hits([(np.ones((6, 4)), np.zeros((6, 4), np.int32))], np.ones((1, 3)),
+                              np.array([], np.int32), cfg)
 
 
 def test_bounding_radius_holds_each_geom():
@@ -381,7 +406,8 @@ def test_kernel_culling_skips_only_geoms_no_ray_of_its_block_hits():
     prims = raycast.primitives(env.mjx_model, _bodies("moving"))
     data = _frames()[0]
     dirs = jnp.asarray(camera_lib.ray_directions(cfg).reshape(-1, 3))
-    block = 256  # the kernel's rays per program
+    block = raycast._KERNEL_RAYS  # the kernel's block of rays, in the kernel's (row-major) order
+    assert dirs.shape[0] % block == 0
     blocks = tuple(dirs[:, k].reshape(-1, block) for k in range(3))  # [blocks, block] each
     origin = jnp.asarray(cfg.pos, jnp.float32)
     skipped = pairs = 0
@@ -401,6 +427,64 @@ def test_kernel_culling_skips_only_geoms_no_ray_of_its_block_hits():
                 skipped += int((~near).sum())
                 pairs += near.size
     assert skipped / pairs > 0.5, skipped / pairs
+
+
+def test_kernel_with_culling_equals_the_kernel_without(monkeypatch):
+    """The cast kernel with its culling and with every geom cast (`_passes_near` always
+    true): the same geoms on every pixel of every test frame and geom set, the distances within
+    float32 rounding (the interpreter's program compiles the cond's branches apart; grazing
+    rays' distances move most, by up to 7e-7 relative on this CPU)."""
+    def cast_all(which):
+        env = _env()
+        cfg = dataclasses.replace(env.config.camera_config, caster="primitives_kernel")
+        cast = jax.jit(jax.vmap(lambda d: camera_lib.cast(env.mjx_model, d, cfg, _bodies(which))))
+        return [np.asarray(x) for x in cast(_frames()[0])]
+
+    culled = {which: cast_all(which) for which in ("moving", "all")}
+    # always true, but traced: the geoms stay inside the kernel's cond, as with the culling
+    monkeypatch.setattr(raycast, "_passes_near", lambda q, d, radius: jnp.min(d[0]) < jnp.inf)
+    for which, (dist, gid) in culled.items():
+        full_dist, full_gid = cast_all(which)
+        np.testing.assert_array_equal(gid, full_gid, err_msg=which)
+        np.testing.assert_allclose(dist, full_dist, rtol=1e-5, atol=0, err_msg=which)
+
+
+def test_culling_keeps_grazing_rays_of_any_length():
+    """`_passes_near` on single rays aimed from far and near at the points of a geom on its
+    bounding sphere (box corners, capsule tips, sphere surface points), with directions of
+    lengths 0.01 to 100, geoms of 0.1 mm to 0.5 m: every ray that hits the geom passes near
+    it."""
+    rng = np.random.default_rng(0)
+    n = 2_000  # rays per geom size
+    T = raycast.TYPES
+    near = jax.jit(jax.vmap(lambda q, d, r: raycast._passes_near(
+        tuple(q), tuple(x[None] for x in d), r), in_axes=(0, 0, None)), static_argnums=2)
+    for gtype in T[1:]:
+        for size in rng.uniform(1e-4, 0.5, (8, 3)).astype(np.float32):
+            R = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0].astype(np.float32)  # columns: axes
+            x = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+            o = x + rng.normal(size=(n, 3)) * rng.uniform(0.05, 20, (n, 1))
+            if gtype == T[3]:  # a random corner
+                local = size * rng.choice([-1.0, 1.0], (n, 3))
+            elif gtype == T[2]:  # a tip
+                local = np.zeros((n, 3))
+                local[:, 2] = (size[1] + size[0]) * rng.choice([-1.0, 1.0], n)
+            else:
+                u = rng.normal(size=(n, 3))
+                local = size[0] * u / np.linalg.norm(u, axis=1, keepdims=True)
+            d = (x + np.einsum("nij,nj->ni", R, local) - o) * rng.uniform(0.01, 100, (n, 1))
+            q, d = (o - x).astype(np.float32), d.astype(np.float32)
+            p = np.einsum("nji,nj->ni", R, q)
+
+            def cols(a):
+                return tuple(a[..., k] for k in range(3))
+
+            t = raycast.geom_t(gtype, tuple(size), cols(q), cols(p),
+                               tuple(cols(R[:, i]) for i in range(3)), cols(d), False)
+            hits = np.isfinite(np.asarray(t))
+            assert hits.mean() > 0.2, (gtype, size, hits.mean())  # aimed rays mostly hit
+            ok = np.asarray(near(q, d, raycast.bounding_radius(gtype, size)))
+            assert ok[hits].all(), (gtype, size, int((~ok & hits).sum()))
 
 
 def test_fold_kernel_equals_the_fold_on_a_random_scene():
