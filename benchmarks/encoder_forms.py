@@ -184,7 +184,7 @@ def main(argv=None):
         p.error("--batch, --steps and --reps must be >= 1")
     images = workloads.reset_batch(DoorEnv(DoorConfig()), args.batch).obs["image"]
     meta = {"device": report.device_description(), "date": time.strftime("%Y-%m-%d"),
-            "jax": jax.__version__}
+            "jax": jax.__version__, "commit": report.source_commit()}
     rows = [{**r, **meta} for r in measure(images, forms, dtypes, args.steps, args.reps)]
     print(markdown_table(rows))
     if args.jsonl:

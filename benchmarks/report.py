@@ -25,6 +25,7 @@ import json
 import os
 import platform
 import re
+import subprocess
 import sys
 from collections.abc import Callable
 
@@ -171,12 +172,29 @@ def device_description() -> str:
     return f"{getattr(dev, 'device_kind', dev.platform)} x{jax.device_count()}"
 
 
+def source_commit() -> str:
+    """The project's commit that runs: $COMMIT where the checkout carries no .git (a GPU host,
+    as tests/gpu.sh), else git's short hash, with '+' when tracked files differ from it;
+    'unknown' without either."""
+    if os.environ.get("COMMIT"):
+        return os.environ["COMMIT"]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], check=True,
+                              capture_output=True, text=True, timeout=30).stdout.strip()
+        changed = subprocess.run(["git", "-C", root, "diff", "--quiet", "HEAD", "--"],
+                                 capture_output=True, timeout=30).returncode != 0
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("+" if changed else "")
+
+
 def run_meta(command: str, notes: list[str]) -> dict:
     """Where and how a table was measured (stored beside the rows)."""
     return {"device": device_description(), "platform": jax.devices()[0].platform,
             "date": datetime.date.today().isoformat(), "command": command,
             "versions": f"jax {jax.__version__}, mujoco {mujoco.__version__}, "
-                        f"python {platform.python_version()}",
+                        f"python {platform.python_version()}, commit {source_commit()}",
             "notes": notes}
 
 

@@ -2,6 +2,7 @@
 camera, and the plumbing of the benchmarks package: config, derived rows, merged runs, tables
 (timed only where a section's programs must run, at the smallest sizes)."""
 import json
+import os
 import types
 
 import jax
@@ -215,13 +216,38 @@ def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys
     f, g = tmp_path / "p.jsonl", tmp_path / "q.jsonl"
     f.write_text(json.dumps(row) + "\n")
     g.write_text(json.dumps({**row, "batch": 64}) + "\n"
-                 + json.dumps({**row, "target": "camera", "caster": "primitives_fold"}) + "\n")
+                 + json.dumps({**row, "target": "camera", "caster": "primitives_fold"}) + "\n"
+                 + json.dumps({**row, "target": "camera", "caster": "primitives_kernel",
+                               "shader": "kernel"}) + "\n")
     out = tmp_path / "B.md"
     ps.main(["--table", str(f), str(g), "--out", str(out)])
     table = capsys.readouterr().out.strip().splitlines()
-    assert len(table) == 5 and "| gpu | physics | 64 | 10 | fixed | unrolled |" in table[3]
+    assert len(table) == 6 and "| gpu | physics | 64 | 10 | fixed | unrolled |" in table[3]
     assert "| gpu | camera (primitives_fold caster) | 1 |" in table[4]
+    assert "| gpu | camera (primitives_kernel caster) (kernel shader) | 1 |" in table[5]
     assert out.read_text().count("<!-- bench:profile -->") == 2
+
+
+def test_source_commit_names_the_code_that_runs(monkeypatch):
+    """$COMMIT where given (a checkout without .git), else git's short hash of this checkout
+    ('+' when tracked files differ from it), else 'unknown'; and a run's versions carry it."""
+    import subprocess
+
+    from benchmarks import report
+    monkeypatch.setenv("COMMIT", "abc1234")
+    assert report.source_commit() == "abc1234"
+    assert report.run_meta("c", [])["versions"].endswith(", commit abc1234")
+    monkeypatch.delenv("COMMIT")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    assert report.source_commit() in (head, head + "+")
+
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    monkeypatch.setattr(report.subprocess, "run", no_git)
+    assert report.source_commit() == "unknown"
 
 
 def test_profile_step_camera_target_renders_the_per_step_camera():
