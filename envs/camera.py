@@ -81,6 +81,10 @@ class CameraConfig:
     checker_contrast: float = 0.12
     caster: str = "mjx"  # how `cast` finds the hits, one of CASTERS (module docstring)
     shader: str = "xla"  # how `shade_hits` shades them, one of SHADERS (module docstring)
+    # the kernels' (items per program, warps): rays of caster "primitives_kernel" (swept on a
+    # GPU, performance log entry 38), pixels of shader "kernel" (the same, not swept)
+    cast_block: tuple[int, int] = raycast.KERNEL_BLOCK
+    shade_block: tuple[int, int] = (256, 4)
 
     def __post_init__(self):
         if self.caster not in CASTERS:
@@ -89,6 +93,9 @@ class CameraConfig:
         if self.shader not in SHADERS:
             raise ValueError(f"CameraConfig.shader must be one of {SHADERS}, got "
                              f"{self.shader!r}")
+        for name in ("cast_block", "shade_block"):  # as tuples: the config stays hashable
+            object.__setattr__(self, name, raycast.check_block(getattr(self, name),
+                                                               f"CameraConfig.{name}"))
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -280,7 +287,8 @@ def _cast(m: mjx.Model, d: mjx.Data, cfg: CameraConfig, bodies: np.ndarray | Non
     origin = jnp.asarray(cfg.pos, jnp.float32)
     if cfg.caster in NEAREST_OF:
         dist, gid = raycast.cast(raycast.primitives(m, bodies), d.geom_xpos, d.geom_xmat,
-                                 origin, dirs.reshape(-1, 3), NEAREST_OF[cfg.caster])
+                                 origin, dirs.reshape(-1, 3), NEAREST_OF[cfg.caster],
+                                 cfg.cast_block)
         return dist.reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)
     exclude = [-1] if bodies is None else [int(b) for b in np.setdiff1d(
         np.arange(m.nbody), np.asarray(bodies))]
@@ -343,12 +351,6 @@ def shade(dist: jax.Array, geomid: jax.Array, colors: jax.Array, planes: np.ndar
                                    rgb, _on_planes(gid, planes), cfg), axis=-1)
 
 
-# The shading kernel's pixels per program (a power of two, as Triton's blocks) and warps: the
-# cast kernel's block (envs/raycast.py), not swept for this kernel
-_KERNEL_PIXELS = 256
-_KERNEL_WARPS = 4
-
-
 def _shade_kernel(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array,
                   planes: np.ndarray, cfg: CameraConfig) -> jax.Array:
     """`shade` of the merged `hits` as one Pallas kernel: each program shades a block of
@@ -358,7 +360,8 @@ def _shade_kernel(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array
     H, W = cfg.height, cfg.width
     n = H * W
     n_pad = raycast.pow2(n)  # every input a power of two, as the cast kernel's
-    block = min(_KERNEL_PIXELS, n_pad)
+    pixels, warps = cfg.shade_block
+    block = min(pixels, n_pad)
     flat = []
     for dist, gid in hits:
         flat += [jnp.pad(jnp.asarray(dist, jnp.float32).reshape(-1), (0, n_pad - n)),
@@ -406,7 +409,7 @@ def _shade_kernel(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array
             out_shape=[jax.ShapeDtypeStruct((n_pad,), jnp.uint8)] * 3,
             interpret=interpret,
             compiler_params=None if interpret else pl_triton.CompilerParams(
-                num_warps=_KERNEL_WARPS, num_stages=1),
+                num_warps=warps, num_stages=1),
             name="camera_shade")(*flat, jnp.asarray(dirs.reshape(-1)), rgb)
 
     channels = jax.lax.platform_dependent(cpu=lambda: call(True), cuda=lambda: call(False))

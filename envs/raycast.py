@@ -284,10 +284,20 @@ def _passes_near(q, d, radius: float) -> jax.Array:
     return jnp.min(_cross2(q, d) - r2 * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2])) <= 0
 
 
-# The fold kernel's rays per program (a power of two, as Triton's blocks) and warps, chosen
-# together by a sweep on a GPU (performance log, entry 38)
-_KERNEL_RAYS = 256
-_KERNEL_WARPS = 4
+# The fold kernel's (rays per program, warps), powers of two as Triton's blocks: chosen
+# together by a sweep on a GPU (performance log, entry 38; `benchmarks.kernel_blocks`)
+KERNEL_BLOCK: tuple[int, int] = (256, 4)
+
+
+def check_block(block, name: str) -> tuple[int, int]:
+    """A kernel's (items per program, warps) as ints, or a one-line ValueError: both powers of
+    two, at most 32 warps."""
+    if (not isinstance(block, tuple | list) or len(block) != 2
+            or not all(isinstance(b, int) and not isinstance(b, bool) and b >= 1 and pow2(b) == b
+                       for b in block) or block[1] > 32):
+        raise ValueError(f"{name} must be (items per program, warps), powers of two with at "
+                         f"most 32 warps, got {block!r}")
+    return int(block[0]), int(block[1])
 
 
 def _pack(q: jax.Array, p: jax.Array, xmat: jax.Array) -> jax.Array:
@@ -308,7 +318,7 @@ def pow2(n: int) -> int:
     return 1 << max(0, int(n) - 1).bit_length()
 
 
-def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
+def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT, kernel_block
                  ) -> tuple[jax.Array, jax.Array]:
     """The fold as one Pallas kernel: each program casts a block of rays against every geom in
     turn that a ray of the block passes near, its per-geom quantities scalars read from one
@@ -324,7 +334,8 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
     # lowering does not ask for it; the GPU's measured kernel had it). The padded rays are
     # cut off below.
     packed = jnp.pad(packed, (0, pow2(packed.size) - packed.size))
-    block = min(_KERNEL_RAYS, pow2(n))
+    rays, warps = kernel_block
+    block = min(rays, pow2(n))
     n_pad = -(-n // block) * block
     rays = jnp.pad(dT, ((0, 1), (0, n_pad - n)))  # [4, n_pad]
 
@@ -356,7 +367,7 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
                        jax.ShapeDtypeStruct((n_pad,), jnp.int32)],
             interpret=interpret,
             compiler_params=None if interpret else pl_triton.CompilerParams(
-                num_warps=_KERNEL_WARPS, num_stages=1),
+                num_warps=warps, num_stages=1),
             name="raycast_fold")(packed, rays)
 
     # chosen by the platform the program is lowered for, not the default backend. (JAX
@@ -366,7 +377,8 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT
 
 
 def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: jax.Array,
-         dirs: jax.Array, nearest: str = "reduce") -> tuple[jax.Array, jax.Array]:
+         dirs: jax.Array, nearest: str = "reduce", kernel_block: tuple[int, int] = KERNEL_BLOCK
+         ) -> tuple[jax.Array, jax.Array]:
     """Nearest hit of every ray o + t d (t >= 0) among `prims`' geoms (module docstring).
 
     Args:
@@ -376,18 +388,20 @@ def cast(prims: Primitives, geom_xpos: jax.Array, geom_xmat: jax.Array, origin: 
       origin: float [3], the rays' common origin.
       dirs: float [N, 3], the ray directions (unit, for distances in metres).
       nearest: one of `NEAREST` (module docstring; static).
+      kernel_block: "fold_kernel"'s (rays per program, warps) (static).
     Returns:
       dist float32 [N], -1 on a miss; geomid int32 [N], -1 on a miss.
     """
     if nearest not in NEAREST:
         raise ValueError(f"raycast.cast: nearest must be one of {NEAREST}, got {nearest!r}")
+    kernel_block = check_block(kernel_block, "raycast.cast: kernel_block")
     dT = jnp.asarray(dirs, jnp.float32).T  # [3, N]
     origin = jnp.asarray(origin, jnp.float32)
     n = dT.shape[1]
     if n == 0 or not any(ids.size for ids in prims.ids):
         return jnp.full(n, -1.0, jnp.float32), jnp.full(n, -1, jnp.int32)
     if nearest == "fold_kernel":
-        return _fold_kernel(prims, geom_xpos, geom_xmat, origin, dT)
+        return _fold_kernel(prims, geom_xpos, geom_xmat, origin, dT, kernel_block)
     groups = []  # (type, ids [G], sizes [G, 3]) in tie-break order
     for gtype, ids, size in zip(TYPES, prims.ids, prims.sizes, strict=True):
         if nearest == "fold":  # one geom per group: every row is its own expression, with

@@ -3,6 +3,7 @@ camera, and the plumbing of the benchmarks package: config, derived rows, merged
 (timed only where a section's programs must run, at the smallest sizes)."""
 import json
 import os
+import re
 import types
 
 import jax
@@ -565,3 +566,33 @@ def test_bfloat16_encoder_features_equal_float32_within_the_input_noise_on_demos
     assert 0 < err.max() <= 0.02, err.max()
     with pytest.raises(ValueError, match="dtype 'float16' must be one of"):
         cae.CAEConfig(dtype="float16")
+
+
+def test_kernel_blocks_times_each_block_beside_xla_and_refuses_bad_ones(tmp_path, capsys):
+    """`python -m benchmarks.kernel_blocks`: XLA's fold with XLA's shading, then both kernels
+    at each (items, warps) of the swept kernel, the other at its default; rows appended to
+    --jsonl and rendered by --table; a block that is not a power of two, or an unknown
+    kernel, is refused in one line before any work."""
+    from benchmarks import kernel_blocks as kb
+    rows_file, out = tmp_path / "k.jsonl", tmp_path / "B.md"
+    kb.main(["--kernel", "shade", "--items", "64,256", "--warps", "1", "--batch", "2",
+             "--steps", "1", "--reps", "1", "--jsonl", str(rows_file)])
+    rows = [json.loads(line) for line in rows_file.read_text().splitlines()]
+    assert [(r["kernel"], r["items"], r["warps"]) for r in rows] == [
+        (kb.REFERENCE, None, None), ("shade", 64, 1), ("shade", 256, 1)]
+    assert [r["shade_block"] for r in rows[1:]] == [[64, 1], [256, 1]]
+    assert all(r["cast_block"] == [256, 4] and r["ms_per_frame"] > 0 and r["commit"]
+               for r in rows)
+    capsys.readouterr()
+    kb.main(["--table", str(rows_file), "--out", str(out)])
+    table = capsys.readouterr().out
+    assert f"| {kb.REFERENCE} |  |  | 2 |" in table and "| shade | 64 | 1 | 2 |" in table
+    assert out.read_text().count("<!-- bench:kernel-blocks -->") == 2
+    for bad, msg in ((["--items", "96"], "must be .items per program, warps"),
+                     (["--warps", "x"], "invalid literal"),
+                     (["--kernel", "encoder"], "invalid choice")):
+        with pytest.raises(SystemExit):
+            kb.main(bad + ["--jsonl", str(tmp_path / "never.jsonl")])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and re.search(msg, err[0]), err
+    assert not (tmp_path / "never.jsonl").exists()

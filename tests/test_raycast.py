@@ -249,6 +249,27 @@ def test_merging_keeps_the_first_cast_on_equal_distances(shader):
     assert (image[:, :7] != image[:, 7:8]).any(axis=-1).all()  # the two geoms' colours differ
 
 
+def test_kernels_give_the_same_image_at_other_blocks():
+    """The per-step camera with both kernels at other (items per program, warps) than the
+    default: the same geoms on every pixel (the cast kernel's culling is per block) and the
+    same image within 1 pixel value, on a few test frames."""
+    env = _env()
+    base = dataclasses.replace(env.config.camera_config, caster="primitives_kernel",
+                               shader="kernel")
+    data = jax.tree.map(lambda x: x[::9], _frames()[0])
+    hits = jax.vmap(lambda d: camera_lib.cast(env.mjx_model, d, base, _bodies("static")))(data)
+    out = {}
+    for block in ((256, 4), (64, 1), (1024, 8)):
+        cfg = dataclasses.replace(base, cast_block=block, shade_block=block)
+        run = jax.jit(jax.vmap(lambda d, h, cfg=cfg: (
+            camera_lib.cast(env.mjx_model, d, cfg, _bodies("moving"))[1],
+            camera_lib.render_split(env.mjx_model, d, h, cfg))))
+        out[block] = [np.asarray(x).astype(int) for x in run(data, hits)]
+    for block, (gid, image) in out.items():
+        np.testing.assert_array_equal(gid, out[(256, 4)][0], err_msg=str(block))
+        assert np.abs(image - out[(256, 4)][1]).max() <= 1, block
+
+
 def test_round_half_even_is_jnp_round():
     """The shading kernel's rounding (no round in Triton) against `jnp.round` on halves, their
     neighbouring floats and random values over the shading's range."""
@@ -320,20 +341,20 @@ def test_nearest_keeps_the_first_of_equal_distances(kinds):
 
 @pytest.mark.parametrize("caster", camera_lib.CASTERS)
 def test_camera_cast_hands_each_caster_its_way_of_picking(caster, monkeypatch):
-    """`camera.cast` passes each primitives caster's `nearest` to `raycast.cast` (and mjx's
-    never reaches it)."""
+    """`camera.cast` passes each primitives caster's `nearest` and the camera's kernel block
+    to `raycast.cast` (and mjx's never reaches it)."""
     seen = []
     real = raycast.cast
 
     def spy(*args):
-        seen.append(args[-1])
+        seen.append(args[-2:])
         return real(*args)
 
     monkeypatch.setattr(raycast, "cast", spy)
     env = _env()
-    cfg = dataclasses.replace(env.config.camera_config, caster=caster)
+    cfg = dataclasses.replace(env.config.camera_config, caster=caster, cast_block=(128, 2))
     jax.eval_shape(jax.vmap(lambda d: camera_lib.cast(env.mjx_model, d, cfg)), _frames()[0])
-    assert seen == ([] if caster == "mjx" else [camera_lib.NEAREST_OF[caster]])
+    assert seen == ([] if caster == "mjx" else [(camera_lib.NEAREST_OF[caster], (128, 2))])
 
 
 def test_nothing_to_cast_is_all_misses():
@@ -371,6 +392,12 @@ def test_primitives_refuses_other_geom_types():
         camera_lib.CameraConfig(caster="warp")
     with pytest.raises(ValueError, match="shader must be one of"):
         camera_lib.CameraConfig(shader="gl")
+    for bad in ((256,), (96, 4), (256, 64), (256.0, 4), (True, 4), "256,4"):
+        with pytest.raises(ValueError, match="cast_block must be .items per program, warps"):
+            camera_lib.CameraConfig(cast_block=bad)
+    with pytest.raises(ValueError, match="shade_block must be"):
+        camera_lib.CameraConfig(shade_block=(0, 4))
+    assert camera_lib.CameraConfig(cast_block=[128, 2]).cast_block == (128, 2)  # as from JSON
     with pytest.raises(ValueError, match="geom type 5 is not one of"):
         raycast.bounding_radius(5, [0.1, 0.1, 0.1])
     cfg = camera_lib.CameraConfig(height=4, width=6)
@@ -406,7 +433,7 @@ def test_kernel_culling_skips_only_geoms_no_ray_of_its_block_hits():
     prims = raycast.primitives(env.mjx_model, _bodies("moving"))
     data = _frames()[0]
     dirs = jnp.asarray(camera_lib.ray_directions(cfg).reshape(-1, 3))
-    block = raycast._KERNEL_RAYS  # the kernel's block of rays, in the kernel's (row-major) order
+    block = cfg.cast_block[0]  # the kernel's rays per program, in its (row-major) order
     assert dirs.shape[0] % block == 0
     blocks = tuple(dirs[:, k].reshape(-1, block) for k in range(3))  # [blocks, block] each
     origin = jnp.asarray(cfg.pos, jnp.float32)
