@@ -183,8 +183,7 @@ def main(argv=None):
     if min(args.batch, args.steps, args.reps) < 1:
         p.error("--batch, --steps and --reps must be >= 1")
     images = workloads.reset_batch(DoorEnv(DoorConfig()), args.batch).obs["image"]
-    meta = {"device": report.device_description(), "date": time.strftime("%Y-%m-%d"),
-            "jax": jax.__version__, "commit": report.source_commit()}
+    meta = report.row_meta()
     rows = [{**r, **meta} for r in measure(images, forms, dtypes, args.steps, args.reps)]
     print(markdown_table(rows))
     if args.jsonl:

@@ -22,8 +22,6 @@ from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/
 import dataclasses
 import time
 
-import jax
-
 from benchmarks import camera as camera_bench
 from benchmarks import report, timing, workloads
 from envs.camera import CameraConfig
@@ -34,34 +32,40 @@ KERNELS = {"cast": "cast_block", "shade": "shade_block"}  # --kernel: the Camera
 REFERENCE = "xla fold + xla shading"
 
 
-def configs(kernel: str, items: list[int], warps: list[int]) -> list[tuple[str, CameraConfig]]:
-    """(label, camera) per row: XLA's fold with XLA's shading, then both kernels with
-    ``kernel``'s block at each (items, warps) (each checked: `raycast.check_block`)."""
+def configs(kernel: str, items: list[int], warps: list[int], pixels: int
+            ) -> list[tuple[str | None, CameraConfig]]:
+    """(the swept kernel, or None for the reference; camera) per row: XLA's fold with XLA's
+    shading, then both kernels with ``kernel``'s block at each (items, warps) (each checked:
+    `raycast.check_block`; at most ``pixels``, the frame's, which both kernels would cap at)."""
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {tuple(KERNELS)}, got {kernel!r}")
+    if max(items) > pixels:
+        raise ValueError(f"items per program at most the frame's {pixels} pixels, got "
+                         f"{max(items)}")
     both = CameraConfig(caster="primitives_kernel", shader="kernel")
-    rows = [(REFERENCE, CameraConfig(caster="primitives_fold"))]
+    rows: list[tuple[str | None, CameraConfig]] = [(None, CameraConfig(caster="primitives_fold"))]
     for n in items:
         for w in warps:
             rows.append((kernel, dataclasses.replace(both, **{KERNELS[kernel]: (n, w)})))
     return rows
 
 
-def measure(cams: list[tuple[str, CameraConfig]], batch: int, steps: int = 10,
+def measure(cams: list[tuple[str | None, CameraConfig]], batch: int, steps: int = 10,
             reps: int = 5) -> list[dict]:
-    """One row per camera: ``{'kernel', 'items', 'warps', 'cast_block', 'shade_block',
-    'batch', 'steps', 'ms_per_frame', 'compile_s'}`` (items and warps None for the
-    reference), from the door env's reset batch."""
+    """One row per camera of `configs`: ``{'kernel', 'items', 'warps', 'cast_block',
+    'shade_block', 'batch', 'steps', 'ms_per_frame', 'compile_s'}`` (kernel `REFERENCE`,
+    items and warps None for the reference), from the door env's reset batch."""
     states = workloads.reset_batch(DoorEnv(DoorConfig()), batch)
     args = (states.data, states.info["static_hits"])
     rows = []
-    for label, cam in cams:
+    for kernel, cam in cams:
         env = DoorEnv(DoorConfig(camera=cam))
         t0 = time.perf_counter()
         program = camera_bench.program(env, True, steps, cam.caster).lower(*args).compile()
         compile_s = time.perf_counter() - t0
-        _, sec = timing.median_time(lambda p=program: p(*args), reps)
-        block = getattr(cam, KERNELS[label]) if label in KERNELS else (None, None)
+        sec = timing.time_compiled(program, args, reps)
+        block = (None, None) if kernel is None else getattr(cam, KERNELS[kernel])
+        label = REFERENCE if kernel is None else kernel
         rows.append({"kernel": label, "items": block[0], "warps": block[1],
                      "cast_block": list(cam.cast_block), "shade_block": list(cam.shade_block),
                      "batch": batch, "steps": steps, "ms_per_frame": 1e3 * sec / steps,
@@ -105,11 +109,11 @@ def main(argv=None):
         p.error("--batch, --steps and --reps must be >= 1")
     try:
         items, warps = ([int(x) for x in text.split(",")] for text in (args.items, args.warps))
-        cams = configs(args.kernel, items, warps)
+        frame = DoorConfig().camera_config
+        cams = configs(args.kernel, items, warps, frame.height * frame.width)
     except ValueError as e:
         p.error(f"--items/--warps: {e}")
-    meta = {"device": report.device_description(), "date": time.strftime("%Y-%m-%d"),
-            "commit": report.source_commit(), "jax": jax.__version__}
+    meta = report.row_meta()
     rows = [{**r, **meta} for r in measure(cams, args.batch, args.steps, args.reps)]
     print(markdown_table(rows))
     if args.jsonl:

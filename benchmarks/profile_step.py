@@ -43,7 +43,6 @@ from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/
 # isort: split
 import collections
 import dataclasses
-import datetime
 import glob
 import os
 import tempfile
@@ -259,8 +258,8 @@ def main(argv=None):
             run()
     paths = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
     events = device_events(sorted(paths)[-1]) if paths else []
-    res = dict(device=str(jax.devices()[0].device_kind), date=datetime.date.today().isoformat(),
-               commit=report.source_commit(), target=args.target,
+    res = dict(device=str(jax.devices()[0].device_kind), **report.provenance(),
+               target=args.target,
                model=args.model if args.target not in ("physics", "camera") else None,
                caster=args.caster if cfg.render else None,
                shader=args.shader if cfg.render else None,

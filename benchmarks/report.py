@@ -173,20 +173,34 @@ def device_description() -> str:
 
 
 def source_commit() -> str:
-    """The project's commit that runs: $COMMIT where the checkout carries no .git (a GPU host,
-    as tests/gpu.sh), else git's short hash, with '+' when tracked files differ from it;
-    'unknown' without either."""
-    if os.environ.get("COMMIT"):
-        return os.environ["COMMIT"]
+    """The project's commit that runs: git's short hash of this checkout, with '+' when its
+    Python files differ from it (modified or untracked; the benchmarks' own outputs, tracked
+    Markdown and JSON, do not count); where the checkout carries no .git of its own (a GPU
+    host, as tests/gpu.sh), $COMMIT, else 'unknown'."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def git(*args):
+        return subprocess.run(["git", "-C", root, *args], check=True, capture_output=True,
+                              text=True, timeout=30).stdout.strip()
+
     try:
-        head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], check=True,
-                              capture_output=True, text=True, timeout=30).stdout.strip()
-        changed = subprocess.run(["git", "-C", root, "diff", "--quiet", "HEAD", "--"],
-                                 capture_output=True, timeout=30).returncode != 0
+        if os.path.realpath(git("rev-parse", "--show-toplevel")) != os.path.realpath(root):
+            raise subprocess.SubprocessError("not this project's own checkout")
+        head = git("rev-parse", "--short", "HEAD")
+        changed = bool(git("status", "--porcelain", "--", "*.py"))
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        return os.environ.get("COMMIT") or "unknown"
     return head + ("+" if changed else "")
+
+
+def provenance() -> dict:
+    """{'date', 'commit'} of a measurement, for rows saved one JSON line each."""
+    return {"date": datetime.date.today().isoformat(), "commit": source_commit()}
+
+
+def row_meta() -> dict:
+    """What a saved row carries about where it was measured: device, jax, date, commit."""
+    return {"device": device_description(), "jax": jax.__version__, **provenance()}
 
 
 def run_meta(command: str, notes: list[str]) -> dict:

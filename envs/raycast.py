@@ -57,6 +57,7 @@ formulas, equal within float32 rounding (XLA may contract them differently in tw
 from __future__ import annotations
 
 import dataclasses
+import operator
 
 import jax
 import jax.numpy as jnp
@@ -290,14 +291,23 @@ KERNEL_BLOCK: tuple[int, int] = (256, 4)
 
 
 def check_block(block, name: str) -> tuple[int, int]:
-    """A kernel's (items per program, warps) as ints, or a one-line ValueError: both powers of
-    two, at most 32 warps."""
-    if (not isinstance(block, tuple | list) or len(block) != 2
-            or not all(isinstance(b, int) and not isinstance(b, bool) and b >= 1 and pow2(b) == b
-                       for b in block) or block[1] > 32):
+    """A kernel's (items per program, warps) as ints, or a one-line ValueError: two integers
+    (numpy's too; no bool or float), both powers of two, at most 32 warps."""
+    def integer(b):
+        if isinstance(b, bool | np.bool_):
+            raise TypeError
+        return operator.index(b)
+
+    try:
+        if not isinstance(block, tuple | list) or len(block) != 2:
+            raise TypeError
+        out = tuple(integer(b) for b in block)
+    except TypeError:
+        out = None
+    if out is None or not all(b >= 1 and pow2(b) == b for b in out) or out[1] > 32:
         raise ValueError(f"{name} must be (items per program, warps), powers of two with at "
                          f"most 32 warps, got {block!r}")
-    return int(block[0]), int(block[1])
+    return out
 
 
 def _pack(q: jax.Array, p: jax.Array, xmat: jax.Array) -> jax.Array:
@@ -322,8 +332,9 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT, kernel_blo
                  ) -> tuple[jax.Array, jax.Array]:
     """The fold as one Pallas kernel: each program casts a block of rays against every geom in
     turn that a ray of the block passes near, its per-geom quantities scalars read from one
-    packed vector, and keeps the nearest. dT [3, N]. On the CPU it runs in Pallas's interpreter
-    (the same body, for the tests)."""
+    packed vector, and keeps the nearest. dT [3, N]; kernel_block (rays per program, warps),
+    the rays capped at N's power of two. On the CPU it runs in Pallas's interpreter (the same
+    body, for the tests)."""
     n = dT.shape[1]
     ids = np.concatenate(prims.ids)
     geoms = [(gtype, size) for gtype, sizes in zip(TYPES, prims.sizes, strict=True)
@@ -334,8 +345,8 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT, kernel_blo
     # lowering does not ask for it; the GPU's measured kernel had it). The padded rays are
     # cut off below.
     packed = jnp.pad(packed, (0, pow2(packed.size) - packed.size))
-    rays, warps = kernel_block
-    block = min(rays, pow2(n))
+    per_program, warps = kernel_block
+    block = min(per_program, pow2(n))
     n_pad = -(-n // block) * block
     rays = jnp.pad(dT, ((0, 1), (0, n_pad - n)))  # [4, n_pad]
 

@@ -230,24 +230,31 @@ def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys
 
 
 def test_source_commit_names_the_code_that_runs(monkeypatch):
-    """$COMMIT where given (a checkout without .git), else git's short hash of this checkout
-    ('+' when tracked files differ from it), else 'unknown'; and a run's versions carry it."""
+    """git's short hash of this checkout ('+' when its Python files differ from it), whatever
+    $COMMIT says; $COMMIT where git cannot tell (a checkout without .git, as on a GPU host),
+    else 'unknown'; and a run's versions carry it."""
     import subprocess
 
     from benchmarks import report
     monkeypatch.setenv("COMMIT", "abc1234")
-    assert report.source_commit() == "abc1234"
-    assert report.run_meta("c", [])["versions"].endswith(", commit abc1234")
-    monkeypatch.delenv("COMMIT")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"],
-                          capture_output=True, text=True, check=True).stdout.strip()
-    assert report.source_commit() in (head, head + "+")
+    top = subprocess.run(["git", "-C", root, "rev-parse", "--show-toplevel"],
+                         capture_output=True, text=True)
+    if top.returncode == 0 and os.path.realpath(top.stdout.strip()) == os.path.realpath(root):
+        head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+        assert report.source_commit() in (head, head + "+")
+    else:  # this copy of the tree has no .git of its own
+        assert report.source_commit() == "abc1234"
 
     def no_git(*args, **kwargs):
         raise FileNotFoundError("git")
 
     monkeypatch.setattr(report.subprocess, "run", no_git)
+    assert report.source_commit() == "abc1234"
+    assert report.run_meta("c", [])["versions"].endswith(", commit abc1234")
+    assert report.row_meta()["commit"] == "abc1234"
+    monkeypatch.delenv("COMMIT")
     assert report.source_commit() == "unknown"
 
 
@@ -589,6 +596,7 @@ def test_kernel_blocks_times_each_block_beside_xla_and_refuses_bad_ones(tmp_path
     assert f"| {kb.REFERENCE} |  |  | 2 |" in table and "| shade | 64 | 1 | 2 |" in table
     assert out.read_text().count("<!-- bench:kernel-blocks -->") == 2
     for bad, msg in ((["--items", "96"], "must be .items per program, warps"),
+                     (["--items", "8192"], "at most the frame's 4096 pixels"),
                      (["--warps", "x"], "invalid literal"),
                      (["--kernel", "encoder"], "invalid choice")):
         with pytest.raises(SystemExit):
