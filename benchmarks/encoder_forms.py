@@ -45,7 +45,7 @@ import numpy as np
 
 from benchmarks import breakdown, report, timing, workloads
 from envs.door import DoorConfig, DoorEnv
-from fsrnn_jax import cae, jsonl
+from fsrnn_jax import cae
 
 NHWC = ("NHWC", "HWIO", "NHWC")
 
@@ -183,12 +183,8 @@ def main(argv=None):
     if min(args.batch, args.steps, args.reps) < 1:
         p.error("--batch, --steps and --reps must be >= 1")
     images = workloads.reset_batch(DoorEnv(DoorConfig()), args.batch).obs["image"]
-    meta = report.row_meta()
-    rows = [{**r, **meta} for r in measure(images, forms, dtypes, args.steps, args.reps)]
-    print(markdown_table(rows))
-    if args.jsonl:
-        for r in rows:
-            jsonl.append(args.jsonl, r)
+    report.emit_rows(measure(images, forms, dtypes, args.steps, args.reps), markdown_table,
+                     args.jsonl)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ from benchmarks import camera as camera_bench
 from benchmarks import report, timing, workloads
 from envs.camera import CameraConfig
 from envs.door import DoorConfig, DoorEnv
-from fsrnn_jax import jsonl
 
 KERNELS = {"cast": "cast_block", "shade": "shade_block"}  # --kernel: the CameraConfig field
 REFERENCE = "xla fold + xla shading"
@@ -113,12 +112,7 @@ def main(argv=None):
         cams = configs(args.kernel, items, warps, frame.height * frame.width)
     except ValueError as e:
         p.error(f"--items/--warps: {e}")
-    meta = report.row_meta()
-    rows = [{**r, **meta} for r in measure(cams, args.batch, args.steps, args.reps)]
-    print(markdown_table(rows))
-    if args.jsonl:
-        for r in rows:
-            jsonl.append(args.jsonl, r)
+    report.emit_rows(measure(cams, args.batch, args.steps, args.reps), markdown_table, args.jsonl)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ import jax
 import mujoco
 
 from benchmarks import breakdown, fused, latency, physics, scale
-from fsrnn_jax import cli
+from fsrnn_jax import cli, jsonl
 
 DERIVED = ("breakdown:", "ratio:")
 
@@ -201,6 +201,18 @@ def provenance() -> dict:
 def row_meta() -> dict:
     """What a saved row carries about where it was measured: device, jax, date, commit."""
     return {"device": device_description(), "jax": jax.__version__, **provenance()}
+
+
+def emit_rows(rows: list[dict], table: Callable[[list], str], path: str | None) -> list[dict]:
+    """A measuring command's end: each row with `row_meta`, their ``table`` printed, and the
+    rows appended to the JSON-lines file ``path`` (if given), one line each. Returns them."""
+    meta = row_meta()
+    rows = [{**r, **meta} for r in rows]
+    print(table(rows))
+    if path:
+        for r in rows:
+            jsonl.append(path, r)
+    return rows
 
 
 def run_meta(command: str, notes: list[str]) -> dict:
