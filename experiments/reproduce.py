@@ -126,10 +126,10 @@ def preset(world: str, mode: str) -> study.StudyConfig:
 
 
 # what changed since the previous version of the full study (RESULTS.md's first sentence)
-CHANGES = ("Since the previous version the running noise map leaves each training sequence's "
-           "start-up transient out of its percentiles, the fsrnn's first step runs without the "
-           "foresight (no variance has been predicted yet), and the trigger reads the "
-           "variance the model predicts on reading a stalled state, one step later than before.")
+CHANGES = ("Since the previous version no change was meant to move a result: the study's "
+           "programs compile ahead in background threads, the noise std of training and of the "
+           "evaluator is an argument of their programs rather than a constant, and the camera's "
+           "shading is written in component form (the same images on the CPU).")
 
 
 def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
