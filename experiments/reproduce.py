@@ -227,25 +227,30 @@ def main(argv=None) -> int:
     p.add_argument("--previous", default=None, help="results.json of the previous version of "
                    "the study, whose headline effects RESULTS.md compares (read before the run; "
                    "with --rewrite, replaces the stored comparison)")
+    p.add_argument("--warm", default=None, metavar="RESULTS_JSON", help="with --rewrite: "
+                   "results.json of the same study run again with the compilation cache this "
+                   "run filled; RESULTS.md's wall times show its phases beside")
     a = p.parse_args(argv)
     name = "quick" if a.quick else "tiny" if a.tiny else "full"
     suffix = "" if name == "full" else f"_{name}"
     stem = "study" if a.world == "door" else a.world
     out = a.out or f"runs/{stem}{suffix}"
 
-    def read_previous():
-        if not a.previous:
+    def read_json(path):
+        if not path:
             return None
-        with open(a.previous) as f:
+        with open(path) as f:
             return json.load(f)
 
     def body():
         cli.check(a.compile_workers is None or a.compile_workers >= 0,
                   f"--compile-workers must be >= 0, got {a.compile_workers}")
+        cli.check(a.rewrite or not a.warm, "--warm needs --rewrite (it reads a finished run)")
         if a.rewrite:
-            prev = read_previous()
+            prev = read_json(a.previous)
             res = study_report.rewrite(out, None if prev is None else
-                                       results.previous_summary(prev, CHANGES))
+                                       results.previous_summary(prev, CHANGES),
+                                       read_json(a.warm))
         else:
             try:
                 cfg = preset(a.world, name)
@@ -262,7 +267,8 @@ def main(argv=None) -> int:
                 # (CAE, analysis) that would otherwise be recompiled on every run.
                 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
             cmd = cli.command_line("experiments.reproduce", argv)
-            res = run(cfg, out, work, cmd, not a.no_progress, read_previous(), a.compile_workers)
+            res = run(cfg, out, work, cmd, not a.no_progress, read_json(a.previous),
+                      a.compile_workers)
         for k, v in res["verdicts"].items():
             print(f"{k}: {v['verdict']}")
         print(f"wrote {out}/RESULTS.md")

@@ -362,24 +362,67 @@ def wall_text(res: Mapping) -> str:
     return text
 
 
+def warm_summary(warm: Mapping, res: Mapping) -> dict:
+    """What RESULTS.md keeps of a second run of the same study, its persistent compilation
+    cache warm from ``res``'s run: its command, date, card and phase times. Raises ValueError
+    where the two runs' designs differ or the second has no compile record."""
+    if warm.get("config") != res.get("config"):
+        raise ValueError("the warm run's config differs from this run's: not the same study")
+    if not warm.get("compile"):
+        raise ValueError("the warm run's results.json has no compile record")
+    return {k: warm.get(k) for k in ("command", "date", "device", "wall_s", "compile",
+                                     "compile_ahead", "earlier_runs")}
+
+
+def _wall_cells(run: Mapping, phase: str) -> list[str]:
+    """A phase's seconds, compile seconds and programs (cache hits); blanks where unrecorded."""
+    v, c = run["wall_s"].get(phase), (run.get("compile") or {}).get(phase)
+    cells = ["" if v is None else f"{v:.1f}"]
+    if run.get("compile"):
+        cells += [f"{c['seconds']:.1f}", f"{c['programs']} ({c['cache_hits']})"] if c \
+            else ["", ""]
+    return cells
+
+
+def _ahead_cells(run: Mapping) -> list[str]:
+    a = (run.get("compile_ahead") or {}).get("total")
+    return ([f"({a['wall_s']:.1f})", f"{a['seconds']:.1f}", f"{a['programs']} ({a['cache_hits']})"]
+            if a else ["", "", ""])
+
+
 def wall_md(res: Mapping) -> str:
     """The phase table: wall seconds and, where recorded, the compile share and programs
-    (results made before compile times were recorded: seconds only)."""
+    (results made before compile times were recorded: seconds only); with a warm run
+    (``warm_summary`` under ``res["warm_run"]``), its three columns beside."""
     comp = res.get("compile", {})
     if not comp:
         return md_table(["phase", "seconds"], [[k, f"{v:.1f}"] for k, v in res["wall_s"].items()])
-    body = []
-    for k, v in res["wall_s"].items():
-        c = comp.get(k)
-        cells = [f"{c['seconds']:.1f}", f"{c['programs']} ({c['cache_hits']})"] if c else ["", ""]
-        body.append([k, f"{v:.1f}"] + cells)
-    a = (res.get("compile_ahead") or {}).get("total")
-    if a:
-        body.append(["compiled ahead, in background threads during the phases",
-                     f"({a['wall_s']:.1f})", f"{a['seconds']:.1f}",
-                     f"{a['programs']} ({a['cache_hits']})"])
-    return md_table(["phase", "seconds", "of which compiling", "programs compiled (cache hits)"],
+    warm = res.get("warm_run")
+    runs = [res] + ([warm] if warm else [])
+    phases = list(res["wall_s"]) + [k for k in (warm or {}).get("wall_s", {})
+                                    if k not in res["wall_s"]]
+    body = [[k] + sum((_wall_cells(r, k) for r in runs), []) for k in phases]
+    if any((r.get("compile_ahead") or {}).get("total") for r in runs):
+        body.append(["compiled ahead, in background threads during the phases"]
+                    + sum((_ahead_cells(r) for r in runs), []))
+    head = ["seconds", "of which compiling", "programs compiled (cache hits)"]
+    return md_table(["phase"] + head + (["cache warm: " + h for h in head] if warm else []),
                     body)
+
+
+def warm_text(res: Mapping) -> str:
+    """The sentence under the phase table on the warm run (empty without one)."""
+    w = res.get("warm_run")
+    if not w:
+        return ""
+    def total(r):
+        return r["compile"]["total"]["seconds"] + (
+            (r.get("compile_ahead") or {}).get("total") or {}).get("seconds", 0.0)
+    return (f"The cache warm columns: the same study run again ({w['date']}, "
+            f"{_card(w['device'])}; `{w['command']}`), its persistent compilation cache the "
+            f"one this run filled, its work directory fresh: {total(w):.1f} s compiling in the "
+            f"phases and ahead against this run's {total(res):.1f} s, over "
+            f"{wall_text(w)} of wall.")
 
 
 def premise_md(p: Mapping | None) -> list[str]:
@@ -464,8 +507,8 @@ def write_results_md(path: str, res: Mapping) -> str:
           "or thresholds):", ""]
     L += [f"- **{d['name']}**: {d['text']}" for d in res["diagnostics"]]
     L += ["", "## Wall times", "", wall_md(res)]
-    L += ["", COMPILE_TEXT + (" " + COMPILE_AHEAD_TEXT if res.get("compile_ahead") else "")] \
-        if res.get("compile") else []
+    L += ["", " ".join(t for t in (COMPILE_TEXT, COMPILE_AHEAD_TEXT if res.get("compile_ahead")
+                                    else "", warm_text(res)) if t)] if res.get("compile") else []
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path + ".tmp", "w") as f:
         f.write("\n".join(L) + "\n")

@@ -287,11 +287,13 @@ def success_figures(res: dict, out: str) -> dict:
     return {k: os.path.relpath(v, out) for k, v in figs.items()}
 
 
-def rewrite(out: str, previous: dict | None = None) -> dict:
+def rewrite(out: str, previous: dict | None = None, warm: dict | None = None) -> dict:
     """Recompute tables/verdicts from ``out``/results.json; regenerate RESULTS.md and the
     success figures. Figures made from the models that are absent move to 'Not produced'.
     ``previous``: a new comparison with the previous version (``results.previous_summary``)
-    in place of the stored one."""
+    in place of the stored one; ``warm``: the results dict of the same study run again with
+    the compilation cache this run filled, whose phase times RESULTS.md shows beside
+    (``results.warm_summary``; ValueError where its design differs)."""
     path = os.path.join(out, "results.json")
     if not os.path.exists(path):
         raise ValueError(f"{path} not found: nothing to rewrite")
@@ -300,6 +302,8 @@ def rewrite(out: str, previous: dict | None = None) -> dict:
     res["diagnostics"] = mechanism.rederive(res.get("diagnostics", []))
     if previous is not None:
         res["previous"] = previous
+    if warm is not None:
+        res["warm_run"] = results.warm_summary(warm, res)
     res = finalize(res)
     res["figures"].update(success_figures(res, out))
     for title, rel in list(res["figures"].items()):

@@ -131,6 +131,35 @@ def test_wall_table_has_compile_columns_and_reads_results_without_them():
     assert old.splitlines()[-1] == "| total | 25.0 |"
 
 
+def test_wall_table_with_a_warm_run_puts_its_columns_beside():
+    def c(sec, n, hits):
+        return {"seconds": sec, "programs": n, "cache_hits": hits}
+    def ahead(sec, wall):
+        return {"total": {"seconds": sec, "wall_s": wall, "programs": 2,
+                                              "cache_hits": 0}}
+    res = {"wall_s": {"demos": 20.0, "total": 25.0}, "device": "gpu NVIDIA X x1; jax",
+           "compile": {"demos": c(12.0, 3, 0), "total": c(12.0, 3, 0)},
+           "compile_ahead": ahead(30.0, 40.0), "config": {"a": 1}}
+    warm = {"wall_s": {"demos": 9.0, "total": 11.0}, "device": "gpu NVIDIA X x1; jax",
+            "compile": {"demos": c(0.5, 3, 3), "total": c(0.5, 3, 3)},
+            "compile_ahead": ahead(1.5, 2.0), "config": {"a": 1},
+            "command": "python -m experiments.reproduce", "date": "2026-01-02 03:04"}
+    res["warm_run"] = results.warm_summary(warm, res)
+    lines = results.wall_md(res).splitlines()
+    assert lines[0].count("| cache warm: ") == 3
+    assert lines[2] == "| demos | 20.0 | 12.0 | 3 (0) | 9.0 | 0.5 | 3 (3) |"
+    assert lines[-1] == ("| compiled ahead, in background threads during the phases | (40.0) | "
+                         "30.0 | 2 (0) | (2.0) | 1.5 | 2 (0) |")
+    # 0.5 + 1.5 warm against 12 + 30 cold
+    assert "2.0 s compiling in the phases and ahead against this run's 42.0 s" in \
+        results.warm_text(res)
+    assert results.warm_text({}) == ""
+    with pytest.raises(ValueError, match="config differs"):
+        results.warm_summary({**warm, "config": {"a": 2}}, res)
+    with pytest.raises(ValueError, match="no compile record"):
+        results.warm_summary({**warm, "compile": {}}, res)
+
+
 def test_changes_md_names_the_cards_only_where_they_differ():
     eff = {"mean": 0.1, "lo": -0.05, "hi": 0.25, "n_sets": 8, "n_seeds": 3}
     old = {"date": "2026-01-01 00:00", "device": "gpu NVIDIA H100 80GB HBM3 x1 (16 CPU cores "
