@@ -129,7 +129,10 @@ def preset(world: str, mode: str) -> study.StudyConfig:
 CHANGES = ("Since the previous version no change was meant to move a result: the study's "
            "programs compile ahead in background threads, the noise std of training and of the "
            "evaluator is an argument of their programs rather than a constant, and the camera's "
-           "shading is written in component form (the same images on the CPU).")
+           "shading is written in component form (the same images on the CPU). Two runs of one "
+           "command on one GPU have differed in three verdicts "
+           "(results/bench/study_repeat_h200_2026-12-24.json), so a number that moved need "
+           "not have moved for a change.")
 
 
 def run(cfg: study.StudyConfig, out: str, work_dir: str, command: str = "",
@@ -246,6 +249,11 @@ def main(argv=None) -> int:
         cli.check(a.compile_workers is None or a.compile_workers >= 0,
                   f"--compile-workers must be >= 0, got {a.compile_workers}")
         cli.check(a.rewrite or not a.warm, "--warm needs --rewrite (it reads a finished run)")
+        for flag, path in (("--previous", a.previous), ("--warm", a.warm)):
+            cli.check(not path or os.path.isfile(path), f"{flag}: no file {path}")
+        cli.check(not a.warm or not os.path.exists(os.path.join(out, "results.json")) or
+                  not os.path.samefile(a.warm, os.path.join(out, "results.json")),
+                  f"--warm {a.warm} is this run's own results.json")
         if a.rewrite:
             prev = read_json(a.previous)
             res = study_report.rewrite(out, None if prev is None else

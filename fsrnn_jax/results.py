@@ -12,7 +12,7 @@ per-set means (``fsrnn_jax.stats.set_t_interval``), and the two-level bootstrap'
 (``stats.hierarchical_bootstrap``: sets resampled, then seeds within each set; 10,000
 replicates from a fixed generator seed); an effect is the paired difference of two variants
 per member, pooled the same way (``stats.paired_difference``). RESULTS.md is
-generated from ``results.json`` by ``write_results_md``; never edit it by hand.
+generated from ``results.json`` by ``results_md``; never edit it by hand.
 """
 from __future__ import annotations
 
@@ -362,30 +362,65 @@ def wall_text(res: Mapping) -> str:
     return text
 
 
+_COMPILE_KEYS = ("seconds", "programs", "cache_hits")
+
+
+def _check_timed_run(run: Mapping, who: str) -> None:
+    """ValueError unless ``run`` has what the phase table reads of it: wall seconds and a
+    compile record per phase with a total, compile-ahead totals if any, and one part only (a
+    resumed run's compile record covers its last part: `workdir` keeps no earlier part's)."""
+    wall, comp = run.get("wall_s"), run.get("compile")
+    if not isinstance(wall, Mapping) or "total" not in wall:
+        raise ValueError(f"{who} has no phase wall times")
+    if not isinstance(comp, Mapping) or "total" not in comp or not all(
+            isinstance(c, Mapping) and all(k in c for k in _COMPILE_KEYS)
+            for c in comp.values()):
+        raise ValueError(f"{who} has no complete compile record")
+    ahead = _ahead_total(run)
+    if ahead is not None and not all(k in ahead for k in _COMPILE_KEYS + ("wall_s",)):
+        raise ValueError(f"{who} has an incomplete compile-ahead record")
+    if run.get("earlier_runs"):
+        raise ValueError(f"{who} resumed a work directory: its compile record covers only "
+                         "its last part")
+
+
 def warm_summary(warm: Mapping, res: Mapping) -> dict:
     """What RESULTS.md keeps of a second run of the same study, its persistent compilation
     cache warm from ``res``'s run: its command, date, card and phase times. Raises ValueError
-    where the two runs' designs differ or the second has no compile record."""
+    where the two runs' designs differ, or either lacks a complete compile record or resumed
+    (their compile seconds would not be the whole run's)."""
     if warm.get("config") != res.get("config"):
         raise ValueError("the warm run's config differs from this run's: not the same study")
-    if not warm.get("compile"):
-        raise ValueError("the warm run's results.json has no compile record")
+    _check_timed_run(res, "this run")
+    _check_timed_run(warm, "the warm run")
+    missing = [k for k in ("command", "date", "device") if not warm.get(k)]
+    if missing:
+        raise ValueError(f"the warm run's results.json lacks {', '.join(missing)}")
     return {k: warm.get(k) for k in ("command", "date", "device", "wall_s", "compile",
-                                     "compile_ahead", "earlier_runs")}
+                                     "compile_ahead")}
+
+
+def _ahead_total(run: Mapping) -> Mapping | None:
+    """The compile-ahead record's total (seconds, wall_s, programs, cache_hits), or None."""
+    return (run.get("compile_ahead") or {}).get("total")
+
+
+def _compile_seconds(run: Mapping) -> float:
+    """A run's compile seconds in its phases and in its background threads."""
+    return run["compile"]["total"]["seconds"] + (_ahead_total(run) or {}).get("seconds", 0.0)
 
 
 def _wall_cells(run: Mapping, phase: str) -> list[str]:
-    """A phase's seconds, compile seconds and programs (cache hits); blanks where unrecorded."""
-    v, c = run["wall_s"].get(phase), (run.get("compile") or {}).get(phase)
-    cells = ["" if v is None else f"{v:.1f}"]
-    if run.get("compile"):
-        cells += [f"{c['seconds']:.1f}", f"{c['programs']} ({c['cache_hits']})"] if c \
-            else ["", ""]
-    return cells
+    """A phase's seconds, compile seconds and programs (cache hits) in a run with a compile
+    record; blanks where the run has no such phase or no record of it."""
+    v, c = run["wall_s"].get(phase), run["compile"].get(phase)
+    return ["" if v is None else f"{v:.1f}"] + (
+        [f"{c['seconds']:.1f}", f"{c['programs']} ({c['cache_hits']})"] if c else ["", ""])
 
 
 def _ahead_cells(run: Mapping) -> list[str]:
-    a = (run.get("compile_ahead") or {}).get("total")
+    """The compile-ahead row's cells of a run: (its wall span), seconds, programs (hits)."""
+    a = _ahead_total(run)
     return ([f"({a['wall_s']:.1f})", f"{a['seconds']:.1f}", f"{a['programs']} ({a['cache_hits']})"]
             if a else ["", "", ""])
 
@@ -394,15 +429,14 @@ def wall_md(res: Mapping) -> str:
     """The phase table: wall seconds and, where recorded, the compile share and programs
     (results made before compile times were recorded: seconds only); with a warm run
     (``warm_summary`` under ``res["warm_run"]``), its three columns beside."""
-    comp = res.get("compile", {})
-    if not comp:
+    if not res.get("compile"):
         return md_table(["phase", "seconds"], [[k, f"{v:.1f}"] for k, v in res["wall_s"].items()])
     warm = res.get("warm_run")
     runs = [res] + ([warm] if warm else [])
-    phases = list(res["wall_s"]) + [k for k in (warm or {}).get("wall_s", {})
-                                    if k not in res["wall_s"]]
+    names = [k for r in runs for k in r["wall_s"] if k != "total"]
+    phases = list(dict.fromkeys(names)) + ["total"]   # a phase only the warm run has: before total
     body = [[k] + sum((_wall_cells(r, k) for r in runs), []) for k in phases]
-    if any((r.get("compile_ahead") or {}).get("total") for r in runs):
+    if any(_ahead_total(r) for r in runs):
         body.append(["compiled ahead, in background threads during the phases"]
                     + sum((_ahead_cells(r) for r in runs), []))
     head = ["seconds", "of which compiling", "programs compiled (cache hits)"]
@@ -415,14 +449,11 @@ def warm_text(res: Mapping) -> str:
     w = res.get("warm_run")
     if not w:
         return ""
-    def total(r):
-        return r["compile"]["total"]["seconds"] + (
-            (r.get("compile_ahead") or {}).get("total") or {}).get("seconds", 0.0)
     return (f"The cache warm columns: the same study run again ({w['date']}, "
             f"{_card(w['device'])}; `{w['command']}`), its persistent compilation cache the "
-            f"one this run filled, its work directory fresh: {total(w):.1f} s compiling in the "
-            f"phases and ahead against this run's {total(res):.1f} s, over "
-            f"{wall_text(w)} of wall.")
+            f"one this run filled, its work directory fresh: {_compile_seconds(w):.1f} s "
+            f"compiling in the phases and ahead against this run's {_compile_seconds(res):.1f} "
+            f"s, over {wall_text(w)} of wall.")
 
 
 def premise_md(p: Mapping | None) -> list[str]:
@@ -467,8 +498,8 @@ def premise_md(p: Mapping | None) -> list[str]:
     return L
 
 
-def write_results_md(path: str, res: Mapping) -> str:
-    """RESULTS.md from the results dict (as written to results.json)."""
+def results_md(res: Mapping) -> str:
+    """RESULTS.md's text from the results dict (as written to results.json)."""
     doors, t = res["door_types"], res["tables"]
     L = ["# Study results", "",
          "<!-- generated by experiments/reproduce.py from results.json; do not edit by hand -->",
@@ -509,11 +540,7 @@ def write_results_md(path: str, res: Mapping) -> str:
     L += ["", "## Wall times", "", wall_md(res)]
     L += ["", " ".join(t for t in (COMPILE_TEXT, COMPILE_AHEAD_TEXT if res.get("compile_ahead")
                                     else "", warm_text(res)) if t)] if res.get("compile") else []
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path + ".tmp", "w") as f:
-        f.write("\n".join(L) + "\n")
-    os.replace(path + ".tmp", path)
-    return path
+    return "\n".join(L) + "\n"
 
 
 def _num(v) -> str:
@@ -529,7 +556,12 @@ def _num(v) -> str:
 
 
 def write_outputs(out: str, res: dict) -> None:
-    """results.json, results.csv and RESULTS.md under ``out``."""
+    """results.json, results.csv and RESULTS.md under ``out``; RESULTS.md is rendered first, so
+    that a dict it cannot render leaves the three as they were."""
+    text = results_md(res)
     write_json(os.path.join(out, "results.json"), res)
     write_csv(os.path.join(out, "results.csv"), res["rows"])
-    write_results_md(os.path.join(out, "RESULTS.md"), res)
+    path = os.path.join(out, "RESULTS.md")
+    with open(path + ".tmp", "w") as f:
+        f.write(text)
+    os.replace(path + ".tmp", path)

@@ -131,33 +131,61 @@ def test_wall_table_has_compile_columns_and_reads_results_without_them():
     assert old.splitlines()[-1] == "| total | 25.0 |"
 
 
+def _timed_run(phases: dict, ahead: float | None = None, **extra) -> dict:
+    """A results dict's timing part: phases {name: (wall, compile seconds, programs, hits)}."""
+    def rec(c, n, h):
+        return {"seconds": c, "programs": n, "cache_hits": h}
+    total = [sum(x) for x in zip(*phases.values(), strict=True)]
+    run = {"wall_s": {**{k: v[0] for k, v in phases.items()}, "total": total[0]},
+           "compile": {**{k: rec(*v[1:]) for k, v in phases.items()},
+                       "total": rec(*total[1:])},
+           "config": {"a": 1}, "device": "gpu NVIDIA X x1; jax", **extra}
+    if ahead is not None:
+        run["compile_ahead"] = {"total": {**rec(ahead, 2, 0), "wall_s": 2 * ahead}}
+    return run
+
+
 def test_wall_table_with_a_warm_run_puts_its_columns_beside():
-    def c(sec, n, hits):
-        return {"seconds": sec, "programs": n, "cache_hits": hits}
-    def ahead(sec, wall):
-        return {"total": {"seconds": sec, "wall_s": wall, "programs": 2,
-                                              "cache_hits": 0}}
-    res = {"wall_s": {"demos": 20.0, "total": 25.0}, "device": "gpu NVIDIA X x1; jax",
-           "compile": {"demos": c(12.0, 3, 0), "total": c(12.0, 3, 0)},
-           "compile_ahead": ahead(30.0, 40.0), "config": {"a": 1}}
-    warm = {"wall_s": {"demos": 9.0, "total": 11.0}, "device": "gpu NVIDIA X x1; jax",
-            "compile": {"demos": c(0.5, 3, 3), "total": c(0.5, 3, 3)},
-            "compile_ahead": ahead(1.5, 2.0), "config": {"a": 1},
-            "command": "python -m experiments.reproduce", "date": "2026-01-02 03:04"}
+    res = _timed_run({"demos": (20.0, 12.0, 3, 0)}, ahead=30.0)
+    warm = _timed_run({"demos": (9.0, 0.5, 3, 3), "cae": (4.0, 0.3, 1, 1)}, ahead=1.5,
+                      command="python -m experiments.reproduce", date="2026-01-02 03:04")
     res["warm_run"] = results.warm_summary(warm, res)
     lines = results.wall_md(res).splitlines()
     assert lines[0].count("| cache warm: ") == 3
     assert lines[2] == "| demos | 20.0 | 12.0 | 3 (0) | 9.0 | 0.5 | 3 (3) |"
-    assert lines[-1] == ("| compiled ahead, in background threads during the phases | (40.0) | "
-                         "30.0 | 2 (0) | (2.0) | 1.5 | 2 (0) |")
-    # 0.5 + 1.5 warm against 12 + 30 cold
-    assert "2.0 s compiling in the phases and ahead against this run's 42.0 s" in \
+    assert lines[3] == "| cae |  |  |  | 4.0 | 0.3 | 1 (1) |"     # the warm run's only
+    assert lines[4] == "| total | 20.0 | 12.0 | 3 (0) | 13.0 | 0.8 | 4 (4) |"
+    assert lines[-1] == ("| compiled ahead, in background threads during the phases | (60.0) | "
+                         "30.0 | 2 (0) | (3.0) | 1.5 | 2 (0) |")
+    # 0.8 + 1.5 warm against 12 + 30 cold
+    assert "2.3 s compiling in the phases and ahead against this run's 42.0 s" in \
         results.warm_text(res)
+    assert "(2026-01-02 03:04, gpu NVIDIA X x1; `python -m experiments.reproduce`)" in \
+        results.warm_text(res)
+    # a warm run without compiling ahead: blanks in its half of the ahead row
+    res["warm_run"] = results.warm_summary({k: v for k, v in warm.items()
+                                            if k != "compile_ahead"}, res)
+    assert results.wall_md(res).splitlines()[-1].endswith("| 30.0 | 2 (0) |  |  |  |")
     assert results.warm_text({}) == ""
-    with pytest.raises(ValueError, match="config differs"):
-        results.warm_summary({**warm, "config": {"a": 2}}, res)
-    with pytest.raises(ValueError, match="no compile record"):
-        results.warm_summary({**warm, "compile": {}}, res)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda res, warm: warm.update(config={"a": 2}), "config differs"),
+    (lambda res, warm: warm.update(compile={}), "the warm run has no complete compile"),
+    (lambda res, warm: res.pop("compile"), "this run has no complete compile"),
+    (lambda res, warm: warm["compile"].pop("total"), "the warm run has no complete compile"),
+    (lambda res, warm: warm["compile"]["demos"].pop("cache_hits"), "no complete compile"),
+    (lambda res, warm: warm["compile_ahead"]["total"].pop("wall_s"), "incomplete compile-ahead"),
+    (lambda res, warm: warm.update(earlier_runs=[{"total": 1.0}]), "the warm run resumed"),
+    (lambda res, warm: res.update(earlier_runs=[{"total": 1.0}]), "this run resumed"),
+    (lambda res, warm: warm.pop("date"), "lacks date"),
+])
+def test_warm_summary_refuses_what_the_table_could_not_show(change, message):
+    res = _timed_run({"demos": (20.0, 12.0, 3, 0)})
+    warm = _timed_run({"demos": (9.0, 0.5, 3, 3)}, ahead=1.5, command="c", date="d")
+    change(res, warm)
+    with pytest.raises(ValueError, match=message):
+        results.warm_summary(warm, res)
 
 
 def test_changes_md_names_the_cards_only_where_they_differ():

@@ -224,14 +224,15 @@ def test_rewrite_with_previous_restates_the_comparison(tiny, tmp_path):
 
 
 def test_rewrite_with_warm_run_shows_its_phases_beside(tiny, tmp_path, capsys):
-    """--rewrite --warm W: RESULTS.md's phase table gains W's columns; a run of another design
-    is refused in one line, and --warm without --rewrite is a usage error."""
+    """--rewrite --warm W: RESULTS.md's phase table gains W's columns. A run of another
+    design, a missing file and the run's own results.json are refused in one line, leaving
+    OUT as it was; --warm without --rewrite is a usage error."""
     from experiments import reproduce
     _, out, _, res = tiny
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     warm = json.loads((copy / "results.json").read_text())
-    warm["compile"]["total"]["seconds"] = 0.25
+    warm["compile"]["total"]["seconds"] = 0.3
     warm["command"], warm["date"] = "python -m experiments.reproduce --tiny", "2000-01-01 00:00"
     (tmp_path / "warm.json").write_text(json.dumps(warm))
     assert reproduce.main(["--rewrite", "--out", str(copy),
@@ -240,17 +241,20 @@ def test_rewrite_with_warm_run_shows_its_phases_beside(tiny, tmp_path, capsys):
     head = next(line for line in md.splitlines() if line.startswith("| phase |"))
     assert head.count("cache warm: ") == 3
     total = next(line for line in md.splitlines() if line.startswith("| total |"))
-    assert total.split(" | ")[5] == "0.2"     # the warm run's compile seconds, 0.25 at .1f
+    assert total.split(" | ")[5] == "0.3"     # the warm run's compile seconds
     assert "(2000-01-01 00:00" in md and "`python -m experiments.reproduce --tiny`" in md
     assert json.loads((copy / "results.json").read_text())["effects"] == res["effects"]
+    before = {f: (copy / f).read_bytes() for f in ("results.json", "RESULTS.md")}
+    warm.update(date="1999-09-09 09:09")      # would show, were it taken
     warm["config"]["seeds"] = [7]
     (tmp_path / "other.json").write_text(json.dumps(warm))
-    before = (copy / "RESULTS.md").read_text()
-    assert reproduce.main(["--rewrite", "--out", str(copy),
-                           "--warm", str(tmp_path / "other.json")]) == 1
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "config differs" in err and "\n" not in err
-    assert (copy / "RESULTS.md").read_text() == before
+    for bad, code, words in ((tmp_path / "other.json", 1, "config differs"),
+                             (tmp_path / "nope.json", 2, "no file"),
+                             (copy / "results.json", 2, "own results.json")):
+        assert reproduce.main(["--rewrite", "--out", str(copy), "--warm", str(bad)]) == code
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and words in err and "\n" not in err
+        assert {f: (copy / f).read_bytes() for f in before} == before
     assert reproduce.main(["--tiny", "--warm", str(tmp_path / "warm.json"),
                            "--out", str(tmp_path / "o"), "--work", str(tmp_path / "w")]) == 2
     assert "--warm needs --rewrite" in capsys.readouterr().err
