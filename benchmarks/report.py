@@ -173,10 +173,13 @@ def device_description() -> str:
 
 
 def source_commit() -> str:
-    """The project's commit that runs: git's short hash of this checkout, with '+' when its
-    Python files differ from it (modified or untracked; the benchmarks' own outputs, tracked
-    Markdown and JSON, do not count); where the checkout carries no .git of its own (a GPU
-    host, as tests/gpu.sh), $COMMIT, else 'unknown'."""
+    """The project's commit that runs: $COMMIT where set (whoever copied the tree there says
+    which commit it is: a copy's .git, as on a GPU host, may be an older one's), else git's
+    short hash of this checkout, with '+' when its Python files differ from it (modified or
+    untracked; the benchmarks' own outputs, tracked Markdown and JSON, do not count), else
+    'unknown'."""
+    if os.environ.get("COMMIT"):
+        return os.environ["COMMIT"]
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
     def git(*args):
@@ -189,7 +192,7 @@ def source_commit() -> str:
         head = git("rev-parse", "--short", "HEAD")
         changed = bool(git("status", "--porcelain", "--", "*.py"))
     except (OSError, subprocess.SubprocessError):
-        return os.environ.get("COMMIT") or "unknown"
+        return "unknown"
     return head + ("+" if changed else "")
 
 

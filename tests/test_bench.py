@@ -230,13 +230,17 @@ def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys
 
 
 def test_source_commit_names_the_code_that_runs(monkeypatch):
-    """git's short hash of this checkout ('+' when its Python files differ from it), whatever
-    $COMMIT says; $COMMIT where git cannot tell (a checkout without .git, as on a GPU host),
+    """$COMMIT where set, even in a checkout whose .git says another (a copied tree's may be
+    stale); else git's short hash of this checkout ('+' when its Python files differ from it),
     else 'unknown'; and a run's versions carry it."""
     import subprocess
 
     from benchmarks import report
     monkeypatch.setenv("COMMIT", "abc1234")
+    assert report.source_commit() == "abc1234"
+    assert report.run_meta("c", [])["versions"].endswith(", commit abc1234")
+    assert report.row_meta()["commit"] == "abc1234"
+    monkeypatch.delenv("COMMIT")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     top = subprocess.run(["git", "-C", root, "rev-parse", "--show-toplevel"],
                          capture_output=True, text=True)
@@ -245,16 +249,12 @@ def test_source_commit_names_the_code_that_runs(monkeypatch):
                               capture_output=True, text=True, check=True).stdout.strip()
         assert report.source_commit() in (head, head + "+")
     else:  # this copy of the tree has no .git of its own
-        assert report.source_commit() == "abc1234"
+        assert report.source_commit() == "unknown"
 
     def no_git(*args, **kwargs):
         raise FileNotFoundError("git")
 
     monkeypatch.setattr(report.subprocess, "run", no_git)
-    assert report.source_commit() == "abc1234"
-    assert report.run_meta("c", [])["versions"].endswith(", commit abc1234")
-    assert report.row_meta()["commit"] == "abc1234"
-    monkeypatch.delenv("COMMIT")
     assert report.source_commit() == "unknown"
 
 
