@@ -19,7 +19,8 @@ Runs one of these programs under the JAX profiler and reads the trace back with
 - `--target encoder`: the CAE encoder alone on the reset batch's images (the breakdown
   section's encoder stage), `steps` frames: which kernels its convolutions take.
 `--caster` and `--shader` pick the camera's ray caster (`envs.camera.CASTERS`) and shading
-(`envs.camera.SHADERS`) of the targets that render (`RENDERING`).
+(`envs.camera.SHADERS`) of the targets that render (`RENDERING`), and of the episodes whose
+actions `replay` steps.
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
 device was busy (union of kernel intervals) and so the time it sat idle between launches. When
@@ -61,6 +62,8 @@ from fsrnn_jax import closed_loop, jsonl, models
 
 TARGETS = ("physics", "replay", "fused", "stepper", "camera", "encoder")
 RENDERING = ("fused", "stepper", "camera", "encoder")  # the targets that need camera images
+# the targets whose program or inputs the camera decides (replay: the actions it steps)
+CAMERA_TARGETS = RENDERING + ("replay",)
 
 
 def _union_ns(intervals: list[tuple[float, float]]) -> float:
@@ -219,7 +222,7 @@ def main(argv=None):
     p.add_argument("--substeps", type=int, default=phys.substeps)
     p.add_argument("--caster", default=CameraConfig.caster, choices=CASTERS,
                    help="the camera's ray caster (fused, stepper, camera and encoder "
-                   "targets)")
+                   "targets, and the episodes whose actions replay steps)")
     p.add_argument("--shader", default=CameraConfig.shader, choices=SHADERS,
                    help="the camera's shading (the same targets)")
     p.add_argument("--jsonl", default=None, help="append the result as one JSON line here")
@@ -261,8 +264,8 @@ def main(argv=None):
     res = dict(device=str(jax.devices()[0].device_kind), **report.provenance(),
                target=args.target,
                model=args.model if args.target not in ("physics", "camera") else None,
-               caster=args.caster if cfg.render else None,
-               shader=args.shader if cfg.render else None,
+               caster=args.caster if args.target in CAMERA_TARGETS else None,
+               shader=args.shader if args.target in CAMERA_TARGETS else None,
                batch=args.batch, steps=args.steps,
                solver_loop=args.solver_loop, linalg=env.linalg,
                substep_unroll=args.substep_unroll,

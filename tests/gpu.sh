@@ -12,9 +12,9 @@
 # pytest.log (every test's outcome as it finishes), junit.xml, suite.json (counts, card, date,
 # commit, wall time: the record `python tests/suite_record.py --add suite.json` turns into
 # BENCHMARKS.md's table) and the counts printed at the end. The exit status is pytest's.
-# COMMIT=<hash> names the commit (a copied checkout may carry no .git, or a stale one); FSRNN_MATMUL_PRECISION /
-# FSRNN_DETERMINISTIC_OPS choose other settings than the project's policy
-# (fsrnn_jax/precision.py).
+# COMMIT=<hash> names the commit (a copied checkout may carry no .git, or a stale one);
+# FSRNN_MATMUL_PRECISION / FSRNN_DETERMINISTIC_OPS choose other settings than the project's
+# policy (fsrnn_jax/precision.py).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT="${OUT:-.}"
