@@ -14,7 +14,11 @@ dense layer. The same parameters give the same features when the convolutions ar
 * ``pad_channels``: each convolution's input channels padded with zeros (and the kernel with
   zero rows) to a multiple of 8, so the first one reads 8 channels instead of the image's 3;
 * ``space_to_depth_first``: the first convolution as space-to-depth (12 channels), the others
-  XLA's.
+  XLA's;
+* ``kernel_first``: the first convolution as one Pallas kernel (``_conv_kernel``: each program
+  sums, for a block of output pixels, the 16 taps' input values read by index times the
+  taps' kernel rows, with no patches, no layout change and no tensor cores), the others XLA's.
+  On a GPU it is Triton; on the CPU, Pallas's interpreter (for the tests).
 
 Each in the CAE's float32, or with the convolutions in bfloat16 (``--dtype``; `CAEConfig.dtype`'s
 meaning: parameters, the dense layer and the features stay float32). Each form runs as the
@@ -42,8 +46,11 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
 
 from benchmarks import breakdown, report, timing, workloads
+from envs import raycast
 from envs.door import DoorConfig, DoorEnv
 from fsrnn_jax import cae
 
@@ -82,17 +89,65 @@ def _conv_pad_channels(x, k, b):
     return _conv_xla(x, jnp.pad(k, ((0, 0), (0, 0), (0, pad), (0, 0))), b)
 
 
+def _conv_kernel(x, k, b, block: int = 256, warps: int = 4):
+    """The stride-2 4x4 SAME convolution as one Pallas kernel, in float32 (cast back to x's
+    dtype): a program computes ``block`` output pixels of one image, every output channel, as
+    its bias plus the sum over the taps (ky, kx) and input channels ci of the input value at
+    (2 oy + ky - 1, 2 ox + kx - 1, ci) (zero in the padding) times the kernel's row k[ky, kx,
+    ci]. Blocks are powers of two (Triton's), so the image, the kernel's rows and the outputs
+    are padded to one."""
+    n, h, w, c = x.shape
+    o = k.shape[-1]
+    wo, m = w // 2, (h // 2) * (w // 2)
+    m_pad, o_pad, rows = raycast.pow2(m), raycast.pow2(o), 16 * c
+    blk = min(block, m_pad)
+    flat = jnp.pad(x.astype(jnp.float32).reshape(n, -1), ((0, 0), (0, raycast.pow2(h * w * c)
+                                                                 - h * w * c)))
+    kk = jnp.pad(k.astype(jnp.float32).reshape(rows, o),  # row (4 ky + kx) c + ci
+                 ((0, raycast.pow2(rows) - rows), (0, o_pad - o))).reshape(-1)
+    bb = jnp.pad(jnp.broadcast_to(jnp.asarray(b, jnp.float32), (o,)), (0, o_pad - o))
+
+    def body(x_ref, k_ref, b_ref, out_ref):
+        q = pl.program_id(0) * blk + jnp.arange(blk, dtype=jnp.int32)
+        oy, ox = q // wo, q % wo
+        acc = jnp.zeros((blk, o_pad), jnp.float32) + b_ref[...][None, :]
+        for ky in range(4):
+            for kx in range(4):
+                iy, ix = 2 * oy + ky - 1, 2 * ox + kx - 1
+                ok = (iy >= 0) & (iy < h) & (ix >= 0) & (ix < w) & (q < m)
+                at = jnp.where(ok, (iy * w + ix) * c, 0)  # in bounds for the padding's reads
+                for ci in range(c):
+                    v = jnp.where(ok, x_ref[at + ci], 0.0)
+                    row = k_ref[pl.ds(((4 * ky + kx) * c + ci) * o_pad, o_pad)]
+                    acc += v[:, None] * row[None, :]
+        out_ref[...] = acc
+
+    def image(xi, interpret: bool):
+        whole = [pl.BlockSpec((a.size,), lambda i: (0,)) for a in (xi, kk, bb)]
+        return pl.pallas_call(
+            body, grid=(m_pad // blk,), in_specs=whole,
+            out_specs=pl.BlockSpec((blk, o_pad), lambda i: (i, 0)),
+            out_shape=jax.ShapeDtypeStruct((m_pad, o_pad), jnp.float32), interpret=interpret,
+            compiler_params=None if interpret else pl_triton.CompilerParams(
+                num_warps=warps, num_stages=1),
+            name="encoder_conv")(xi, kk, bb)
+
+    y = jax.vmap(lambda xi: jax.lax.platform_dependent(
+        xi, cpu=lambda a: image(a, True), cuda=lambda a: image(a, False)))(flat)
+    return y[:, :m, :o].reshape(n, h // 2, wo, o).astype(x.dtype)
+
+
 # the stride-2 4x4 SAME convolution x [N, H, W, C], k [4, 4, C, O], b [O] -> [N, H/2, W/2, O],
 # H and W even (as the CAE's are: `CAEConfig` wants sides divisible by 2 ** len(channels))
 CONVS: dict[str, Callable] = {"xla": _conv_xla, "nchw": _conv_nchw,
                               "space_to_depth": _conv_space_to_depth, "patches": _conv_patches,
-                              "pad_channels": _conv_pad_channels}
+                              "pad_channels": _conv_pad_channels, "kernel": _conv_kernel}
 # form -> (the first convolution's, the others'), by CONVS name
 FORMS: dict[str, tuple[str, str]] = {
     "xla": ("xla", "xla"), "nchw": ("nchw", "nchw"),
     "space_to_depth": ("space_to_depth", "space_to_depth"), "patches": ("patches", "patches"),
     "pad_channels": ("pad_channels", "pad_channels"),
-    "space_to_depth_first": ("space_to_depth", "xla")}
+    "space_to_depth_first": ("space_to_depth", "xla"), "kernel_first": ("kernel", "xla")}
 
 
 def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Array:
