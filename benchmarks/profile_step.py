@@ -23,7 +23,9 @@ Runs one of these programs under the JAX profiler and reads the trace back with
 actions `replay` steps.
 Per control step it reports the wall time, the number of device kernels and of device-to-host
 copies (each data-dependent while-loop trip copies its predicate to the host), the time the
-device was busy (union of kernel intervals) and so the time it sat idle between launches. When
+device was busy (union of kernel intervals) and so the time it sat idle between launches
+(wall less busy: the wall is the median of 5 runs without the profiler, busy from the traced
+runs, so an idle of a few hundredths of a millisecond below zero is the profiler's overhead). When
 busy << wall the step waits on the host (launch gaps, loop predicates) and the levers are CUDA
 graphs and loops without host round trips; when busy ~ wall (BENCHMARKS.md) only fewer or
 cheaper kernels help.

@@ -174,10 +174,10 @@ def device_description() -> str:
 
 def source_commit() -> str:
     """The project's commit that runs: $COMMIT where set (whoever copied the tree there says
-    which commit it is: a copy's .git, as on a GPU host, may be an older one's), else git's
-    short hash of this checkout, with '+' when its Python files differ from it (modified or
-    untracked; the benchmarks' own outputs, tracked Markdown and JSON, do not count), else
-    'unknown'."""
+    which commit it is, and vouches that the tree is that commit's: a copy's .git, as on a GPU
+    host, may be an older one's, and no '+' is added), else git's short hash of this checkout,
+    with '+' when its Python files differ from it (modified or untracked; the benchmarks' own
+    outputs, tracked Markdown and JSON, do not count), else 'unknown'."""
     if os.environ.get("COMMIT"):
         return os.environ["COMMIT"]
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
