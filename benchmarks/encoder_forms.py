@@ -47,7 +47,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as pl_triton
 
 from benchmarks import breakdown, report, timing, workloads
 from envs import raycast
@@ -122,18 +121,15 @@ def _conv_kernel(x, k, b, block: int = 256, warps: int = 4):
                     acc += v[:, None] * row[None, :]
         out_ref[...] = acc
 
-    def image(xi, interpret: bool):
-        whole = [pl.BlockSpec((a.size,), lambda i: (0,)) for a in (xi, kk, bb)]
-        return pl.pallas_call(
-            body, grid=(m_pad // blk,), in_specs=whole,
+    def image(xi):
+        return raycast.triton_call(
+            body, (xi, kk, bb), grid=(m_pad // blk,),
+            in_specs=[pl.BlockSpec((a.size,), lambda i: (0,)) for a in (xi, kk, bb)],
             out_specs=pl.BlockSpec((blk, o_pad), lambda i: (i, 0)),
-            out_shape=jax.ShapeDtypeStruct((m_pad, o_pad), jnp.float32), interpret=interpret,
-            compiler_params=None if interpret else pl_triton.CompilerParams(
-                num_warps=warps, num_stages=1),
-            name="encoder_conv")(xi, kk, bb)
+            out_shape=jax.ShapeDtypeStruct((m_pad, o_pad), jnp.float32), warps=warps,
+            name="encoder_conv")
 
-    y = jax.vmap(lambda xi: jax.lax.platform_dependent(
-        xi, cpu=lambda a: image(a, True), cuda=lambda a: image(a, False)))(flat)
+    y = jax.vmap(image)(flat)
     return y[:, :m, :o].reshape(n, h // 2, wo, o).astype(x.dtype)
 
 

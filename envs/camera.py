@@ -46,7 +46,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as pl_triton
 from mujoco import mjx
 
 from envs import raycast
@@ -81,8 +80,8 @@ class CameraConfig:
     checker_contrast: float = 0.12
     caster: str = "mjx"  # how `cast` finds the hits, one of CASTERS (module docstring)
     shader: str = "xla"  # how `shade_hits` shades them, one of SHADERS (module docstring)
-    # the kernels' (items per program, warps): rays of caster "primitives_kernel" (swept on a
-    # GPU, performance log entry 38), pixels of shader "kernel" (the same, not swept)
+    # the kernels' (items per program, warps): rays of caster "primitives_kernel", pixels of
+    # shader "kernel" (both swept on a GPU, performance log entries 38 and 41)
     cast_block: tuple[int, int] = raycast.KERNEL_BLOCK
     shade_block: tuple[int, int] = (256, 4)
 
@@ -401,18 +400,13 @@ def _shade_kernel(hits: Sequence[tuple[jax.Array, jax.Array]], colors: jax.Array
         for ref, channel in zip(out_refs, out, strict=True):
             ref[...] = channel
 
-    def call(interpret: bool):
-        whole = [pl.BlockSpec((x.size,), lambda i: (0,)) for x in (*flat, dirs.reshape(-1), rgb)]
-        return pl.pallas_call(
-            body, grid=(n_pad // block,), in_specs=whole,
-            out_specs=[pl.BlockSpec((block,), lambda i: (i,))] * 3,
-            out_shape=[jax.ShapeDtypeStruct((n_pad,), jnp.uint8)] * 3,
-            interpret=interpret,
-            compiler_params=None if interpret else pl_triton.CompilerParams(
-                num_warps=warps, num_stages=1),
-            name="camera_shade")(*flat, jnp.asarray(dirs.reshape(-1)), rgb)
-
-    channels = jax.lax.platform_dependent(cpu=lambda: call(True), cuda=lambda: call(False))
+    args = (*flat, jnp.asarray(dirs.reshape(-1)), rgb)
+    channels = raycast.triton_call(
+        body, args, grid=(n_pad // block,),
+        in_specs=[pl.BlockSpec((x.size,), lambda i: (0,)) for x in args],
+        out_specs=[pl.BlockSpec((block,), lambda i: (i,))] * 3,
+        out_shape=[jax.ShapeDtypeStruct((n_pad,), jnp.uint8)] * 3,
+        warps=warps, name="camera_shade")
     return jnp.stack([c[:n] for c in channels], axis=-1).reshape(H, W, 3)
 
 

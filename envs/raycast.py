@@ -310,6 +310,24 @@ def check_block(block, name: str) -> tuple[int, int]:
     return out
 
 
+def triton_call(body, args: tuple, *, grid, in_specs, out_specs, out_shape, warps: int,
+                name: str):
+    """``pl.pallas_call(body, ...)(*args)``: a Triton kernel on ``warps`` warps in a program
+    lowered for CUDA, Pallas's interpreter (the same body, for the tests) in one lowered for
+    the CPU; chosen by the platform the program is lowered for, not the default backend. (JAX
+    deprecates Pallas's Triton backend for Mosaic GPU, and warns when lowering it.) The one
+    launch of the project's kernels (the cast's here, the camera's shading, an encoder form)."""
+    def call(interpret: bool):
+        return pl.pallas_call(
+            body, grid=grid, in_specs=in_specs, out_specs=out_specs, out_shape=out_shape,
+            interpret=interpret,
+            compiler_params=None if interpret else pl_triton.CompilerParams(
+                num_warps=warps, num_stages=1),
+            name=name)(*args)
+
+    return jax.lax.platform_dependent(cpu=lambda: call(True), cuda=lambda: call(False))
+
+
 def _pack(q: jax.Array, p: jax.Array, xmat: jax.Array) -> jax.Array:
     """Per geom q [3], p [3], R row-major [9] -> one vector [G * 15]; `_unpack` reads a geom's."""
     return jnp.concatenate([q, p, xmat.reshape(-1, 9)], axis=1).reshape(-1)
@@ -368,22 +386,14 @@ def _fold_kernel(prims: Primitives, geom_xpos, geom_xmat, origin, dT, kernel_blo
                 _passes_near(q, d, radius), fold_in, lambda best: best, best)
         dist_ref[...], id_ref[...] = _misses(best)
 
-    def call(interpret: bool):
-        return pl.pallas_call(
-            body, grid=(n_pad // block,),
-            in_specs=[pl.BlockSpec((packed.size,), lambda i: (0,)),
-                      pl.BlockSpec((4, block), lambda i: (0, i))],
-            out_specs=[pl.BlockSpec((block,), lambda i: (i,))] * 2,
-            out_shape=[jax.ShapeDtypeStruct((n_pad,), jnp.float32),
-                       jax.ShapeDtypeStruct((n_pad,), jnp.int32)],
-            interpret=interpret,
-            compiler_params=None if interpret else pl_triton.CompilerParams(
-                num_warps=warps, num_stages=1),
-            name="raycast_fold")(packed, rays)
-
-    # chosen by the platform the program is lowered for, not the default backend. (JAX
-    # deprecates Pallas's Triton backend for Mosaic GPU, and warns when lowering it.)
-    dist, gid = jax.lax.platform_dependent(cpu=lambda: call(True), cuda=lambda: call(False))
+    dist, gid = triton_call(
+        body, (packed, rays), grid=(n_pad // block,),
+        in_specs=[pl.BlockSpec((packed.size,), lambda i: (0,)),
+                  pl.BlockSpec((4, block), lambda i: (0, i))],
+        out_specs=[pl.BlockSpec((block,), lambda i: (i,))] * 2,
+        out_shape=[jax.ShapeDtypeStruct((n_pad,), jnp.float32),
+                   jax.ShapeDtypeStruct((n_pad,), jnp.int32)],
+        warps=warps, name="raycast_fold")
     return dist[:n], gid[:n]
 
 
