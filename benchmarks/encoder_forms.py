@@ -25,7 +25,12 @@ meaning: parameters, the dense layer and the features stay float32). Each form r
 breakdown's encoder stage does: ``steps`` distinct frames (the images plus the step index) in
 one scan, every feature summed so that XLA drops none of the work. Reported per form: ms per
 batch frame (median of ``reps`` runs after an AOT compile and a warm-up run), compile seconds,
-and the features' largest difference from `cae.encode` in float32 on the first frame.
+the features' largest difference from `cae.encode` in float32 on the first frame, and the bytes
+one batch frame's encoding moves by XLA's cost analysis of its compiled program (each kernel's
+operands and outputs, a custom call's included; the scan's are not, since the analysis counts
+a loop body once) with the bandwidth they imply at the measured time. Against the card's peak
+bandwidth the bytes give the form's time if each kernel only streamed its operands: a floor
+no way of writing the kernels apart can go under, only fusing them.
 
     python -m benchmarks.encoder_forms [--batch 4096] [--steps 10] [--reps 20]
         [--forms xla,nchw,...] [--dtype float32,bfloat16] [--jsonl FILE]
@@ -172,10 +177,18 @@ def frames(form: str, cfg: cae.CAEConfig, steps: int) -> Callable:
     return fn
 
 
+def frame_bytes(program) -> float:
+    """The bytes a compiled program moves by XLA's cost analysis ('bytes accessed')."""
+    analysis = program.cost_analysis()
+    # older jax returns one dict per device program
+    analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
+    return float(analysis["bytes accessed"])
+
+
 def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
             reps: int = 20, seed: int = 0) -> list[dict]:
     """One row per (form, dtype): ``{'form', 'dtype', 'batch', 'ms_per_frame', 'compile_s',
-    'max_abs_diff'}``; images uint8 ``[B, H, W, 3]``."""
+    'max_abs_diff', 'mb_per_frame', 'gb_per_s'}``; images uint8 ``[B, H, W, 3]``."""
     base = cae.CAEConfig(image_size=images.shape[-2])
     params = cae.init_params(jax.random.PRNGKey(seed), base)
     ref = np.asarray(jax.jit(lambda p, im: cae.encode(p, base, im))(params, images))
@@ -187,20 +200,26 @@ def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
             program = jax.jit(frames(form, cfg, steps)).lower(params, images).compile()
             compile_s = time.perf_counter() - t0
             _, sec = timing.median_time(lambda p=program: p(params, images), reps)
-            feats = jax.jit(lambda p, im, f=form, c=cfg: encode(f, p, c, im))(params, images)
+            one = jax.jit(lambda p, im, f=form, c=cfg: encode(f, p, c, im)).lower(
+                params, images).compile()
+            feats, moved = one(params, images), frame_bytes(one)
             rows.append({"form": form, "dtype": dtype, "batch": int(images.shape[0]),
                          "ms_per_frame": 1e3 * sec / steps, "compile_s": compile_s,
-                         "max_abs_diff": float(np.abs(np.asarray(feats) - ref).max())})
+                         "max_abs_diff": float(np.abs(np.asarray(feats) - ref).max()),
+                         "mb_per_frame": moved / 1e6, "gb_per_s": moved * steps / sec / 1e9})
     return rows
 
 
 def markdown_table(rows: list[dict]) -> str:
-    """One line per row; the device column where the rows say which (those of ``--jsonl``)."""
-    head = ("| device | form | dtype | batch | ms per batch frame | compile s | max abs diff |\n"
-            "| --- | --- | --- | ---: | ---: | ---: | ---: |")
+    """One line per row; the device column where the rows say which (those of ``--jsonl``),
+    the bytes' columns where they were measured."""
+    head = ("| device | form | dtype | batch | ms per batch frame | compile s | max abs diff "
+            "| MB per batch frame | GB/s |\n| --- | --- | --- | ---: | ---: | ---: | ---: | ---: "
+            "| ---: |")
     return "\n".join([head] + [
         f"| {r.get('device', '')} | {r['form']} | {r['dtype']} | {r['batch']} | "
-        f"{r['ms_per_frame']:.3f} | {r['compile_s']:.1f} | {r['max_abs_diff']:.1e} |"
+        f"{r['ms_per_frame']:.3f} | {r['compile_s']:.1f} | {r['max_abs_diff']:.1e} | "
+        + (f"{r['mb_per_frame']:.1f} | {r['gb_per_s']:,.0f} |" if "mb_per_frame" in r else " | |")
         for r in rows])
 
 

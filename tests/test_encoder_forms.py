@@ -93,8 +93,24 @@ def test_measure_times_each_form_and_dtype():
     assert all(r["ms_per_frame"] > 0 and r["compile_s"] > 0 and r["batch"] == 2 for r in rows)
     assert rows[0]["max_abs_diff"] == 0 and rows[1]["max_abs_diff"] < 1e-5
     assert 0 < rows[2]["max_abs_diff"] <= 0.02
+    # at least the uint8 images read and the float32 features written; the bandwidth is the
+    # bytes over the time
+    least = images.size + 4 * 2 * cae.CAEConfig().feature_dim
+    assert all(r["mb_per_frame"] * 1e6 >= least for r in rows)
+    for r in rows:
+        assert r["gb_per_s"] == pytest.approx(r["mb_per_frame"] / r["ms_per_frame"])
     table = encoder_forms.markdown_table(rows)
     assert table.count("\n") == 5 and "|  | space_to_depth | bfloat16 | 2 |" in table
+    # rows saved before the bytes were measured render with those columns blank
+    old = {k: v for k, v in rows[0].items() if k not in ("mb_per_frame", "gb_per_s")}
+    assert encoder_forms.markdown_table([old]).endswith("| 0.0e+00 |  | |")
+
+
+def test_frame_bytes_counts_each_operand_and_output():
+    """A hand-counted program: a + b over 1000 float32 reads 2 x 4000 bytes, writes 4000."""
+    a = jnp.zeros(1000, jnp.float32)
+    program = jax.jit(lambda a, b: a + b).lower(a, a).compile()
+    assert encoder_forms.frame_bytes(program) == 12000
 
 
 def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
