@@ -604,3 +604,22 @@ def test_kernel_blocks_times_each_block_beside_xla_and_refuses_bad_ones(tmp_path
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and re.search(msg, err[0]), err
     assert not (tmp_path / "never.jsonl").exists()
+
+
+def test_profile_step_rows_name_the_camera_where_it_decides_the_work(tmp_path, monkeypatch,
+                                                                     capsys):
+    """The row of each target (its program stubbed: this checks the row, not the timing): the
+    caster and shader are recorded for the camera's targets and for replay (the camera decides
+    the actions it steps), not for physics alone."""
+    from benchmarks import profile_step as ps
+    monkeypatch.setattr(ps, "program", lambda *args: ((lambda: None), 0.0))
+    out = tmp_path / "p.jsonl"
+    flags = ["--caster", "primitives_kernel", "--shader", "kernel", "--steps", "1", "--calls",
+             "1", "--jsonl", str(out)]
+    for target in ("replay", "physics", "camera"):
+        ps.main(["--target", target] + flags)
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [(r["target"], r["model"], r["caster"], r["shader"]) for r in rows] == [
+        ("replay", "fsrnn", "primitives_kernel", "kernel"), ("physics", None, None, None),
+        ("camera", None, "primitives_kernel", "kernel")]
+    capsys.readouterr()
