@@ -26,11 +26,11 @@ breakdown's encoder stage does: ``steps`` distinct frames (the images plus the s
 one scan, every feature summed so that XLA drops none of the work. Reported per form: ms per
 batch frame (median of ``reps`` runs after an AOT compile and a warm-up run), compile seconds,
 the features' largest difference from `cae.encode` in float32 on the first frame, and the bytes
-one batch frame's encoding moves by XLA's cost analysis of its compiled program (each kernel's
-operands and outputs, a custom call's included; the scan's are not, since the analysis counts
-a loop body once) with the bandwidth they imply at the measured time. Against the card's peak
-bandwidth the bytes give the form's time if each kernel only streamed its operands: a floor
-no way of writing the kernels apart can go under, only fusing them.
+the kernels of one batch frame's encoding move (`benchmarks.traffic`, on the compiled encoder
+alone; none where it has a loop, as Pallas's interpreter on the CPU does) with the bandwidth
+they imply at the measured time. At a card's peak bandwidth the bytes give the time of kernels
+that only stream their operands: a floor for the form's kernels, which only fusing them into
+fewer can lower.
 
     python -m benchmarks.encoder_forms [--batch 4096] [--steps 10] [--reps 20]
         [--forms xla,nchw,...] [--dtype float32,bfloat16] [--jsonl FILE]
@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
 
-from benchmarks import breakdown, report, timing, workloads
+from benchmarks import breakdown, report, timing, traffic, workloads
 from envs import raycast
 from envs.door import DoorConfig, DoorEnv
 from fsrnn_jax import cae
@@ -177,12 +177,12 @@ def frames(form: str, cfg: cae.CAEConfig, steps: int) -> Callable:
     return fn
 
 
-def frame_bytes(program) -> float:
-    """The bytes a compiled program moves by XLA's cost analysis ('bytes accessed')."""
-    analysis = program.cost_analysis()
-    # older jax returns one dict per device program
-    analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
-    return float(analysis["bytes accessed"])
+def frame_bytes(program) -> int | None:
+    """The bytes a compiled program's kernels move (`benchmarks.traffic`); None if it loops."""
+    try:
+        return traffic.program_bytes(program.as_text())["total"]
+    except ValueError:
+        return None
 
 
 def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
@@ -206,7 +206,8 @@ def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
             rows.append({"form": form, "dtype": dtype, "batch": int(images.shape[0]),
                          "ms_per_frame": 1e3 * sec / steps, "compile_s": compile_s,
                          "max_abs_diff": float(np.abs(np.asarray(feats) - ref).max()),
-                         "mb_per_frame": moved / 1e6, "gb_per_s": moved * steps / sec / 1e9})
+                         "mb_per_frame": None if moved is None else moved / 1e6,
+                         "gb_per_s": None if moved is None else moved * steps / sec / 1e9})
     return rows
 
 
@@ -219,7 +220,8 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join([head] + [
         f"| {r.get('device', '')} | {r['form']} | {r['dtype']} | {r['batch']} | "
         f"{r['ms_per_frame']:.3f} | {r['compile_s']:.1f} | {r['max_abs_diff']:.1e} | "
-        + (f"{r['mb_per_frame']:.1f} | {r['gb_per_s']:,.0f} |" if "mb_per_frame" in r else " | |")
+        + (f"{r['mb_per_frame']:,.1f} | {r['gb_per_s']:,.0f} |" if r.get("mb_per_frame")
+           is not None else " |  |")
         for r in rows])
 
 

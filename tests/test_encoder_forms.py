@@ -101,16 +101,27 @@ def test_measure_times_each_form_and_dtype():
         assert r["gb_per_s"] == pytest.approx(r["mb_per_frame"] / r["ms_per_frame"])
     table = encoder_forms.markdown_table(rows)
     assert table.count("\n") == 5 and "|  | space_to_depth | bfloat16 | 2 |" in table
-    # rows saved before the bytes were measured render with those columns blank
+    # rows saved before the bytes were measured, or of a program with a loop, render blank
     old = {k: v for k, v in rows[0].items() if k not in ("mb_per_frame", "gb_per_s")}
-    assert encoder_forms.markdown_table([old]).endswith("| 0.0e+00 |  | |")
+    assert encoder_forms.markdown_table([old]).endswith("| 0.0e+00 |  |  |")
+    looped = {**rows[0], "mb_per_frame": None, "gb_per_s": None}
+    assert encoder_forms.markdown_table([looped]).endswith("| 0.0e+00 |  |  |")
 
 
-def test_frame_bytes_counts_each_operand_and_output():
-    """A hand-counted program: a + b over 1000 float32 reads 2 x 4000 bytes, writes 4000."""
-    a = jnp.zeros(1000, jnp.float32)
-    program = jax.jit(lambda a, b: a + b).lower(a, a).compile()
-    assert encoder_forms.frame_bytes(program) == 12000
+def test_frame_bytes_of_the_encoder_is_its_arrays_streamed_once_each():
+    """On a batch of 2 64x64 images the float32 encoder's kernels read at least the image, and
+    each convolution's output [2, 32, 32, 16], [2, 16, 16, 32], [2, 8, 8, 64] is written and read
+    again; an interpreted Pallas kernel (a loop) has no count."""
+    cfg = cae.CAEConfig(image_size=64)
+    params = cae.init_params(jax.random.PRNGKey(0), cfg)
+    images = jnp.zeros((2, 64, 64, 3), jnp.uint8)
+
+    def compiled(form):
+        return jax.jit(lambda p, im: encoder_forms.encode(form, p, cfg, im)).lower(
+            params, images).compile()
+    activations = 4 * 2 * (32 * 32 * 16 + 16 * 16 * 32 + 8 * 8 * 64)
+    assert encoder_forms.frame_bytes(compiled("xla")) >= images.size + 2 * activations
+    assert encoder_forms.frame_bytes(compiled("kernel_first")) is None
 
 
 def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
