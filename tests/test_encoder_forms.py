@@ -13,7 +13,7 @@ import pytest
 
 from benchmarks import encoder_forms, workloads
 from fsrnn_jax import cae
-from tests import tolerances
+from tests import lowering, tolerances
 from tests.conftest_env import small_env
 
 CONVS = list(encoder_forms.CONVS.values())
@@ -151,18 +151,13 @@ def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
 
 
 def test_conv_kernel_lowers_to_one_triton_kernel_for_a_gpu():
-    """The GPU's path, checked on any host: ``kernel_first``'s encoder on a batch, lowered for
-    CUDA (Pallas's Triton lowering refuses what it cannot express; the compile to GPU code is
-    not reached), has one Triton kernel and no interpreter loop."""
+    """The GPU's path: ``kernel_first``'s encoder on a batch, lowered for CUDA
+    (`tests.lowering`), has one Triton kernel and no interpreter loop."""
     cfg = cae.CAEConfig(image_size=64)
     params = cae.init_params(jax.random.PRNGKey(0), cfg)
     images = jnp.zeros((3, 64, 64, 3), jnp.uint8)
-    triton = "__gpu$xla.gpu.triton"  # XLA's custom call for a Pallas Triton kernel
-    exported = jax.export.export(
-        jax.jit(lambda p, im: encoder_forms.encode("kernel_first", p, cfg, im)),
-        platforms=["cuda"], disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(triton)]
-    )(params, images)
-    text = exported.mlir_module()
-    assert text.count(f"custom_call @{triton}") == 1
+    text, outs = lowering.cuda_module(
+        jax.jit(lambda p, im: encoder_forms.encode("kernel_first", p, cfg, im)), params, images)
+    assert text.count(f"custom_call @{lowering.TRITON}") == 1
     assert "stablehlo.while" not in text
-    assert [o.shape for o in exported.out_avals] == [(3, cfg.feature_dim)]
+    assert [o.shape for o in outs] == [(3, cfg.feature_dim)]

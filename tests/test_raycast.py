@@ -17,6 +17,7 @@ from mujoco import mjx
 from envs import camera as camera_lib
 from envs import raycast
 from envs.door import DoorConfig, DoorEnv
+from tests import lowering
 
 DEMO_STEPS = (0, 16, 32, 48, 63)  # reset, approach, reach/grasp, opening, opened
 N_RANDOM = 12
@@ -551,7 +552,7 @@ def test_fold_kernel_equals_the_fold_on_a_random_scene():
 
 def test_camera_kernels_lower_to_two_triton_kernels_for_a_gpu():
     """The env's per-step camera with both kernels (`caster="primitives_kernel"`,
-    `shader="kernel"`), vmapped, lowered for CUDA on any host (as the fold kernel's test): a
+    `shader="kernel"`), vmapped, lowered for CUDA (as the fold kernel's test): a
     cast kernel and a shading kernel, no interpreter loop, the image's shape and dtype."""
     env = _env()
     cfg = dataclasses.replace(env.config.camera_config, caster="primitives_kernel",
@@ -560,30 +561,23 @@ def test_camera_kernels_lower_to_two_triton_kernels_for_a_gpu():
     data = jax.tree.map(lambda x: jnp.stack([x] * 3), mjx.kinematics(env.mjx_model, blank))
     hits = jax.vmap(env.static_hits)(data)
     render = jax.jit(jax.vmap(lambda d, h: camera_lib.render_split(env.mjx_model, d, h, cfg)))
-    triton = "__gpu$xla.gpu.triton"
-    exported = jax.export.export(render, platforms=["cuda"], disabled_checks=[
-        jax.export.DisabledSafetyCheck.custom_call(triton)])(data, hits)
-    text = exported.mlir_module()
-    assert text.count(f"custom_call @{triton}") == 2
+    text, outs = lowering.cuda_module(render, data, hits)
+    assert text.count(f"custom_call @{lowering.TRITON}") == 2
     assert "stablehlo.while" not in text
-    assert [(o.shape, o.dtype) for o in exported.out_avals] == [((3, 64, 64, 3), jnp.uint8)]
+    assert [(o.shape, o.dtype) for o in outs] == [((3, 64, 64, 3), jnp.uint8)]
 
 
 def test_fold_kernel_lowers_to_one_triton_kernel_for_a_gpu():
-    """The GPU's path, checked on any host: the camera's per-step cast with
-    `caster="primitives_kernel"`, vmapped, lowered for CUDA (no GPU needed; the kernel's body
-    goes through Pallas's Triton lowering, which refuses an operation it cannot express; the
-    compile to GPU code is not reached) is one Triton kernel, and no interpreter loop."""
+    """The GPU's path: the camera's per-step cast with `caster="primitives_kernel"`, vmapped,
+    lowered for CUDA (`tests.lowering`: on any host up to jax 0.10) is one Triton kernel, and no
+    interpreter loop."""
     env = _env()
     cfg = dataclasses.replace(env.config.camera_config, caster="primitives_kernel")
     bodies = camera_lib.moving_bodies(env.mj_model)
     cast = jax.jit(jax.vmap(lambda d: camera_lib.cast(env.mjx_model, d, cfg, bodies)))
     blank = mjx.make_data(env.mjx_model)
     data = jax.tree.map(lambda x: jnp.stack([x] * 3), mjx.kinematics(env.mjx_model, blank))
-    triton = "__gpu$xla.gpu.triton"  # XLA's custom call for a Pallas Triton kernel
-    exported = jax.export.export(cast, platforms=["cuda"], disabled_checks=[
-        jax.export.DisabledSafetyCheck.custom_call(triton)])(data)
-    text = exported.mlir_module()
-    assert text.count(f"custom_call @{triton}") == 1
+    text, outs = lowering.cuda_module(cast, data)
+    assert text.count(f"custom_call @{lowering.TRITON}") == 1
     assert "stablehlo.while" not in text
-    assert [o.shape for o in exported.out_avals] == [(3, 64, 64)] * 2
+    assert [o.shape for o in outs] == [(3, 64, 64)] * 2
