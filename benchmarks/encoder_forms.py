@@ -178,10 +178,11 @@ def frames(form: str, cfg: cae.CAEConfig, steps: int) -> Callable:
 
 
 def frame_bytes(program) -> int | None:
-    """The bytes a compiled program's kernels move (`benchmarks.traffic`); None if it loops."""
+    """The bytes a compiled program's kernels move (`benchmarks.traffic`); None where its text
+    does not give them (a loop: Pallas's interpreter on the CPU)."""
     try:
         return traffic.program_bytes(program.as_text())["total"]
-    except ValueError:
+    except traffic.Uncounted:
         return None
 
 

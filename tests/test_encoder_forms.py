@@ -108,20 +108,24 @@ def test_measure_times_each_form_and_dtype():
     assert encoder_forms.markdown_table([looped]).endswith("| 0.0e+00 |  |  |")
 
 
-def test_frame_bytes_of_the_encoder_is_its_arrays_streamed_once_each():
-    """On a batch of 2 64x64 images the float32 encoder's kernels read at least the image, and
-    each convolution's output [2, 32, 32, 16], [2, 16, 16, 32], [2, 8, 8, 64] is written and read
-    again; an interpreted Pallas kernel (a loop) has no count."""
-    cfg = cae.CAEConfig(image_size=64)
-    params = cae.init_params(jax.random.PRNGKey(0), cfg)
+def test_frame_bytes_of_the_encoder_forms_against_xlas_count():
+    """On the CPU, where XLA's cost analysis counts every kernel, the byte count of each form's
+    compiled encoder (a batch of 2, both dtypes) is XLA's; an interpreted Pallas kernel (a loop)
+    has none. On a GPU the kernel form is a Triton call, counted like the others."""
     images = jnp.zeros((2, 64, 64, 3), jnp.uint8)
-
-    def compiled(form):
-        return jax.jit(lambda p, im: encoder_forms.encode(form, p, cfg, im)).lower(
-            params, images).compile()
-    activations = 4 * 2 * (32 * 32 * 16 + 16 * 16 * 32 + 8 * 8 * 64)
-    assert encoder_forms.frame_bytes(compiled("xla")) >= images.size + 2 * activations
-    assert encoder_forms.frame_bytes(compiled("kernel_first")) is None
+    for dtype in cae.DTYPES:
+        cfg = cae.CAEConfig(image_size=64, dtype=dtype)
+        params = cae.init_params(jax.random.PRNGKey(0), cfg)
+        for form in encoder_forms.FORMS:
+            program = jax.jit(lambda p, im, f=form, c=cfg: encoder_forms.encode(f, p, c, im)
+                              ).lower(params, images).compile()
+            moved = encoder_forms.frame_bytes(program)
+            if form == "kernel_first" and jax.default_backend() == "cpu":
+                assert moved is None
+            elif jax.default_backend() == "cpu":
+                assert moved == program.cost_analysis()["bytes accessed"], (form, dtype)
+            else:
+                assert moved >= images.size, (form, dtype)
 
 
 def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
