@@ -226,15 +226,6 @@ def markdown_table(rows: list[dict]) -> str:
         for r in rows])
 
 
-def _names(text: str, allowed: tuple[str, ...], flag: str) -> list[str]:
-    names = [n for n in text.split(",") if n]
-    bad = [n for n in names if n not in allowed]
-    if bad or not names:
-        raise cli.UsageError(f"{flag}: {', '.join(bad) or 'none given'}; choose from "
-                             f"{', '.join(allowed)}")
-    return names
-
-
 def main(argv=None):
     p = cli.parser(__doc__, prog="python -m benchmarks.encoder_forms")
     p.add_argument("--batch", type=int, default=4096)
@@ -249,8 +240,8 @@ def main(argv=None):
                           "ways", "benchmarks.encoder_forms", markdown_table):
         return
     try:
-        forms = _names(args.forms, tuple(FORMS), "--forms")
-        dtypes = _names(args.dtype, cae.DTYPES, "--dtype")
+        forms = cli.names(args.forms, tuple(FORMS), "--forms")
+        dtypes = cli.names(args.dtype, cae.DTYPES, "--dtype")
     except cli.UsageError as e:
         p.error(str(e))
     if min(args.batch, args.steps, args.reps) < 1:

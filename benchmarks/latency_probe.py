@@ -126,10 +126,10 @@ def main(argv=None):
     if report.saved_table(p, args, "latency-probe", "Batch-1 build variants",
                           "benchmarks.latency_probe", markdown_table, read=_read_json):
         return
-    names = args.variants.split(",")
-    unknown = [n for n in names if n not in VARIANTS]
-    if unknown:
-        p.error(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
+    try:
+        names = cli.names(args.variants, tuple(VARIANTS), "--variants")
+    except cli.UsageError as e:
+        p.error(str(e))
     results = []
     for name in names:
         results.append(run_variant(name, args.timeout, args.sections))

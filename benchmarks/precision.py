@@ -550,9 +550,7 @@ def main(argv=None) -> int:
             with open(a.child_out, "w") as f:
                 json.dump(res, f, indent=1, default=float)
             return
-        sections = a.sections.split(",")
-        cli.check(set(sections) <= set(SECTIONS), f"--sections: unknown "
-                  f"{sorted(set(sections) - set(SECTIONS))}; choose from {SECTIONS}")
+        sections = cli.names(a.sections, SECTIONS, "--sections")
         cli.check(not (os.path.isdir(a.root) and os.listdir(a.root)) or a.force,
                   f"--root {a.root} is not empty (use --force to empty it)")
         if a.force and os.path.isdir(a.root):

@@ -112,10 +112,10 @@ def parse_args(argv):
                   f"--json and --out are both {args.out}")
     except cli.UsageError as e:
         p.error(str(e))
-    sections = args.sections.split(",")
-    unknown = set(sections) - set(config.SECTIONS)
-    if unknown:
-        p.error(f"unknown sections {sorted(unknown)}; choose from {config.SECTIONS}")
+    try:
+        sections = cli.names(args.sections, config.SECTIONS, "--sections")
+    except cli.UsageError as e:
+        p.error(str(e))
     return p, args, sections
 
 

@@ -65,6 +65,16 @@ def check(cond: bool, message: str) -> None:
         raise UsageError(message)
 
 
+def names(text: str, allowed: Sequence[str], flag: str) -> list[str]:
+    """The comma-separated names of ``flag``'s value ``text`` (empty items dropped), each one of
+    ``allowed``; else a `UsageError` naming the others, or that none was given."""
+    got = [n for n in text.split(",") if n]
+    bad = [n for n in got if n not in allowed]
+    check(bool(got) and not bad, f"{flag}: {', '.join(bad) or 'none given'}; choose from "
+          f"{', '.join(allowed)}")
+    return got
+
+
 def _real(path: str) -> str:
     return os.path.realpath(os.path.abspath(os.fspath(path)))
 

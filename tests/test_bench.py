@@ -188,7 +188,7 @@ def test_latency_probe_rejects_unknown_variants_and_summarises_rows(capsys):
     from benchmarks import latency_probe as lp
     with pytest.raises(SystemExit):
         lp.main(["--variants", "default,nope"])
-    assert "unknown variants ['nope']" in capsys.readouterr().err
+    assert "--variants: nope; choose from default," in capsys.readouterr().err
     res = dict(variant="unroll10", xla_flags="", substep_unroll=10, solver_loop="while",
                linalg="library", rc=0, wall_s=12.0, error="", rows=[
                    dict(section="physics (MJX)", ms_per_control_step=2.5, compile_s=13.0),

@@ -415,6 +415,18 @@ def test_check_outputs_by_hand(tmp_path):
         assert str(e.value).startswith(f"--out {out} ")
 
 
+def test_comma_separated_names_by_hand():
+    """One check for every command's comma-separated choices: empty items dropped, the names
+    not allowed (or that none was given) in one line."""
+    allowed = ("fused", "study", "repeat")
+    assert cli.names("study,,fused,", allowed, "--sections") == ["study", "fused"]
+    for text, message in (("study,fast,slow", "--sections: fast, slow; choose from fused, "
+                           "study, repeat"), (",", "--sections: none given; choose from")):
+        with pytest.raises(cli.UsageError) as e:
+            cli.names(text, allowed, "--sections")
+        assert str(e.value).startswith(message)
+
+
 def test_recorded_command_is_the_command_a_shell_takes_back():
     """Run records (RESULTS.md, BENCHMARKS.md) name the command: an argument with a space is
     quoted, so pasting the line runs the same thing."""
