@@ -17,6 +17,7 @@ generated from ``results.json`` by ``results_md``; never edit it by hand.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -206,23 +207,27 @@ def jsonable(x: Any):
     return x
 
 
-def write_json(path: str, obj: Any) -> str:
+def write_text(path: str, text: str) -> str:
+    """``text`` into ``path`` (its folder made) through a temporary file: a reader never sees
+    half a file, and a failed write leaves the old one."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path + ".tmp", "w") as f:
-        json.dump(jsonable(obj), f, indent=1)
+    with open(path + ".tmp", "w", newline="") as f:
+        f.write(text)
     os.replace(path + ".tmp", path)
     return path
+
+
+def write_json(path: str, obj: Any) -> str:
+    return write_text(path, json.dumps(jsonable(obj), indent=1))
 
 
 def write_csv(path: str, rows: Sequence[Mapping]) -> str:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path + ".tmp", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(ROW_FIELDS))
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r[k] for k in ROW_FIELDS})
-    os.replace(path + ".tmp", path)
-    return path
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(ROW_FIELDS))
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: r[k] for k in ROW_FIELDS})
+    return write_text(path, buf.getvalue())
 
 
 def fmt_interval(c: Mapping | None, signed: bool = False) -> str:
@@ -561,7 +566,4 @@ def write_outputs(out: str, res: dict) -> None:
     text = results_md(res)
     write_json(os.path.join(out, "results.json"), res)
     write_csv(os.path.join(out, "results.csv"), res["rows"])
-    path = os.path.join(out, "RESULTS.md")
-    with open(path + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(path + ".tmp", path)
+    write_text(os.path.join(out, "RESULTS.md"), text)
