@@ -57,6 +57,7 @@ formulas, equal within float32 rounding (XLA may contract them differently in tw
 from __future__ import annotations
 
 import dataclasses
+import functools
 import operator
 
 import jax
@@ -311,15 +312,20 @@ def check_block(block, name: str) -> tuple[int, int]:
 
 
 def triton_call(body, args: tuple, *, grid, in_specs, out_specs, out_shape, warps: int,
-                name: str):
+                name: str, synced: bool = False):
     """``pl.pallas_call(body, ...)(*args)``: a Triton kernel on ``warps`` warps in a program
     lowered for CUDA, Pallas's interpreter (the same body, for the tests) in one lowered for
     the CPU; chosen by the platform the program is lowered for, not the default backend. (JAX
     deprecates Pallas's Triton backend for Mosaic GPU, and warns when lowering it.) The one
-    launch of the project's kernels (the cast's here, the camera's shading, an encoder form)."""
+    launch of the project's kernels (the cast's here, the camera's shading, encoder forms).
+    ``synced``: the body takes ``sync``, a function that waits for the program's threads and
+    makes their memory writes visible to each other (Triton's barrier; nothing in the
+    interpreter, where a program's operations run in order)."""
     def call(interpret: bool):
+        kernel = body if not synced else functools.partial(
+            body, sync=(lambda: None) if interpret else pl_triton.debug_barrier)
         return pl.pallas_call(
-            body, grid=grid, in_specs=in_specs, out_specs=out_specs, out_shape=out_shape,
+            kernel, grid=grid, in_specs=in_specs, out_specs=out_specs, out_shape=out_shape,
             interpret=interpret,
             compiler_params=None if interpret else pl_triton.CompilerParams(
                 num_warps=warps, num_stages=1),

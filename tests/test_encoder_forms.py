@@ -17,6 +17,7 @@ from tests import lowering, tolerances
 from tests.conftest_env import small_env
 
 CONVS = list(encoder_forms.CONVS.values())
+KERNEL_FORMS = ("kernel_first", "fused")  # those with a Pallas kernel
 
 
 def reference_conv(x, k, b):
@@ -120,7 +121,7 @@ def test_frame_bytes_of_the_encoder_forms_against_xlas_count():
             program = jax.jit(lambda p, im, f=form, c=cfg: encoder_forms.encode(f, p, c, im)
                               ).lower(params, images).compile()
             moved = encoder_forms.frame_bytes(program)
-            if form == "kernel_first" and jax.default_backend() == "cpu":
+            if form in KERNEL_FORMS and jax.default_backend() == "cpu":
                 assert moved is None
             elif jax.default_backend() == "cpu":
                 assert moved == program.cost_analysis()["bytes accessed"], (form, dtype)
@@ -154,14 +155,16 @@ def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
         assert msg in capsys.readouterr().err
 
 
-def test_conv_kernel_lowers_to_one_triton_kernel_for_a_gpu():
-    """The GPU's path: ``kernel_first``'s encoder on a batch, lowered for CUDA
+@pytest.mark.parametrize("form", KERNEL_FORMS)
+@pytest.mark.parametrize("dtype", cae.DTYPES)
+def test_kernel_forms_lower_to_one_triton_kernel_for_a_gpu(form, dtype):
+    """The GPU's path: the encoder of a form with a kernel, on a batch, lowered for CUDA
     (`tests.lowering`), has one Triton kernel and no interpreter loop."""
-    cfg = cae.CAEConfig(image_size=64)
+    cfg = cae.CAEConfig(image_size=64, dtype=dtype)
     params = cae.init_params(jax.random.PRNGKey(0), cfg)
     images = jnp.zeros((3, 64, 64, 3), jnp.uint8)
     text, outs = lowering.cuda_module(
-        jax.jit(lambda p, im: encoder_forms.encode("kernel_first", p, cfg, im)), params, images)
+        jax.jit(lambda p, im: encoder_forms.encode(form, p, cfg, im)), params, images)
     assert text.count(f"custom_call @{lowering.TRITON}") == 1
     assert "stablehlo.while" not in text
     assert [o.shape for o in outs] == [(3, cfg.feature_dim)]
