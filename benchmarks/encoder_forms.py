@@ -19,7 +19,7 @@ dense layer. The same parameters give the same features when the convolutions ar
   sums, for a block of output pixels, the 16 taps' input values read by index times the
   taps' kernel rows, with no patches, no layout change and no tensor cores), the others XLA's.
   On a GPU it is Triton; on the CPU, Pallas's interpreter (for the tests).
-* ``fused``: every convolution in one Pallas kernel (``_fused_convs``: a program per image
+* ``fused``: every convolution in one Pallas kernel (`fsrnn_jax.encoder_kernel`: a program per image
   runs the layers in turn, each as patches gathered by index times the kernel as a matrix on
   tensor cores, its output kept in a scratch array the same program reads next), the image
   read as uint8 in the kernel; the dense layer XLA's.
@@ -56,12 +56,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as pl_triton
 
 from benchmarks import breakdown, report, timing, traffic, workloads
 from envs import raycast
 from envs.door import DoorConfig, DoorEnv
-from fsrnn_jax import cae
+from fsrnn_jax import cae, encoder_kernel
 
 NHWC = ("NHWC", "HWIO", "NHWC")
 
@@ -143,68 +142,6 @@ def _conv_kernel(x, k, b, block: int = 256, warps: int = 4):
     return y[:, :m, :o].reshape(n, h // 2, wo, o).astype(x.dtype)
 
 
-def _fused_convs(images, convs: list[dict], dt, block: int = 64, chunk: int = 64,
-                 warps: int = 4) -> jax.Array:
-    """The encoder's convolutions (ReLU after each) as one Pallas kernel: uint8 images
-    [N, H, W, 3] -> the last convolution's activations [N, H_L W_L C_L] in ``dt``, pixel-major
-    (row (y W_L + x) C_L + c, as `cae`'s flatten). One program per image runs the layers in
-    turn. Each layer, for ``block`` output pixels at a time, sums over ``chunk`` rows of its
-    patches at a time the product of the patch values (gathered by index from the layer's
-    input: the image, or the previous layer's output) and the kernel's rows as a matrix
-    [16 C, O] (row (4 ky + kx) C + ci, `_conv_kernel`'s), on tensor cores (``dot``, float32
-    accumulation); adds the bias in float32, rounds to ``dt`` and stores the block. The layers'
-    outputs but the last are scratch outputs read back by the same program after a barrier
-    (`raycast.triton_call`'s ``sync``): they stay near the chip, not in registers. Blocks are
-    powers of two (Triton's): a layer's output is stored as [pixels padded to whole blocks,
-    channels padded to a power of two >= 16], so that every store is whole and in bounds; the
-    padding is never read (the gathers are masked by position and channel)."""
-    n, h, w, c = images.shape
-    layers, ins, side, chans, stride = [], [], h, c, c  # stride: input values per pixel
-    for conv in convs:
-        k, b = conv["kernel"], conv["bias"]
-        o, rows, m = k.shape[-1], 16 * chans, (side // 2) ** 2
-        kc, blk = min(chunk, raycast.pow2(rows)), min(block, raycast.pow2(m))
-        rows_pad, o_pad, m_pad = -(-rows // kc) * kc, max(16, raycast.pow2(o)), -(-m // blk) * blk
-        ins.append(jnp.pad(k.astype(dt).reshape(rows, o), ((0, rows_pad - rows), (0, o_pad - o))))
-        ins.append(jnp.pad(b.astype(jnp.float32), (0, o_pad - o)))
-        layers.append((side, chans, stride, kc, rows_pad, blk, m_pad, o_pad))
-        side, chans, stride = side // 2, o, o_pad
-    outs = [jax.ShapeDtypeStruct((n * m_pad * o_pad,), dt) for *_, m_pad, o_pad in layers]
-
-    def body(x_ref, *refs, sync):
-        w_refs, y_refs, img = refs[:2 * len(layers)], refs[2 * len(layers):], pl.program_id(0)
-        src, scale, size_in = x_ref, 1 / 255.0, h * w * c  # size_in: input values per image
-        for li, (s, ci, stride, kc, rows_pad, blk, m_pad, o_pad) in enumerate(layers):
-            k_ref, b_ref, dst, so = w_refs[2 * li], w_refs[2 * li + 1], y_refs[li], s // 2
-            col = jnp.arange(o_pad, dtype=jnp.int32)[None, :]
-            for p0 in range(0, m_pad, blk):
-                q = p0 + jnp.arange(blk, dtype=jnp.int32)
-                oy, ox = (q // so)[:, None], (q % so)[:, None]
-                acc = jnp.zeros((blk, o_pad), jnp.float32)
-                for r0 in range(0, rows_pad, kc):
-                    r = r0 + jnp.arange(kc, dtype=jnp.int32)
-                    tap, cin = (r // ci)[None, :], (r % ci)[None, :]
-                    iy, ix = 2 * oy + tap // 4 - 1, 2 * ox + tap % 4 - 1
-                    ok = ((iy >= 0) & (iy < s) & (ix >= 0) & (ix < s) & (q < so * so)[:, None]
-                          & (r < 16 * ci)[None, :])
-                    at = jnp.where(ok, img * size_in + (iy * s + ix) * stride + cin, 0)
-                    v = jnp.where(ok, src[at].astype(jnp.float32) * scale, 0.0).astype(dt)
-                    acc += pl_triton.dot(v, k_ref[pl.ds(r0, kc), :])
-                y = jax.nn.relu(acc + b_ref[...][None, :]).astype(dt)
-                dst[img * (m_pad * o_pad) + q[:, None] * o_pad + col] = y
-            sync()  # this layer's output, written by all the program's threads, is read next
-            src, scale, size_in = dst, 1.0, m_pad * o_pad
-
-    args = (images.reshape(-1), *ins)
-    y = raycast.triton_call(
-        body, args, grid=(n,), in_specs=[pl.BlockSpec(a.shape, lambda i, r=a.ndim: (0,) * r)
-                                         for a in args],
-        out_specs=[pl.BlockSpec(o.shape, lambda i: (0,)) for o in outs], out_shape=outs,
-        warps=warps, name="encoder_convs", synced=True)
-    *_, m_pad, o_pad = layers[-1]
-    return y[-1].reshape(n, m_pad, o_pad)[:, :side * side, :chans].reshape(n, -1)
-
-
 # the stride-2 4x4 SAME convolution x [N, H, W, C], k [4, 4, C, O], b [O] -> [N, H/2, W/2, O],
 # H and W even (as the CAE's are: `CAEConfig` wants sides divisible by 2 ** len(channels))
 CONVS: dict[str, Callable] = {"xla": _conv_xla, "nchw": _conv_nchw,
@@ -216,7 +153,7 @@ LAYERWISE: dict[str, tuple[str, str]] = {
     "space_to_depth": ("space_to_depth", "space_to_depth"), "patches": ("patches", "patches"),
     "pad_channels": ("pad_channels", "pad_channels"),
     "space_to_depth_first": ("space_to_depth", "xla"), "kernel_first": ("kernel", "xla")}
-FORMS: tuple[str, ...] = (*LAYERWISE, "fused")  # "fused": `_fused_convs`
+FORMS: tuple[str, ...] = (*LAYERWISE, "fused")  # "fused": `encoder_kernel.convs`
 
 
 def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Array:
@@ -230,7 +167,7 @@ def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Arra
     p, dt = params["encoder"], jnp.dtype(cfg.dtype)
     convs = [p[f"Conv_{i}"] for i in range(len(cfg.channels))]
     if form == "fused":
-        x = _fused_convs(images, convs, dt)
+        x = encoder_kernel.convs(images, convs, dt)
     else:
         x = images.astype(jnp.float32) / 255.0
         for i, conv in enumerate(convs):
