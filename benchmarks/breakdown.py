@@ -65,7 +65,7 @@ def stages(spec, steps: int) -> dict[str, Callable]:
 def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None], steps: int = 10) -> list[dict]:
     """The stage rows at batch 1 and the largest batch."""
     env = DoorEnv(cfg.door)
-    spec, params = workloads.random_policy(env, "fsrnn", cfg)
+    spec, params = workloads.random_policy(env, "fsrnn", encoder_dtype=cfg.encoder_dtype)
     mcfg = spec.model
     programs = stages(spec, steps)
     jobs, meta = [], []

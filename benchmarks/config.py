@@ -6,10 +6,9 @@ section changes what it must (e.g. `render=False`) with `door_config(cfg, ...)`.
 section climbs until one does not fit the device, `steps` the control steps of a physics
 rollout, `eval_steps` the fused closed loop's episode length, `reps` the timed runs per
 program (their median is reported), `latency_steps` the calls per latency row, `train_reps`
-the timed epochs per training row, `encoder_dtype` and `encoder_convs` the compute dtype and
-the convolutions of the random policies' CAE encoder (`cae.CAEConfig.dtype`, `.convs`),
-`models` the policies of the fused and scale sections (a subset of `FUSED_MODELS`, e.g. to
-split the scale climb over runs).
+the timed epochs per training row, `encoder_dtype` the compute dtype of the random policies'
+CAE encoder (`cae.CAEConfig.dtype`), `models` the policies of the fused and scale sections (a
+subset of `FUSED_MODELS`, e.g. to split the scale climb over runs).
 """
 from __future__ import annotations
 
@@ -39,7 +38,6 @@ class BenchConfig:
     data_dir: str | None = None  # dataset of the train section (None: demos made in-process)
     quick: bool = False  # fewer fused programs (rnn and srnn at the largest batch only)
     encoder_dtype: str = cae.CAEConfig.dtype
-    encoder_convs: str = cae.CAEConfig.convs
     models: tuple[str, ...] = FUSED_MODELS  # those the fused and scale sections run
 
     def __post_init__(self):
@@ -59,9 +57,6 @@ class BenchConfig:
         if self.encoder_dtype not in cae.DTYPES:
             raise ValueError(f"BenchConfig.encoder_dtype must be one of {cae.DTYPES}, got "
                              f"{self.encoder_dtype!r}")
-        if self.encoder_convs not in cae.CONVS:
-            raise ValueError(f"BenchConfig.encoder_convs must be one of {cae.CONVS}, got "
-                             f"{self.encoder_convs!r}")
 
 
 def preset(quick: bool, gpu: bool, door: DoorConfig | None = None, **changes) -> BenchConfig:

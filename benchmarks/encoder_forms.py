@@ -19,10 +19,10 @@ dense layer. The same parameters give the same features when the convolutions ar
   sums, for a block of output pixels, the 16 taps' input values read by index times the
   taps' kernel rows, with no patches, no layout change and no tensor cores), the others XLA's.
   On a GPU it is Triton; on the CPU, Pallas's interpreter (for the tests).
-* ``fused``: every convolution in one Pallas kernel (`fsrnn_jax.encoder_kernel`: a program per image
-  runs the layers in turn, each as patches gathered by index times the kernel as a matrix on
-  tensor cores, its output kept in a scratch array the same program reads next), the image
-  read as uint8 in the kernel; the dense layer XLA's.
+* ``fused``: every convolution in one Pallas kernel (`benchmarks.encoder_kernel`: a program
+  per image runs the layers in turn, each as patches gathered by index times the kernel as a
+  matrix on tensor cores, its output kept in a scratch array the same program reads next),
+  the image read as uint8 in the kernel; the dense layer XLA's.
 
 Each in the CAE's float32, or with the convolutions in bfloat16 (``--dtype``; `CAEConfig.dtype`'s
 meaning: parameters, the dense layer and the features stay float32). Each form runs as the
@@ -57,10 +57,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
 
-from benchmarks import breakdown, report, timing, traffic, workloads
+from benchmarks import breakdown, encoder_kernel, report, timing, traffic, workloads
 from envs import raycast
 from envs.door import DoorConfig, DoorEnv
-from fsrnn_jax import cae, encoder_kernel
+from fsrnn_jax import cae
 
 NHWC = ("NHWC", "HWIO", "NHWC")
 

@@ -44,7 +44,7 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None],
     only_largest = ("rnn", "srnn") if cfg.quick else ()
     jobs, meta = [], []
     for name in models:
-        spec, params = workloads.random_policy(env, name, cfg)
+        spec, params = workloads.random_policy(env, name, encoder_dtype=cfg.encoder_dtype)
         for b in (cfg.batches[-1:] if name in only_largest else cfg.batches):
             job, args = compile_job(env, spec, params, b, steps)
             jobs.append(job)

@@ -30,7 +30,7 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None],
     n_steps = cfg.latency_steps
     rows = []
     for name in model_names:
-        spec, params = workloads.random_policy(env, name, cfg)
+        spec, params = workloads.random_policy(env, name, encoder_dtype=cfg.encoder_dtype)
 
         def sim_body(params, state, carry, key, spec=spec):
             carry, action, _ = closed_loop.policy_step(spec, params, carry, state.obs, key)

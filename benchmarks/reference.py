@@ -37,7 +37,7 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None],
     key = jax.random.PRNGKey(3)
     rows = []
     for name in model_names:
-        spec, params = workloads.random_policy(env, name, cfg)
+        spec, params = workloads.random_policy(env, name, encoder_dtype=cfg.encoder_dtype)
 
         @jax.jit
         def policy(params, carry, dist, geomid, joints, key, spec=spec):

@@ -4,8 +4,7 @@
                           breakdown,scale] [--batches 1,64,1024,4096] [--data DIR]
                          [--scale-batches 1,16,...,65536] [--out BENCHMARKS.md]
                          [--json FILE] [--from-json FILE ...] [--caster CASTER] [--shader SHADER]
-                         [--encoder-dtype float32|bfloat16] [--encoder-convs xla|kernel]
-                         [--models rnn,srnn,fsrnn]
+                         [--encoder-dtype float32|bfloat16] [--models rnn,srnn,fsrnn]
 
 Sections (one module each in this package):
   physics    MJX physics only (no camera), batched control steps
@@ -103,8 +102,6 @@ def parse_args(argv):
                    help="the camera's shading, in every section")
     p.add_argument("--encoder-dtype", default=config.BenchConfig.encoder_dtype,
                    choices=cae.DTYPES, help="compute dtype of the policies' CAE encoder")
-    p.add_argument("--encoder-convs", default=config.BenchConfig.encoder_convs,
-                   choices=cae.CONVS, help="the CAE encoder's convolutions: XLA's or one kernel")
     p.add_argument("--models", default=",".join(config.FUSED_MODELS),
                    help="comma-separated policies of the fused and scale sections")
     args = p.parse_args(argv)
@@ -130,8 +127,7 @@ def build_config(p, args) -> config.BenchConfig:
             solver_loop=args.solver_loop, linalg=args.linalg),
             camera=CameraConfig(caster=args.caster, shader=args.shader))
         changes = dict(compile_threads=args.compile_threads, data_dir=args.data,
-                       encoder_dtype=args.encoder_dtype, encoder_convs=args.encoder_convs,
-                       models=tuple(args.models.split(",")))
+                       encoder_dtype=args.encoder_dtype, models=tuple(args.models.split(",")))
         for name in ("batches", "scale_batches"):
             if getattr(args, name):
                 changes[name] = tuple(int(b) for b in getattr(args, name).split(","))
@@ -150,8 +146,7 @@ def notes_for(cfg: config.BenchConfig) -> list[str]:
              f"{resolve_linalg(phys.linalg)}); median of {cfg.reps} runs after an AOT compile "
              "and a warm-up run",
              f"camera ray caster {cam.caster} (the camera section times each){shader}; "
-             f"CAE encoder in {cfg.encoder_dtype}"
-             + ("" if cfg.encoder_convs == "xla" else ", its convolutions in one kernel"),
+             f"CAE encoder in {cfg.encoder_dtype}",
              f"fused closed loop and reference: {cfg.eval_steps}-step episodes; latency: "
              f"{cfg.latency_steps} calls", precision.describe()]
     if cfg.models != config.FUSED_MODELS:

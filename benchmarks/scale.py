@@ -121,7 +121,7 @@ def bench(cfg: BenchConfig, emit: Callable[[list[dict]], None],
     steps = cfg.eval_steps
     rows = []
     for name in models:
-        spec, params = workloads.random_policy(env, name, cfg)
+        spec, params = workloads.random_policy(env, name, encoder_dtype=cfg.encoder_dtype)
         for b in sorted(set(cfg.scale_batches)):
             new = measure(name, b, steps, cfg.reps,
                           *fused.compile_job(env, spec, params, b, steps))

@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks import config
 from envs.door import DoorEnv
 from fsrnn_jax import cae, closed_loop, models
 from fsrnn_jax.normalize import JointNormalizer
@@ -50,15 +49,12 @@ def physics_rollout(env: DoorEnv, steps: int):
     return rollout
 
 
-def random_policy(env: DoorEnv, model: str, cfg: config.BenchConfig | None = None,
-                  seed: int = 0):
+def random_policy(env: DoorEnv, model: str, seed: int = 0,
+                  encoder_dtype: str = cae.CAEConfig.dtype):
     """(PolicySpec, params) of a randomly initialised policy of the default sizes: it costs the
-    same as a trained one. ``cfg`` (default `BenchConfig()`) gives the CAE encoder's compute
-    dtype and convolutions."""
-    cfg = config.BenchConfig() if cfg is None else cfg
+    same as a trained one. ``encoder_dtype``: the CAE's compute dtype."""
     key = jax.random.PRNGKey(seed)
-    cae_cfg = cae.CAEConfig(image_size=env.config.image_size, dtype=cfg.encoder_dtype,
-                            convs=cfg.encoder_convs)
+    cae_cfg = cae.CAEConfig(image_size=env.config.image_size, dtype=encoder_dtype)
     norm = JointNormalizer.from_bounds(env.joint_low, env.joint_high)
     mcfg = models.ModelConfig(model=model, input_dim=norm.dim + cae_cfg.feature_dim,
                               joint_dim=norm.dim)

@@ -19,14 +19,10 @@ from functools import partial
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from tqdm import tqdm
 
-from fsrnn_jax import encoder_kernel
-
 DTYPES = ("float32", "bfloat16")
-CONVS = ("xla", "kernel")
 
 
 @dataclass(frozen=True)
@@ -43,16 +39,10 @@ class CAEConfig:
     # loop's convolutions; its features are within 0.02 of float32's on the demos
     # (tests/test_bench.py).
     dtype: str = "float32"
-    # how `encode` runs the convolutions: "xla" (XLA's, a few kernels per layer) or "kernel"
-    # (all in one Pallas kernel, `fsrnn_jax.encoder_kernel`; the same features within the
-    # dtype's rounding, its gradient XLA's). Training and decoding are the same either way.
-    convs: str = "xla"
 
     def __post_init__(self):
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype {self.dtype!r} must be one of {DTYPES}")
-        if self.convs not in CONVS:
-            raise ValueError(f"convs {self.convs!r} must be one of {CONVS}")
         k = 2 ** len(self.channels)
         if self.image_size % k or self.image_size < k:
             raise ValueError(f"image_size {self.image_size} must be a multiple of {k}")
@@ -122,38 +112,9 @@ def init_params(key, cfg: CAEConfig):
 def encode(params, cfg: CAEConfig, images):
     """uint8 images ``[..., H, W, 3]`` -> features ``[..., F]`` in [-1, 1]."""
     lead = images.shape[:-3]
-    x = images.reshape((-1,) + images.shape[-3:])
-    f = (_encode_xla if cfg.convs == "xla" else _encode_kernel)(params["encoder"], cfg, x)
+    x = _to_float(images).reshape((-1,) + images.shape[-3:])
+    f = _Encoder(cfg).apply({"params": params["encoder"]}, x)
     return f.reshape(lead + (cfg.feature_dim,))
-
-
-def _encode_xla(enc_params, cfg: CAEConfig, images):
-    return _Encoder(cfg).apply({"params": enc_params}, _to_float(images))
-
-
-@partial(jax.custom_vjp, nondiff_argnums=(1,))
-def _encode_kernel(enc_params, cfg: CAEConfig, images):
-    """`_encode_xla`'s features with the convolutions in one kernel; `_Encoder`'s dense layer
-    on its activations. Its gradient is `_encode_xla`'s (the kernel has none of its own)."""
-    dt = jnp.dtype(cfg.dtype)
-    x = encoder_kernel.convs(images, [enc_params[f"Conv_{i}"] for i in range(len(cfg.channels))],
-                             dt).astype(jnp.float32)
-    dense = enc_params["Dense_0"]
-    return jnp.tanh(x @ dense["kernel"] + dense["bias"])
-
-
-def _encode_kernel_fwd(enc_params, cfg, images):
-    return _encode_kernel(enc_params, cfg, images), (enc_params, images)
-
-
-def _encode_kernel_bwd(cfg, res, g):
-    enc_params, images = res
-    _, vjp = jax.vjp(lambda p: _encode_xla(p, cfg, images), enc_params)
-    # uint8 images have no tangent: their cotangent is float0
-    return vjp(g)[0], np.zeros(images.shape, jax.dtypes.float0)
-
-
-_encode_kernel.defvjp(_encode_kernel_fwd, _encode_kernel_bwd)
 
 
 def decode(params, cfg: CAEConfig, features):

@@ -83,6 +83,23 @@ def test_every_form_gives_the_encoders_features_on_rendered_frames(cfg):
         encoder_forms.encode("winograd", params, cfg, images)
 
 
+def test_fused_form_with_sides_and_channels_not_powers_of_two():
+    """``fused`` pads a layer's output to whole pixel blocks and a power of two (>= 16) of
+    channels; the padding is never read: 24-pixel frames (12x12 and 6x6 outputs, not whole
+    blocks of 64) and 20 channels give `cae.encode`'s features."""
+    cfg = cae.CAEConfig(image_size=24, channels=(16, 20))
+    images = jax.random.randint(jax.random.PRNGKey(4), (3, 24, 24, 3), 0, 256).astype(jnp.uint8)
+    params = cae.init_params(jax.random.PRNGKey(5), cfg)
+    bf = dataclasses.replace(cfg, dtype="bfloat16")
+    with tolerances.full_float32():
+        ref = np.asarray(cae.encode(params, cfg, images))
+        got = np.asarray(encoder_forms.encode("fused", params, cfg, images))
+        got_bf = np.asarray(encoder_forms.encode("fused", params, bf, images))
+    assert np.abs(ref).max() > 0.05
+    np.testing.assert_allclose(got, ref, **tolerances.tol(atol=1e-5))
+    assert 0 < np.abs(got_bf - ref).max() <= 0.02
+
+
 def test_measure_times_each_form_and_dtype():
     images = workloads.reset_batch(small_env(), 2).obs["image"]
     with tolerances.full_float32():

@@ -1,4 +1,4 @@
-"""The CAE encoder's convolutions in one Pallas kernel (`cae.CAEConfig.convs = "kernel"`).
+"""The CAE encoder's convolutions in one Pallas kernel: `benchmarks.encoder_forms`'s ``fused``.
 
 `cae`'s encoder is L stride-2 4x4 SAME convolutions, each followed by a ReLU; for an even side
 s the padding is one pixel each side and output pixel (oy, ox) reads input pixels
@@ -10,14 +10,16 @@ s the padding is one pixel each side and output pixel (oy, ox) reads input pixel
 
 with x the image / 255 for the first layer. XLA runs each layer as its own kernels (cuDNN's
 convolution and layout conversions), writing every layer's output to memory and reading it
-back: 1.4 GB a batch frame at 4096 in float32. Here one program per image runs the L layers
-in turn: for a block of output pixels q and a chunk of rows r at a time it gathers P by index
-from the layer's input (the uint8 image, or the previous layer's output) and accumulates P K
-on tensor cores (float32 accumulation; float32 inputs are TF32 products unless the matmul
-precision in force is "highest", as XLA's convolutions), adds the bias in float32, applies
-the ReLU, rounds to the compute dtype and stores the block. A layer's output is a scratch
-output that the same program reads back after a barrier: it is written once and read from
-the cache, with no kernel launch, layout conversion or separate cast between the layers.
+back (the bytes: BENCHMARKS.md, the encoder forms' table). Here one program per image runs
+the L layers in turn: for a block of output pixels q and a chunk of rows r at a time it
+gathers P by index from the layer's input (the uint8 image, or the previous layer's output)
+and accumulates P K on tensor cores (float32 accumulation; float32 inputs are TF32 products
+unless the matmul precision in force is "highest", as XLA's convolutions), adds the bias in
+float32, applies the ReLU, rounds to the compute dtype and stores the block. A layer's output
+is a scratch output that the same program reads back after a barrier, so that it can be read
+from the cache, with no kernel launch, layout conversion or separate cast between the layers.
+What it costs against XLA's: docs/performance_log.md, "The encoder's convolutions in one
+kernel".
 
 On the CPU the same body runs in Pallas's interpreter (`raycast.triton_call`), for the tests.
 """
