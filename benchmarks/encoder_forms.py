@@ -250,7 +250,7 @@ def main(argv=None):
                           "ways", "benchmarks.encoder_forms", markdown_table):
         return
     try:
-        forms = cli.names(args.forms, tuple(FORMS), "--forms")
+        forms = cli.names(args.forms, FORMS, "--forms")
         dtypes = cli.names(args.dtype, cae.DTYPES, "--dtype")
     except cli.UsageError as e:
         p.error(str(e))

@@ -43,6 +43,9 @@ def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 6
     two >= 16], so that every store is whole and in bounds; the padding is never read (the
     gathers are masked by position and channel)."""
     n, h, w, c = images.shape
+    if h != w or h % 2 ** len(layers_params):
+        raise ValueError(f"images must be square with sides divisible by "
+                         f"{2 ** len(layers_params)}, got {h}x{w}")
     # float32 products as XLA's at the matmul precision in force: full float32 at "highest",
     # TF32 tensor cores otherwise (Triton's default)
     full = jax.config.jax_default_matmul_precision in ("highest", "float32")
@@ -75,6 +78,7 @@ def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 6
                     iy, ix = 2 * oy + tap // 4 - 1, 2 * ox + tap % 4 - 1
                     ok = ((iy >= 0) & (iy < s) & (ix >= 0) & (ix < s) & (q < so * so)[:, None]
                           & (r < 16 * ci)[None, :])
+                    # masked lanes read index 0 and drop the value (in bounds; no masked load)
                     at = jnp.where(ok, img * size_in + (iy * s + ix) * stride + cin, 0)
                     v = src[at].astype(jnp.float32)
                     v = jnp.where(ok, v / 255.0 if li == 0 else v, 0.0).astype(dt)  # as cae's

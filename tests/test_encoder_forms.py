@@ -86,18 +86,21 @@ def test_every_form_gives_the_encoders_features_on_rendered_frames(cfg):
 def test_fused_form_with_sides_and_channels_not_powers_of_two():
     """``fused`` pads a layer's output to whole pixel blocks and a power of two (>= 16) of
     channels; the padding is never read: 24-pixel frames (12x12 and 6x6 outputs, not whole
-    blocks of 64) and 20 channels give `cae.encode`'s features."""
-    cfg = cae.CAEConfig(image_size=24, channels=(16, 20))
+    blocks of 64) and a first layer of 20 channels, which the second reads, give
+    `cae.encode`'s features in float32 and in bfloat16 (the kernel adds the bias before its
+    one rounding, flax after)."""
+    cfg = cae.CAEConfig(image_size=24, channels=(20, 16))
     images = jax.random.randint(jax.random.PRNGKey(4), (3, 24, 24, 3), 0, 256).astype(jnp.uint8)
     params = cae.init_params(jax.random.PRNGKey(5), cfg)
     bf = dataclasses.replace(cfg, dtype="bfloat16")
     with tolerances.full_float32():
         ref = np.asarray(cae.encode(params, cfg, images))
+        ref_bf = np.asarray(cae.encode(params, bf, images))
         got = np.asarray(encoder_forms.encode("fused", params, cfg, images))
         got_bf = np.asarray(encoder_forms.encode("fused", params, bf, images))
-    assert np.abs(ref).max() > 0.05
+    assert np.abs(ref).max() > 0.05 and np.abs(ref_bf - ref).max() > 1e-4
     np.testing.assert_allclose(got, ref, **tolerances.tol(atol=1e-5))
-    assert 0 < np.abs(got_bf - ref).max() <= 0.02
+    np.testing.assert_allclose(got_bf, ref_bf, atol=1e-3)
 
 
 def test_measure_times_each_form_and_dtype():
@@ -184,4 +187,7 @@ def test_kernel_forms_lower_to_one_triton_kernel_for_a_gpu(form, dtype):
         jax.jit(lambda p, im: encoder_forms.encode(form, p, cfg, im)), params, images)
     assert text.count(f"custom_call @{lowering.TRITON}") == 1
     assert "stablehlo.while" not in text
+    # fused's layers read what all the program's threads wrote: only a barrier orders that
+    # (the interpreter, which runs a program in order, cannot tell)
+    assert ("gpu.barrier" in text) == (form == "fused")
     assert [o.shape for o in outs] == [(3, cfg.feature_dim)]
