@@ -9,21 +9,24 @@ s the padding is one pixel each side and output pixel (oy, ox) reads input pixel
     K[r, o] = kernel[ky, kx, ci, o]                 (the HWIO kernel reshaped to [16 C, O]),
 
 with x the image / 255 for the first layer. XLA runs each layer as its own kernels (cuDNN's
-convolution and layout conversions), writing every layer's output to memory and reading it
-back (the bytes: BENCHMARKS.md, the encoder forms' table). Here one program per image runs
-the L layers in turn: for a block of output pixels q and a chunk of rows r at a time it
-gathers P by index from the layer's input (the uint8 image, or the previous layer's output)
-and accumulates P K on tensor cores (float32 accumulation; float32 inputs are TF32 products
-unless the matmul precision in force is "highest", as XLA's convolutions), adds the bias in
-float32, applies the ReLU, rounds to the compute dtype and stores the block. A layer's output
-is a scratch output that the same program reads back after a barrier, so that it can be read
-from the cache, with no kernel launch, layout conversion or separate cast between the layers.
-What it costs against XLA's: docs/performance_log.md, "The encoder's convolutions in one
-kernel".
+convolution and layout conversions), writing every layer's output to memory and reading it back
+(the bytes: BENCHMARKS.md, the encoder forms' table). Here one program per image runs the L
+layers in turn: for a block of output pixels q and a chunk of rows r at a time it gathers P by
+index from the layer's input (the uint8 image, or the previous layer's output; each with a
+border of zeros, so that an index is a sum of a pixel's part and a row's part, with no bounds
+test) and accumulates P K on tensor cores (float32 accumulation; float32 inputs are TF32
+products unless the matmul precision in force is "highest", as XLA's convolutions), adds the
+bias in float32, applies the ReLU, rounds to the compute dtype and stores the block. A layer's
+output is a scratch output that the same program reads back after a barrier, so that it can be
+read from the cache, with no kernel launch, layout conversion or separate cast between the
+layers. What it costs against XLA's: docs/performance_log.md, "The encoder's convolutions in one
+kernel" and the entry after it.
 
 On the CPU the same body runs in Pallas's interpreter (`raycast.triton_call`), for the tests.
 """
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,15 +36,45 @@ from jax.experimental.pallas import triton as pl_triton
 from envs import raycast
 
 
+class _Layer(NamedTuple):
+    """One convolution's sizes in the kernel: its input's side, channels, values per pixel
+    (``stride``) and per image (``size_in``); rows of P per product (``kc``) and in all
+    (``rows_pad``); output pixels per block (``blk``) and in all blocks (``m_pad``); output
+    channels as stored (``o_pad``); the output grid's cells per image (``cells``: bordered but
+    for the ``last`` layer's), after which ``m_pad - (side/2)^2`` spare cells hold the padded
+    pixels."""
+    side: int
+    chans: int
+    stride: int
+    size_in: int
+    kc: int
+    rows_pad: int
+    blk: int
+    m_pad: int
+    o_pad: int
+    cells: int
+    last: bool
+
+    @property
+    def size_out(self) -> int:
+        """The output's values per image."""
+        return (self.cells + self.m_pad - (self.side // 2) ** 2) * self.o_pad
+
+
 def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 64,
           warps: int = 4) -> jax.Array:
     """uint8 images [N, H, W, 3] -> the last convolution's activations [N, H_L W_L C_L] in
     ``dt``, pixel-major (row (y W_L + x) C_L + c, as `cae`'s flatten). ``layers_params``: each
     convolution's ``{'kernel' [4, 4, C, O], 'bias' [O]}`` (flax's). ``block`` output pixels and
-    ``chunk`` rows of P per product, on ``warps`` warps. Blocks are powers of two (Triton's): a
-    layer's output is stored as [pixels padded to whole blocks, channels padded to a power of
-    two >= 16], so that every store is whole and in bounds; the padding is never read (the
-    gathers are masked by position and channel)."""
+    ``chunk`` rows of P per product, on ``warps`` warps.
+
+    Every layer's input has a border of zeros (the image's added by XLA, a scratch output's
+    written by the kernel), so P's value at (q, r) is read at ``base(q) + offset(r)`` with no
+    bounds test: ``base(q) = (2 oy (s + 2) + 2 ox) S`` and ``offset(r) = (ky (s + 2) + kx) S +
+    ci`` for an input of side s and S values per pixel. Blocks are powers of two (Triton's):
+    channels are padded to a power of two >= 16 and pixels to whole blocks (the padded pixels
+    stored in spare cells after the grid, read by no one); P's padded rows read offset 0, and
+    the kernel's padded rows are zero."""
     n, h, w, c = images.shape
     if h != w or h % 2 ** len(layers_params):
         raise ValueError(f"images must be square with sides divisible by "
@@ -51,48 +84,64 @@ def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 6
     full = jax.config.jax_default_matmul_precision in ("highest", "float32")
     precision = jax.lax.Precision.HIGHEST if full else None
     layers, ins, side, chans, stride = [], [], h, c, c  # stride: input values per pixel
-    for conv in layers_params:
+    size_in = (h + 2) * (w + 2) * c  # input values per image: the image with its border
+    for li, conv in enumerate(layers_params):
         k, b = conv["kernel"], conv["bias"]
-        o, rows, m = k.shape[-1], 16 * chans, (side // 2) ** 2
-        kc, blk = min(chunk, raycast.pow2(rows)), min(block, raycast.pow2(m))
-        rows_pad, o_pad, m_pad = -(-rows // kc) * kc, max(16, raycast.pow2(o)), -(-m // blk) * blk
+        o, rows, so = k.shape[-1], 16 * chans, side // 2
+        kc, blk = min(chunk, raycast.pow2(rows)), min(block, raycast.pow2(so * so))
+        rows_pad, o_pad = -(-rows // kc) * kc, max(16, raycast.pow2(o))
+        last = li == len(layers_params) - 1
+        m_pad = -(-so * so // blk) * blk
         ins.append(jnp.pad(k.astype(dt).reshape(rows, o), ((0, rows_pad - rows), (0, o_pad - o))))
         ins.append(jnp.pad(b.astype(jnp.float32), (0, o_pad - o)))
-        layers.append((side, chans, stride, kc, rows_pad, blk, m_pad, o_pad))
-        side, chans, stride = side // 2, o, o_pad
-    outs = [jax.ShapeDtypeStruct((n * m_pad * o_pad,), dt) for *_, m_pad, o_pad in layers]
+        lay = _Layer(side, chans, stride, size_in, kc, rows_pad, blk, m_pad, o_pad,
+                     so * so if last else (so + 2) ** 2, last)
+        layers.append(lay)
+        side, chans, stride, size_in = so, o, o_pad, lay.size_out
+    outs = [jax.ShapeDtypeStruct((n * lay.size_out,), dt) for lay in layers]
 
     def body(x_ref, *refs, sync):
         w_refs, y_refs, img = refs[:2 * len(layers)], refs[2 * len(layers):], pl.program_id(0)
-        src, size_in = x_ref, h * w * c  # size_in: input values per image
-        for li, (s, ci, stride, kc, rows_pad, blk, m_pad, o_pad) in enumerate(layers):
+        src = x_ref
+        for li, lay in enumerate(layers):
+            s, ci, stride, size_in, kc, rows_pad, blk, m_pad, o_pad, cells, last = lay
             k_ref, b_ref, dst, so = w_refs[2 * li], w_refs[2 * li + 1], y_refs[li], s // 2
             col = jnp.arange(o_pad, dtype=jnp.int32)[None, :]
+            out0 = img * lay.size_out
             for p0 in range(0, m_pad, blk):
                 q = p0 + jnp.arange(blk, dtype=jnp.int32)
-                oy, ox = (q // so)[:, None], (q % so)[:, None]
+                oy, ox, real = q // so, q % so, q < so * so
+                base = img * size_in + jnp.where(real, (2 * oy * (s + 2) + 2 * ox) * stride, 0)
                 acc = jnp.zeros((blk, o_pad), jnp.float32)
                 for r0 in range(0, rows_pad, kc):
                     r = r0 + jnp.arange(kc, dtype=jnp.int32)
-                    tap, cin = (r // ci)[None, :], (r % ci)[None, :]
-                    iy, ix = 2 * oy + tap // 4 - 1, 2 * ox + tap % 4 - 1
-                    ok = ((iy >= 0) & (iy < s) & (ix >= 0) & (ix < s) & (q < so * so)[:, None]
-                          & (r < 16 * ci)[None, :])
-                    # masked lanes read index 0 and drop the value (in bounds; no masked load)
-                    at = jnp.where(ok, img * size_in + (iy * s + ix) * stride + cin, 0)
-                    v = src[at].astype(jnp.float32)
-                    v = jnp.where(ok, v / 255.0 if li == 0 else v, 0.0).astype(dt)  # as cae's
+                    tap, cin = r // ci, r % ci
+                    off = jnp.where(r < 16 * ci, ((tap // 4) * (s + 2) + tap % 4) * stride + cin,
+                                    0)
+                    v = src[base[:, None] + off[None, :]]
+                    v = (v.astype(jnp.float32) / 255.0 if li == 0 else v).astype(dt)  # as cae's
                     acc += pl_triton.dot(v, k_ref[pl.ds(r0, kc), :], precision=precision)
                 y = jax.nn.relu(acc + b_ref[...][None, :]).astype(dt)
-                dst[img * (m_pad * o_pad) + q[:, None] * o_pad + col] = y
-            sync()  # this layer's output, written by all the program's threads, is read next
-            src, size_in = dst, m_pad * o_pad
+                grid = q if last else (oy + 1) * (so + 2) + ox + 1
+                cell = jnp.where(real, grid, cells + q - so * so)
+                dst[out0 + cell[:, None] * o_pad + col] = y
+            if not last:  # the border of zeros the next layer reads as its padding
+                g = so + 2  # the bordered grid's side: 4 (so + 1) border cells
+                e = jnp.arange(raycast.pow2(4 * (so + 1)), dtype=jnp.int32)
+                cell = jnp.where(e < g, e, jnp.where(  # top row, bottom row
+                    e < 2 * g, (g - 1) * g + e - g, jnp.where(  # left and right columns
+                        e < 2 * g + so, (e - 2 * g + 1) * g, jnp.where(
+                            e < 4 * (so + 1), (e - 2 * g - so + 1) * g + g - 1, 0))))
+                dst[out0 + cell[:, None] * o_pad + col] = jnp.zeros((e.shape[0], o_pad), dt)
+                sync()  # this layer's output, written by all the program's threads, is read next
+            src = dst
 
-    args = (images.reshape(-1), *ins)
+    padded = jnp.pad(images, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    args = (padded.reshape(-1), *ins)
     y = raycast.triton_call(
         body, args, grid=(n,), in_specs=[pl.BlockSpec(a.shape, lambda i, r=a.ndim: (0,) * r)
                                          for a in args],
         out_specs=[pl.BlockSpec(o.shape, lambda i: (0,)) for o in outs], out_shape=outs,
         warps=warps, name="encoder_convs", synced=True)
-    *_, m_pad, o_pad = layers[-1]
-    return y[-1].reshape(n, m_pad, o_pad)[:, :side * side, :chans].reshape(n, -1)
+    out = y[-1].reshape(n, layers[-1].m_pad, layers[-1].o_pad)
+    return out[:, :side * side, :chans].reshape(n, -1)
