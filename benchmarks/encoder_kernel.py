@@ -36,7 +36,7 @@ from jax.experimental.pallas import triton as pl_triton
 from envs import raycast
 
 
-class _Layer(NamedTuple):
+class Layer(NamedTuple):
     """One convolution's sizes in the kernel: its input's side, channels, values per pixel
     (``stride``) and per image (``size_in``); rows of P per product (``kc``) and in all
     (``rows_pad``); output pixels per block (``blk``) and in all blocks (``m_pad``); output
@@ -59,6 +59,41 @@ class _Layer(NamedTuple):
     def size_out(self) -> int:
         """The output's values per image."""
         return (self.cells + self.m_pad - (self.side // 2) ** 2) * self.o_pad
+
+    def pixel_cells(self, q):
+        """The cells output pixels q [blk] (int32, < m_pad) are stored in: (oy + 1, ox + 1) of
+        the bordered grid ((oy, ox) of the last layer's plain one), spare cells for padding."""
+        so = self.side // 2
+        grid = q if self.last else (q // so + 1) * (so + 2) + q % so + 1
+        return jnp.where(q < so * so, grid, self.cells + q - so * so)
+
+    def border_cells(self):
+        """The 4 (so + 1) border cells of the bordered output grid of side so + 2 (top row,
+        bottom row, left and right columns), then cell 0 again up to a power of two: [B]."""
+        so = self.side // 2
+        g = so + 2
+        e = jnp.arange(raycast.pow2(4 * (so + 1)), dtype=jnp.int32)
+        return jnp.where(e < g, e, jnp.where(
+            e < 2 * g, (g - 1) * g + e - g, jnp.where(
+                e < 2 * g + so, (e - 2 * g + 1) * g, jnp.where(
+                    e < 4 * (so + 1), (e - 2 * g - so + 1) * g + g - 1, 0))))
+
+
+def plan(side: int, chans: int, outs: list[int], block: int = 64, chunk: int = 64
+         ) -> list[Layer]:
+    """The `Layer` of each convolution, for images of ``side`` with ``chans`` channels and
+    convolutions of ``outs`` output channels."""
+    layers, stride, size_in = [], chans, (side + 2) ** 2 * chans
+    for li, o in enumerate(outs):
+        rows, so = 16 * chans, side // 2
+        kc, blk = min(chunk, raycast.pow2(rows)), min(block, raycast.pow2(so * so))
+        last = li == len(outs) - 1
+        lay = Layer(side, chans, stride, size_in, kc, -(-rows // kc) * kc, blk,
+                    -(-so * so // blk) * blk, max(16, raycast.pow2(o)),
+                    so * so if last else (so + 2) ** 2, last)
+        layers.append(lay)
+        side, chans, stride, size_in = so, o, lay.o_pad, lay.size_out
+    return layers
 
 
 def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 64,
@@ -83,28 +118,22 @@ def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 6
     # TF32 tensor cores otherwise (Triton's default)
     full = jax.config.jax_default_matmul_precision in ("highest", "float32")
     precision = jax.lax.Precision.HIGHEST if full else None
-    layers, ins, side, chans, stride = [], [], h, c, c  # stride: input values per pixel
-    size_in = (h + 2) * (w + 2) * c  # input values per image: the image with its border
-    for li, conv in enumerate(layers_params):
-        k, b = conv["kernel"], conv["bias"]
-        o, rows, so = k.shape[-1], 16 * chans, side // 2
-        kc, blk = min(chunk, raycast.pow2(rows)), min(block, raycast.pow2(so * so))
-        rows_pad, o_pad = -(-rows // kc) * kc, max(16, raycast.pow2(o))
-        last = li == len(layers_params) - 1
-        m_pad = -(-so * so // blk) * blk
-        ins.append(jnp.pad(k.astype(dt).reshape(rows, o), ((0, rows_pad - rows), (0, o_pad - o))))
-        ins.append(jnp.pad(b.astype(jnp.float32), (0, o_pad - o)))
-        lay = _Layer(side, chans, stride, size_in, kc, rows_pad, blk, m_pad, o_pad,
-                     so * so if last else (so + 2) ** 2, last)
-        layers.append(lay)
-        side, chans, stride, size_in = so, o, o_pad, lay.size_out
+    layers = plan(h, c, [conv["kernel"].shape[-1] for conv in layers_params], block, chunk)
+    if n * max(max(lay.size_in, lay.size_out) for lay in layers) >= 2 ** 31:
+        raise ValueError(f"{n} images overflow the kernel's int32 indices")
+    ins = []
+    for lay, conv in zip(layers, layers_params, strict=True):
+        o, rows = conv["kernel"].shape[-1], 16 * lay.chans
+        ins.append(jnp.pad(conv["kernel"].astype(dt).reshape(rows, o),
+                           ((0, lay.rows_pad - rows), (0, lay.o_pad - o))))
+        ins.append(jnp.pad(conv["bias"].astype(jnp.float32), (0, lay.o_pad - o)))
     outs = [jax.ShapeDtypeStruct((n * lay.size_out,), dt) for lay in layers]
 
     def body(x_ref, *refs, sync):
         w_refs, y_refs, img = refs[:2 * len(layers)], refs[2 * len(layers):], pl.program_id(0)
         src = x_ref
         for li, lay in enumerate(layers):
-            s, ci, stride, size_in, kc, rows_pad, blk, m_pad, o_pad, cells, last = lay
+            s, ci, stride, size_in, kc, rows_pad, blk, m_pad, o_pad, _, last = lay
             k_ref, b_ref, dst, so = w_refs[2 * li], w_refs[2 * li + 1], y_refs[li], s // 2
             col = jnp.arange(o_pad, dtype=jnp.int32)[None, :]
             out0 = img * lay.size_out
@@ -122,17 +151,10 @@ def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 6
                     v = (v.astype(jnp.float32) / 255.0 if li == 0 else v).astype(dt)  # as cae's
                     acc += pl_triton.dot(v, k_ref[pl.ds(r0, kc), :], precision=precision)
                 y = jax.nn.relu(acc + b_ref[...][None, :]).astype(dt)
-                grid = q if last else (oy + 1) * (so + 2) + ox + 1
-                cell = jnp.where(real, grid, cells + q - so * so)
-                dst[out0 + cell[:, None] * o_pad + col] = y
+                dst[out0 + lay.pixel_cells(q)[:, None] * o_pad + col] = y
             if not last:  # the border of zeros the next layer reads as its padding
-                g = so + 2  # the bordered grid's side: 4 (so + 1) border cells
-                e = jnp.arange(raycast.pow2(4 * (so + 1)), dtype=jnp.int32)
-                cell = jnp.where(e < g, e, jnp.where(  # top row, bottom row
-                    e < 2 * g, (g - 1) * g + e - g, jnp.where(  # left and right columns
-                        e < 2 * g + so, (e - 2 * g + 1) * g, jnp.where(
-                            e < 4 * (so + 1), (e - 2 * g - so + 1) * g + g - 1, 0))))
-                dst[out0 + cell[:, None] * o_pad + col] = jnp.zeros((e.shape[0], o_pad), dt)
+                cell = lay.border_cells()
+                dst[out0 + cell[:, None] * o_pad + col] = jnp.zeros((cell.shape[0], o_pad), dt)
                 sync()  # this layer's output, written by all the program's threads, is read next
             src = dst
 
@@ -143,5 +165,6 @@ def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 6
                                          for a in args],
         out_specs=[pl.BlockSpec(o.shape, lambda i: (0,)) for o in outs], out_shape=outs,
         warps=warps, name="encoder_convs", synced=True)
+    so, o = layers[-1].side // 2, layers_params[-1]["kernel"].shape[-1]
     out = y[-1].reshape(n, layers[-1].m_pad, layers[-1].o_pad)
-    return out[:, :side * side, :chans].reshape(n, -1)
+    return out[:, :so * so, :o].reshape(n, -1)

@@ -4,6 +4,7 @@ command measures and writes its rows. The float32 comparisons run inside
 ``tolerances.full_float32``: on a GPU at the default policy the convolutions are TF32, and two
 ways of writing one differ at that precision."""
 import dataclasses
+import itertools
 import json
 
 import jax
@@ -11,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import encoder_forms, workloads
+from benchmarks import encoder_forms, encoder_kernel, workloads
 from fsrnn_jax import cae
 from tests import lowering, tolerances
 from tests.conftest_env import small_env
@@ -101,6 +102,39 @@ def test_fused_form_with_sides_and_channels_not_powers_of_two():
     assert np.abs(ref).max() > 0.05 and np.abs(ref_bf - ref).max() > 1e-4
     np.testing.assert_allclose(got, ref, **tolerances.tol(atol=1e-5))
     np.testing.assert_allclose(got_bf, ref_bf, atol=1e-3)
+
+
+@pytest.mark.parametrize("side, outs", [(64, (16, 32, 64)), (24, (20, 16)), (16, (8, 8))])
+def test_fused_kernel_writes_each_cell_of_its_scratch_once(side, outs):
+    """Each layer's output cells (the bordered grid's interior and border, the spare cells of
+    the pixels padded to whole blocks) are each stored by one pixel or border lane: on a GPU two
+    stores to one cell by different threads race, which the interpreter, running a program's
+    stores in order, cannot show. The image's per-image size is the cells times the stored
+    channels (images do not overlap), and each layer reads what the previous one stores.
+    (24, (20, 16)): 12x12 and 6x6 outputs, 48 and 28 spare cells at blocks of 64."""
+    layers = encoder_kernel.plan(side, 3, list(outs))
+    for prev, lay in itertools.pairwise(layers):
+        assert (lay.side, lay.stride, lay.size_in) == (prev.side // 2, prev.o_pad, prev.size_out)
+    for lay in layers:
+        so = lay.side // 2
+        cells = [int(c) for p0 in range(0, lay.m_pad, lay.blk)
+                 for c in lay.pixel_cells(p0 + jnp.arange(lay.blk, dtype=jnp.int32))]
+        if not lay.last:
+            border = np.asarray(lay.border_cells())
+            cells += [int(c) for c in border[:4 * (so + 1)]]
+            assert (border[4 * (so + 1):] == 0).all()  # the lanes past the border: cell 0's zero
+        assert sorted(cells) == list(range(lay.size_out // lay.o_pad))
+    assert sum(lay.m_pad > (lay.side // 2) ** 2 for lay in layers) == (side == 24) * 2
+
+
+def test_fused_kernel_refuses_what_it_cannot_index():
+    params = cae.init_params(jax.random.PRNGKey(0), cae.CAEConfig())["encoder"]
+    convs = [params[f"Conv_{i}"] for i in range(3)]
+    for shape, msg in (((2, 64, 32, 3), "must be square"), ((2, 60, 60, 3), "divisible by 8"),
+                       ((200_000, 64, 64, 3), "overflow the kernel's int32 indices")):
+        with pytest.raises(ValueError, match=msg):
+            jax.eval_shape(lambda im: encoder_kernel.convs(im, convs, jnp.float32),
+                           jax.ShapeDtypeStruct(shape, jnp.uint8))
 
 
 def test_measure_times_each_form_and_dtype():
