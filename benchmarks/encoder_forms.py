@@ -22,7 +22,8 @@ dense layer. The same parameters give the same features when the convolutions ar
 * ``fused``: every convolution in one Pallas kernel (`benchmarks.encoder_kernel`: a program
   per image runs the layers in turn, each as patches gathered by index times the kernel as a
   matrix on tensor cores, its output kept in a scratch array the same program reads next),
-  the image read as uint8 in the kernel; the dense layer XLA's.
+  the image read as uint8 in the kernel; the dense layer XLA's. ``--fused-blocks`` gives
+  its (output pixels, rows of patches) per product and warps per program, one row each.
 
 Each in the CAE's float32, or with the convolutions in bfloat16 (``--dtype``; `CAEConfig.dtype`'s
 meaning: parameters, the dense layer and the features stay float32). Each form runs as the
@@ -37,7 +38,8 @@ that only stream their operands: a floor for the form's kernels, which only fusi
 fewer can lower.
 
     python -m benchmarks.encoder_forms [--batch 4096] [--steps 10] [--reps 20]
-        [--forms xla,nchw,...] [--dtype float32,bfloat16] [--jsonl FILE]
+        [--forms xla,nchw,...] [--dtype float32,bfloat16] [--fused-blocks 64x64x4,...]
+        [--jsonl FILE]
     python -m benchmarks.encoder_forms --table FILE.jsonl [...] [--out BENCHMARKS.md] [--note L]
 
 The images are the door env's reset frames (`benchmarks.workloads.reset_batch`); the weights
@@ -156,10 +158,12 @@ LAYERWISE: dict[str, tuple[str, str]] = {
 FORMS: tuple[str, ...] = (*LAYERWISE, "fused")  # "fused": `encoder_kernel.convs`
 
 
-def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Array:
+def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array,
+           block: tuple[int, int, int] = encoder_kernel.BLOCK) -> jax.Array:
     """The encoder of ``cfg`` with its convolutions written as ``form`` (module docstring):
     uint8 images ``[B, H, W, 3]`` -> features ``[B, F]``, ``params`` those of
-    `cae.init_params`. ``"xla"`` is `cae.encode` itself."""
+    `cae.init_params`. ``"xla"`` is `cae.encode` itself. ``block``: ``fused``'s
+    (`encoder_kernel.check_block`)."""
     if form not in FORMS:
         raise ValueError(f"form must be one of {tuple(FORMS)}, got {form!r}")
     if form == "xla":
@@ -167,7 +171,7 @@ def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Arra
     p, dt = params["encoder"], jnp.dtype(cfg.dtype)
     convs = [p[f"Conv_{i}"] for i in range(len(cfg.channels))]
     if form == "fused":
-        x = encoder_kernel.convs(images, convs, dt)
+        x = encoder_kernel.convs(images, convs, dt, block)
     else:
         x = images.astype(jnp.float32) / 255.0
         for i, conv in enumerate(convs):
@@ -178,12 +182,13 @@ def encode(form: str, params, cfg: cae.CAEConfig, images: jax.Array) -> jax.Arra
     return jnp.tanh(x @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"])
 
 
-def frames(form: str, cfg: cae.CAEConfig, steps: int) -> Callable:
+def frames(form: str, cfg: cae.CAEConfig, steps: int,
+           block: tuple[int, int, int] = encoder_kernel.BLOCK) -> Callable:
     """``fn(params, images) -> [B]``: the breakdown's encoder stage
     (`breakdown.encoded_frames`) with ``form``."""
     def fn(params, images):
-        return breakdown.encoded_frames(lambda img: encode(form, params, cfg, img), images,
-                                        steps)
+        return breakdown.encoded_frames(lambda img: encode(form, params, cfg, img, block),
+                                        images, steps)
     return fn
 
 
@@ -197,8 +202,9 @@ def frame_bytes(program) -> int | None:
 
 
 def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
-            reps: int = 20, seed: int = 0) -> list[dict]:
-    """One row per (form, dtype): ``{'form', 'dtype', 'batch', 'ms_per_frame', 'compile_s',
+            reps: int = 20, seed: int = 0, blocks=(encoder_kernel.BLOCK,)) -> list[dict]:
+    """One row per (form, dtype), ``fused``'s one per block of ``blocks``: ``{'form', 'block'
+    ('PxRxW', ``fused``'s; else None), 'dtype', 'batch', 'ms_per_frame', 'compile_s',
     'max_abs_diff', 'mb_per_frame', 'gb_per_s'}``; images uint8 ``[B, H, W, 3]``."""
     base = cae.CAEConfig(image_size=images.shape[-2])
     params = cae.init_params(jax.random.PRNGKey(seed), base)
@@ -206,15 +212,17 @@ def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
     rows = []
     for dtype in dtypes:
         cfg = dataclasses.replace(base, dtype=dtype)
-        for form in forms:
+        for form, block in [(f, b) for f in forms for b in (blocks if f == "fused" else
+                                                             (encoder_kernel.BLOCK,))]:
             t0 = time.perf_counter()
-            program = jax.jit(frames(form, cfg, steps)).lower(params, images).compile()
+            program = jax.jit(frames(form, cfg, steps, block)).lower(params, images).compile()
             compile_s = time.perf_counter() - t0
             _, sec = timing.median_time(lambda p=program: p(params, images), reps)
-            one = jax.jit(lambda p, im, f=form, c=cfg: encode(f, p, c, im)).lower(
+            one = jax.jit(lambda p, im, f=form, c=cfg, b=block: encode(f, p, c, im, b)).lower(
                 params, images).compile()
             feats, moved = one(params, images), frame_bytes(one)
-            rows.append({"form": form, "dtype": dtype, "batch": int(images.shape[0]),
+            rows.append({"form": form, "block": "x".join(map(str, block)) if form == "fused"
+                         else None, "dtype": dtype, "batch": int(images.shape[0]),
                          "ms_per_frame": 1e3 * sec / steps, "compile_s": compile_s,
                          "max_abs_diff": float(np.abs(np.asarray(feats) - ref).max()),
                          "mb_per_frame": None if moved is None else moved / 1e6,
@@ -229,11 +237,21 @@ def markdown_table(rows: list[dict]) -> str:
             "| MB per batch frame | GB/s |\n| --- | --- | --- | ---: | ---: | ---: | ---: | ---: "
             "| ---: |")
     return "\n".join([head] + [
-        f"| {r.get('device', '')} | {r['form']} | {r['dtype']} | {r['batch']} | "
+        f"| {r.get('device', '')} | {r['form']}{' ' + r['block'] if r.get('block') else ''} "
+        f"| {r['dtype']} | {r['batch']} | "
         f"{r['ms_per_frame']:.3f} | {r['compile_s']:.1f} | {r['max_abs_diff']:.1e} | "
         + (f"{r['mb_per_frame']:,.1f} | {r['gb_per_s']:,.0f} |" if r.get("mb_per_frame")
            is not None else " |  |")
         for r in rows])
+
+
+def parse_block(text: str) -> tuple[int, int, int]:
+    """``'64x64x4'`` -> ``(64, 64, 4)``, checked (`encoder_kernel.check_block`), or a
+    one-line ValueError naming ``--fused-blocks``."""
+    try:
+        return encoder_kernel.check_block(tuple(int(x) for x in text.strip().split("x")))
+    except ValueError as e:
+        raise ValueError(f"--fused-blocks: {text.strip()!r}: {e}") from None
 
 
 def main(argv=None):
@@ -243,6 +261,8 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=20)
     p.add_argument("--forms", default=",".join(FORMS))
     p.add_argument("--dtype", default=",".join(cae.DTYPES))
+    p.add_argument("--fused-blocks", default="x".join(map(str, encoder_kernel.BLOCK)),
+                   help="fused's blocks, PIXELSxROWSxWARPS, comma-separated: one row each")
     p.add_argument("--jsonl", default=None, help="append the rows here, one JSON line each")
     report.add_table_args(p, "encoder-forms", "--jsonl")
     args = p.parse_args(argv)
@@ -252,13 +272,15 @@ def main(argv=None):
     try:
         forms = cli.names(args.forms, FORMS, "--forms")
         dtypes = cli.names(args.dtype, cae.DTYPES, "--dtype")
-    except cli.UsageError as e:
+        blocks = [parse_block(b) for b in args.fused_blocks.split(",") if b.strip()]
+        cli.check(bool(blocks), "--fused-blocks: none given")
+    except (cli.UsageError, ValueError) as e:
         p.error(str(e))
     if min(args.batch, args.steps, args.reps) < 1:
         p.error("--batch, --steps and --reps must be >= 1")
     images = workloads.reset_batch(DoorEnv(DoorConfig()), args.batch).obs["image"]
-    report.emit_rows(measure(images, forms, dtypes, args.steps, args.reps), markdown_table,
-                     args.jsonl)
+    report.emit_rows(measure(images, forms, dtypes, args.steps, args.reps, blocks=blocks),
+                     markdown_table, args.jsonl)
 
 
 if __name__ == "__main__":

@@ -96,12 +96,29 @@ def plan(side: int, chans: int, outs: list[int], block: int = 64, chunk: int = 6
     return layers
 
 
-def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 64,
-          warps: int = 4) -> jax.Array:
+BLOCK = (64, 64, 4)  # (output pixels, rows of P) per product, warps per program
+
+
+def check_block(block) -> tuple[int, int, int]:
+    """A (pixels, rows, warps) block as ints, or a one-line ValueError: powers of two, pixels
+    and rows at least 16 (Triton's smallest product), at most 32 warps."""
+    try:
+        pixels, warps = raycast.check_block((block[0], block[2]), "block")
+        rows = raycast.check_block((block[1], 1), "block")[0]
+        if len(block) != 3 or min(pixels, rows) < 16:
+            raise ValueError
+    except (ValueError, TypeError, IndexError):
+        raise ValueError(f"block must be (pixels, rows, warps), powers of two with pixels and "
+                         f"rows >= 16 and at most 32 warps, got {block!r}") from None
+    return pixels, rows, warps
+
+
+def convs(images, layers_params: list[dict], dt, block: tuple[int, int, int] = BLOCK
+          ) -> jax.Array:
     """uint8 images [N, H, W, 3] -> the last convolution's activations [N, H_L W_L C_L] in
     ``dt``, pixel-major (row (y W_L + x) C_L + c, as `cae`'s flatten). ``layers_params``: each
-    convolution's ``{'kernel' [4, 4, C, O], 'bias' [O]}`` (flax's). ``block`` output pixels and
-    ``chunk`` rows of P per product, on ``warps`` warps.
+    convolution's ``{'kernel' [4, 4, C, O], 'bias' [O]}`` (flax's). ``block``: output pixels
+    and rows of P per product, warps per program (`check_block`).
 
     Every layer's input has a border of zeros (the image's added by XLA, a scratch output's
     written by the kernel), so P's value at (q, r) is read at ``base(q) + offset(r)`` with no
@@ -118,7 +135,8 @@ def convs(images, layers_params: list[dict], dt, block: int = 64, chunk: int = 6
     # TF32 tensor cores otherwise (Triton's default)
     full = jax.config.jax_default_matmul_precision in ("highest", "float32")
     precision = jax.lax.Precision.HIGHEST if full else None
-    layers = plan(h, c, [conv["kernel"].shape[-1] for conv in layers_params], block, chunk)
+    pixels, chunk, warps = check_block(block)
+    layers = plan(h, c, [conv["kernel"].shape[-1] for conv in layers_params], pixels, chunk)
     if n * max(max(lay.size_in, lay.size_out) for lay in layers) >= 2 ** 31:
         raise ValueError(f"{n} images overflow the kernel's int32 indices")
     ins = []

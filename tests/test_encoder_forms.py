@@ -84,12 +84,13 @@ def test_every_form_gives_the_encoders_features_on_rendered_frames(cfg):
         encoder_forms.encode("winograd", params, cfg, images)
 
 
-def test_fused_form_with_sides_and_channels_not_powers_of_two():
+@pytest.mark.parametrize("block", [encoder_kernel.BLOCK, (16, 16, 1), (128, 32, 8)])
+def test_fused_form_with_sides_and_channels_not_powers_of_two(block):
     """``fused`` pads a layer's output to whole pixel blocks and a power of two (>= 16) of
     channels; the padding is never read: 24-pixel frames (12x12 and 6x6 outputs, not whole
-    blocks of 64) and a first layer of 20 channels, which the second reads, give
+    blocks of 64 or 128) and a first layer of 20 channels, which the second reads, give
     `cae.encode`'s features in float32 and in bfloat16 (the kernel adds the bias before its
-    one rounding, flax after)."""
+    one rounding, flax after), at every block."""
     cfg = cae.CAEConfig(image_size=24, channels=(20, 16))
     images = jax.random.randint(jax.random.PRNGKey(4), (3, 24, 24, 3), 0, 256).astype(jnp.uint8)
     params = cae.init_params(jax.random.PRNGKey(5), cfg)
@@ -97,22 +98,24 @@ def test_fused_form_with_sides_and_channels_not_powers_of_two():
     with tolerances.full_float32():
         ref = np.asarray(cae.encode(params, cfg, images))
         ref_bf = np.asarray(cae.encode(params, bf, images))
-        got = np.asarray(encoder_forms.encode("fused", params, cfg, images))
-        got_bf = np.asarray(encoder_forms.encode("fused", params, bf, images))
+        got = np.asarray(encoder_forms.encode("fused", params, cfg, images, block))
+        got_bf = np.asarray(encoder_forms.encode("fused", params, bf, images, block))
     assert np.abs(ref).max() > 0.05 and np.abs(ref_bf - ref).max() > 1e-4
     np.testing.assert_allclose(got, ref, **tolerances.tol(atol=1e-5))
     np.testing.assert_allclose(got_bf, ref_bf, atol=1e-3)
 
 
+@pytest.mark.parametrize("pixels", [16, 64])
 @pytest.mark.parametrize("side, outs", [(64, (16, 32, 64)), (24, (20, 16)), (16, (8, 8))])
-def test_fused_kernel_writes_each_cell_of_its_scratch_once(side, outs):
+def test_fused_kernel_writes_each_cell_of_its_scratch_once(side, outs, pixels):
     """Each layer's output cells (the bordered grid's interior and border, the spare cells of
     the pixels padded to whole blocks) are each stored by one pixel or border lane: on a GPU two
     stores to one cell by different threads race, which the interpreter, running a program's
     stores in order, cannot show. The image's per-image size is the cells times the stored
     channels (images do not overlap), and each layer reads what the previous one stores.
-    (24, (20, 16)): 12x12 and 6x6 outputs, 48 and 28 spare cells at blocks of 64."""
-    layers = encoder_kernel.plan(side, 3, list(outs))
+    (24, (20, 16)): 12x12 and 6x6 outputs, 48 and 28 spare cells at blocks of 64, 0 and 12
+    at 16."""
+    layers = encoder_kernel.plan(side, 3, list(outs), block=pixels)
     for prev, lay in itertools.pairwise(layers):
         assert (lay.side, lay.stride, lay.size_in) == (prev.side // 2, prev.o_pad, prev.size_out)
     for lay in layers:
@@ -124,7 +127,8 @@ def test_fused_kernel_writes_each_cell_of_its_scratch_once(side, outs):
             cells += [int(c) for c in border[:4 * (so + 1)]]
             assert (border[4 * (so + 1):] == 0).all()  # the lanes past the border: cell 0's zero
         assert sorted(cells) == list(range(lay.size_out // lay.o_pad))
-    assert sum(lay.m_pad > (lay.side // 2) ** 2 for lay in layers) == (side == 24) * 2
+    spare = (side == 24) * (1 if pixels == 16 else 2)  # 12x12 = 9 whole blocks of 16
+    assert sum(lay.m_pad > (lay.side // 2) ** 2 for lay in layers) == spare
 
 
 def test_fused_kernel_refuses_what_it_cannot_index():
@@ -135,6 +139,9 @@ def test_fused_kernel_refuses_what_it_cannot_index():
         with pytest.raises(ValueError, match=msg):
             jax.eval_shape(lambda im: encoder_kernel.convs(im, convs, jnp.float32),
                            jax.ShapeDtypeStruct(shape, jnp.uint8))
+    for block in ((48, 64, 4), (64, 8, 4), (64, 64, 64), (64, 64), 64, (64.0, 64, 4)):
+        with pytest.raises(ValueError, match=r"block must be \(pixels, rows, warps\)"):
+            encoder_kernel.check_block(block)
 
 
 def test_measure_times_each_form_and_dtype():
@@ -183,6 +190,18 @@ def test_frame_bytes_of_the_encoder_forms_against_xlas_count():
                 assert moved >= images.size, (form, dtype)
 
 
+def test_measure_gives_fused_a_row_per_block():
+    images = workloads.reset_batch(small_env(), 2).obs["image"]
+    with tolerances.full_float32():
+        rows = encoder_forms.measure(images, ("xla", "fused"), ("float32",), steps=1, reps=1,
+                                     blocks=((16, 16, 1), (32, 64, 2)))
+    assert [(r["form"], r["block"]) for r in rows] == [
+        ("xla", None), ("fused", "16x16x1"), ("fused", "32x64x2")]
+    assert all(r["max_abs_diff"] < 1e-5 for r in rows)
+    table = encoder_forms.markdown_table(rows)
+    assert "|  | xla | float32 |" in table and "|  | fused 32x64x2 | float32 |" in table
+
+
 def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
     out = tmp_path / "forms.jsonl"
     with tolerances.full_float32():
@@ -202,6 +221,8 @@ def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
     capsys.readouterr()
     for bad, msg in ((["--forms", "xla,fft"], "--forms: fft; choose from"),
                      (["--dtype", ""], "--dtype: none given"),
+                     (["--fused-blocks", "64x64"], "--fused-blocks: '64x64': block must be"),
+                     (["--fused-blocks", ","], "--fused-blocks: none given"),
                      (["--batch", "0"], "must be >= 1"),
                      (["--table", str(out), "--out", str(out)], "is an input of this command")):
         with pytest.raises(SystemExit):
