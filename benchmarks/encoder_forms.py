@@ -51,6 +51,7 @@ from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/
 
 # isort: split
 import dataclasses
+import re
 import time
 from collections.abc import Callable
 
@@ -206,6 +207,8 @@ def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
     """One row per (form, dtype), ``fused``'s one per block of ``blocks``: ``{'form', 'block'
     ('PxRxW', ``fused``'s; else None), 'dtype', 'batch', 'ms_per_frame', 'compile_s',
     'max_abs_diff', 'mb_per_frame', 'gb_per_s'}``; images uint8 ``[B, H, W, 3]``."""
+    if not blocks:
+        raise ValueError("measure: no blocks for the fused form")
     base = cae.CAEConfig(image_size=images.shape[-2])
     params = cae.init_params(jax.random.PRNGKey(seed), base)
     ref = np.asarray(jax.jit(lambda p, im: cae.encode(p, base, im))(params, images))
@@ -248,6 +251,8 @@ def markdown_table(rows: list[dict]) -> str:
 def parse_block(text: str) -> tuple[int, int, int]:
     """``'64x64x4'`` -> ``(64, 64, 4)``, checked (`encoder_kernel.check_block`), or a
     one-line ValueError naming ``--fused-blocks``."""
+    if not re.fullmatch(r"[0-9]+x[0-9]+x[0-9]+", text.strip()):
+        raise ValueError(f"--fused-blocks: {text.strip()!r}: expected PIXELSxROWSxWARPS")
     try:
         return encoder_kernel.check_block(tuple(int(x) for x in text.strip().split("x")))
     except ValueError as e:
@@ -274,6 +279,7 @@ def main(argv=None):
         dtypes = cli.names(args.dtype, cae.DTYPES, "--dtype")
         blocks = [parse_block(b) for b in args.fused_blocks.split(",") if b.strip()]
         cli.check(bool(blocks), "--fused-blocks: none given")
+        cli.check(len(set(blocks)) == len(blocks), "--fused-blocks: a block given twice")
     except (cli.UsageError, ValueError) as e:
         p.error(str(e))
     if min(args.batch, args.steps, args.reps) < 1:

@@ -96,16 +96,20 @@ def plan(side: int, chans: int, outs: list[int], block: int = 64, chunk: int = 6
     return layers
 
 
-BLOCK = (64, 64, 4)  # (output pixels, rows of P) per product, warps per program
+# (output pixels, rows of P) per product, warps per program; a layer with fewer output pixels
+# or rows than the block's takes its own (the next power of two)
+BLOCK = (64, 64, 4)
 
 
 def check_block(block) -> tuple[int, int, int]:
     """A (pixels, rows, warps) block as ints, or a one-line ValueError: powers of two, pixels
     and rows at least 16 (Triton's smallest product), at most 32 warps."""
     try:
+        if not isinstance(block, tuple | list) or len(block) != 3:
+            raise ValueError
         pixels, warps = raycast.check_block((block[0], block[2]), "block")
         rows = raycast.check_block((block[1], 1), "block")[0]
-        if len(block) != 3 or min(pixels, rows) < 16:
+        if min(pixels, rows) < 16:
             raise ValueError
     except (ValueError, TypeError, IndexError):
         raise ValueError(f"block must be (pixels, rows, warps), powers of two with pixels and "

@@ -139,7 +139,8 @@ def test_fused_kernel_refuses_what_it_cannot_index():
         with pytest.raises(ValueError, match=msg):
             jax.eval_shape(lambda im: encoder_kernel.convs(im, convs, jnp.float32),
                            jax.ShapeDtypeStruct(shape, jnp.uint8))
-    for block in ((48, 64, 4), (64, 8, 4), (64, 64, 64), (64, 64), 64, (64.0, 64, 4)):
+    for block in ((48, 64, 4), (64, 8, 4), (64, 64, 64), (64, 64), 64, (64.0, 64, 4), {},
+                  (True, 64, 4)):
         with pytest.raises(ValueError, match=r"block must be \(pixels, rows, warps\)"):
             encoder_kernel.check_block(block)
 
@@ -221,8 +222,11 @@ def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
     capsys.readouterr()
     for bad, msg in ((["--forms", "xla,fft"], "--forms: fft; choose from"),
                      (["--dtype", ""], "--dtype: none given"),
-                     (["--fused-blocks", "64x64"], "--fused-blocks: '64x64': block must be"),
+                     (["--fused-blocks", "64x64"], "--fused-blocks: '64x64': expected"),
+                     (["--fused-blocks", "48x64x4"], "--fused-blocks: '48x64x4': block must be"),
                      (["--fused-blocks", ","], "--fused-blocks: none given"),
+                     (["--fused-blocks", "6_4x64x4"], "expected PIXELSxROWSxWARPS"),
+                     (["--fused-blocks", "64x64x4,64x64x4"], "a block given twice"),
                      (["--batch", "0"], "must be >= 1"),
                      (["--table", str(out), "--out", str(out)], "is an input of this command")):
         with pytest.raises(SystemExit):
@@ -245,4 +249,15 @@ def test_kernel_forms_lower_to_one_triton_kernel_for_a_gpu(form, dtype):
     # fused's layers read what all the program's threads wrote: only a barrier orders that
     # (the interpreter, which runs a program in order, cannot tell)
     assert ("gpu.barrier" in text) == (form == "fused")
+    assert "num_warps = 4 : i32" in text  # both kernels' default
     assert [o.shape for o in outs] == [(3, cfg.feature_dim)]
+
+
+def test_fused_block_reaches_the_kernel_for_a_gpu():
+    """``fused``'s warps are the Triton kernel's (the interpreter has none)."""
+    cfg = cae.CAEConfig(image_size=64)
+    params = cae.init_params(jax.random.PRNGKey(0), cfg)
+    text, _ = lowering.cuda_module(jax.jit(
+        lambda p, im: encoder_forms.encode("fused", p, cfg, im, (32, 64, 2))), params,
+        jnp.zeros((3, 64, 64, 3), jnp.uint8))
+    assert "num_warps = 2 : i32" in text
