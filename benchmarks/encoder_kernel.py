@@ -79,7 +79,12 @@ class Layer(NamedTuple):
                     e < 4 * (so + 1), (e - 2 * g - so + 1) * g + g - 1, 0))))
 
 
-def plan(side: int, chans: int, outs: list[int], block: int = 64, chunk: int = 64
+# (output pixels, rows of P) per product, warps per program; a layer with fewer output pixels
+# or rows than the block's takes its own (the next power of two)
+BLOCK = (64, 64, 4)
+
+
+def plan(side: int, chans: int, outs: list[int], block: int = BLOCK[0], chunk: int = BLOCK[1]
          ) -> list[Layer]:
     """The `Layer` of each convolution, for images of ``side`` with ``chans`` channels and
     convolutions of ``outs`` output channels."""
@@ -94,11 +99,6 @@ def plan(side: int, chans: int, outs: list[int], block: int = 64, chunk: int = 6
         layers.append(lay)
         side, chans, stride, size_in = so, o, lay.o_pad, lay.size_out
     return layers
-
-
-# (output pixels, rows of P) per product, warps per program; a layer with fewer output pixels
-# or rows than the block's takes its own (the next power of two)
-BLOCK = (64, 64, 4)
 
 
 def check_block(block) -> tuple[int, int, int]:
