@@ -53,7 +53,7 @@ from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/
 import dataclasses
 import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -203,16 +203,17 @@ def frame_bytes(program) -> int | None:
 
 
 def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
-            reps: int = 20, seed: int = 0, blocks=(encoder_kernel.BLOCK,)) -> list[dict]:
-    """One row per (form, dtype), ``fused``'s one per block of ``blocks``: ``{'form', 'block'
-    ('PxRxW', ``fused``'s; else None), 'dtype', 'batch', 'ms_per_frame', 'compile_s',
-    'max_abs_diff', 'mb_per_frame', 'gb_per_s'}``; images uint8 ``[B, H, W, 3]``."""
+            reps: int = 20, seed: int = 0, blocks=(encoder_kernel.BLOCK,)
+            ) -> Iterator[dict]:
+    """Yields one row per (form, dtype), ``fused``'s one per block of ``blocks``, each as
+    soon as it is measured: ``{'form', 'block' ('PxRxW', ``fused``'s; else None), 'dtype',
+    'batch', 'ms_per_frame', 'compile_s', 'max_abs_diff', 'mb_per_frame', 'gb_per_s'}``;
+    images uint8 ``[B, H, W, 3]``."""
     if not blocks:
         raise ValueError("measure: no blocks for the fused form")
     base = cae.CAEConfig(image_size=images.shape[-2])
     params = cae.init_params(jax.random.PRNGKey(seed), base)
     ref = np.asarray(jax.jit(lambda p, im: cae.encode(p, base, im))(params, images))
-    rows = []
     for dtype in dtypes:
         cfg = dataclasses.replace(base, dtype=dtype)
         for form, block in [(f, b) for f in forms for b in (blocks if f == "fused" else
@@ -224,13 +225,12 @@ def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
             one = jax.jit(lambda p, im, f=form, c=cfg, b=block: encode(f, p, c, im, b)).lower(
                 params, images).compile()
             feats, moved = one(params, images), frame_bytes(one)
-            rows.append({"form": form, "block": "x".join(map(str, block)) if form == "fused"
-                         else None, "dtype": dtype, "batch": int(images.shape[0]),
-                         "ms_per_frame": 1e3 * sec / steps, "compile_s": compile_s,
-                         "max_abs_diff": float(np.abs(np.asarray(feats) - ref).max()),
-                         "mb_per_frame": None if moved is None else moved / 1e6,
-                         "gb_per_s": None if moved is None else moved * steps / sec / 1e9})
-    return rows
+            yield {"form": form, "block": "x".join(map(str, block)) if form == "fused"
+                   else None, "dtype": dtype, "batch": int(images.shape[0]),
+                   "ms_per_frame": 1e3 * sec / steps, "compile_s": compile_s,
+                   "max_abs_diff": float(np.abs(np.asarray(feats) - ref).max()),
+                   "mb_per_frame": None if moved is None else moved / 1e6,
+                   "gb_per_s": None if moved is None else moved * steps / sec / 1e9}
 
 
 def markdown_table(rows: list[dict]) -> str:

@@ -21,6 +21,7 @@ from fsrnn_jax import cli  # noqa: F401  first: the precision policy (fsrnn_jax/
 # isort: split
 import dataclasses
 import time
+from collections.abc import Iterator
 
 from benchmarks import camera as camera_bench
 from benchmarks import report, timing, workloads
@@ -50,13 +51,13 @@ def configs(kernel: str, items: list[int], warps: list[int], pixels: int
 
 
 def measure(cams: list[tuple[str | None, CameraConfig]], batch: int, steps: int = 10,
-            reps: int = 5) -> list[dict]:
-    """One row per camera of `configs`: ``{'kernel', 'items', 'warps', 'cast_block',
-    'shade_block', 'batch', 'steps', 'ms_per_frame', 'compile_s'}`` (kernel `REFERENCE`,
-    items and warps None for the reference), from the door env's reset batch."""
+            reps: int = 5) -> Iterator[dict]:
+    """Yields one row per camera of `configs`, each as soon as it is measured: ``{'kernel',
+    'items', 'warps', 'cast_block', 'shade_block', 'batch', 'steps', 'ms_per_frame',
+    'compile_s'}`` (kernel `REFERENCE`, items and warps None for the reference), from the
+    door env's reset batch."""
     states = workloads.reset_batch(DoorEnv(DoorConfig()), batch)
     args = (states.data, states.info["static_hits"])
-    rows = []
     for kernel, cam in cams:
         env = DoorEnv(DoorConfig(camera=cam))
         t0 = time.perf_counter()
@@ -65,13 +66,10 @@ def measure(cams: list[tuple[str | None, CameraConfig]], batch: int, steps: int 
         sec = timing.time_compiled(program, args, reps)
         block = (None, None) if kernel is None else getattr(cam, KERNELS[kernel])
         label = REFERENCE if kernel is None else kernel
-        rows.append({"kernel": label, "items": block[0], "warps": block[1],
-                     "cast_block": list(cam.cast_block), "shade_block": list(cam.shade_block),
-                     "batch": batch, "steps": steps, "ms_per_frame": 1e3 * sec / steps,
-                     "compile_s": compile_s})
-        print(f"  {label} {block}: {rows[-1]['ms_per_frame']:.3f} ms per batch frame",
-              flush=True)
-    return rows
+        yield {"kernel": label, "items": block[0], "warps": block[1],
+               "cast_block": list(cam.cast_block), "shade_block": list(cam.shade_block),
+               "batch": batch, "steps": steps, "ms_per_frame": 1e3 * sec / steps,
+               "compile_s": compile_s}
 
 
 def markdown_table(rows: list[dict]) -> str:

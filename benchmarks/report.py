@@ -27,7 +27,7 @@ import platform
 import re
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import jax
 import mujoco
@@ -206,16 +206,20 @@ def row_meta() -> dict:
     return {"device": device_description(), "jax": jax.__version__, **provenance()}
 
 
-def emit_rows(rows: list[dict], table: Callable[[list], str], path: str | None) -> list[dict]:
-    """A measuring command's end: each row with `row_meta`, their ``table`` printed, and the
-    rows appended to the JSON-lines file ``path`` (if given), one line each. Returns them."""
-    meta = row_meta()
-    rows = [{**r, **meta} for r in rows]
-    print(table(rows))
-    if path:
-        for r in rows:
-            jsonl.append(path, r)
-    return rows
+def emit_rows(rows: Iterable[dict], table: Callable[[list], str], path: str | None
+              ) -> list[dict]:
+    """A measuring command's rows as they come: each with `row_meta`, appended to the
+    JSON-lines file ``path`` (if given) and printed as its line of ``table`` (the header with
+    the first) before the next is measured, so a run stopped part way keeps what it measured.
+    ``table`` renders a header and one line per row. Returns the rows."""
+    meta, out = row_meta(), []
+    for r in rows:
+        out.append({**r, **meta})
+        if path:
+            jsonl.append(path, out[-1])
+        lines = table(out[-1:]).splitlines()
+        print("\n".join(lines if len(out) == 1 else lines[-1:]), flush=True)
+    return out
 
 
 def run_meta(command: str, notes: list[str]) -> dict:

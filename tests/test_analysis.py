@@ -396,6 +396,12 @@ def test_attractor_visits_hand_made():
     np.testing.assert_array_equal(per["n_visited"], [2, 1, 1, 0])
     np.testing.assert_array_equal(per["first"], [1, 1, 0, attractors.SHARED])
     np.testing.assert_array_equal(per["switch"], [True, False, False, False])
+    # a grasp at the last step leaves no state to label: as never grasped; past it, refused
+    last = attractors.episode_visits(*args, [1, 2, 0, 6], success, door)
+    for k in per:
+        np.testing.assert_array_equal(last[k], per[k])
+    with pytest.raises(ValueError, match="at most T'=6"):
+        attractors.episode_visits(*args, [1, 2, 0, 7], success, door)
     pooled = attractors.summarise_visits([per, per])
     assert pooled["episodes"] == 8 and pooled["successes"] == 4
     assert pooled["switch_given_wrong"] == 0.5 and pooled["correct"] == 1.0

@@ -229,6 +229,28 @@ def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys
     assert out.read_text().count("<!-- bench:profile -->") == 2
 
 
+def test_emit_rows_keeps_each_row_before_the_next_is_measured(tmp_path, capsys, monkeypatch):
+    """A measuring command stopped part way (here: the second row's measurement raises) has
+    already appended and printed the first row; the printed lines are the table's."""
+    from benchmarks import report
+    monkeypatch.setenv("COMMIT", "abc1234")
+
+    def table(rows):
+        return "| x |\n| ---: |\n" + "\n".join(f"| {r['x']} |" for r in rows)
+
+    def rows():
+        yield {"x": 1}
+        yield {"x": 2}
+        raise RuntimeError("the third row's compile failed")
+
+    out = tmp_path / "rows.jsonl"
+    with pytest.raises(RuntimeError, match="third row"):
+        report.emit_rows(rows(), table, str(out))
+    saved = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [(r["x"], r["commit"]) for r in saved] == [(1, "abc1234"), (2, "abc1234")]
+    assert capsys.readouterr().out == table(saved) + "\n"
+
+
 def test_source_commit_names_the_code_that_runs(monkeypatch):
     """$COMMIT where set, even in a checkout whose .git says another (a copied tree's may be
     stale); else git's short hash of this checkout ('+' when its Python files differ from it),

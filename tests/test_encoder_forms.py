@@ -148,8 +148,8 @@ def test_fused_kernel_refuses_what_it_cannot_index():
 def test_measure_times_each_form_and_dtype():
     images = workloads.reset_batch(small_env(), 2).obs["image"]
     with tolerances.full_float32():
-        rows = encoder_forms.measure(images, ("xla", "space_to_depth"),
-                                     ("float32", "bfloat16"), steps=2, reps=1)
+        rows = list(encoder_forms.measure(images, ("xla", "space_to_depth"),
+                                          ("float32", "bfloat16"), steps=2, reps=1))
     assert [(r["form"], r["dtype"]) for r in rows] == [
         ("xla", "float32"), ("space_to_depth", "float32"), ("xla", "bfloat16"),
         ("space_to_depth", "bfloat16")]
@@ -194,8 +194,8 @@ def test_frame_bytes_of_the_encoder_forms_against_xlas_count():
 def test_measure_gives_fused_a_row_per_block():
     images = workloads.reset_batch(small_env(), 2).obs["image"]
     with tolerances.full_float32():
-        rows = encoder_forms.measure(images, ("xla", "fused"), ("float32",), steps=1, reps=1,
-                                     blocks=((16, 16, 1), (32, 64, 2)))
+        rows = list(encoder_forms.measure(images, ("xla", "fused"), ("float32",), steps=1,
+                                          reps=1, blocks=((16, 16, 1), (32, 64, 2))))
     assert [(r["form"], r["block"]) for r in rows] == [
         ("xla", None), ("fused", "16x16x1"), ("fused", "32x64x2")]
     assert all(r["max_abs_diff"] < 1e-5 for r in rows)

@@ -96,11 +96,13 @@ def episode_visits(demo_hidden, demo_type, demo_grasp, demo_onset, online_hidden
       demo_hidden ``[N, T, H]``, demo_type ``[N]``, demo_grasp ``[N]``, demo_onset ``[N]``:
         open-loop demo states and events.
       online_hidden ``[B, T', H]``: closed-loop states (after each step).
-      grasp ``[B]``: first grasp step, ``None`` or -1 for never.
+      grasp ``[B]``: first grasp step, ``None`` or -1 for never, at most ``T'``.
       success ``[B]`` (0/1), door_type ``[B]`` int.
-    Returns bool arrays ``[B]``: ``grasped``, ``first_wrong`` (the first type label is not the
-    true type), ``switch``, ``success``, ``correct`` (meaningful only where ``grasped &
-    success``), and int ``n_visited`` (distinct type labels; 0 if never grasped), ``first``.
+    Returns bool arrays ``[B]``: ``grasped`` (a grasp with at least one state from it on: an
+    episode whose grasp is at step ``T'``, its last, has no state to label and counts as not
+    grasped), ``first_wrong`` (the first type label is not the true type), ``switch``,
+    ``success``, ``correct`` (meaningful only where ``grasped & success``), and int
+    ``n_visited`` (distinct type labels; 0 if not grasped), ``first``.
     """
     hid = np.asarray(online_hidden, dtype=float)
     door = np.asarray(door_type)
@@ -112,6 +114,9 @@ def episode_visits(demo_hidden, demo_type, demo_grasp, demo_onset, online_hidden
     cents = centroids(demo_hidden, demo_type, demo_onset, n_types)
     shared = shared_centroid(demo_hidden, demo_grasp, demo_onset)
     g = _grasp_array(grasp, B)
+    if np.any(g > hid.shape[1]):
+        raise ValueError(f"grasp steps must be at most T'={hid.shape[1]}, got {g.max()}")
+    g = np.where(g < hid.shape[1], g, -1)
     succ = np.asarray(success, dtype=float) > 0.5
     n_vis, first = np.zeros(B, int), np.full(B, SHARED)
     correct, switch = np.zeros(B, bool), np.zeros(B, bool)
