@@ -80,8 +80,9 @@ class Layer(NamedTuple):
 
 
 # (output pixels, rows of P) per product, warps per program; a layer with fewer output pixels
-# or rows than the block's takes its own (the next power of two)
-BLOCK = (64, 64, 4)
+# or rows than the block's takes its own (the next power of two). The fastest of the blocks
+# swept on one GPU (docs/performance_log.md, entry 47)
+BLOCK = (128, 64, 8)
 
 
 def plan(side: int, chans: int, outs: list[int], block: int = BLOCK[0], chunk: int = BLOCK[1]

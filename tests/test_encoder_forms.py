@@ -84,7 +84,8 @@ def test_every_form_gives_the_encoders_features_on_rendered_frames(cfg):
         encoder_forms.encode("winograd", params, cfg, images)
 
 
-@pytest.mark.parametrize("block", [encoder_kernel.BLOCK, (16, 16, 1), (128, 32, 8)])
+@pytest.mark.parametrize("block", [encoder_kernel.BLOCK, (16, 16, 1), (64, 64, 4),
+                                   (128, 32, 8)])
 def test_fused_form_with_sides_and_channels_not_powers_of_two(block):
     """``fused`` pads a layer's output to whole pixel blocks and a power of two (>= 16) of
     channels; the padding is never read: 24-pixel frames (12x12 and 6x6 outputs, not whole
@@ -105,7 +106,7 @@ def test_fused_form_with_sides_and_channels_not_powers_of_two(block):
     np.testing.assert_allclose(got_bf, ref_bf, atol=1e-3)
 
 
-@pytest.mark.parametrize("pixels", [16, 64])
+@pytest.mark.parametrize("pixels", [16, 64, 128])
 @pytest.mark.parametrize("side, outs", [(64, (16, 32, 64)), (24, (20, 16)), (16, (8, 8))])
 def test_fused_kernel_writes_each_cell_of_its_scratch_once(side, outs, pixels):
     """Each layer's output cells (the bordered grid's interior and border, the spare cells of
@@ -249,7 +250,8 @@ def test_kernel_forms_lower_to_one_triton_kernel_for_a_gpu(form, dtype):
     # fused's layers read what all the program's threads wrote: only a barrier orders that
     # (the interpreter, which runs a program in order, cannot tell)
     assert ("gpu.barrier" in text) == (form == "fused")
-    assert "num_warps = 4 : i32" in text  # both kernels' default
+    warps = encoder_kernel.BLOCK[2] if form == "fused" else 4  # kernel_first's default
+    assert f"num_warps = {warps} : i32" in text
     assert [o.shape for o in outs] == [(3, cfg.feature_dim)]
 
 
