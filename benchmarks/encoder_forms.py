@@ -208,9 +208,13 @@ def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
     """Yields one row per (form, dtype), ``fused``'s one per block of ``blocks``, each as
     soon as it is measured: ``{'form', 'block' ('PxRxW', ``fused``'s; else None), 'dtype',
     'batch', 'ms_per_frame', 'compile_s', 'max_abs_diff', 'mb_per_frame', 'gb_per_s'}``;
-    images uint8 ``[B, H, W, 3]``."""
+    images uint8 ``[B, H, W, 3]``. No blocks raise at the call, before any work."""
     if not blocks:
         raise ValueError("measure: no blocks for the fused form")
+    return _rows(images, forms, dtypes, steps, reps, seed, blocks)
+
+
+def _rows(images, forms, dtypes, steps, reps, seed, blocks) -> Iterator[dict]:
     base = cae.CAEConfig(image_size=images.shape[-2])
     params = cae.init_params(jax.random.PRNGKey(seed), base)
     ref = np.asarray(jax.jit(lambda p, im: cae.encode(p, base, im))(params, images))

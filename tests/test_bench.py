@@ -230,8 +230,8 @@ def test_profile_step_summarises_device_events_per_control_step(tmp_path, capsys
 
 
 def test_emit_rows_keeps_each_row_before_the_next_is_measured(tmp_path, capsys, monkeypatch):
-    """A measuring command stopped part way (here: the second row's measurement raises) has
-    already appended and printed the first row; the printed lines are the table's."""
+    """A measuring command stopped part way (here: the third row's measurement raises) has
+    already appended and printed the first two rows; the printed lines are the table's."""
     from benchmarks import report
     monkeypatch.setenv("COMMIT", "abc1234")
 

@@ -115,7 +115,7 @@ def test_fused_kernel_writes_each_cell_of_its_scratch_once(side, outs, pixels):
     stores in order, cannot show. The image's per-image size is the cells times the stored
     channels (images do not overlap), and each layer reads what the previous one stores.
     (24, (20, 16)): 12x12 and 6x6 outputs, 48 and 28 spare cells at blocks of 64, 0 and 12
-    at 16."""
+    at 16, 112 and 28 at 128."""
     layers = encoder_kernel.plan(side, 3, list(outs), block=pixels)
     for prev, lay in itertools.pairwise(layers):
         assert (lay.side, lay.stride, lay.size_in) == (prev.side // 2, prev.o_pad, prev.size_out)
@@ -202,6 +202,8 @@ def test_measure_gives_fused_a_row_per_block():
     assert all(r["max_abs_diff"] < 1e-5 for r in rows)
     table = encoder_forms.markdown_table(rows)
     assert "|  | xla | float32 |" in table and "|  | fused 32x64x2 | float32 |" in table
+    with pytest.raises(ValueError, match="no blocks"):
+        encoder_forms.measure(images, ("fused",), ("float32",), blocks=())
 
 
 def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):

@@ -99,10 +99,10 @@ def episode_visits(demo_hidden, demo_type, demo_grasp, demo_onset, online_hidden
       grasp ``[B]``: first grasp step, ``None`` or -1 for never, at most ``T'``.
       success ``[B]`` (0/1), door_type ``[B]`` int.
     Returns bool arrays ``[B]``: ``grasped`` (a grasp with at least one state from it on: an
-    episode whose grasp is at step ``T'``, its last, has no state to label and counts as not
-    grasped), ``first_wrong`` (the first type label is not the true type), ``switch``,
-    ``success``, ``correct`` (meaningful only where ``grasped & success``), and int
-    ``n_visited`` (distinct type labels; 0 if not grasped), ``first``.
+    episode whose grasp is seen at step ``T'``, grasped at its last recorded step, has no
+    state to label and counts as not grasped), ``first_wrong`` (the first type label is not
+    the true type), ``switch``, ``success``, ``correct`` (meaningful only where ``grasped &
+    success``), and int ``n_visited`` (distinct type labels; 0 if not grasped), ``first``.
     """
     hid = np.asarray(online_hidden, dtype=float)
     door = np.asarray(door_type)
@@ -138,7 +138,8 @@ def summarise_visits(per_member: Sequence[dict]) -> dict:
     grasped episodes that switch), ``first_wrong`` (share of grasped episodes that first
     visit a wrong attractor), ``correct`` (share of grasped successes ending on the true
     type), ``multi`` (share of grasped episodes visiting >= 2 type attractors), and the
-    counts ``episodes``, ``grasped_episodes``, ``first_wrong_episodes``, ``successes``;
+    counts ``episodes``, ``grasped_episodes`` (those with a state from the grasp on, so
+    possibly fewer than the episodes that grasp), ``first_wrong_episodes``, ``successes``;
     shares are None when their count is 0."""
     cat = {k: np.concatenate([np.asarray(m[k]) for m in per_member])
            for k in ("grasped", "first_wrong", "switch", "success", "correct", "n_visited")}
