@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from envs import worlds
 from envs.door import DoorConfig
-from fsrnn_jax import api, checkpoint, cli, closed_loop
+from fsrnn_jax import api, checkpoint, cli, closed_loop, results
 
 POOLED = "pooled"
 
@@ -351,10 +351,7 @@ def main(argv=None) -> int:
               f"{len(records[0]['success']) - 1} types x {a.episodes_per_type} episodes in "
               f"{time.perf_counter() - t0:.1f} s (compile included)")
         if a.out:
-            os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-            with open(a.out + ".tmp", "w") as f:
-                json.dump(records, f, indent=1)
-            os.replace(a.out + ".tmp", a.out)
+            results.write_text(a.out, json.dumps(records, indent=1))
             print(f"wrote {len(records)} records to {a.out}")
         if a.video:
             for r in runs:

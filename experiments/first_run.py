@@ -33,7 +33,7 @@ import jax
 
 from envs.camera import CameraConfig
 from envs.door import DOOR_TYPES, DoorConfig
-from fsrnn_jax import cae, cli, foresight, models, quickstart, train, video
+from fsrnn_jax import cae, cli, foresight, models, quickstart, results, train, video
 
 MODELS = ("rnn", "fsrnn")
 # Sized from the time budget (the whole command in <= 15 min on 2 CPU cores, installation
@@ -63,12 +63,6 @@ def check_out(out: str, force: bool) -> None:
     cli.check(force or not os.path.isdir(out) or not os.listdir(out),
               f"--out {out} is not empty; choose another --out, or pass --force to overwrite "
               f"its {', '.join(FILES.values())}")
-
-
-def _write_text(path: str, text: str) -> None:
-    with open(path + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(path + ".tmp", path)
 
 
 def _model_line(m: str, res: train.TrainResult, seconds: float) -> str:
@@ -111,15 +105,15 @@ def run(cfg: quickstart.QuickConfig, out: str, seed: int = 0, progress: bool = T
     say(f"CAE: {feats.cae_cfg.feature_dim} image features, {cfg.cae_train.epochs} epochs, "
         f"reconstruction MSE {feats.cae_history[-1]['recon_mse']:.4f}, {times['cae']:.0f} s")
 
-    results = {}
+    fitted = {}
     for m in MODELS:
         t = time.perf_counter()
-        results[m] = quickstart.fit_model(feats, m, cfg, progress=progress)
+        fitted[m] = quickstart.fit_model(feats, m, cfg, progress=progress)
         times[m] = time.perf_counter() - t
-        say(_model_line(m, results[m], times[m]))
+        say(_model_line(m, fitted[m], times[m]))
 
     t = time.perf_counter()
-    evals = quickstart.evaluate_models(env, feats, results, cfg, progress=progress)
+    evals = quickstart.evaluate_models(env, feats, fitted, cfg, progress=progress)
     times["evaluation"] = time.perf_counter() - t
     outs = {m: o for m, (o, _) in evals.items()}
     summaries = {m: s for m, (_, s) in evals.items()}
@@ -149,12 +143,13 @@ def run(cfg: quickstart.QuickConfig, out: str, seed: int = 0, progress: bool = T
     record = {
         "command": command, "seed": seed, "config": dataclasses.asdict(cfg),
         "models": list(MODELS), "success": summaries,
-        "final_loss": {m: r.history[-1]["loss"] for m, r in results.items()},
+        "final_loss": {m: r.history[-1]["loss"] for m, r in fitted.items()},
         "cae_recon_mse": feats.cae_history[-1]["recon_mse"], "gif_episodes": shown,
         "wall_s": times, "jax": jax.__version__,
         "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count()}
-    _write_text(os.path.join(out, FILES["table"]), table + "\n")
-    _write_text(os.path.join(out, FILES["results"]), json.dumps(record, indent=1, default=str))
+    results.write_text(os.path.join(out, FILES["table"]), table + "\n")
+    results.write_text(os.path.join(out, FILES["results"]),
+                       json.dumps(record, indent=1, default=str))
 
     print(table)
     print(f"GIF: {gif} (left: {clips[0][0]}; right: {clips[-1][0]})")

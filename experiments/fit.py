@@ -105,13 +105,8 @@ def write(out: str, res: dict, command: str) -> str:
              "" if d["meets_reference"] else " (no beta meets the rnn in every group)")
          + "; worst-group ratio per beta: " + ", ".join(
              f"{b:g}: {r:.2f}" for b, r in d["worst_ratio"].items()) + "."]
-    os.makedirs(out, exist_ok=True)
     results.write_json(os.path.join(out, "fit.json"), res)
-    path = os.path.join(out, "FIT.md")
-    with open(path + ".tmp", "w") as f:
-        f.write("\n".join(L) + "\n")
-    os.replace(path + ".tmp", path)
-    return path
+    return results.write_text(os.path.join(out, "FIT.md"), "\n".join(L) + "\n")
 
 
 def main(argv=None) -> int:

@@ -303,9 +303,7 @@ def main(argv=None) -> int:
         results.write_json(os.path.join(out, "probe.json"), s)
         text = report(s, os.path.relpath(fig, out),
                       cli.command_line("experiments.junction_probe", argv))
-        with open(os.path.join(out, "PROBE.md.tmp"), "w") as f:
-            f.write(text)
-        os.replace(os.path.join(out, "PROBE.md.tmp"), os.path.join(out, "PROBE.md"))
+        results.write_text(os.path.join(out, "PROBE.md"), text)
         print(f"wrote {os.path.join(out, 'PROBE.md')}")
 
     return cli.run(body)

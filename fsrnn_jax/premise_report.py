@@ -200,9 +200,6 @@ def write_report(out: str, summary: Mapping, command: str = "", extra: Sequence[
                 r.get("date") or "", f"`{r['command']}`" if r.get("command") else ""]
                for r in done], "lrlll"), ""]
     L += round1_section(round1_dir or os.path.join(out, "round1"), out)
-    os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "REPORT.md.tmp"), "w") as f:
-        f.write("\n".join(L) + "\n")
-    os.replace(os.path.join(out, "REPORT.md.tmp"), os.path.join(out, "REPORT.md"))
+    results.write_text(os.path.join(out, "REPORT.md"), "\n".join(L) + "\n")
     results.write_json(os.path.join(out, "premise.json"), summary)
     return summary
