@@ -25,6 +25,10 @@ dense layer. The same parameters give the same features when the convolutions ar
   the image read as uint8 in the kernel; the dense layer XLA's. ``--fused-blocks`` gives
   its (output pixels, rows of patches) per product and warps per program, one row each.
 
+``--channels 16,32`` times an encoder of those convolutions instead of the CAE's (16, 32, 64),
+its dense layer reading the last one's output: the first layers alone, so that timings of
+growing prefixes give each layer's share (a prefix's dense layer reads a larger activation).
+
 Each in the CAE's float32, or with the convolutions in bfloat16 (``--dtype``; `CAEConfig.dtype`'s
 meaning: parameters, the dense layer and the features stay float32). Each form runs as the
 breakdown's encoder stage does: ``steps`` distinct frames (the images plus the step index) in
@@ -39,7 +43,7 @@ fewer can lower.
 
     python -m benchmarks.encoder_forms [--batch 4096] [--steps 10] [--reps 20]
         [--forms xla,nchw,...] [--dtype float32,bfloat16] [--fused-blocks 64x64x4,...]
-        [--jsonl FILE]
+        [--channels 16,32] [--jsonl FILE]
     python -m benchmarks.encoder_forms --table FILE.jsonl [...] [--out BENCHMARKS.md] [--note L]
 
 The images are the door env's reset frames (`benchmarks.workloads.reset_batch`); the weights
@@ -203,19 +207,30 @@ def frame_bytes(program) -> int | None:
 
 
 def measure(images: jax.Array, forms=FORMS, dtypes=cae.DTYPES, steps: int = 10,
-            reps: int = 20, seed: int = 0, blocks=(encoder_kernel.BLOCK,)
-            ) -> Iterator[dict]:
+            reps: int = 20, seed: int = 0, blocks=(encoder_kernel.BLOCK,),
+            channels: tuple[int, ...] = cae.CAEConfig.channels) -> Iterator[dict]:
     """Yields one row per (form, dtype), ``fused``'s one per block of ``blocks``, each as
-    soon as it is measured: ``{'form', 'block' ('PxRxW', ``fused``'s; else None), 'dtype',
-    'batch', 'ms_per_frame', 'compile_s', 'max_abs_diff', 'mb_per_frame', 'gb_per_s'}``;
-    images uint8 ``[B, H, W, 3]``. No blocks raise at the call, before any work."""
+    soon as it is measured: ``{'form', 'block' ('PxRxW', ``fused``'s; else None),
+    'channels', 'dtype', 'batch', 'ms_per_frame', 'compile_s', 'max_abs_diff', 'mb_per_frame',
+    'gb_per_s'}``; images uint8 ``[B, H, W, 3]``, the encoder's convolutions of ``channels``.
+    No blocks, or channels the CAE cannot take, raise at the call, before any work."""
     if not blocks:
         raise ValueError("measure: no blocks for the fused form")
-    return _rows(images, forms, dtypes, steps, reps, seed, blocks)
+    base = cae.CAEConfig(image_size=images.shape[-2], channels=check_channels(channels))
+    return _rows(images, forms, dtypes, steps, reps, seed, blocks, base)
 
 
-def _rows(images, forms, dtypes, steps, reps, seed, blocks) -> Iterator[dict]:
-    base = cae.CAEConfig(image_size=images.shape[-2])
+def check_channels(channels) -> tuple[int, ...]:
+    """Convolution channels as a tuple of ints, or a one-line ValueError: at least one, each
+    a positive int."""
+    if (not isinstance(channels, tuple | list) or not channels
+            or not all(isinstance(c, int) and not isinstance(c, bool) and c > 0
+                       for c in channels)):
+        raise ValueError(f"channels must be one or more positive ints, got {channels!r}")
+    return tuple(channels)
+
+
+def _rows(images, forms, dtypes, steps, reps, seed, blocks, base) -> Iterator[dict]:
     params = cae.init_params(jax.random.PRNGKey(seed), base)
     ref = np.asarray(jax.jit(lambda p, im: cae.encode(p, base, im))(params, images))
     for dtype in dtypes:
@@ -230,11 +245,21 @@ def _rows(images, forms, dtypes, steps, reps, seed, blocks) -> Iterator[dict]:
                 params, images).compile()
             feats, moved = one(params, images), frame_bytes(one)
             yield {"form": form, "block": "x".join(map(str, block)) if form == "fused"
-                   else None, "dtype": dtype, "batch": int(images.shape[0]),
+                   else None, "channels": list(base.channels), "dtype": dtype,
+                   "batch": int(images.shape[0]),
                    "ms_per_frame": 1e3 * sec / steps, "compile_s": compile_s,
                    "max_abs_diff": float(np.abs(np.asarray(feats) - ref).max()),
                    "mb_per_frame": None if moved is None else moved / 1e6,
                    "gb_per_s": None if moved is None else moved * steps / sec / 1e9}
+
+
+def _label(r: dict) -> str:
+    """The form, ``fused``'s block, and channels other than the CAE's (rows saved before
+    either was recorded have none)."""
+    ch = r.get("channels")
+    return (r["form"] + (f" {r['block']}" if r.get("block") else "")
+            + (f" [{','.join(map(str, ch))}]" if ch and tuple(ch) != cae.CAEConfig.channels
+               else ""))
 
 
 def markdown_table(rows: list[dict]) -> str:
@@ -244,8 +269,7 @@ def markdown_table(rows: list[dict]) -> str:
             "| MB per batch frame | GB/s |\n| --- | --- | --- | ---: | ---: | ---: | ---: | ---: "
             "| ---: |")
     return "\n".join([head] + [
-        f"| {r.get('device', '')} | {r['form']}{' ' + r['block'] if r.get('block') else ''} "
-        f"| {r['dtype']} | {r['batch']} | "
+        f"| {r.get('device', '')} | {_label(r)} | {r['dtype']} | {r['batch']} | "
         f"{r['ms_per_frame']:.3f} | {r['compile_s']:.1f} | {r['max_abs_diff']:.1e} | "
         + (f"{r['mb_per_frame']:,.1f} | {r['gb_per_s']:,.0f} |" if r.get("mb_per_frame")
            is not None else " |  |")
@@ -272,6 +296,9 @@ def main(argv=None):
     p.add_argument("--dtype", default=",".join(cae.DTYPES))
     p.add_argument("--fused-blocks", default="x".join(map(str, encoder_kernel.BLOCK)),
                    help="fused's blocks, PIXELSxROWSxWARPS, comma-separated: one row each")
+    p.add_argument("--channels", default=",".join(map(str, cae.CAEConfig.channels)),
+                   help="the encoder's convolution channels, comma-separated (e.g. 16,32: the "
+                        "CAE's first two layers alone)")
     p.add_argument("--jsonl", default=None, help="append the rows here, one JSON line each")
     report.add_table_args(p, "encoder-forms", "--jsonl")
     args = p.parse_args(argv)
@@ -286,11 +313,18 @@ def main(argv=None):
         cli.check(len(set(blocks)) == len(blocks), "--fused-blocks: a block given twice")
     except (cli.UsageError, ValueError) as e:
         p.error(str(e))
+    try:  # the frames' side must take a stride-2 convolution per layer
+        if not re.fullmatch(r"[0-9]+(,[0-9]+)*", args.channels.strip()):
+            raise ValueError("expected comma-separated ints")
+        channels = check_channels([int(c) for c in args.channels.split(",")])
+        cae.CAEConfig(image_size=DoorConfig().camera_config.height, channels=channels)
+    except ValueError as e:
+        p.error(f"--channels {args.channels.strip()!r}: {e}")
     if min(args.batch, args.steps, args.reps) < 1:
         p.error("--batch, --steps and --reps must be >= 1")
     images = workloads.reset_batch(DoorEnv(DoorConfig()), args.batch).obs["image"]
-    report.emit_rows(measure(images, forms, dtypes, args.steps, args.reps, blocks=blocks),
-                     markdown_table, args.jsonl)
+    report.emit_rows(measure(images, forms, dtypes, args.steps, args.reps, blocks=blocks,
+                             channels=channels), markdown_table, args.jsonl)
 
 
 if __name__ == "__main__":

@@ -206,6 +206,30 @@ def test_measure_gives_fused_a_row_per_block():
         encoder_forms.measure(images, ("fused",), ("float32",), blocks=())
 
 
+def test_measure_times_the_first_layers_alone():
+    """``channels``: an encoder of those convolutions (the CAE's first layers, its dense layer
+    on their output); each form gives its features, the rows and the table say which layers.
+    Channels the CAE cannot take are refused at the call."""
+    images = workloads.reset_batch(small_env(), 2).obs["image"]
+    with tolerances.full_float32():
+        rows = list(encoder_forms.measure(images, ("xla", "fused"), ("float32",), steps=1,
+                                          reps=1, channels=(16, 32)))
+    assert [(r["form"], r["channels"]) for r in rows] == [("xla", [16, 32]),
+                                                         ("fused", [16, 32])]
+    assert rows[1]["max_abs_diff"] < 1e-5
+    table = encoder_forms.markdown_table(rows)
+    assert f"|  | fused {rows[1]['block']} [16,32] | float32 |" in table
+    # the CAE's own channels, or rows saved before channels were recorded: no mark
+    whole = {**rows[0], "channels": list(cae.CAEConfig.channels)}
+    assert "|  | xla | float32 |" in encoder_forms.markdown_table([whole])
+    assert encoder_forms.check_channels([8]) == (8,)
+    for bad in ((), (16, 0), (16.0,), (True,), 16, "16"):
+        with pytest.raises(ValueError, match="channels must be one or more positive ints"):
+            encoder_forms.measure(images, channels=bad)
+    with pytest.raises(ValueError, match="must be a multiple of 128"):
+        encoder_forms.measure(images, channels=(1,) * 7)
+
+
 def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
     out = tmp_path / "forms.jsonl"
     with tolerances.full_float32():
@@ -230,6 +254,9 @@ def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
                      (["--fused-blocks", ","], "--fused-blocks: none given"),
                      (["--fused-blocks", "6_4x64x4"], "expected PIXELSxROWSxWARPS"),
                      (["--fused-blocks", "64x64x4,64x64x4"], "a block given twice"),
+                     (["--channels", "16,x"], "--channels '16,x': expected comma-separated"),
+                     (["--channels", "16,0"], "--channels '16,0': channels must be"),
+                     (["--channels", "1,1,1,1,1,1,1"], "must be a multiple of 128"),
                      (["--batch", "0"], "must be >= 1"),
                      (["--table", str(out), "--out", str(out)], "is an input of this command")):
         with pytest.raises(SystemExit):
