@@ -28,6 +28,8 @@ dense layer. The same parameters give the same features when the convolutions ar
 ``--channels 16,32`` times an encoder of those convolutions instead of the CAE's (16, 32, 64),
 its dense layer reading the last one's output: the first layers alone, so that timings of
 growing prefixes give each layer's share (a prefix's dense layer reads a larger activation).
+The fused kernel holds a product's kernel rows, 64 by a layer's channels, on the chip: it is
+tested up to 64 channels.
 
 Each in the CAE's float32, or with the convolutions in bfloat16 (``--dtype``; `CAEConfig.dtype`'s
 meaning: parameters, the dense layer and the features stay float32). Each form runs as the
@@ -317,7 +319,11 @@ def main(argv=None):
         if not re.fullmatch(r"[0-9]+(,[0-9]+)*", args.channels.strip()):
             raise ValueError("expected comma-separated ints")
         channels = check_channels([int(c) for c in args.channels.split(",")])
-        cae.CAEConfig(image_size=DoorConfig().camera_config.height, channels=channels)
+        side = DoorConfig().camera_config.height
+        if 2 ** len(channels) > side:
+            raise ValueError(f"{len(channels)} stride-2 layers need frames of at least "
+                             f"{2 ** len(channels)} pixels; the door's are {side}")
+        cae.CAEConfig(image_size=side, channels=channels)
     except ValueError as e:
         p.error(f"--channels {args.channels.strip()!r}: {e}")
     if min(args.batch, args.steps, args.reps) < 1:

@@ -80,8 +80,8 @@ class Layer(NamedTuple):
 
 
 # (output pixels, rows of P) per product, warps per program; a layer with fewer output pixels
-# or rows than the block's takes its own (the next power of two). The fastest of the blocks
-# swept on one GPU (docs/performance_log.md, entry 47)
+# or rows than the block's takes its own (the next power of two, at least 16). The fastest of
+# the blocks swept on one GPU (docs/performance_log.md, entry 47)
 BLOCK = (128, 64, 8)
 
 
@@ -92,7 +92,8 @@ def plan(side: int, chans: int, outs: list[int], block: int = BLOCK[0], chunk: i
     layers, stride, size_in = [], chans, (side + 2) ** 2 * chans
     for li, o in enumerate(outs):
         rows, so = 16 * chans, side // 2
-        kc, blk = min(chunk, raycast.pow2(rows)), min(block, raycast.pow2(so * so))
+        # at least 16 pixels a product (Triton's smallest) however few the layer has
+        kc, blk = min(chunk, raycast.pow2(rows)), min(block, max(16, raycast.pow2(so * so)))
         last = li == len(outs) - 1
         lay = Layer(side, chans, stride, size_in, kc, -(-rows // kc) * kc, blk,
                     -(-so * so // blk) * blk, max(16, raycast.pow2(o)),

@@ -106,8 +106,23 @@ def test_fused_form_with_sides_and_channels_not_powers_of_two(block):
     np.testing.assert_allclose(got_bf, ref_bf, atol=1e-3)
 
 
+def test_fused_form_with_layers_of_fewer_pixels_than_a_product():
+    """16-pixel frames through four layers: the last two have 4 and 1 output pixels, each
+    computed in a product of 16 (Triton's smallest) with spare cells; the features are
+    `cae.encode`'s."""
+    cfg = cae.CAEConfig(image_size=16, channels=(8, 8, 8, 8))
+    images = jax.random.randint(jax.random.PRNGKey(6), (2, 16, 16, 3), 0, 256).astype(jnp.uint8)
+    params = cae.init_params(jax.random.PRNGKey(7), cfg)
+    with tolerances.full_float32():
+        ref = np.asarray(cae.encode(params, cfg, images))
+        got = np.asarray(encoder_forms.encode("fused", params, cfg, images))
+    assert np.abs(ref).max() > 0.01
+    np.testing.assert_allclose(got, ref, **tolerances.tol(atol=1e-5))
+
+
 @pytest.mark.parametrize("pixels", [16, 64, 128])
-@pytest.mark.parametrize("side, outs", [(64, (16, 32, 64)), (24, (20, 16)), (16, (8, 8))])
+@pytest.mark.parametrize("side, outs", [(64, (16, 32, 64)), (24, (20, 16)), (16, (8, 8)),
+                                        (16, (8, 8, 8, 8))])
 def test_fused_kernel_writes_each_cell_of_its_scratch_once(side, outs, pixels):
     """Each layer's output cells (the bordered grid's interior and border, the spare cells of
     the pixels padded to whole blocks) are each stored by one pixel or border lane: on a GPU two
@@ -115,7 +130,8 @@ def test_fused_kernel_writes_each_cell_of_its_scratch_once(side, outs, pixels):
     stores in order, cannot show. The image's per-image size is the cells times the stored
     channels (images do not overlap), and each layer reads what the previous one stores.
     (24, (20, 16)): 12x12 and 6x6 outputs, 48 and 28 spare cells at blocks of 64, 0 and 12
-    at 16, 112 and 28 at 128."""
+    at 16, 112 and 28 at 128; (16, four layers): 2x2 and 1x1 outputs, each in a product of 16
+    pixels (Triton's smallest), 12 and 15 spare cells."""
     layers = encoder_kernel.plan(side, 3, list(outs), block=pixels)
     for prev, lay in itertools.pairwise(layers):
         assert (lay.side, lay.stride, lay.size_in) == (prev.side // 2, prev.o_pad, prev.size_out)
@@ -128,8 +144,10 @@ def test_fused_kernel_writes_each_cell_of_its_scratch_once(side, outs, pixels):
             cells += [int(c) for c in border[:4 * (so + 1)]]
             assert (border[4 * (so + 1):] == 0).all()  # the lanes past the border: cell 0's zero
         assert sorted(cells) == list(range(lay.size_out // lay.o_pad))
-    spare = (side == 24) * (1 if pixels == 16 else 2)  # 12x12 = 9 whole blocks of 16
+    spare = {(24, 2): 1 if pixels == 16 else 2,  # 12x12 = 9 whole blocks of 16
+             (16, 4): 2}.get((side, len(outs)), 0)
     assert sum(lay.m_pad > (lay.side // 2) ** 2 for lay in layers) == spare
+    assert all(lay.blk >= 16 for lay in layers)
 
 
 def test_fused_kernel_refuses_what_it_cannot_index():
@@ -256,7 +274,8 @@ def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
                      (["--fused-blocks", "64x64x4,64x64x4"], "a block given twice"),
                      (["--channels", "16,x"], "--channels '16,x': expected comma-separated"),
                      (["--channels", "16,0"], "--channels '16,0': channels must be"),
-                     (["--channels", "1,1,1,1,1,1,1"], "must be a multiple of 128"),
+                     (["--channels", "1,1,1,1,1,1,1"], "7 stride-2 layers need frames of at "
+                                                       "least 128 pixels; the door's are 64"),
                      (["--batch", "0"], "must be >= 1"),
                      (["--table", str(out), "--out", str(out)], "is an input of this command")):
         with pytest.raises(SystemExit):
