@@ -126,10 +126,17 @@ def preset(world: str, mode: str) -> study.StudyConfig:
 
 
 # what changed since the previous version of the full study (RESULTS.md's first sentence)
-CHANGES = ("Since the previous version no change was meant to move a result: the study's "
-           "programs compile ahead in background threads, the noise std of training and of the "
-           "evaluator is an argument of their programs rather than a constant, and the camera's "
-           "shading is written in component form (the same images on the CPU). Two runs of one "
+CHANGES = ("Since the previous version no change to the method was meant to move a result: "
+           "the study's programs compile ahead in background threads, the noise std of "
+           "training and of the evaluator is an argument of their programs rather than a "
+           "constant, and the camera's shading is written in component form (the same images "
+           "on the CPU). Three instruments were mended, each moving a few episodes at most: "
+           "claim 4 classes a Lyapunov peak as near the grasp as the door's motion 'other', as "
+           "its rule says (before: both, one of fsrnn's 720 episodes in the previous version), "
+           "and a tie for the most common class as none; claim 3's attractor visits count an "
+           "episode grasped at its last step as not grasped (before: the analysis stopped); "
+           "the noise-scale figure aligns closed-loop episodes at the step the grasp is "
+           "observed, one later than before, as the demonstrations are. Two runs of one "
            "command on one GPU have differed in three verdicts "
            "(results/bench/study_repeat_h200_2026-12-24.json), so a number that moved need "
            "not have moved for a change.")

@@ -367,7 +367,9 @@ def noise_scale_figure(fc: foresight_lib.ForesightConfig, f_demo: Sequence[np.nd
     f = foresight_lib.scale_of_std(np.array(rec["noise_std"], float), fc)  # [G, B, T], a copy
     f = f.reshape(-1, f.shape[-1])
     f[:, 0] = np.nan  # an episode's first step runs without the foresight: no f, not f = 0
-    g = events.grasp_steps(np.asarray(rec["grasped"])).reshape(-1)
+    # f at step t is read from observation t: align at the step the grasp is observed, as on
+    # the demos
+    g = events.observed_steps(events.grasp_steps(np.asarray(rec["grasped"]))).reshape(-1)
     ok = np.asarray(rec["final_success"]).reshape(-1) > 0.5
     closed = {"success": (f[ok], g[ok]), "failure": (f[~ok], g[~ok])}
     return plots.plot_noise_scale(

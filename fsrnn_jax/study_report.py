@@ -79,10 +79,9 @@ def claims_analysis(cfg, configs, feats, demos, trained, records, figdir: str, o
             grasp, onset = mechanism.demo_events(demos[d])
             ev = events.episode_events_batch(rec["grasped"][g][sub], rec["opening"][g][sub],
                                              rec["final_success"][g][sub])
-            # closed-loop events are states after step t, which the model reads at step t + 1
-            # (hidden[t + 1], the driven map's step t + 1); the demos' events are indexed by
-            # the observation step already
-            seen = {k: np.where(ev[k] >= 0, ev[k] + 1, -1) for k in ("grasp", "onset")}
+            # the model's states and the driven map are indexed by the observation step, as
+            # the demos' events are already
+            seen = {k: events.observed_steps(ev[k]) for k in ("grasp", "onset")}
             visits.append(attractors.episode_visits(
                 np.asarray(demo_h), feats[d].door_type, grasp, onset, rec["hidden"][g],
                 seen["grasp"], rec["final_success"][g][sub], rec["door_type"][sub]))

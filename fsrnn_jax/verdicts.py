@@ -59,7 +59,8 @@ RULES = {
         "label is wrong the hidden state switches to the true type; (b) in >= 2/3 of fsrnn's "
         "successful episodes the last label is the true door type; (c) fsrnn's switch rate of "
         "(a) exceeds that of each of rnn, noise_rnn and srnn (those with a wrong first label). "
-        "holds: all three; partly: one or two; does not hold: none."),
+        "(a) and (c) need at least one fsrnn episode with a wrong first label: without one they "
+        "do not hold. holds: all three; partly: one or two; does not hold: none."),
     "claim4": (
         "Largest per-step Lyapunov exponent of the driven map h -> cell(h, x_t) along online "
         "episodes (final checkpoint). Per episode, its peak step (after a burn-in) is "
@@ -67,8 +68,9 @@ RULES = {
         f"closer to it than to the door-motion onset (opening > 0.02), 'motion' likewise for "
         "the onset, else 'other'. (a) rnn small throughout: the peak of rnn's episode-mean "
         "curve is below those of fsrnn and noise_rnn; (b) fsrnn: 'grasp' is the most common "
-        "class; (c) noise_rnn: 'motion' is the most common class. holds: all three; partly: "
-        "one or two; does not hold: none."),
+        "class; (c) noise_rnn: 'motion' is the most common class (strictly: a tie is not). "
+        "holds: all three; partly: one or two; does not hold: none; no data without a finite "
+        "curve peak for each of the three."),
     "ablation": (
         "Foresight isolated (srnn = fsrnn without foresight): difference d = fsrnn - srnn in "
         "final-epoch success (all door types), paired within each (demo set, seed) member and "
@@ -153,17 +155,15 @@ def classify_peak(peak: int, grasp: int | None, onset: int | None,
         return "grasp"
     if do <= window and do < dg:
         return "motion"
-    if dg <= window and dg == do:  # both events at the same step: count as both
-        return "grasp+motion"
-    return "other"
+    return "other"  # as near one event as the other (the rule's "closer"), or near neither
 
 
 def peak_classes(classes: Sequence[str]) -> dict[str, float]:
+    """Each class's share of the episodes' peak classes (all 0 for none)."""
     n = max(len(classes), 1)
     out = {c: 0.0 for c in ("grasp", "motion", "other")}
     for c in classes:
-        for part in c.split("+"):
-            out[part] += 1.0 / n
+        out[c] += 1.0 / n
     return out
 
 
@@ -171,12 +171,16 @@ def verdict_claim4(curve_peak: Mapping[str, float],
                    classes: Mapping[str, Mapping[str, float]]) -> dict:
     """Claim 4 from each model's episode-mean-curve peak and its peak-class shares."""
     need = ("rnn", "noise_rnn", "fsrnn")
-    if any(m not in curve_peak or m not in classes for m in need):
+    if any(m not in curve_peak or m not in classes or curve_peak[m] is None
+           or not math.isfinite(curve_peak[m]) for m in need):
         return {"verdict": NODATA, "rule": RULES["claim4"]}
     a = curve_peak["rnn"] < min(curve_peak["fsrnn"], curve_peak["noise_rnn"])
-    top = lambda m: max(classes[m], key=lambda c: classes[m][c])  # noqa: E731
-    b = top("fsrnn") == "grasp"
-    c = top("noise_rnn") == "motion"
+
+    def most_common(m, c):  # strictly: a tie is no most common class
+        return all(classes[m][c] > v for k, v in classes[m].items() if k != c)
+
+    b = most_common("fsrnn", "grasp")
+    c = most_common("noise_rnn", "motion")
     return {"verdict": _verdict([a, b, c]), "rule": RULES["claim4"],
             "numbers": {"curve_peak": dict(curve_peak), "peak_classes": {
                 m: dict(v) for m, v in classes.items()}, "a_rnn_small": a,

@@ -333,6 +333,9 @@ def test_step_classes_hand_made():
     np.testing.assert_array_equal(events.onset_steps(opening[None]), [13])
     np.testing.assert_array_equal(events.grasp_steps(np.stack([grasped, ~grasped | True])),
                                   [3, 0])
+    # closed-loop steps as the model reads them (the state after step t is read at t + 1)
+    np.testing.assert_array_equal(events.observed_steps(np.array([[3, -1], [0, 29]])),
+                                  [[4, -1], [1, 30]])
 
 
 def test_step_classes_on_a_synthetic_success_and_a_stuck_door():

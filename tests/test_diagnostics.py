@@ -274,3 +274,25 @@ def test_mean_dicts_over_members():
     assert m([None, {"n": 3, "r": 1.0}, {"n": 3, "r": 2.0}]) == {"n": 3, "r": 1.5}
     assert m([{"n": 2}, {"n": 4}]) == {"n": 3.0} and m([{"v": None}, {"v": None}]) == {"v": None}
     assert m([{"s": [1.0, None]}, {"s": [3.0, 2.0]}]) == {"s": [2.0, 2.0]}
+
+
+def test_noise_scale_figure_aligns_both_panels_at_the_observed_grasp(monkeypatch, tmp_path):
+    """f at step t is read from observation t. A demo grasps at observation 3; a closed-loop
+    episode's state after step 2 is grasped, so the model sees the grasp at step 3: both
+    panels align at 3, where one f sequence then lines up step for step."""
+    from fsrnn_jax import foresight, mechanism, plots
+    seen = {}
+    monkeypatch.setattr(plots, "plot_noise_scale", lambda panels, *a, **k: seen.update(panels))
+    fc = foresight.ForesightConfig()
+    f = np.linspace(0.1, 0.9, 8)
+    demos = {0: {"door_type": np.array([0]), "grasped": np.arange(8)[None] >= 3,
+                 "opening": np.zeros((1, 8))}}
+    std = f if fc.as_std else np.sqrt(f)                      # the std that f implies
+    rec = {"noise_std": std[None, None],                                   # [G=1, B=1, T]
+           "grasped": (np.arange(8) >= 2)[None, None], "final_success": np.ones((1, 1))}
+    mechanism.noise_scale_figure(fc, [f[None]], demos, rec, [0], ["push"], tmp_path / "f.png")
+    (demo_f, demo_g), = seen["demos (open loop), aligned at the grasp"].values()
+    closed_f, closed_g = seen["closed loop, random placements, aligned at the first grasp"][
+        "success"]
+    assert list(demo_g) == [3] and list(closed_g) == [3]
+    np.testing.assert_allclose(closed_f[0, 1:], demo_f[0, 1:], rtol=1e-6)

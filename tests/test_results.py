@@ -50,6 +50,11 @@ def test_claim3_and_claim4_cases():
     assert verdicts.classify_peak(20, 21, 30) == "grasp"
     assert verdicts.classify_peak(29, 21, 30) == "motion"
     assert verdicts.classify_peak(50, 21, 30) == "other"
+    # the rule's "closer": a peak as near the grasp as the onset is neither, also when both
+    # events fall on one step
+    assert verdicts.classify_peak(12, 10, 14) == "other"
+    assert verdicts.classify_peak(10, 10, 10) == "other"
+    assert verdicts.classify_peak(12, None, 14) == "motion"
     assert verdicts.peak_classes(["grasp", "grasp", "motion", "other"]) == {
         "grasp": 0.5, "motion": 0.25, "other": 0.25}
     peaks = {"rnn": 0.1, "fsrnn": 0.5, "noise_rnn": 0.4}
@@ -61,6 +66,15 @@ def test_claim3_and_claim4_cases():
     assert verdicts.verdict_claim4(peaks, swapped)["verdict"] == P   # only (a)
     assert verdicts.verdict_claim4({"rnn": 0.9, "fsrnn": 0.5, "noise_rnn": 0.4},
                                    swapped)["verdict"] == N
+    # a tie for the most common class is none (not the first class in the dict's order)
+    tied = dict(good, fsrnn={"grasp": 0.4, "motion": 0.4, "other": 0.2},
+                noise_rnn={"grasp": 0.1, "motion": 0.45, "other": 0.45})
+    r = verdicts.verdict_claim4(peaks, tied)
+    assert r["verdict"] == P and not r["numbers"]["b_fsrnn_peaks_at_grasp"]
+    assert not r["numbers"]["c_noise_rnn_peaks_at_motion"]
+    # no finite curve peak (a non-finite curve, or None as results.json stores NaN): no data
+    for bad in (float("nan"), None, float("inf")):
+        assert verdicts.verdict_claim4(dict(peaks, fsrnn=bad), good)["verdict"] == NO
 
 
 def test_effect_verdicts():

@@ -80,6 +80,13 @@ def grasp_steps(grasped) -> np.ndarray:
     return first_true_steps(grasped)
 
 
+def observed_steps(steps) -> np.ndarray:
+    """Closed-loop event steps ``[...]`` (states after control step t) as the steps at which
+    the model reads them, t + 1 (the demonstrations' convention); -1 (never) stays -1."""
+    steps = np.asarray(steps)
+    return np.where(steps >= 0, steps + 1, -1)
+
+
 def onset_steps(opening) -> np.ndarray:
     """``opening [..., T]`` -> first step with ``opening > ONSET`` ``[...]`` (-1: never)."""
     return first_true_steps(np.asarray(opening) > ONSET)
