@@ -319,11 +319,7 @@ def main(argv=None):
         if not re.fullmatch(r"[0-9]+(,[0-9]+)*", args.channels.strip()):
             raise ValueError("expected comma-separated ints")
         channels = check_channels([int(c) for c in args.channels.split(",")])
-        side = DoorConfig().camera_config.height
-        if 2 ** len(channels) > side:
-            raise ValueError(f"{len(channels)} stride-2 layers need frames of at least "
-                             f"{2 ** len(channels)} pixels; the door's are {side}")
-        cae.CAEConfig(image_size=side, channels=channels)
+        cae.CAEConfig(image_size=DoorConfig().camera_config.height, channels=channels)
     except ValueError as e:
         p.error(f"--channels {args.channels.strip()!r}: {e}")
     if min(args.batch, args.steps, args.reps) < 1:

@@ -45,7 +45,9 @@ class CAEConfig:
             raise ValueError(f"dtype {self.dtype!r} must be one of {DTYPES}")
         k = 2 ** len(self.channels)
         if self.image_size % k or self.image_size < k:
-            raise ValueError(f"image_size {self.image_size} must be a multiple of {k}")
+            raise ValueError(f"image_size {self.image_size} must be a multiple of {k} (one "
+                             f"stride-2 convolution per entry of channels, "
+                             f"{len(self.channels)} here)")
         if self.feature_dim < 1:
             raise ValueError("feature_dim must be >= 1")
 

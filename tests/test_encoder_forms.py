@@ -274,8 +274,8 @@ def test_command_writes_its_rows_and_rejects_bad_arguments(tmp_path, capsys):
                      (["--fused-blocks", "64x64x4,64x64x4"], "a block given twice"),
                      (["--channels", "16,x"], "--channels '16,x': expected comma-separated"),
                      (["--channels", "16,0"], "--channels '16,0': channels must be"),
-                     (["--channels", "1,1,1,1,1,1,1"], "7 stride-2 layers need frames of at "
-                                                       "least 128 pixels; the door's are 64"),
+                     (["--channels", "1,1,1,1,1,1,1"], "image_size 64 must be a multiple of "
+                      "128 (one stride-2 convolution per entry of channels, 7 here)"),
                      (["--batch", "0"], "must be >= 1"),
                      (["--table", str(out), "--out", str(out)], "is an input of this command")):
         with pytest.raises(SystemExit):
