@@ -22,11 +22,15 @@ if os.environ["JAX_PLATFORMS"] == "cpu" and _missing:
         os.environ["XLA_FLAGS"] = _flags
 
 import jax  # noqa: E402
-from failures_log import (  # noqa: E402,F401  (pytest --failures-log FILE)
+from run_log import (  # noqa: E402,F401  (--failures-log, --outcomes-log, --resume)
     pytest_addoption,
+    pytest_collection_finish,
+    pytest_collection_modifyitems,
     pytest_collectreport,
     pytest_configure,
     pytest_runtest_logreport,
+    pytest_sessionfinish,
+    pytest_xdist_node_collection_finished,
 )
 
 from fsrnn_jax import precision  # noqa: E402

@@ -1,16 +1,18 @@
 """A run of the test suite as a record, and BENCHMARKS.md's table of them.
 
-    python tests/suite_record.py --junit junit.xml [--wall S] [--commit C] [--command CMD]
-                                 [--json suite.json]              # what tests/gpu.sh calls
+    python tests/suite_record.py --outcomes outcomes.jsonl [--outcomes more.jsonl] [--commit C]
+                                 [--command CMD] [--json suite.json]   # what tests/gpu.sh calls
     python tests/suite_record.py --add suite.json [--commit C] [--records FILE] [--out FILE]
 
-The first reads pytest's JUnit XML, prints the counts (and the failed and skipped tests) and
-writes one record: card, date, commit, jax, the precision in force, passed / failed / errors /
-skipped (the failed and skipped tests named, the skips with their reason), wall time, command.
-The second merges records into ``--records`` (default results/bench/test_suite.json; a record
-replaces the earlier one of the same card) and renders them as the block ``test-suite`` of
-``--out`` (default BENCHMARKS.md), so the table is never edited by hand. Not a test module
-(pytest collects ``test_*.py`` only).
+The first reads the run's outcomes logs (``pytest --outcomes-log``, tests/run_log.py: a run
+and, in order, the runs that resumed it), prints the counts (and the failed and skipped tests)
+and writes one record: card, date, commit, jax, the precision in force, passed / failed /
+errors / skipped / not run (collected but given no outcome: a run cut short and not resumed),
+the failed and skipped tests named (the skips with their reason), the runs and their summed wall
+time, and the command. The second merges records into ``--records`` (default
+results/bench/test_suite.json; a record replaces the earlier one of the same card) and renders
+them as the block ``test-suite`` of ``--out`` (default BENCHMARKS.md), so the table is never
+edited by hand. Not a test module (pytest collects ``test_*.py`` only).
 """
 from __future__ import annotations
 
@@ -19,7 +21,8 @@ import datetime
 import json
 import os
 import sys
-import xml.etree.ElementTree as ET
+
+import run_log
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RECORDS = os.path.join(ROOT, "results", "bench", "test_suite.json")
@@ -28,39 +31,27 @@ INTRO = ("`bash tests/gpu.sh` (README, \"Running on a GPU\"): the whole suite, n
          "included where the host has their packages (else they are skipped, and listed with "
          "their reason under the table), with pytest-xdist workers sharing one card (the "
          "command's WORKERS, default 8; each worker's share of the card's memory, "
-         "XLA_PYTHON_CLIENT_MEM_FRACTION, default 0.08). The latest run per card, rendered "
-         "from results/bench/test_suite.json by `python tests/suite_record.py --add "
-         "suite.json`:")
+         "XLA_PYTHON_CLIENT_MEM_FRACTION, default 0.08); a run cut short by its LIMIT and "
+         "resumed (RESUME) is one record, its wall time the runs' sum. The latest run per "
+         "card, rendered from results/bench/test_suite.json by `python tests/suite_record.py "
+         "--add suite.json`:")
 
 
-def _skip_reason(skipped: ET.Element) -> str:
-    """pytest's reason for a skip: its message, or for a module skipped at collection (message
-    "collection skipped") the reason inside the element's text."""
-    text = (skipped.text or "").strip()
-    if "Skipped: " in text:  # the repr of (path, line, "Skipped: reason")
-        reason = text.split("Skipped: ", 1)[1]
-        return reason[:-2] if reason[-2:] in ("')", '")') else reason
-    return skipped.get("message", "")
-
-
-def counts(junit: str) -> dict:
-    """{'tests', 'passed', 'failed', 'errors', 'skipped', 'failures': [test ids],
-    'skips': ["test id: reason"]} of a JUnit XML file (pytest's, xdist workers merged)."""
-    root = ET.parse(junit).getroot()
-    out = {"tests": 0, "failed": 0, "errors": 0, "skipped": 0, "failures": [], "skips": []}
-    for case in root.iter("testcase"):
-        out["tests"] += 1
-        name = "::".join(filter(None, (case.get("classname"), case.get("name"))))
-        if case.find("failure") is not None:
-            out["failed"] += 1
-            out["failures"].append(name)
-        elif case.find("error") is not None:
-            out["errors"] += 1
-            out["failures"].append(name)
-        elif case.find("skipped") is not None:
-            out["skipped"] += 1
-            out["skips"].append(f"{name}: {_skip_reason(case.find('skipped'))}")
-    out["passed"] = out["tests"] - out["failed"] - out["errors"] - out["skipped"]
+def counts(logs: list[str]) -> dict:
+    """{'tests', 'passed', 'failed', 'errors', 'skipped', 'not_run', 'failures': [test ids],
+    'skips': ["test id: reason"], 'runs', 'wall_s'} of a run's outcomes logs (its resumptions
+    after it). 'tests' counts the collected tests and the files that failed or skipped at
+    collection."""
+    got = run_log.read(logs)
+    outcomes, reasons = got["outcomes"], got["reasons"]
+    out = {"tests": len(set(got["collected"]) | set(outcomes)), "failures": [], "skips": [],
+           "runs": got["runs"], "wall_s": round(got["wall_s"], 1)}
+    for key, outcome in (("passed", "passed"), ("failed", "failed"), ("errors", "error"),
+                         ("skipped", "skipped")):
+        out[key] = sum(o == outcome for o in outcomes.values())
+    out["not_run"] = sum(t not in outcomes for t in got["collected"])
+    out["failures"] = [t for t, o in outcomes.items() if o in ("failed", "error")]
+    out["skips"] = [f"{t}: {reasons[t]}" for t, o in outcomes.items() if o == "skipped"]
     return out
 
 
@@ -80,26 +71,29 @@ def environment() -> dict:
                 "deterministic_ops": precision.deterministic_ops()})}
 
 
-def record(junit: str, wall: float | None, commit: str, command: str) -> dict:
+def record(logs: list[str], commit: str, command: str) -> dict:
     return {"date": datetime.date.today().isoformat(), "commit": commit, "command": command,
-            "wall_s": wall, **environment(), **counts(junit)}
+            **environment(), **counts(logs)}
 
 
-def _wall(s) -> str:
-    return "" if s is None else f"{int(s) // 60}:{int(s) % 60:02d}"
+def _wall(r: dict) -> str:
+    s = r.get("wall_s")
+    runs = f" ({r['runs']} runs)" if r.get("runs", 1) > 1 else ""
+    return "" if s is None else f"{int(s) // 60}:{int(s) % 60:02d}{runs}"
 
 
 def table(records: list[dict]) -> str:
     if not records:
         return "No run recorded yet."
     head = ["card", "date", "commit", "jax", "float32 matmuls / deterministic ops", "passed",
-            "failed", "errors", "skipped", "wall (min:s)", "command"]
-    lines = ["| " + " | ".join(head) + " |", "| --- " * 5 + "| ---: " * 5 + "| --- |"]
+            "failed", "errors", "skipped", "not run", "wall (min:s)", "command"]
+    lines = ["| " + " | ".join(head) + " |", "| --- " * 5 + "| ---: " * 6 + "| --- |"]
     for r in records:
         lines.append("| " + " | ".join([
             r["card"], r["date"], f"`{r['commit']}`", r["jax"], r["precision"],
             *(str(r[k]) for k in ("passed", "failed", "errors", "skipped")),
-            _wall(r.get("wall_s")), f"`{r['command']}`"]) + " |")
+            str(r.get("not_run", 0)),  # records before resumable runs were whole runs
+            _wall(r), f"`{r['command']}`"]) + " |")
     for title, key in (("Failed tests", "failures"), ("Skipped tests", "skips")):
         listed = [f"- {r['card']}: {', '.join(r[key])}" for r in records if r.get(key)]
         lines += ["", f"{title}:", *listed] if listed else []
@@ -110,6 +104,7 @@ def add(paths: list[str], records_path: str, out: str, commit: str | None) -> st
     """Merge the records of ``paths`` into ``records_path`` and render ``out``'s block."""
     sys.path.insert(0, ROOT)
     from benchmarks import report
+    from fsrnn_jax import atomic
     records = json.load(open(records_path)) if os.path.exists(records_path) else []
     for p in paths:
         with open(p) as f:
@@ -117,9 +112,7 @@ def add(paths: list[str], records_path: str, out: str, commit: str | None) -> st
         if commit:
             new["commit"] = commit
         records = [r for r in records if r["card"] != new["card"]] + [new]
-    os.makedirs(os.path.dirname(os.path.abspath(records_path)), exist_ok=True)
-    with open(records_path, "w") as f:
-        json.dump(records, f, indent=1)
+    atomic.write_text(records_path, json.dumps(records, indent=1))
     text = table(records)
     report.write_block(out, BLOCK, "\n".join(["## The test suite on a GPU", "", INTRO, "",
                                                  text]))
@@ -129,8 +122,8 @@ def add(paths: list[str], records_path: str, out: str, commit: str | None) -> st
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--junit", help="pytest's JUnit XML of the run")
-    p.add_argument("--wall", type=float, default=None, help="the run's wall seconds")
+    p.add_argument("--outcomes", action="append", default=[],
+                   help="an outcomes log of the run (repeat: the run, then its resumptions)")
     p.add_argument("--commit", default=None, help="the commit tested")
     p.add_argument("--command", default="bash tests/gpu.sh", help="the command that ran")
     p.add_argument("--json", default=None, help="write the record here")
@@ -138,25 +131,27 @@ def main(argv=None) -> int:
     p.add_argument("--records", default=RECORDS)
     p.add_argument("--out", default=os.path.join(ROOT, "BENCHMARKS.md"))
     a = p.parse_args(argv)
-    if bool(a.junit) == bool(a.add):
-        p.error("give either --junit or --add")
+    if bool(a.outcomes) == bool(a.add):
+        p.error("give either --outcomes or --add")
     if a.add:
         print(add(a.add, a.records, a.out, a.commit))
         return 0
-    try:
-        rec = record(a.junit, a.wall, a.commit or "unknown", a.command.strip())
-    except (OSError, ET.ParseError) as e:
-        print(f"error: {a.junit}: no readable JUnit XML ({e}); did pytest run?", file=sys.stderr)
+    missing = [f for f in a.outcomes if not os.path.isfile(f)]
+    if missing:
+        print(f"error: {missing[0]}: no outcomes log; did pytest run?", file=sys.stderr)
         return 1
+    rec = record(a.outcomes, a.commit or "unknown", a.command.strip())
     print(f"{rec['card']}: {rec['passed']} passed, {rec['failed']} failed, {rec['errors']} "
-          f"errors, {rec['skipped']} skipped in {_wall(rec['wall_s'])} ({rec['precision']})")
+          f"errors, {rec['skipped']} skipped, {rec['not_run']} not run in {_wall(rec)} "
+          f"({rec['precision']})")
     for name in rec["failures"]:
         print(f"  FAILED {name}")
     for skip in rec["skips"]:
         print(f"  SKIPPED {skip}")
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(rec, f, indent=1)
+        sys.path.insert(0, ROOT)
+        from fsrnn_jax import atomic
+        atomic.write_text(a.json, json.dumps(rec, indent=1))
     return 0
 
 

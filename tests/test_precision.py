@@ -245,35 +245,59 @@ def test_summary_tables_and_render(tmp_path):
 
 
 def test_suite_record_counts_and_table(tmp_path):
-    junit = tmp_path / "junit.xml"
-    junit.write_text(
-        '<testsuites><testsuite name="pytest" tests="4">'
-        '<testcase classname="tests.test_a" name="test_ok" time="1"/>'
-        '<testcase classname="tests.test_a" name="test_bad" time="1"><failure message="x"/>'
-        '</testcase><testcase classname="tests.test_b" name="test_err"><error message="e"/>'
-        '</testcase><testcase classname="tests.test_b" name="test_skip">'
-        '<skipped type="pytest.skip" message="no GPU"/></testcase>'
-        '<testcase classname="" name="tests.test_nb"><skipped message="collection skipped">'
-        "('tests/test_nb.py', 20, \"Skipped: could not import 'nbformat'\")</skipped></testcase>"
-        '</testsuite></testsuites>')
-    c = suite_record.counts(str(junit))
-    assert (c["tests"], c["passed"], c["failed"], c["errors"], c["skipped"]) == (5, 1, 1, 1, 2)
-    assert c["failures"] == ["tests.test_a::test_bad", "tests.test_b::test_err"]
-    assert c["skips"] == ["tests.test_b::test_skip: no GPU",
-                          "tests.test_nb: could not import 'nbformat'"]
+    first, second = tmp_path / "first.jsonl", tmp_path / "second.jsonl"
+    lines = [{"start": 1000.0},
+             {"collected": ["tests/test_a.py::test_ok", "tests/test_a.py::test_bad",
+                            "tests/test_b.py::test_err", "tests/test_b.py::test_skip",
+                            "tests/test_b.py::test_late", "tests/test_c.py::test_never"]},
+             {"test": "tests/test_nb.py", "outcome": "skipped",
+              "reason": "could not import 'nbformat'", "t": 1001.0},
+             {"test": "tests/test_a.py::test_ok", "outcome": "passed", "reason": "", "t": 1100.0},
+             {"test": "tests/test_a.py::test_bad", "outcome": "failed", "reason": "", "t": 1150.0},
+             {"test": "tests/test_b.py::test_err", "outcome": "error", "reason": "", "t": 1200.0},
+             {"test": "tests/test_b.py::test_skip", "outcome": "skipped", "reason": "no GPU",
+              "t": 1205.0}]
+    first.write_text("".join(json.dumps(e) + "\n" for e in lines))
+    # cut short: two collected tests have no outcome
+    c = suite_record.counts([str(first)])
+    assert (c["tests"], c["passed"], c["failed"], c["errors"], c["skipped"], c["not_run"],
+            c["runs"], c["wall_s"]) == (7, 1, 1, 1, 2, 2, 1, 205.0)
+    # resumed: the second run collects the rest and finishes it
+    second.write_text("".join(json.dumps(e) + "\n" for e in [
+        {"start": 2000.0},
+        {"collected": ["tests/test_b.py::test_late", "tests/test_c.py::test_never"]},
+        {"test": "tests/test_b.py::test_late", "outcome": "passed", "reason": "", "t": 2050.0},
+        {"test": "tests/test_c.py::test_never", "outcome": "passed", "reason": "", "t": 2100.0}]))
+    c = suite_record.counts([str(first), str(second)])
+    assert (c["tests"], c["passed"], c["failed"], c["errors"], c["skipped"], c["not_run"],
+            c["runs"], c["wall_s"]) == (7, 3, 1, 1, 2, 0, 2, 305.0)
+    assert c["failures"] == ["tests/test_a.py::test_bad", "tests/test_b.py::test_err"]
+    assert c["skips"] == ["tests/test_nb.py: could not import 'nbformat'",
+                          "tests/test_b.py::test_skip: no GPU"]
     rec = {"card": "NVIDIA H100 x1", "date": "d", "commit": "abc", "jax": "0.11.2",
-           "precision": "p", "wall_s": 305, "command": "bash tests/gpu.sh", **c}
+           "precision": "p", "command": "bash tests/gpu.sh", **c}
     path = tmp_path / "suite.json"
     path.write_text(json.dumps(rec))
     out, records = tmp_path / "B.md", tmp_path / "r.json"
     text = suite_record.add([str(path)], str(records), str(out), "def")
-    assert "| NVIDIA H100 x1 | d | `def` | 0.11.2 | p | 1 | 1 | 1 | 2 | 5:05 |" in text
-    assert "Failed tests:\n- NVIDIA H100 x1: tests.test_a::test_bad, tests.test_b::test_err" in text
-    assert "Skipped tests:\n- NVIDIA H100 x1: tests.test_b::test_skip: no GPU, " in text
-    # a record written before skips were kept renders without them
-    del rec["skips"]
-    assert "Skipped" not in suite_record.table([rec])
+    assert "| NVIDIA H100 x1 | d | `def` | 0.11.2 | p | 3 | 1 | 1 | 2 | 0 | 5:05 (2 runs) |" in text
+    assert ("Failed tests:\n- NVIDIA H100 x1: tests/test_a.py::test_bad, "
+            "tests/test_b.py::test_err") in text
+    assert "Skipped tests:\n- NVIDIA H100 x1: tests/test_nb.py: could not import " in text
+    # a record written before skips, resumed runs and "not run" were kept renders without them
+    for key in ("skips", "runs", "not_run"):
+        del rec[key]
+    old = suite_record.table([rec])
+    assert "Skipped" not in old and "| 2 | 0 | 5:05 | `bash" in old
     suite_record.add([str(path)], str(records), str(out), None)  # same card: replaced
     assert len(json.loads(records.read_text())) == 1
     assert out.read_text().count("<!-- bench:test-suite -->") == 2
     assert suite_record.table([]) == "No run recorded yet."
+    # the command gpu.sh calls: one record of both runs; a missing log is refused
+    made = tmp_path / "made.json"
+    assert suite_record.main(["--outcomes", str(first), "--outcomes", str(second), "--commit",
+                              "c1", "--json", str(made)]) == 0
+    written = json.loads(made.read_text())
+    assert (written["commit"], written["passed"], written["not_run"], written["runs"]) == \
+        ("c1", 3, 0, 2)
+    assert suite_record.main(["--outcomes", str(tmp_path / "none.jsonl")]) == 1
