@@ -3,8 +3,9 @@
 # packages carried as wheels (.whl/).
 #
 #   bash tests/gpu.sh [pytest args...]            # e.g. bash tests/gpu.sh -k camera
-#   LIMIT=500 bash tests/gpu.sh                    # stop at 500 s, keeping what ran
-#   RESUME=prev/outcomes.jsonl bash tests/gpu.sh   # run only what that run did not finish
+#   LIMIT=500 OUT=p1 bash tests/gpu.sh             # stop at 500 s, keeping what ran
+#   OUT=p2 RESUME=p1/outcomes.jsonl bash tests/gpu.sh   # run only what p1 did not finish
+#   OUT=p3 RESUME="p1/outcomes.jsonl p2/outcomes.jsonl" bash tests/gpu.sh   # and so on
 #
 # Installs .whl/*.whl (if present; experiments/gpu_env.sh), then runs pytest with $WORKERS
 # (default 8) pytest-xdist workers sharing the GPU, one test file per worker at a time. Each
@@ -16,17 +17,31 @@
 # (counts, card, date, commit, wall time: the record `python tests/suite_record.py --add
 # suite.json` turns into BENCHMARKS.md's table) and the counts printed at the end. LIMIT=S
 # interrupts pytest after S seconds (the tests still running at that moment get no outcome and
-# count as not run); RESUME=FILE, a cut-short run's outcomes.jsonl, deselects every test it
-# gives an outcome, and suite.json then counts both runs as one. The exit status is pytest's
-# (124 when LIMIT stopped it).
+# count as not run). RESUME, the outcomes.jsonl of every earlier part (space-separated),
+# deselects each test they give an outcome, and suite.json then counts all the parts as one
+# run; each part needs its own OUT, since a part overwrites its OUT's files. The exit status is
+# this part's pytest's: 124 when LIMIT stopped it (137 if pytest then ignored the interrupt for
+# 30 s), 5 when the earlier parts left nothing to run; the earlier parts' failures are in
+# suite.json, not in the status.
 # COMMIT=<hash> names the commit (a copied checkout may carry no .git, or a stale one);
 # FSRNN_MATMUL_PRECISION / FSRNN_DETERMINISTIC_OPS choose other settings than the project's
 # policy (fsrnn_jax/precision.py).
 set -uo pipefail
-[ -n "${RESUME:-}" ] && RESUME=$(realpath -m "$RESUME")  # as given from the caller's folder
+parts=()  # the earlier parts' logs, as given from the caller's folder
+for f in ${RESUME:-}; do parts+=("$(realpath -m "$f")"); done
 cd "$(dirname "$0")/.."
 OUT="${OUT:-.}"
 mkdir -p "$OUT"
+resume=() previous=()
+for f in "${parts[@]}"; do
+  [ -f "$f" ] || { echo "tests/gpu.sh: RESUME: $f: no such outcomes log" >&2; exit 2; }
+  if [ "$(dirname "$f")" = "$(realpath "$OUT")" ]; then
+    echo "tests/gpu.sh: RESUME: $f is in OUT=$OUT, which this part overwrites; give each part" \
+      "its own OUT" >&2
+    exit 2
+  fi
+  resume+=(--resume "$f") previous+=(--outcomes "$f")
+done
 source experiments/gpu_env.sh || exit 1
 export JAX_PLATFORMS="${JAX_PLATFORMS:-cuda}"
 export XLA_PYTHON_CLIENT_MEM_FRACTION="${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.08}"
@@ -46,12 +61,8 @@ COMMIT="${COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo unknown)}"
 # keep the outcomes and the reasons of a run cut short (pytest's summary comes only at its end).
 # The console leaves out the tests' start lines, passes and skips
 rm -f "$OUT/failures.txt" "$OUT/outcomes.jsonl"
-resume=() previous=()
-if [ -n "${RESUME:-}" ]; then
-  [ -f "$RESUME" ] || { echo "tests/gpu.sh: RESUME=$RESUME: no such outcomes log" >&2; exit 2; }
-  resume=(--resume "$RESUME") previous=(--outcomes "$RESUME")
-fi
-# SIGINT, so that pytest stops its workers and ends as after Ctrl-C; SIGKILL 30 s later if not
+# SIGINT to pytest and its workers (timeout signals its own process group), so that pytest
+# ends as after Ctrl-C; SIGKILL 30 s later if not
 limit=()
 [ -n "${LIMIT:-}" ] && limit=(timeout -s INT -k 30 "$LIMIT")
 "${limit[@]}" python3 -m pytest -v -n "$WORKERS" --dist loadfile \
@@ -62,5 +73,6 @@ limit=()
 rc=${PIPESTATUS[0]}
 python3 tests/suite_record.py "${previous[@]}" --outcomes "$OUT/outcomes.jsonl" \
   --commit "$COMMIT" --json "$OUT/suite.json" \
-  --command "WORKERS=$WORKERS XLA_PYTHON_CLIENT_MEM_FRACTION=$XLA_PYTHON_CLIENT_MEM_FRACTION bash tests/gpu.sh $*"
+  --command "WORKERS=$WORKERS XLA_PYTHON_CLIENT_MEM_FRACTION=$XLA_PYTHON_CLIENT_MEM_FRACTION \
+${LIMIT:+LIMIT=$LIMIT }${RESUME:+RESUME=\"$RESUME\" }bash tests/gpu.sh $*"
 exit "$rc"

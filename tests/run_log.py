@@ -14,9 +14,9 @@ so each entry is written once.
   "reason": r, "t": t}``, ``o`` one of ``OUTCOMES`` (a test failing in setup or teardown is an
   error; a skipped module's or a broken file's id is the file's); ``{"end": t}`` when pytest
   ends, after an interrupt (SIGINT) too, but not after a kill.
-- ``--resume FILE``: deselects the tests that an outcomes log already gives an outcome, so a
-  second run does only what the first did not finish. ``read`` merges the two runs' logs into
-  one run's counts (tests/suite_record.py).
+- ``--resume FILE`` (repeatable: every earlier part's log): deselects the tests that those
+  outcomes logs already give an outcome, so a run does only what the earlier parts did not
+  finish. ``read`` merges the parts' logs into one run's counts (tests/suite_record.py).
 
 The hooks are imported by tests/conftest.py; ``-p run_log`` loads them where that conftest is
 not (loading both defines the options twice, which pytest refuses).
@@ -36,6 +36,7 @@ _RANK = {"passed": 0, "skipped": 1, "error": 2, "failed": 3}
 
 _FILES: dict[str, str] = {}  # option -> absolute path; empty in xdist workers
 _COLLECTED_FROM_A_WORKER: list[bool] = []  # the controller has written the collected ids
+_COLLECTION_REPORTED: set[str] = set()  # files whose failed or skipped collection is written
 
 
 def pytest_addoption(parser):
@@ -43,16 +44,18 @@ def pytest_addoption(parser):
                      help="append each failure's report to FILE as it happens")
     parser.addoption("--outcomes-log", metavar="FILE", default=None,
                      help="append each test's outcome to FILE as a JSON line as it is known")
-    parser.addoption("--resume", metavar="FILE", default=None,
-                     help="deselect the tests that the outcomes log FILE gives an outcome")
+    parser.addoption("--resume", metavar="FILE", action="append", default=[],
+                     help="deselect the tests that the outcomes log FILE gives an outcome "
+                          "(repeat for each earlier part)")
 
 
 def pytest_configure(config):
     _FILES.clear()
     _COLLECTED_FROM_A_WORKER.clear()
-    resume = config.getoption("--resume", None)
-    if resume and not os.path.isfile(resume):
-        raise pytest.UsageError(f"--resume {resume}: no such outcomes log")
+    _COLLECTION_REPORTED.clear()
+    for resume in config.getoption("--resume", None) or []:
+        if not os.path.isfile(resume):
+            raise pytest.UsageError(f"--resume {resume}: no such outcomes log")
     if hasattr(config, "workerinput"):  # a worker's reports reach its controller, which writes
         return
     # the paths as given at the start, whatever folder a test later changes into
@@ -105,9 +108,14 @@ def pytest_runtest_logreport(report):
 
 
 def pytest_collectreport(report):
+    # xdist passes on each worker's failed collection of a file unless the reports' texts
+    # compare equal, which an exception chain's do not: one entry per file
+    if not _FILES or report.passed or report.nodeid in _COLLECTION_REPORTED:
+        return
+    _COLLECTION_REPORTED.add(report.nodeid)
     if "--failures-log" in _FILES and report.failed:
         _failure(report.nodeid, "collection", report.longreprtext)
-    if "--outcomes-log" in _FILES and not report.passed:
+    if "--outcomes-log" in _FILES:
         _line({"test": report.nodeid, "outcome": "error" if report.failed else "skipped",
                "reason": _skip_reason(report) if report.skipped else "collection",
                "t": time.time()})
@@ -122,7 +130,7 @@ def pytest_collection_modifyitems(config, items):
     resume = config.getoption("--resume", None)
     if not resume:
         return
-    done = set(read([resume])["outcomes"])
+    done = set(read(resume)["outcomes"])
     keep = [item for item in items if item.nodeid not in done]
     if len(keep) < len(items):
         config.hook.pytest_deselected(items=[item for item in items if item.nodeid in done])
@@ -130,8 +138,8 @@ def pytest_collection_modifyitems(config, items):
 
 
 def pytest_collection_finish(session):
-    if "--outcomes-log" in _FILES and not hasattr(session.config, "workerinput") \
-            and session.config.pluginmanager.getplugin("dsession") is None:
+    # not called in an xdist controller, which collects nothing (its workers' ids come below)
+    if "--outcomes-log" in _FILES:
         _line({"collected": [item.nodeid for item in session.items]})
 
 
@@ -145,11 +153,13 @@ def pytest_xdist_node_collection_finished(node, ids):
 
 def read(paths: list[str]) -> dict:
     """The merged outcomes logs of one run and its resumptions, in order:
-    ``{'collected': [ids], 'outcomes': {id: outcome}, 'reasons': {id: reason}, 'runs': n,
-    'wall_s': s}``. A later log's outcome of a test replaces an earlier one's; within a log a
-    test counts as its worst outcome. ``wall_s`` sums each log's time from its start to its
-    end (a killed run's: to its last entry). A line cut off by a kill is ignored."""
-    collected: dict[str, None] = {}
+    ``{'collected': [ids] or None, 'outcomes': {id: outcome}, 'reasons': {id: reason},
+    'runs': n, 'wall_s': s}``; ``collected`` is None when no log got as far as its collection's
+    end (then which tests were not run is unknown). A later log's outcome of a test replaces an
+    earlier one's; within a log a test counts as its worst outcome. ``wall_s`` sums each log's
+    time from its start to its end (a killed run's: to its last entry). A line cut off by a
+    kill is ignored."""
+    collected: dict[str, None] | None = None
     outcomes: dict[str, str] = {}
     reasons: dict[str, str] = {}
     wall = 0.0
@@ -167,7 +177,7 @@ def read(paths: list[str]) -> dict:
                 elif "end" in entry:
                     last = entry["end"]
                 elif "collected" in entry:
-                    collected.update(dict.fromkeys(entry["collected"]))
+                    collected = {**(collected or {}), **dict.fromkeys(entry["collected"])}
                 elif "test" in entry:
                     test, o = entry["test"], entry["outcome"]
                     if test not in here or _RANK[o] > _RANK[here[test]]:
@@ -177,5 +187,5 @@ def read(paths: list[str]) -> dict:
         outcomes.update(here)
         if start is not None:
             wall += last - start
-    return {"collected": list(collected), "outcomes": outcomes, "reasons": reasons,
-            "runs": len(paths), "wall_s": wall}
+    return {"collected": None if collected is None else list(collected), "outcomes": outcomes,
+            "reasons": reasons, "runs": len(paths), "wall_s": wall}

@@ -41,15 +41,17 @@ def counts(logs: list[str]) -> dict:
     """{'tests', 'passed', 'failed', 'errors', 'skipped', 'not_run', 'failures': [test ids],
     'skips': ["test id: reason"], 'runs', 'wall_s'} of a run's outcomes logs (its resumptions
     after it). 'tests' counts the collected tests and the files that failed or skipped at
-    collection."""
+    collection; 'not_run' is None when no log says what was collected (stopped before)."""
     got = run_log.read(logs)
     outcomes, reasons = got["outcomes"], got["reasons"]
-    out = {"tests": len(set(got["collected"]) | set(outcomes)), "failures": [], "skips": [],
+    collected = got["collected"] or []
+    out = {"tests": len(set(collected) | set(outcomes)), "failures": [], "skips": [],
            "runs": got["runs"], "wall_s": round(got["wall_s"], 1)}
     for key, outcome in (("passed", "passed"), ("failed", "failed"), ("errors", "error"),
                          ("skipped", "skipped")):
         out[key] = sum(o == outcome for o in outcomes.values())
-    out["not_run"] = sum(t not in outcomes for t in got["collected"])
+    out["not_run"] = (None if got["collected"] is None
+                      else sum(t not in outcomes for t in got["collected"]))
     out["failures"] = [t for t, o in outcomes.items() if o in ("failed", "error")]
     out["skips"] = [f"{t}: {reasons[t]}" for t, o in outcomes.items() if o == "skipped"]
     return out
@@ -76,6 +78,11 @@ def record(logs: list[str], commit: str, command: str) -> dict:
             **environment(), **counts(logs)}
 
 
+def _not_run(r: dict) -> str:
+    # records made before runs could be resumed are of whole runs: none not run
+    return "unknown" if r.get("not_run", 0) is None else str(r.get("not_run", 0))
+
+
 def _wall(r: dict) -> str:
     s = r.get("wall_s")
     runs = f" ({r['runs']} runs)" if r.get("runs", 1) > 1 else ""
@@ -92,7 +99,7 @@ def table(records: list[dict]) -> str:
         lines.append("| " + " | ".join([
             r["card"], r["date"], f"`{r['commit']}`", r["jax"], r["precision"],
             *(str(r[k]) for k in ("passed", "failed", "errors", "skipped")),
-            str(r.get("not_run", 0)),  # records before resumable runs were whole runs
+            _not_run(r),
             _wall(r), f"`{r['command']}`"]) + " |")
     for title, key in (("Failed tests", "failures"), ("Skipped tests", "skips")):
         listed = [f"- {r['card']}: {', '.join(r[key])}" for r in records if r.get(key)]
@@ -142,7 +149,7 @@ def main(argv=None) -> int:
         return 1
     rec = record(a.outcomes, a.commit or "unknown", a.command.strip())
     print(f"{rec['card']}: {rec['passed']} passed, {rec['failed']} failed, {rec['errors']} "
-          f"errors, {rec['skipped']} skipped, {rec['not_run']} not run in {_wall(rec)} "
+          f"errors, {rec['skipped']} skipped, {_not_run(rec)} not run in {_wall(rec)} "
           f"({rec['precision']})")
     for name in rec["failures"]:
         print(f"  FAILED {name}")

@@ -301,3 +301,9 @@ def test_suite_record_counts_and_table(tmp_path):
     assert (written["commit"], written["passed"], written["not_run"], written["runs"]) == \
         ("c1", 3, 0, 2)
     assert suite_record.main(["--outcomes", str(tmp_path / "none.jsonl")]) == 1
+    # stopped before its collection ended: which tests were not run is unknown, not none
+    early = tmp_path / "early.jsonl"
+    early.write_text('{"start": 5.0}\n{"end": 9.0}\n')
+    c = suite_record.counts([str(early)])
+    assert (c["tests"], c["not_run"], c["wall_s"]) == (0, None, 4.0)
+    assert "| 0 | 0 | 0 | 0 | unknown | 0:04 |" in suite_record.table([{**rec, **c}])

@@ -51,7 +51,7 @@ def test_after_the_end():
 
 # the outcome each test of a whole run has, the file's broken neighbour and the skipped module
 # included
-WHOLE = {"test_broken.py": "error", "test_skipped_module.py": "skipped",
+WHOLE = {"test_broken.py": "error", "test_raises.py": "error", "test_skipped_module.py": "skipped",
          "test_cases.py::test_passes": "passed", "test_cases.py::test_fails": "failed",
          "test_cases.py::test_skips": "skipped", "test_cases.py::test_setup_fails": "error",
          "test_cases.py::test_ends_the_run": "passed",
@@ -61,6 +61,8 @@ WHOLE = {"test_broken.py": "error", "test_skipped_module.py": "skipped",
 def _pytest(tmp_path, *args, end=False, logs="outcomes.jsonl"):
     (tmp_path / "test_cases.py").write_text(CASES)
     (tmp_path / "test_broken.py").write_text("import a_module_that_is_not_there\n")
+    # an exception chain, whose reports from two xdist workers do not compare equal
+    (tmp_path / "test_raises.py").write_text("raise RuntimeError('a module that raises')\n")
     (tmp_path / "test_skipped_module.py").write_text(
         "import pytest\npytest.skip('no such host', allow_module_level=True)\n")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([TESTS, os.environ.get("PYTHONPATH", "")]))
@@ -71,7 +73,8 @@ def _pytest(tmp_path, *args, end=False, logs="outcomes.jsonl"):
         [sys.executable, "-m", "pytest", "-p", "run_log", "-p", "no:cacheprovider",
          "--failures-log", "failures.txt", "--outcomes-log", logs, "--rootdir", str(tmp_path),
          "-q", "--continue-on-collection-errors", *args, str(tmp_path / "test_broken.py"),
-         str(tmp_path / "test_skipped_module.py"), str(tmp_path / "test_cases.py")],
+         str(tmp_path / "test_raises.py"), str(tmp_path / "test_skipped_module.py"),
+         str(tmp_path / "test_cases.py")],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     return run
 
@@ -80,7 +83,7 @@ def test_a_failure_is_kept_when_the_run_is_cut_short(tmp_path):
     run = _pytest(tmp_path, "-p", "no:xdist", end=True)
     assert run.returncode == 3, run.stdout + run.stderr
     text = (tmp_path / "failures.txt").read_text()
-    assert text.count("=== ") == 3
+    assert text.count("=== ") == 4 and "=== test_raises.py (collection)" in text
     assert "=== test_broken.py (collection)" in text and "a_module_that_is_not_there" in text
     assert "=== test_cases.py::test_fails (call)" in text
     assert "the value the run should have kept" in text and "assert 2 == 1" in text
@@ -114,7 +117,8 @@ def test_xdist_workers_reports_are_written_once(tmp_path):
     run = _pytest(tmp_path, "-n", "2")
     assert run.returncode == 1, run.stdout + run.stderr
     text = (tmp_path / "failures.txt").read_text()
-    assert text.count("=== ") == 3 and "test_cases.py::test_fails (call)" in text
+    assert text.count("=== ") == 4 and "test_cases.py::test_fails (call)" in text
+    assert text.count("=== test_raises.py") == 1
     assert "test_broken.py (collection)" in text
     assert "the value the run should have kept" in text
     lines = [json.loads(t) for t in (tmp_path / "outcomes.jsonl").read_text().splitlines()]
@@ -145,3 +149,61 @@ def test_resume_from_a_missing_log_is_refused(tmp_path):
     run = _pytest(tmp_path, "-p", "no:xdist", "--resume", "none.jsonl")
     assert run.returncode == 4 and "--resume none.jsonl: no such outcomes log" in run.stderr
     assert not (tmp_path / "outcomes.jsonl").exists()
+
+
+GPU_SH_CASES = {
+    "test_a.py": "def test_one():\n    pass\n\n\ndef test_two():\n    pass\n",
+    # test_sleeps outlasts LIMIT unless told not to
+    "test_b.py": ("import os\nimport time\n\n\ndef test_sleeps():\n"
+                  "    if not os.environ.get('NO_SLEEP'):\n        time.sleep(300)\n\n\n"
+                  "def test_after():\n    pass\n"),
+}
+
+
+def _gpu_sh(repo, out, **env):
+    run_env = dict(os.environ, JAX_PLATFORMS="cpu", WORKERS="2", OUT=out, COMMIT="c0", **env)
+    for key in ("LIMIT", "RESUME", "NO_SLEEP"):
+        if key not in env:
+            run_env.pop(key, None)
+    return subprocess.run(["bash", "tests/gpu.sh", "-p", "no:cacheprovider"], cwd=repo,
+                          env=run_env, capture_output=True, text=True, timeout=400)
+
+
+def test_gpu_sh_runs_the_suite_in_parts_and_keeps_each_parts_log(tmp_path):
+    """tests/gpu.sh on the CPU, on a suite of its own: a part stopped by LIMIT keeps what ran,
+    a part resumed from it runs the rest, and the record counts both parts as one run."""
+    pytest.importorskip("xdist")
+    repo = tmp_path / "repo"
+    (repo / "tests").mkdir(parents=True)
+    (repo / "experiments").mkdir()
+    (repo / "pytest.ini").write_text("[pytest]\n")
+    root = os.path.dirname(TESTS)
+    for name in ("tests/gpu.sh", "tests/run_log.py", "tests/suite_record.py",
+                 "experiments/gpu_env.sh"):
+        (repo / name).write_text(open(os.path.join(root, name)).read())
+    (repo / "tests" / "conftest.py").write_text(
+        "from run_log import (  # noqa: F401\n    pytest_addoption, pytest_collection_finish,\n"
+        "    pytest_collection_modifyitems, pytest_collectreport, pytest_configure,\n"
+        "    pytest_runtest_logreport, pytest_sessionfinish,\n"
+        "    pytest_xdist_node_collection_finished)\n")
+    for name, text in GPU_SH_CASES.items():
+        (repo / "tests" / name).write_text(text)
+    first = _gpu_sh(repo, "p1", LIMIT="25")
+    assert first.returncode == 124, first.stdout + first.stderr
+    rec = json.loads((repo / "p1" / "suite.json").read_text())
+    assert (rec["passed"], rec["not_run"], rec["runs"]) == (2, 2, 1), rec
+    log = (repo / "p1" / "outcomes.jsonl").read_text()
+    # a part may not write into the folder of a log it resumes from
+    same = _gpu_sh(repo, "p1", RESUME="p1/outcomes.jsonl")
+    assert same.returncode == 2 and "give each part its own OUT" in same.stderr
+    assert (repo / "p1" / "outcomes.jsonl").read_text() == log
+    second = _gpu_sh(repo, "p2", RESUME="p1/outcomes.jsonl", NO_SLEEP="1")
+    assert second.returncode == 0, second.stdout + second.stderr
+    rec = json.loads((repo / "p2" / "suite.json").read_text())
+    assert (rec["tests"], rec["passed"], rec["not_run"], rec["runs"]) == (4, 4, 0, 2), rec
+    assert 'RESUME="p1/outcomes.jsonl"' in rec["command"]
+    # a third part given both logs has nothing left to run; its record is still whole
+    third = _gpu_sh(repo, "p3", RESUME="p1/outcomes.jsonl p2/outcomes.jsonl")
+    assert third.returncode == 5, third.stdout + third.stderr
+    rec = json.loads((repo / "p3" / "suite.json").read_text())
+    assert (rec["tests"], rec["passed"], rec["not_run"], rec["runs"]) == (4, 4, 0, 3), rec
