@@ -45,8 +45,8 @@ def counts(logs: list[str]) -> dict:
     got = run_log.read(logs)
     outcomes, reasons = got["outcomes"], got["reasons"]
     collected = got["collected"] or []
-    out = {"tests": len(set(collected) | set(outcomes)), "failures": [], "skips": [],
-           "runs": got["runs"], "wall_s": round(got["wall_s"], 1)}
+    out = {"tests": len(set(collected) | set(outcomes)), "runs": got["runs"],
+           "wall_s": round(got["wall_s"], 1)}
     for key, outcome in (("passed", "passed"), ("failed", "failed"), ("errors", "error"),
                          ("skipped", "skipped")):
         out[key] = sum(o == outcome for o in outcomes.values())
@@ -98,8 +98,7 @@ def table(records: list[dict]) -> str:
     for r in records:
         lines.append("| " + " | ".join([
             r["card"], r["date"], f"`{r['commit']}`", r["jax"], r["precision"],
-            *(str(r[k]) for k in ("passed", "failed", "errors", "skipped")),
-            _not_run(r),
+            *(str(r[k]) for k in ("passed", "failed", "errors", "skipped")), _not_run(r),
             _wall(r), f"`{r['command']}`"]) + " |")
     for title, key in (("Failed tests", "failures"), ("Skipped tests", "skips")):
         listed = [f"- {r['card']}: {', '.join(r[key])}" for r in records if r.get(key)]
