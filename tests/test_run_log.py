@@ -188,7 +188,7 @@ def test_gpu_sh_runs_the_suite_in_parts_and_keeps_each_parts_log(tmp_path):
         "    pytest_xdist_node_collection_finished)\n")
     for name, text in GPU_SH_CASES.items():
         (repo / "tests" / name).write_text(text)
-    first = _gpu_sh(repo, "p1", LIMIT="25")
+    first = _gpu_sh(repo, "p1", LIMIT="15")  # the worker starts and test_a runs well within
     assert first.returncode == 124, first.stdout + first.stderr
     rec = json.loads((repo / "p1" / "suite.json").read_text())
     assert (rec["passed"], rec["not_run"], rec["runs"]) == (2, 2, 1), rec
