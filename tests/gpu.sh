@@ -11,31 +11,34 @@
 # (default 8) pytest-xdist workers sharing the GPU, one test file per worker at a time. Each
 # worker (and each notebook's kernel) is its own JAX process: none preallocates GPU memory, and
 # each may grow to $XLA_PYTHON_CLIENT_MEM_FRACTION (default 0.08) of it, so 8 workers and the
-# kernels fit on one card together. Output goes to $OUT (default: the current directory):
+# kernels fit on one card together. Output goes to $OUT (default: the caller's folder):
 # pytest.log (every test's outcome as it finishes), failures.txt (each failure's report as it
 # happens), outcomes.jsonl (each test's outcome as it is known; tests/run_log.py), suite.json
 # (counts, card, date, commit, wall time: the record `python tests/suite_record.py --add
 # suite.json` turns into BENCHMARKS.md's table) and the counts printed at the end. LIMIT=S
 # interrupts pytest after S seconds (the tests still running at that moment get no outcome and
-# count as not run). RESUME, the outcomes.jsonl of every earlier part (space-separated),
+# count as not run; a Ctrl-C then stops this script but not pytest, which timeout runs in its
+# own process group). RESUME, the outcomes.jsonl of every earlier part (space-separated paths),
 # deselects each test they give an outcome, and suite.json then counts all the parts as one
 # run; each part needs its own OUT, since a part overwrites its OUT's files. The exit status is
 # this part's pytest's: 124 when LIMIT stopped it (137 if pytest then ignored the interrupt for
-# 30 s), 5 when the earlier parts left nothing to run; the earlier parts' failures are in
-# suite.json, not in the status.
+# 30 s), 5 when the earlier parts left nothing to run (unless a file fails to collect again);
+# the earlier parts' failures are in suite.json, not in the status.
 # COMMIT=<hash> names the commit (a copied checkout may carry no .git, or a stale one);
 # FSRNN_MATMUL_PRECISION / FSRNN_DETERMINISTIC_OPS choose other settings than the project's
 # policy (fsrnn_jax/precision.py).
 set -uo pipefail
-parts=()  # the earlier parts' logs, as given from the caller's folder
-for f in ${RESUME:-}; do parts+=("$(realpath -m "$f")"); done
+# OUT and the earlier parts' logs as given from the caller's folder (split on spaces, no globs)
+OUT=$(realpath -m "${OUT:-.}")
+read -ra given <<< "${RESUME:-}"
+parts=()
+for f in "${given[@]}"; do parts+=("$(realpath -m "$f")"); done
 cd "$(dirname "$0")/.."
-OUT="${OUT:-.}"
 mkdir -p "$OUT"
 resume=() previous=()
 for f in "${parts[@]}"; do
   [ -f "$f" ] || { echo "tests/gpu.sh: RESUME: $f: no such outcomes log" >&2; exit 2; }
-  if [ "$(dirname "$f")" = "$(realpath "$OUT")" ]; then
+  if [ "$(dirname "$f")" = "$OUT" ]; then
     echo "tests/gpu.sh: RESUME: $f is in OUT=$OUT, which this part overwrites; give each part" \
       "its own OUT" >&2
     exit 2

@@ -108,8 +108,9 @@ def pytest_runtest_logreport(report):
 
 
 def pytest_collectreport(report):
-    # xdist passes on each worker's failed collection of a file unless the reports' texts
-    # compare equal, which an exception chain's do not: one entry per file
+    # xdist passes on each worker's failed collection of a file unless the reports' longrepr
+    # objects compare equal, which an exception chain's (compared by identity) do not: one
+    # entry per file
     if not _FILES or report.passed or report.nodeid in _COLLECTION_REPORTED:
         return
     _COLLECTION_REPORTED.add(report.nodeid)
@@ -156,7 +157,9 @@ def read(paths: list[str]) -> dict:
     ``{'collected': [ids] or None, 'outcomes': {id: outcome}, 'reasons': {id: reason},
     'runs': n, 'wall_s': s}``; ``collected`` is None when no log got as far as its collection's
     end (then which tests were not run is unknown). A later log's outcome of a test replaces an
-    earlier one's; within a log a test counts as its worst outcome. ``wall_s`` sums each log's
+    earlier one's, and a file that failed to collect in one log and whose tests a later log
+    collected has no outcome of its own; within a log a test counts as its worst outcome.
+    ``wall_s`` sums each log's
     time from its start to its end (a killed run's: to its last entry). A line cut off by a
     kill is ignored."""
     collected: dict[str, None] | None = None
@@ -166,6 +169,7 @@ def read(paths: list[str]) -> dict:
     for path in paths:
         start = last = None
         here: dict[str, str] = {}
+        collected_here: list[str] = []
         with open(path) as f:
             for text in f:
                 try:
@@ -178,12 +182,16 @@ def read(paths: list[str]) -> dict:
                     last = entry["end"]
                 elif "collected" in entry:
                     collected = {**(collected or {}), **dict.fromkeys(entry["collected"])}
+                    collected_here += entry["collected"]
                 elif "test" in entry:
                     test, o = entry["test"], entry["outcome"]
                     if test not in here or _RANK[o] > _RANK[here[test]]:
                         here[test] = o
                         reasons[test] = entry["reason"]
                     last = entry["t"]
+        files = {t.split("::", 1)[0] for t in collected_here}
+        for stale in [t for t in outcomes if t in files and t not in here]:
+            del outcomes[stale]  # collected now: its tests have their own outcomes
         outcomes.update(here)
         if start is not None:
             wall += last - start

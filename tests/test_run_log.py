@@ -141,6 +141,15 @@ def test_read_takes_a_tests_worst_outcome_and_a_later_runs_word(tmp_path):
         {"end": 207.0}]))
     got = run_log.read([str(a), str(b)])
     assert got["outcomes"] == {"t::x": "error", "t::y": "passed"}
+    # a file broken in one part and mended by the next: its tests' outcomes, not its error
+    c, d = tmp_path / "c.jsonl", tmp_path / "d.jsonl"
+    c.write_text(json.dumps({"test": "t.py", "outcome": "error", "reason": "collection",
+                             "t": 1.0}) + "\n")
+    d.write_text("".join(json.dumps(e) + "\n" for e in [
+        {"collected": ["t.py::z"]}, {"test": "t.py::z", "outcome": "passed", "reason": "",
+                                     "t": 2.0}]))
+    assert run_log.read([str(c), str(d)])["outcomes"] == {"t.py::z": "passed"}
+    assert run_log.read([str(c)])["outcomes"] == {"t.py": "error"}
     # a's killed run to its last whole entry, b's to its end
     assert got["wall_s"] == pytest.approx(17.0) and got["runs"] == 2
 
@@ -188,7 +197,7 @@ def test_gpu_sh_runs_the_suite_in_parts_and_keeps_each_parts_log(tmp_path):
         "    pytest_xdist_node_collection_finished)\n")
     for name, text in GPU_SH_CASES.items():
         (repo / "tests" / name).write_text(text)
-    first = _gpu_sh(repo, "p1", LIMIT="15")  # the worker starts and test_a runs well within
+    first = _gpu_sh(repo, "p1", LIMIT="20")  # the workers start and test_a runs well within
     assert first.returncode == 124, first.stdout + first.stderr
     rec = json.loads((repo / "p1" / "suite.json").read_text())
     assert (rec["passed"], rec["not_run"], rec["runs"]) == (2, 2, 1), rec
