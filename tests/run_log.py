@@ -159,9 +159,8 @@ def read(paths: list[str]) -> dict:
     end (then which tests were not run is unknown). A later log's outcome of a test replaces an
     earlier one's, and a file that failed to collect in one log and whose tests a later log
     collected has no outcome of its own; within a log a test counts as its worst outcome.
-    ``wall_s`` sums each log's
-    time from its start to its end (a killed run's: to its last entry). A line cut off by a
-    kill is ignored."""
+    ``wall_s`` sums each log's time from its start to its end (a killed run's: to its last
+    entry). A line cut off by a kill is ignored."""
     collected: dict[str, None] | None = None
     outcomes: dict[str, str] = {}
     reasons: dict[str, str] = {}
