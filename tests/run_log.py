@@ -23,11 +23,12 @@ not (loading both defines the options twice, which pytest refuses).
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 
 import pytest
+
+from fsrnn_jax import jsonl
 
 OUTCOMES = ("passed", "failed", "error", "skipped")
 # a test with several outcomes (a pass, then a teardown error) counts as its worst, as JUnit
@@ -68,8 +69,7 @@ def pytest_configure(config):
 
 
 def _line(entry: dict) -> None:
-    with open(_FILES["--outcomes-log"], "a") as f:
-        f.write(json.dumps(entry) + "\n")
+    jsonl.append(_FILES["--outcomes-log"], entry)
 
 
 def _failure(nodeid: str, phase: str, text: str) -> None:
@@ -160,7 +160,7 @@ def read(paths: list[str]) -> dict:
     earlier one's, and a file that failed to collect in one log and whose tests a later log
     collected has no outcome of its own; within a log a test counts as its worst outcome.
     ``wall_s`` sums each log's time from its start to its end (a killed run's: to its last
-    entry). A line cut off by a kill is ignored."""
+    entry). A last line cut off by a kill is ignored (`fsrnn_jax.jsonl.read`)."""
     collected: dict[str, None] | None = None
     outcomes: dict[str, str] = {}
     reasons: dict[str, str] = {}
@@ -169,25 +169,20 @@ def read(paths: list[str]) -> dict:
         start = last = None
         here: dict[str, str] = {}
         collected_here: list[str] = []
-        with open(path) as f:
-            for text in f:
-                try:
-                    entry = json.loads(text)
-                except json.JSONDecodeError:  # the last line of a killed run may be cut off
-                    continue
-                if "start" in entry:
-                    start = last = entry["start"]
-                elif "end" in entry:
-                    last = entry["end"]
-                elif "collected" in entry:
-                    collected = {**(collected or {}), **dict.fromkeys(entry["collected"])}
-                    collected_here += entry["collected"]
-                elif "test" in entry:
-                    test, o = entry["test"], entry["outcome"]
-                    if test not in here or _RANK[o] > _RANK[here[test]]:
-                        here[test] = o
-                        reasons[test] = entry["reason"]
-                    last = entry["t"]
+        for entry in jsonl.read(path):
+            if "start" in entry:
+                start = last = entry["start"]
+            elif "end" in entry:
+                last = entry["end"]
+            elif "collected" in entry:
+                collected = {**(collected or {}), **dict.fromkeys(entry["collected"])}
+                collected_here += entry["collected"]
+            elif "test" in entry:
+                test, o = entry["test"], entry["outcome"]
+                if test not in here or _RANK[o] > _RANK[here[test]]:
+                    here[test] = o
+                    reasons[test] = entry["reason"]
+                last = entry["t"]
         files = {t.split("::", 1)[0] for t in collected_here}
         for stale in [t for t in outcomes if t in files and t not in here]:
             del outcomes[stale]  # collected now: its tests have their own outcomes
